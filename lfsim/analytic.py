@@ -1,0 +1,434 @@
+"""The exact analytic ray tracer: geometric image of a particle field by area integration.
+
+The independent reference every renderer is checked against (``docs/analytic.md``).
+
+For a point source and a fixed lens k, the MLA position and the sensor position are affine in the
+aperture point (a, b), separately per axis (:meth:`lfsim.optics.Camera.axis_map`).  The aperture
+points that pass lens (k, l) and land in pixel (i, j) therefore form an axis-aligned rectangle,
+and the pixel's irradiance is the area of (aperture disc ∩ rectangle) / (pi R^2), times the
+particle's flux: closed form, no Monte Carlo noise.
+
+Finite particle size.  A particle of diameter d is a uniformly bright, axis-aligned square of the
+same area (side d sqrt(pi) / 2), which keeps the problem separable per axis.  Its extent moves a
+ray's MLA crossing by ``mla_per_object`` (about -1 mm/mm), so the lens a ray passes becomes a
+*fraction* phi_k(a) that ramps linearly from 0 to 1 across each lens edge, and the pixel value is
+the integral of phi_k(a) phi_l(b) over disc ∩ rectangle: a first-moment integral, also closed form
+(:func:`disc_rect_moments`).  This makes the image continuous as a particle crosses a lens edge,
+at focus too.  What the particle's extent does on the *sensor* is neglected: it moves a ray there
+by ``s_mu / L`` per mm (0.004), at most 0.02 um = 0.003 px for a 10 um particle.
+
+Every length is in mm; arrays are float64.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from lfsim.optics import Camera
+
+__all__ = [
+    "disc_rect_area",
+    "disc_rect_moments",
+    "Contributions",
+    "RenderStats",
+    "Psf",
+    "contributions",
+    "render_image",
+    "render_psf",
+    "particle_square_side",
+]
+
+#: columns of the particle table (see lfsim.particles)
+X, Y, Z, DIAMETER, INTENSITY = range(5)
+
+
+def particle_square_side(diameter):
+    """Side of the square with the area of a disc of ``diameter`` (the particle model)."""
+    return np.asarray(diameter) * (math.sqrt(math.pi) / 2)
+
+
+# --------------------------------------------------------------------------------------------
+# disc ∩ rectangle: area and first moments in closed form
+
+
+def _corner_moments(x: np.ndarray, y: np.ndarray, R: float, first: bool):
+    """Signed integrals over {0<=u<=x, 0<=v<=y (signed), u^2+v^2<=R^2} of 1 (and u, v, uv).
+
+    With X = min(|x|, R), Y = min(|y|, R) and u* = min(X, sqrt(R^2 - Y^2)) the region is the
+    rectangle [0, u*] x [0, Y] plus the part of the disc over (u*, X]:
+        F00 = Y u* + P(X) - P(u*),  P(t) = (t sqrt(R^2 - t^2) + R^2 asin(t/R)) / 2.
+    F_mn is odd in x for m = 0 and even for m = 1 (likewise for y and n).
+    """
+    R2 = R * R
+    sx, sy = np.sign(x), np.sign(y)
+    X = np.minimum(np.abs(x), R)
+    Y = np.minimum(np.abs(y), R)
+    us = np.minimum(X, np.sqrt(np.maximum(R2 - Y * Y, 0.0)))
+    hX = np.sqrt(np.maximum(R2 - X * X, 0.0))
+    hu = np.sqrt(np.maximum(R2 - us * us, 0.0))
+    ratio_X = np.minimum(X / R, 1.0)
+    ratio_u = np.minimum(us / R, 1.0)
+    f00 = Y * us + 0.5 * (X * hX - us * hu + R2 * (np.arcsin(ratio_X) - np.arcsin(ratio_u)))
+    if not first:
+        return (sx * sy * f00,)
+    us2, X2, Y2 = us * us, X * X, Y * Y
+    f10 = 0.5 * Y * us2 + (hu**3 - hX**3) / 3.0
+    f01 = 0.5 * Y2 * us + 0.5 * (R2 * (X - us) - (X2 * X - us2 * us) / 3.0)
+    f11 = 0.25 * Y2 * us2 + 0.25 * R2 * (X2 - us2) - (X2 * X2 - us2 * us2) / 8.0
+    return sx * sy * f00, sy * f10, sx * f01, f11
+
+
+def _rect(corner, a0, a1, b0, b1, R, first):
+    c11 = corner(a1, b1, R, first)
+    c01 = corner(a0, b1, R, first)
+    c10 = corner(a1, b0, R, first)
+    c00 = corner(a0, b0, R, first)
+    return tuple(p - q - r + s for p, q, r, s in zip(c11, c01, c10, c00))
+
+
+def disc_rect_area(a0, a1, b0, b1, R: float) -> np.ndarray:
+    """Area of the disc of radius R about the origin ∩ [a0, a1] x [b0, b1] (a0 <= a1, b0 <= b1).
+
+    Exact up to rounding (~1e-16 R^2, clamped at 0: an area is never negative).
+    """
+    a0, a1, b0, b1 = (np.asarray(v, dtype=np.float64) for v in (a0, a1, b0, b1))
+    (m00,) = _rect(_corner_moments, a0, a1, b0, b1, R, False)
+    return np.maximum(m00, 0.0)
+
+
+def disc_rect_moments(a0, a1, b0, b1, R: float):
+    """(∫1, ∫a, ∫b, ∫ab) over disc(R) ∩ [a0, a1] x [b0, b1]; the area is clamped at 0."""
+    a0, a1, b0, b1 = (np.asarray(v, dtype=np.float64) for v in (a0, a1, b0, b1))
+    m00, m10, m01, m11 = _rect(_corner_moments, a0, a1, b0, b1, R, True)
+    return np.maximum(m00, 0.0), m10, m01, m11
+
+
+# --------------------------------------------------------------------------------------------
+# per-axis segments
+
+
+def _ragged(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(parent, local) for every element of the ragged ranges ``range(counts[i])``."""
+    counts = np.asarray(counts, dtype=np.int64)
+    parent = np.repeat(np.arange(counts.size), counts)
+    starts = np.cumsum(counts) - counts
+    local = np.arange(parent.size) - starts[parent]
+    return parent, local
+
+
+@dataclass
+class _Segments:
+    """1-D pieces of the aperture along one axis: for particle ``pid``, aperture coordinates in
+    [lo, hi] pass one lens and land in pixel ``pix`` (column or row, may lie off the sensor),
+    weighted by the lens fraction, linear from ``w_lo`` at ``lo`` to ``w_hi`` at ``hi``."""
+
+    pid: np.ndarray
+    pix: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    w_lo: np.ndarray
+    w_hi: np.ndarray
+
+
+def _axis_segments(cam: Camera, axis: int, u0, z, half_size) -> _Segments:
+    R = cam.aperture_radius
+    p = cam.mla_pitch
+    n = cam.lenses[axis]
+    am = cam.axis_map(u0, z)
+    # exact focus: x_mla is constant over the aperture; a vanishing slope of either sign gives the
+    # same pieces (all of them outside [-R, R] but the one holding m0)
+    A = np.where(am.mla_slope == 0.0, 1e-300, am.mla_slope)
+    m0 = am.mla_offset
+    w = np.abs(am.mla_per_object) * half_size  # half-width of the particle's image on the MLA
+    reach = np.abs(A) * R + w
+    k_lo_raw = cam.lens_index(m0 - reach, axis)
+    k_hi_raw = cam.lens_index(m0 + reach, axis)
+    k_lo = np.clip(k_lo_raw, 0, n - 1)
+    k_hi = np.clip(k_hi_raw, 0, n - 1)
+    count = np.where((k_hi_raw < 0) | (k_lo_raw > n - 1), 0, k_hi - k_lo + 1)
+    pid, local = _ragged(count)
+    k = k_lo[pid] + local
+    c = (k - (n - 1) / 2) * p
+    A_r, m0_r, w_r = A[pid], m0[pid], w[pid]
+
+    # three pieces in MLA coordinates: ramp up [e0, e1], plateau [e1, e2], ramp down [e2, e3]
+    # (2 w <= p: config validation keeps a particle's image smaller than a lens)
+    e = np.stack([c - 0.5 * p - w_r, c - 0.5 * p + w_r, c + 0.5 * p - w_r, c + 0.5 * p + w_r], axis=1)
+    t = (e - m0_r[:, None]) / A_r[:, None]  # the same breakpoints in aperture coordinates
+    lo = np.clip(np.minimum(t[:, :-1], t[:, 1:]), -R, R)  # (rows, 3)
+    hi = np.clip(np.maximum(t[:, :-1], t[:, 1:]), -R, R)
+    keep = hi > lo
+    rows, piece = np.nonzero(keep)
+    lo, hi = lo[rows, piece], hi[rows, piece]
+    A_s, m0_s, w_s, e_s = A_r[rows], m0_r[rows], w_r[rows], e[rows]
+    two_w = np.where(w_s > 0, 2.0 * w_s, 1.0)
+
+    def phi(a):
+        m = A_s * a + m0_s
+        up = (m - e_s[:, 0]) / two_w
+        down = (e_s[:, 3] - m) / two_w
+        val = np.where(piece == 0, up, np.where(piece == 2, down, 1.0))
+        return np.clip(val, 0.0, 1.0)
+
+    w_lo, w_hi = phi(lo), phi(hi)
+    seg_pid = pid[rows]
+    c_s = c[rows]
+
+    # split each piece by pixel
+    beta = am.sensor_slope[seg_pid]
+    sigma = am.sensor_offset[seg_pid] + am.sensor_per_lens * c_s
+    s_lo, s_hi = beta * lo + sigma, beta * hi + sigma
+    q_lo = cam.pixel_index(np.minimum(s_lo, s_hi), axis)
+    q_hi = cam.pixel_index(np.maximum(s_lo, s_hi), axis)
+    par, loc = _ragged(q_hi - q_lo + 1)
+    pix = q_lo[par] + loc
+    edge = (pix - cam.pixels[axis] / 2) * cam.pixel
+    ta = (edge - sigma[par]) / beta[par]
+    tb = (edge + cam.pixel - sigma[par]) / beta[par]
+    plo, phi_ = lo[par], hi[par]
+    new_lo = np.maximum(np.minimum(ta, tb), plo)
+    new_hi = np.minimum(np.maximum(ta, tb), phi_)
+    ok = new_hi > new_lo
+    par, pix, new_lo, new_hi = par[ok], pix[ok], new_lo[ok], new_hi[ok]
+    span = hi[par] - lo[par]
+    slope = (w_hi[par] - w_lo[par]) / span
+    return _Segments(
+        pid=seg_pid[par],
+        pix=pix,
+        lo=new_lo,
+        hi=new_hi,
+        w_lo=w_lo[par] + slope * (new_lo - lo[par]),
+        w_hi=w_lo[par] + slope * (new_hi - lo[par]),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# 2-D contributions
+
+
+@dataclass
+class Contributions:
+    """Sparse image of a batch of particles: particle ``pid`` puts ``value`` into pixel
+    (``row``, ``col``); rows/cols outside the sensor are light that misses it."""
+
+    pid: np.ndarray  # (n,) int64, index into the particle table
+    row: np.ndarray  # (n,) int64
+    col: np.ndarray  # (n,) int64
+    value: np.ndarray  # (n,) float64, flux units of the particle table's intensity
+    evaluations: int  # rectangle integrals evaluated (the tracer's unit of work)
+
+    def on(self, shape: tuple[int, int]) -> np.ndarray:
+        rows, cols = shape
+        return (self.row >= 0) & (self.row < rows) & (self.col >= 0) & (self.col < cols)
+
+
+def contributions(cam: Camera, particles: np.ndarray) -> Contributions:
+    """Exact pixel contributions of a (small) batch of particles.
+
+    Args:
+        cam: the camera.
+        particles: (P, 5) table: x_mm, y_mm, z_mm, diameter_mm, intensity (flux into the
+            aperture, arbitrary units).
+
+    Returns:
+        :class:`Contributions`; the values of one particle sum to its intensity minus the light
+        that misses the MLA (off-sensor entries included).
+    """
+    P = np.atleast_2d(np.asarray(particles, dtype=np.float64))
+    if P.shape[1] != 5:
+        raise ValueError(f"particle table must have 5 columns, got shape {P.shape}")
+    R = cam.aperture_radius
+    half = 0.5 * particle_square_side(P[:, DIAMETER])
+    sx = _axis_segments(cam, 0, P[:, X], P[:, Z], half)
+    sy = _axis_segments(cam, 1, P[:, Y], P[:, Z], half)
+
+    # pair every x-segment with every y-segment of the same particle
+    n_particles = P.shape[0]
+    ny = np.bincount(sy.pid, minlength=n_particles)
+    y_start = np.cumsum(ny) - ny
+    ix, loc = _ragged(ny[sx.pid])
+    iy = y_start[sx.pid[ix]] + loc
+
+    # per-segment summaries, so that most pairs cost a few gathers
+    R2 = R * R
+    near_x = np.maximum(0.0, np.maximum(sx.lo, -sx.hi)) ** 2  # squared distance to the axis
+    near_y = np.maximum(0.0, np.maximum(sy.lo, -sy.hi)) ** 2
+    far_x = np.maximum(np.abs(sx.lo), np.abs(sx.hi)) ** 2
+    far_y = np.maximum(np.abs(sy.lo), np.abs(sy.hi)) ** 2
+    # rectangles entirely outside the aperture contribute nothing
+    live = near_x[ix] + near_y[iy] < R2
+    ix, iy = ix[live], iy[live]
+
+    # A rectangle wholly inside the aperture integrates (wm + q (a - am)) (...) to
+    # wm_x span_x * wm_y span_y: the first moments about its centre vanish.
+    wm_x, wm_y = 0.5 * (sx.w_lo + sx.w_hi), 0.5 * (sy.w_lo + sy.w_hi)
+    value = (wm_x * (sx.hi - sx.lo))[ix] * (wm_y * (sy.hi - sy.lo))[iy]
+
+    # rectangles cut by the aperture rim: closed-form area and first moments
+    rim = np.nonzero(far_x[ix] + far_y[iy] > R2)[0]
+    jx, jy = ix[rim], iy[rim]
+    a0, a1, b0, b1 = sx.lo[jx], sx.hi[jx], sy.lo[jy], sy.hi[jy]
+    wxm, wym = wm_x[jx], wm_y[jy]
+    qx = (sx.w_hi[jx] - sx.w_lo[jx]) / (a1 - a0)
+    qy = (sy.w_hi[jy] - sy.w_lo[jy]) / (b1 - b0)
+    flat = (qx == 0.0) & (qy == 0.0)
+    rim_value = np.empty(rim.size)
+    f = np.nonzero(flat)[0]
+    rim_value[f] = wxm[f] * wym[f] * disc_rect_area(a0[f], a1[f], b0[f], b1[f], R)
+    g = np.nonzero(~flat)[0]
+    m00, m10, m01, m11 = disc_rect_moments(a0[g], a1[g], b0[g], b1[g], R)
+    am, bm = 0.5 * (a0[g] + a1[g]), 0.5 * (b0[g] + b1[g])
+    # ∫ (wxm + qx (a - am)) (wym + qy (b - bm)) over disc ∩ rectangle
+    c10 = m10 - am * m00
+    c01 = m01 - bm * m00
+    c11 = m11 - am * m01 - bm * m10 + am * bm * m00
+    rim_value[g] = (
+        wxm[g] * wym[g] * m00 + wxm[g] * qy[g] * c01 + qx[g] * wym[g] * c10 + qx[g] * qy[g] * c11
+    )
+    value[rim] = rim_value
+    pid = sx.pid[ix]
+    value = np.maximum(value, 0.0) * (P[:, INTENSITY] / (math.pi * R2))[pid]
+    return Contributions(pid=pid, row=sy.pix[iy], col=sx.pix[ix], value=value, evaluations=int(ix.size))
+
+
+# --------------------------------------------------------------------------------------------
+# images
+
+
+@dataclass(frozen=True)
+class RenderStats:
+    """Where a render's light went, in the particle table's flux units."""
+
+    particles: int
+    flux_total: float  # sum of intensities: all light entering the aperture
+    flux_on_sensor: float
+    flux_off_sensor: float  # passed a lens but landed outside the sensor
+    flux_off_mla: float  # reached the MLA plane outside the lens array
+    evaluations: int  # rectangle integrals evaluated
+
+    @property
+    def lost_fraction(self) -> float:
+        return 0.0 if self.flux_total == 0 else 1.0 - self.flux_on_sensor / self.flux_total
+
+
+def _chunks(n: int, size: int) -> Iterator[slice]:
+    for start in range(0, n, size):
+        yield slice(start, min(n, start + size))
+
+
+def _default_threads() -> int:
+    return max(1, min(len(os.sched_getaffinity(0)), 8))
+
+
+def render_image(
+    cam: Camera,
+    particles: np.ndarray,
+    *,
+    chunk: int = 512,
+    threads: int | None = None,
+) -> tuple[np.ndarray, RenderStats]:
+    """Exact raw image of a particle field.
+
+    Args:
+        cam: the camera.
+        particles: (P, 5) table x_mm, y_mm, z_mm, diameter_mm, intensity.
+        chunk: particles per batch (bounds memory: ~1 MB per particle in flight).
+        threads: worker threads (numpy releases the GIL in the kernels); default: the CPUs.
+
+    Returns:
+        image (rows, cols) float64 in flux units, and :class:`RenderStats`. The result does
+        not depend on ``chunk`` or ``threads`` beyond float64 rounding of the final sums.
+    """
+    P = np.atleast_2d(np.asarray(particles, dtype=np.float64)).reshape(-1, 5)
+    cols, rows = cam.pixels
+    threads = threads or _default_threads()
+
+    # Particles sorted by y: a chunk then lights a narrow band of rows, and its partial image
+    # is a short bincount instead of a full-sensor one.
+    P = P[np.argsort(P[:, Y], kind="stable")]
+
+    def work(sl: slice):
+        c = contributions(cam, P[sl])
+        on = c.on((rows, cols))
+        idx = c.row[on] * cols + c.col[on]
+        if idx.size == 0:
+            return 0, np.zeros(0), 0.0, float(c.value.sum()), c.evaluations
+        lo = int(idx.min())
+        band = np.bincount(idx - lo, weights=c.value[on])
+        return lo, band, float(band.sum()), float(c.value[~on].sum()), c.evaluations
+
+    image = np.zeros(rows * cols)
+    on_sum = off_sum = 0.0
+    evals = 0
+    slices = list(_chunks(P.shape[0], chunk))
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        # results are added in chunk order, so the sums do not depend on ``threads``
+        for lo, band, on_s, off_s, ev in pool.map(work, slices):
+            image[lo : lo + band.size] += band
+            on_sum += on_s
+            off_sum += off_s
+            evals += ev
+    total = float(P[:, INTENSITY].sum())
+    stats = RenderStats(
+        particles=P.shape[0],
+        flux_total=total,
+        flux_on_sensor=on_sum,
+        flux_off_sensor=off_sum,
+        flux_off_mla=max(0.0, total - on_sum - off_sum),
+        evaluations=evals,
+    )
+    return image.reshape(rows, cols), stats
+
+
+@dataclass(frozen=True)
+class Psf:
+    """A single particle's image, cropped to its lit pixels."""
+
+    image: np.ndarray  # (h, w) float64; (0, 0) when no light reaches the sensor
+    row0: int  # sensor row of image[0, 0]
+    col0: int  # sensor column of image[0, 0]
+    stats: RenderStats
+
+    def full(self, cam: Camera) -> np.ndarray:
+        """The PSF pasted into a full (rows, cols) sensor image."""
+        out = np.zeros((cam.pixels[1], cam.pixels[0]))
+        h, w = self.image.shape
+        out[self.row0 : self.row0 + h, self.col0 : self.col0 + w] = self.image
+        return out
+
+
+def render_psf(
+    cam: Camera, x: float, y: float, z: float, diameter: float = 0.0, flux: float = 1.0
+) -> Psf:
+    """Exact PSF of one particle at (x, y, z) mm with the given diameter (mm; 0: ideal point).
+
+    ``flux`` is the light entering the aperture: the crop sums to it when none leaves the
+    sensor or misses the MLA (``stats`` says how much did).
+    """
+    table = np.array([[x, y, z, diameter, flux]], dtype=np.float64)
+    c = contributions(cam, table)
+    cols, rows = cam.pixels
+    on = c.on((rows, cols)) & (c.value > 0)
+    on_sum = float(c.value[on].sum())
+    off_sum = float(c.value[~c.on((rows, cols))].sum())
+    stats = RenderStats(
+        particles=1,
+        flux_total=float(flux),
+        flux_on_sensor=on_sum,
+        flux_off_sensor=off_sum,
+        flux_off_mla=max(0.0, float(flux) - on_sum - off_sum),
+        evaluations=c.evaluations,
+    )
+    if not on.any():
+        return Psf(np.zeros((0, 0)), 0, 0, stats)
+    r, cc, v = c.row[on], c.col[on], c.value[on]
+    r0, c0 = int(r.min()), int(cc.min())
+    img = np.zeros((int(r.max()) - r0 + 1, int(cc.max()) - c0 + 1))
+    np.add.at(img, (r - r0, cc - c0), v)
+    return Psf(img, r0, c0, stats)

@@ -1,0 +1,417 @@
+"""The paraxial camera model: thin main lens, square MLA, sensor (plenoptic 1.0).
+
+One camera model and one set of conventions (``docs/conventions.md``):
+
+* lengths in mm (names say otherwise: ``pitch_um``); object point (x, y, z), z = depth offset
+  from the focal plane, positive away from the camera; the optical axis passes through the centre
+  of the central lens and the centre of the sensor;
+* a ray is (x, theta) per axis, theta = dx/d(distance travelled towards the sensor); x and y are
+  independent (square lenses on a square grid, thin lenses), so every map here is per axis;
+* pixel (row, col): col grows with +x, row with +y on the sensor; pixel ``i`` of ``n`` spans
+  ``[(i - n/2) p, (i + 1 - n/2) p)``, its centre at ``(i - (n - 1)/2) p``; lens ``k`` likewise;
+* the image is inverted (M < 0): an object at +x lands at -x.
+
+Ray transfer (paper Eq. 1, written with the propagation main lens -> MLA the paper omits and the
+microlens decentring as an affine term): object --(s_o + z)--> main lens (theta -= x / F_m)
+--(s_i)--> MLA, lens k picked by position, (theta -= (x - c_k) / f_m) --(s_mu)--> sensor.
+For a fixed lens k the MLA and sensor positions are affine in the aperture point a:
+
+    x_mla(a)    = A a + m0                      A  = 1 + s_i / L - s_i / F_m,  L = s_o + z
+    x_sensor(a) = beta a + sigma0 + kappa c_k   beta = A (1 - s_mu / f_m) + s_mu (1/L - 1/F_m)
+
+with m0 = -u0 s_i / L, sigma0 = m0 (1 - s_mu / f_m) - s_mu u0 / L and kappa = s_mu / f_m, for an
+object point at lateral position u0.  At focus (z = 0) A = 0: the MLA position no longer depends
+on the aperture point.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from lfsim.config import Config, ConfigError, ConfigWarning
+
+__all__ = [
+    "Camera",
+    "AxisMap",
+    "propagation",
+    "thin_lens",
+    "trace_rays",
+    "disc_square_fraction",
+    "check_consistency",
+    "derived_quantities",
+    "lens_grid",
+    "voxel_grid",
+    "particles_per_ppm",
+]
+
+# A configured length is compared with a physical bound to this relative tolerance, so that
+# 165 lenses x 100 um = 16.5 mm "fit" a 16.5055 mm sensor without float noise deciding.
+_REL_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class Camera:
+    """The camera, every length in mm. Build it with :meth:`from_config`."""
+
+    focal_length: float  # F_m
+    f_number: float  # F/#
+    magnification: float  # M (< 0)
+    mla_pitch: float  # p_m
+    mla_focal_length: float  # f_m
+    mla_distance: float  # s_mu, MLA -> sensor (= f_m: unfocused plenoptic 1.0)
+    lenses: tuple[int, int]  # (along x, along y)
+    pixel: float  # p_x
+    pixels: tuple[int, int]  # (cols, rows)
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> Camera:
+        return cls(
+            focal_length=cfg.main_lens.focal_length_mm,
+            f_number=cfg.main_lens.f_number,
+            magnification=cfg.main_lens.magnification,
+            mla_pitch=cfg.mla.pitch_um * 1e-3,
+            mla_focal_length=cfg.mla.focal_length_um * 1e-3,
+            mla_distance=cfg.mla.focal_length_um * 1e-3,
+            lenses=cfg.mla.lenses,
+            pixel=cfg.sensor.pixel_um * 1e-3,
+            pixels=cfg.sensor.pixels,
+        )
+
+    # ---- first-order optics -----------------------------------------------------------------
+    @property
+    def object_distance(self) -> float:
+        """s_o = F_m (1 - 1/M): focal plane -> main lens (1/s_o + 1/s_i = 1/F_m)."""
+        return self.focal_length * (1.0 - 1.0 / self.magnification)
+
+    @property
+    def image_distance(self) -> float:
+        """s_i = F_m (1 - M): main lens -> MLA."""
+        return self.focal_length * (1.0 - self.magnification)
+
+    @property
+    def aperture_diameter(self) -> float:
+        """D = F_m / (F/#)."""
+        return self.focal_length / self.f_number
+
+    @property
+    def aperture_radius(self) -> float:
+        return 0.5 * self.aperture_diameter
+
+    @property
+    def image_f_number(self) -> float:
+        """Image-side working f-number s_i / D; matches the microlens f/# when sub-images just fill."""
+        return self.image_distance / self.aperture_diameter
+
+    @property
+    def mla_f_number(self) -> float:
+        """Microlens f-number f_m / p_m."""
+        return self.mla_focal_length / self.mla_pitch
+
+    @property
+    def subimage_pitch(self) -> float:
+        """Pitch of sub-image centres on the sensor, p_m (s_i + s_mu) / s_i (mm)."""
+        return self.mla_pitch * (self.image_distance + self.mla_distance) / self.image_distance
+
+    @property
+    def subimage_diameter(self) -> float:
+        """Diameter of a lens's image of the main aperture on the sensor, D s_mu / s_i (mm)."""
+        return self.aperture_diameter * self.mla_distance / self.image_distance
+
+    @property
+    def views_per_axis(self) -> int:
+        """n_p: whole pixels across a sub-image (18 for 18.18 px), the number of views per axis."""
+        return int(math.floor(self.subimage_diameter / self.pixel + 1e-9))
+
+    @property
+    def sensor_size(self) -> tuple[float, float]:
+        return (self.pixels[0] * self.pixel, self.pixels[1] * self.pixel)
+
+    @property
+    def mla_size(self) -> tuple[float, float]:
+        return (self.lenses[0] * self.mla_pitch, self.lenses[1] * self.mla_pitch)
+
+    def defocus_image_distance(self, z: Any) -> Any:
+        """s_i'(z): where a point at depth z focuses behind the main lens (mm)."""
+        return 1.0 / (1.0 / self.focal_length - 1.0 / (self.object_distance + np.asarray(z)))
+
+    def blur_diameter(self, z: Any) -> Any:
+        """Diameter of the defocus blur disc on the MLA of a point at depth z (mm)."""
+        si2 = self.defocus_image_distance(z)
+        return self.aperture_diameter * np.abs(self.image_distance - si2) / si2
+
+    # ---- grids ------------------------------------------------------------------------------
+    def lens_centres(self, axis: int) -> np.ndarray:
+        """Centres c_k of the lenses along ``axis`` (0 = x, 1 = y), shape (lenses[axis],), mm."""
+        n = self.lenses[axis]
+        return (np.arange(n) - (n - 1) / 2) * self.mla_pitch
+
+    def lens_index(self, pos: Any, axis: int) -> np.ndarray:
+        """Index of the lens whose cell contains MLA position ``pos`` (may be out of range)."""
+        return np.floor(np.asarray(pos) / self.mla_pitch + self.lenses[axis] / 2).astype(np.int64)
+
+    def pixel_index(self, pos: Any, axis: int) -> np.ndarray:
+        """Column (axis 0) or row (axis 1) of sensor position ``pos`` (may be out of range)."""
+        return np.floor(np.asarray(pos) / self.pixel + self.pixels[axis] / 2).astype(np.int64)
+
+    def pixel_centre(self, index: Any, axis: int) -> np.ndarray:
+        """Sensor position (mm) of the centre of column/row ``index``."""
+        return (np.asarray(index) - (self.pixels[axis] - 1) / 2) * self.pixel
+
+    def subimage_centre(self, lens_index: Any, axis: int) -> np.ndarray:
+        """Sensor position of lens k's sub-image centre, c_k (s_i + s_mu) / s_i (mm)."""
+        c = (np.asarray(lens_index) - (self.lenses[axis] - 1) / 2) * self.mla_pitch
+        return c * (self.image_distance + self.mla_distance) / self.image_distance
+
+    # ---- affine per-axis maps ---------------------------------------------------------------
+    def axis_map(self, u0: Any, z: Any) -> AxisMap:
+        """Per-axis affine maps for object points at lateral ``u0`` and depth ``z`` (arrays, mm)."""
+        u0 = np.asarray(u0, dtype=np.float64)
+        z = np.asarray(z, dtype=np.float64)
+        si, smu, fm = self.image_distance, self.mla_distance, self.mla_focal_length
+        so = self.object_distance
+        L = so + z
+        # A = 1 + s_i/L - s_i/F_m, rewritten with 1/s_i = 1/F_m - 1/s_o so that it carries no
+        # cancellation near focus: A -> 0 linearly in z, exactly 0 at z = 0.
+        A = -si * z / (L * so)
+        m0 = -u0 * si / L
+        # 1/L - 1/F_m = (1/L - 1/s_o) - 1/s_i, both terms negative: no cancellation either
+        beta = A * (1.0 - smu / fm) + smu * (-z / (L * so) - 1.0 / si)
+        sigma0 = m0 * (1.0 - smu / fm) - smu * u0 / L
+        return AxisMap(
+            mla_slope=A,
+            mla_offset=m0,
+            mla_per_object=-si / L,
+            sensor_slope=beta,
+            sensor_offset=sigma0,
+            sensor_per_lens=smu / fm,
+        )
+
+
+@dataclass(frozen=True)
+class AxisMap:
+    """x_mla = mla_slope a + mla_offset;  x_sensor = sensor_slope a + sensor_offset + sensor_per_lens c_k.
+
+    ``mla_per_object`` is d x_mla / d u0: how far a point of the particle's disc moves on the MLA
+    per mm it lies off the particle's centre.
+    """
+
+    mla_slope: np.ndarray
+    mla_offset: np.ndarray
+    mla_per_object: np.ndarray
+    sensor_slope: np.ndarray
+    sensor_offset: np.ndarray
+    sensor_per_lens: float
+
+
+# --------------------------------------------------------------------------------------------
+# ray transfer matrices (paper Eq. 1): homogeneous 3x3 per axis acting on (x, theta, 1)
+
+
+def propagation(d: float) -> np.ndarray:
+    """Free propagation over distance ``d`` (mm)."""
+    return np.array([[1.0, d, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+
+
+def thin_lens(f: float, centre: float = 0.0) -> np.ndarray:
+    """Thin lens of focal length ``f`` centred at ``centre``: theta -= (x - centre) / f."""
+    return np.array([[1.0, 0.0, 0.0], [-1.0 / f, 1.0, centre / f], [0.0, 0.0, 1.0]])
+
+
+def trace_rays(cam: Camera, x0: Any, y0: Any, z: Any, a: Any, b: Any) -> dict[str, np.ndarray]:
+    """Trace rays from object points through aperture points with the matrices of Eq. 1.
+
+    A slow, readable reference beside the analytic tracer's closed forms (not its hot path).
+
+    Args:
+        x0, y0, z: object points (mm), broadcastable arrays.
+        a, b: where each ray crosses the main-lens plane (mm); rays with a^2 + b^2 > R^2 are
+            still traced (the caller decides what the aperture stops).
+
+    Returns:
+        dict with ``mla`` (..., 2) MLA positions, ``lens`` (..., 2) lens indices (x, y),
+        ``on_mla`` (...) bool, ``sensor`` (..., 2) sensor positions, ``pixel`` (..., 2) (col, row).
+    """
+    x0, y0, z, a, b = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (x0, y0, z, a, b)))
+    L = cam.object_distance + z
+    to_mla = propagation(cam.image_distance) @ thin_lens(cam.focal_length)
+    out_mla, out_sensor, out_lens, out_pixel = [], [], [], []
+    for axis, (u0, ap) in enumerate(((x0, a), (y0, b))):
+        theta0 = (ap - u0) / L  # aims the ray from the object point at the aperture point
+        # object -> main lens is propagation over L, which lands exactly on ``ap``
+        ray = np.stack([u0 + L * theta0, theta0, np.ones_like(u0)])
+        ray = np.einsum("ij,j...->i...", to_mla, ray)
+        k = cam.lens_index(ray[0], axis)
+        c = (k - (cam.lenses[axis] - 1) / 2) * cam.mla_pitch
+        # thin microlens centred at c_k, then propagate s_mu (matrix entries depend on c_k)
+        x_s = ray[0] + cam.mla_distance * (ray[1] - (ray[0] - c) / cam.mla_focal_length)
+        out_mla.append(ray[0])
+        out_lens.append(k)
+        out_sensor.append(x_s)
+        out_pixel.append(cam.pixel_index(x_s, axis))
+    lens = np.stack(out_lens, axis=-1)
+    on_mla = np.all((lens >= 0) & (lens < np.array(cam.lenses)), axis=-1)
+    return {
+        "mla": np.stack(out_mla, axis=-1),
+        "lens": lens,
+        "on_mla": on_mla,
+        "sensor": np.stack(out_sensor, axis=-1),
+        "pixel": np.stack(out_pixel, axis=-1),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# consistency of a config (called by lfsim.config.parse_config)
+
+
+def disc_square_fraction(diameter: float, side: float) -> float:
+    """Fraction of a disc's area inside the concentric square of the given side."""
+    from lfsim.analytic import disc_rect_area  # the one disc/rectangle area formula
+
+    r = 0.5 * diameter
+    h = 0.5 * side
+    area = float(disc_rect_area(np.array(-h), np.array(h), np.array(-h), np.array(h), r))
+    return area / (math.pi * r * r)
+
+
+def check_consistency(cfg: Config) -> None:
+    """Reject configs whose parts do not fit together; warn about f-number mismatch.
+
+    Raises :class:`ConfigError` naming the field; emits :class:`ConfigWarning`.
+    """
+    src = cfg.source or None
+    cam = Camera.from_config(cfg)
+    vol = cfg.volume
+
+    for axis, name in enumerate("xy"):
+        if cam.mla_size[axis] > cam.sensor_size[axis] * (1 + _REL_TOL):
+            raise ConfigError(
+                src,
+                f"mla.lenses[{axis}]",
+                f"MLA is {cam.mla_size[axis]:.4f} mm along {name} but the sensor only "
+                f"{cam.sensor_size[axis]:.4f} mm ({cfg.sensor.pixels[axis]} x {cfg.sensor.pixel_um} um): "
+                f"at most {int(cam.sensor_size[axis] / cam.mla_pitch * (1 + _REL_TOL))} lenses fit",
+            )
+
+    nvox = [s / (vol.voxel_um * 1e-3) for s in vol.size_mm]
+    for i, n in enumerate(nvox):
+        if abs(n - round(n)) > 1e-6 * max(1.0, n):
+            raise ConfigError(
+                src,
+                f"volume.size_mm[{i}]",
+                f"{vol.size_mm[i]} mm is not a whole number of {vol.voxel_um} um voxels ({n:.4f})",
+            )
+
+    zmin = -0.5 * vol.size_mm[2]
+    if cam.object_distance + zmin <= cam.focal_length * (1 + 1e-6):
+        raise ConfigError(
+            src,
+            "volume.size_mm[2]",
+            f"the volume's near face ({zmin} mm) reaches the main lens's focal point "
+            f"(s_o = {cam.object_distance} mm, F_m = {cam.focal_length} mm): no real image",
+        )
+
+    # the volume's image, blur included, must stay on the MLA
+    for axis, name in enumerate("xy"):
+        half = 0.5 * vol.size_mm[axis]
+        worst = 0.0
+        for z in (zmin, 0.0, -zmin):
+            L = cam.object_distance + z
+            extent = half * cam.image_distance / L + 0.5 * float(cam.blur_diameter(z))
+            worst = max(worst, extent)
+        limit = 0.5 * cam.mla_size[axis]
+        if worst > limit * (1 + _REL_TOL):
+            raise ConfigError(
+                src,
+                f"volume.size_mm[{axis}]",
+                f"the volume's defocused image reaches {worst:.4f} mm off axis along {name} "
+                f"but the MLA ends at {limit:.4f} mm: shrink the volume or add lenses",
+            )
+
+    d_img = cfg.particles.diameter_um * 1e-3 * abs(cam.magnification)
+    if d_img > cam.mla_pitch:
+        raise ConfigError(
+            src,
+            "particles.diameter_um",
+            f"a particle's image ({d_img * 1e3:.1f} um) must not exceed the lens pitch "
+            f"({cfg.mla.pitch_um} um)",
+        )
+
+    msg = f_number_mismatch(cam)
+    if msg:
+        warnings.warn(f"{src or '<config>'}: main_lens.f_number: {msg}", ConfigWarning, stacklevel=3)
+
+
+def f_number_mismatch(cam: Camera) -> str:
+    """Describe how a mismatch of image-side and microlens f-numbers costs; '' when matched (1 %)."""
+    n_img, n_mla = cam.image_f_number, cam.mla_f_number
+    if abs(n_img - n_mla) <= 0.01 * n_mla:
+        return ""
+    d, pitch = cam.subimage_diameter, cam.subimage_pitch
+    head = (
+        f"image-side f/{n_img:.2f} (s_i/D) does not match the microlens f/{n_mla:.2f}: "
+        f"sub-images are {d / cam.pixel:.2f} px across on a {pitch / cam.pixel:.2f} px pitch"
+    )
+    if d > pitch:
+        spill = 1.0 - disc_square_fraction(d, pitch)
+        return f"{head}; {100 * spill:.1f} % of each sub-image's light falls under its neighbours (crosstalk)"
+    lit = math.pi * d * d / 4 / (pitch * pitch)
+    matched = math.pi / 4
+    dark_px = (matched - lit) * (pitch / cam.pixel) ** 2
+    return (
+        f"{head}; {100 * (1 - lit):.1f} % of the pixels under each lens stay dark, "
+        f"{dark_px:.0f} px per lens more than with matched f-numbers (wasted pixels)"
+    )
+
+
+def lens_grid(cfg: Config) -> tuple[int, int]:
+    """Lenses the volume images onto along x and y (141 x 141 at paper scale)."""
+    pitch = cfg.mla.pitch_um * 1e-3
+    m = abs(cfg.main_lens.magnification)
+    return tuple(int(math.ceil(cfg.volume.size_mm[i] * m / pitch - 1e-6)) for i in (0, 1))
+
+
+def voxel_grid(cfg: Config) -> tuple[int, int, int]:
+    """Voxels along x, y, z (141 x 141 x 71 at paper scale)."""
+    return tuple(int(round(s / (cfg.volume.voxel_um * 1e-3))) for s in cfg.volume.size_mm)
+
+
+def particles_per_ppm(cfg: Config) -> float:
+    """Particles at C = 1 ppm: the lens area the volume images onto, (s_x |M| / p)(s_y |M| / p)."""
+    pitch = cfg.mla.pitch_um * 1e-3
+    sx, sy, _ = cfg.volume.size_mm
+    return sx * sy * cfg.main_lens.magnification**2 / pitch**2
+
+
+def derived_quantities(cfg: Config) -> dict[str, Any]:
+    """Every derived quantity ``lfsim config`` prints, in named units."""
+    cam = Camera.from_config(cfg)
+    zmax = 0.5 * cfg.volume.size_mm[2]
+    return {
+        "object_distance_mm (s_o)": cam.object_distance,
+        "image_distance_mm (s_i)": cam.image_distance,
+        "mla_to_sensor_mm (s_mu)": cam.mla_distance,
+        "aperture_diameter_mm (D)": cam.aperture_diameter,
+        "image_side_f_number (s_i/D)": cam.image_f_number,
+        "microlens_f_number (f_m/p_m)": cam.mla_f_number,
+        "subimage_pitch_um": cam.subimage_pitch * 1e3,
+        "subimage_pitch_px": cam.subimage_pitch / cam.pixel,
+        "subimage_diameter_um": cam.subimage_diameter * 1e3,
+        "subimage_diameter_px": cam.subimage_diameter / cam.pixel,
+        "views_per_axis (n_p)": cam.views_per_axis,
+        "views (n_p^2)": cam.views_per_axis**2,
+        "sensor_mm": list(cam.sensor_size),
+        "mla_mm": list(cam.mla_size),
+        "lens_grid (volume, x y)": list(lens_grid(cfg)),
+        "voxel_grid (x y z)": list(voxel_grid(cfg)),
+        "particles_per_ppm": particles_per_ppm(cfg),
+        "depth_range_mm": [-zmax, zmax],
+        "defocus_blur_lenses (near, far)": [
+            float(cam.blur_diameter(-zmax)) / cam.mla_pitch,
+            float(cam.blur_diameter(zmax)) / cam.mla_pitch,
+        ],
+    }
