@@ -146,7 +146,9 @@ def _axis_segments(cam: Camera, axis: int, u0, z, half_size) -> _Segments:
     A = np.where(am.mla_slope == 0.0, 1e-300, am.mla_slope)
     m0 = am.mla_offset
     w = np.abs(am.mla_per_object) * half_size  # half-width of the particle's image on the MLA
-    reach = np.abs(A) * R + w
+    # (+ a hair, so that a lens whose edge the light only touches, e.g. a point exactly on an
+    # edge at exact focus, is still visited; pieces of zero length are dropped below)
+    reach = np.abs(A) * R + w + 1e-9 * p
     k_lo_raw = cam.lens_index(m0 - reach, axis)
     k_hi_raw = cam.lens_index(m0 + reach, axis)
     k_lo = np.clip(k_lo_raw, 0, n - 1)

@@ -137,7 +137,8 @@ def _type_name(tp: Any) -> str:
         args = typing.get_args(tp)
         if len(args) == 2 and args[1] is Ellipsis:
             return f"a list of {_type_name(args[0])}"
-        return f"a list of {len(args)} {_type_name(args[0])}s"
+        plural = {float: "numbers", int: "integers", str: "strings"}.get(args[0], str(args[0]))
+        return f"a list of {len(args)} {plural}"
     return {float: "a number", int: "an integer", str: "a string"}.get(tp, str(tp))
 
 
