@@ -89,7 +89,7 @@ def _rect(corner, a0, a1, b0, b1, R, first):
     c01 = corner(a0, b1, R, first)
     c10 = corner(a1, b0, R, first)
     c00 = corner(a0, b0, R, first)
-    return tuple(p - q - r + s for p, q, r, s in zip(c11, c01, c10, c00))
+    return tuple(p - q - r + s for p, q, r, s in zip(c11, c01, c10, c00, strict=True))
 
 
 def disc_rect_area(a0, a1, b0, b1, R: float) -> np.ndarray:
@@ -161,7 +161,9 @@ def _axis_segments(cam: Camera, axis: int, u0, z, half_size) -> _Segments:
 
     # three pieces in MLA coordinates: ramp up [e0, e1], plateau [e1, e2], ramp down [e2, e3]
     # (2 w <= p: config validation keeps a particle's image smaller than a lens)
-    e = np.stack([c - 0.5 * p - w_r, c - 0.5 * p + w_r, c + 0.5 * p - w_r, c + 0.5 * p + w_r], axis=1)
+    e = np.stack(
+        [c - 0.5 * p - w_r, c - 0.5 * p + w_r, c + 0.5 * p - w_r, c + 0.5 * p + w_r], axis=1
+    )
     t = (e - m0_r[:, None]) / A_r[:, None]  # the same breakpoints in aperture coordinates
     lo = np.clip(np.minimum(t[:, :-1], t[:, 1:]), -R, R)  # (rows, 3)
     hi = np.clip(np.maximum(t[:, :-1], t[:, 1:]), -R, R)
@@ -296,7 +298,9 @@ def contributions(cam: Camera, particles: np.ndarray) -> Contributions:
     value[rim] = rim_value
     pid = sx.pid[ix]
     value = np.maximum(value, 0.0) * (P[:, INTENSITY] / (math.pi * R2))[pid]
-    return Contributions(pid=pid, row=sy.pix[iy], col=sx.pix[ix], value=value, evaluations=int(ix.size))
+    return Contributions(
+        pid=pid, row=sy.pix[iy], col=sx.pix[ix], value=value, evaluations=int(ix.size)
+    )
 
 
 # --------------------------------------------------------------------------------------------

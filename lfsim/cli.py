@@ -11,7 +11,6 @@ import json
 import sys
 import warnings
 from collections.abc import Sequence
-from pathlib import Path
 
 from lfsim.config import Config, ConfigError, ConfigWarning, load_config, to_toml
 
@@ -79,7 +78,9 @@ def cmd_psf(args: argparse.Namespace) -> int:
 
     cfg = _load(args.config)
     if args.diameter_um is not None and not (0 <= args.diameter_um <= cfg.mla.pitch_um):
-        raise _BadInput(f"--diameter-um must lie in [0, {cfg.mla.pitch_um}] (got {args.diameter_um})")
+        raise _BadInput(
+            f"--diameter-um must lie in [0, {cfg.mla.pitch_um}] (got {args.diameter_um})"
+        )
     if not args.flux > 0:
         raise _BadInput(f"--flux must be > 0 (got {args.flux})")
     diameter_um = cfg.particles.diameter_um if args.diameter_um is None else args.diameter_um
@@ -112,15 +113,19 @@ def cmd_psf(args: argparse.Namespace) -> int:
     if args.png:
         from lfsim.plots import save_psf_png
 
-        save_psf_png(args.png, psf, title=f"PSF at ({x:g}, {y:g}, {z:g}) mm, d = {diameter_um:g} um")
+        save_psf_png(
+            args.png, psf, title=f"PSF at ({x:g}, {y:g}, {z:g}) mm, d = {diameter_um:g} um"
+        )
     h, w = psf.image.shape
     print(
         f"psf {h}x{w} at row0={psf.row0} col0={psf.col0}: {int((psf.image > 1e-12).sum())} lit px, "
         f"sum {st.flux_on_sensor:.6g} of flux {args.flux:g} -> {args.out}"
     )
     if st.flux_on_sensor == 0:
-        print("lfsim: warning: no light reaches the sensor (point outside the field of view)",
-              file=sys.stderr)
+        print(
+            "lfsim: warning: no light reaches the sensor (point outside the field of view)",
+            file=sys.stderr,
+        )
     elif st.lost_fraction > 1e-9:
         print(
             f"lfsim: warning: {100 * st.lost_fraction:.3g} % of the light misses the sensor "
@@ -161,15 +166,26 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--config", required=True, metavar="FILE", help="TOML config (see configs/)")
     p.add_argument(
-        "--point", required=True, type=_point, metavar="X,Y,Z",
-        help="particle position in mm; Z = depth from the focal plane, positive away from the camera",
+        "--point",
+        required=True,
+        type=_point,
+        metavar="X,Y,Z",
+        help="particle position in mm; Z = depth from the focal plane, positive away from the "
+        "camera (write --point=-1,0,2 when X is negative)",
     )
     p.add_argument(
-        "--renderer", choices=["analytic"], default="analytic",
+        "--renderer",
+        choices=["analytic"],
+        default="analytic",
         help="analytic: the exact area-integration tracer (default)",
     )
-    p.add_argument("--diameter-um", type=float, default=None, metavar="D",
-                   help="particle diameter in um (default: the config's; 0 = ideal point)")
+    p.add_argument(
+        "--diameter-um",
+        type=float,
+        default=None,
+        metavar="D",
+        help="particle diameter in um (default: the config's; 0 = ideal point)",
+    )
     p.add_argument("--flux", type=float, default=1.0, help="flux into the aperture (default 1)")
     p.add_argument("--out", required=True, metavar="FILE.h5", help="output HDF5 file")
     p.add_argument("--png", metavar="FILE.png", help="also save a picture of the PSF")

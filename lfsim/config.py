@@ -161,7 +161,9 @@ def _coerce(value: Any, tp: Any, path: str, src: str) -> Any:
             raise ConfigError(
                 src, path, f"must be {_type_name(tp)} (got {len(value)} values: {value!r})"
             )
-        return tuple(_coerce(v, a, f"{path}[{i}]", src) for i, (v, a) in enumerate(zip(value, args)))
+        return tuple(
+            _coerce(v, a, f"{path}[{i}]", src) for i, (v, a) in enumerate(zip(value, args, strict=True))
+        )
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(src, path, f"must be a number (got {value!r})")
@@ -226,7 +228,9 @@ def _check_fields(cfg: Config, src: str) -> None:
     for i, n in enumerate(cfg.mla.lenses):
         if n % 2 == 0:
             raise ConfigError(
-                src, f"mla.lenses[{i}]", f"must be odd so that a lens is centred on the axis (got {n})"
+                src,
+                f"mla.lenses[{i}]",
+                f"must be odd so that a lens is centred on the axis (got {n})",
             )
     p = cfg.particles
     if p.diameter_um < 0:

@@ -236,7 +236,9 @@ def trace_rays(cam: Camera, x0: Any, y0: Any, z: Any, a: Any, b: Any) -> dict[st
         dict with ``mla`` (..., 2) MLA positions, ``lens`` (..., 2) lens indices (x, y),
         ``on_mla`` (...) bool, ``sensor`` (..., 2) sensor positions, ``pixel`` (..., 2) (col, row).
     """
-    x0, y0, z, a, b = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (x0, y0, z, a, b)))
+    x0, y0, z, a, b = np.broadcast_arrays(
+        *(np.asarray(v, dtype=np.float64) for v in (x0, y0, z, a, b))
+    )
     L = cam.object_distance + z
     to_mla = propagation(cam.image_distance) @ thin_lens(cam.focal_length)
     out_mla, out_sensor, out_lens, out_pixel = [], [], [], []
@@ -343,7 +345,9 @@ def check_consistency(cfg: Config) -> None:
 
     msg = f_number_mismatch(cam)
     if msg:
-        warnings.warn(f"{src or '<config>'}: main_lens.f_number: {msg}", ConfigWarning, stacklevel=3)
+        warnings.warn(
+            f"{src or '<config>'}: main_lens.f_number: {msg}", ConfigWarning, stacklevel=3
+        )
 
 
 def f_number_mismatch(cam: Camera) -> str:

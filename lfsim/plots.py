@@ -26,7 +26,9 @@ def save_psf_png(path: str | Path, psf, title: str = "") -> None:
         im = ax.imshow(psf.image, extent=extent, cmap="magma", interpolation="nearest")
         fig.colorbar(im, ax=ax, label="flux per pixel")
     else:
-        ax.text(0.5, 0.5, "no light on the sensor", ha="center", va="center", transform=ax.transAxes)
+        ax.text(
+            0.5, 0.5, "no light on the sensor", ha="center", va="center", transform=ax.transAxes
+        )
     ax.set_xlabel("column (px)")
     ax.set_ylabel("row (px)")
     ax.set_title(title, fontsize=9)

@@ -29,7 +29,9 @@ def test_disc_rect_area_known_values():
     assert disc_rect_area(12, 13, 12, 13, R) == 0.0  # outside, beyond the rim
     # circular segment beyond x = R/2: R^2 (theta - sin theta) / 2 with theta = 2 acos(1/2)
     theta = 2 * math.acos(0.5)
-    assert disc_rect_area(R / 2, R, -R, R, R) == pytest.approx(R * R * (theta - math.sin(theta)) / 2)
+    assert disc_rect_area(R / 2, R, -R, R, R) == pytest.approx(
+        R * R * (theta - math.sin(theta)) / 2
+    )
 
 
 def test_disc_rect_moments_against_brute_force():
@@ -39,7 +41,7 @@ def test_disc_rect_moments_against_brute_force():
         b0, b1 = np.sort(rng.uniform(-15, 15, 2))
         got = disc_rect_moments(a0, a1, b0, b1, R)
         fns = [lambda a, b: 1.0 + 0 * a, lambda a, b: a, lambda a, b: b, lambda a, b: a * b]
-        for g, fn in zip(got, fns):
+        for g, fn in zip(got, fns, strict=True):
             want = grid_integral(a0, a1, b0, b1, R, fn)
             # midpoint rule on a 2000^2 grid: rim error ~ 2 pi R h^2-ish; 1e-3 of R^2 is ample
             assert float(g) == pytest.approx(want, abs=2e-3 * R * R * max(1, R) / 10)
@@ -61,7 +63,12 @@ def test_image_flux_is_the_sum_of_intensities(paper_cam):
     rng = np.random.default_rng(5)
     n = 300
     table = np.column_stack(
-        [rng.uniform(-7, 7, (n, 2)), rng.uniform(-3.55, 3.55, n), np.full(n, D10), rng.uniform(0.5, 2, n)]
+        [
+            rng.uniform(-7, 7, (n, 2)),
+            rng.uniform(-3.55, 3.55, n),
+            np.full(n, D10),
+            rng.uniform(0.5, 2, n),
+        ]
     )
     img, st = render_image(paper_cam, table)
     assert img.sum() == pytest.approx(table[:, 4].sum(), rel=1e-12)
@@ -72,7 +79,12 @@ def test_image_is_the_sum_of_its_psfs_whatever_the_chunking(tiny_cam):
     rng = np.random.default_rng(6)
     n = 9
     table = np.column_stack(
-        [rng.uniform(-0.25, 0.25, (n, 2)), rng.uniform(-3.55, 3.55, n), np.full(n, D10), rng.uniform(0.5, 2, n)]
+        [
+            rng.uniform(-0.25, 0.25, (n, 2)),
+            rng.uniform(-3.55, 3.55, n),
+            np.full(n, D10),
+            rng.uniform(0.5, 2, n),
+        ]
     )
     want = sum(render_psf(tiny_cam, *row[:4], flux=row[4]).full(tiny_cam) for row in table)
     for chunk, threads in ((1, 1), (4, 2), (512, 1)):
@@ -139,7 +151,7 @@ def test_continuous_across_a_lens_edge_at_focus(paper_cam):
     step = 0.5e-3
     offsets = np.arange(-8e-3, 8e-3 + 1e-12, step)
     psfs = [render_psf(cam, 0.05 + o, 0.3, 0.0, D10) for o in offsets]
-    steps = [l1(p, q, cam) for p, q in zip(psfs, psfs[1:])]
+    steps = [l1(p, q, cam) for p, q in zip(psfs[:-1], psfs[1:], strict=True)]
     # the particle's image (a square of side 10 sqrt(pi)/2 um) moves `step` across the edge:
     # at most step / side of the flux changes lens per step, so L1 <= 2 step / side
     side = D10 * math.sqrt(math.pi) / 2
@@ -165,7 +177,9 @@ def test_continuous_across_a_lens_edge_at_focus(paper_cam):
 def test_continuous_as_z_goes_to_zero(paper_cam, x, d):
     cam = paper_cam
     at_focus = render_psf(cam, x, 0.02, 0.0, d)
-    dists = [l1(render_psf(cam, x, 0.02, z, d), at_focus, cam) for z in (1e-2, 1e-3, 1e-4, 1e-6, -1e-6)]
+    dists = [
+        l1(render_psf(cam, x, 0.02, z, d), at_focus, cam) for z in (1e-2, 1e-3, 1e-4, 1e-6, -1e-6)
+    ]
     assert all(np.diff(dists[:4]) < 0)
     assert dists[3] < 1e-3 and dists[4] < 1e-3
 
@@ -202,7 +216,9 @@ def test_point_outside_the_field_of_view_is_empty(paper_cam):
     psf = render_psf(paper_cam, 50.0, 0.0, 1.0, D10)
     assert psf.image.shape == (0, 0)
     assert psf.stats.flux_on_sensor == 0.0 and psf.stats.flux_off_mla == pytest.approx(1.0)
-    img, st = render_image(paper_cam, np.array([[50.0, 0.0, 1.0, D10, 1.0], [0.0, 0.0, 0.0, D10, 2.0]]))
+    img, st = render_image(
+        paper_cam, np.array([[50.0, 0.0, 1.0, D10, 1.0], [0.0, 0.0, 0.0, D10, 2.0]])
+    )
     assert img.sum() == pytest.approx(2.0) and st.flux_off_mla == pytest.approx(1.0)
 
 

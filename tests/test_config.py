@@ -96,7 +96,9 @@ BAD = [
 ]
 
 
-@pytest.mark.parametrize(("key", "value", "field", "words"), BAD, ids=[b[0] + "-" + b[3] for b in BAD])
+@pytest.mark.parametrize(
+    ("key", "value", "field", "words"), BAD, ids=[b[0] + "-" + b[3] for b in BAD]
+)
 def test_bad_config_names_file_and_field(tmp_path, key, value, field, words):
     data = _set(paper_data(), key, value)
     path = tmp_path / "bad.toml"
