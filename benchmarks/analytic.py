@@ -66,7 +66,9 @@ def run(repeats: int = 5, threads: int | None = None, config: str = "paper") -> 
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=None, help="default: all available CPUs")
     ap.add_argument("--config", default="paper", choices=["paper", "small", "tiny"])
@@ -74,7 +76,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     rows = run(args.repeats, args.threads, args.config)
     print(f"analytic tracer, {args.config} config, {machine()}, median of {args.repeats}")
-    print(f"{'C (ppm)':>8} {'particles':>9} {'s/image':>8} {'[min, max]':>15} {'Meval/s':>8} {'kpart/s':>8}")
+    print(
+        f"{'C (ppm)':>8} {'particles':>9} {'s/image':>8} {'[min, max]':>15} {'Meval/s':>8} {'kpart/s':>8}"
+    )
     for r in rows:
         print(
             f"{r['concentration_ppm']:>8.1f} {r['particles']:>9d} {r['median_s']:>8.3f} "

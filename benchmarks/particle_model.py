@@ -21,8 +21,12 @@ from lfsim.config import load_config
 from lfsim.optics import Camera
 
 ROOT = Path(__file__).resolve().parents[1]
-POSITIONS = {"lens centre": (0.0, 0.0), "lens edge": (0.05, 0.0), "lens corner": (0.05, 0.05),
-             "generic": (0.2137, -0.1432)}
+POSITIONS = {
+    "lens centre": (0.0, 0.0),
+    "lens edge": (0.05, 0.0),
+    "lens corner": (0.05, 0.05),
+    "generic": (0.2137, -0.1432),
+}
 
 
 def disc_table(x, y, z, d, n=20):
@@ -33,8 +37,9 @@ def disc_table(x, y, z, d, n=20):
     inside = uu**2 + vv**2 <= (d / 2) ** 2
     k = int(inside.sum())
     side_d = h * 2 / math.sqrt(math.pi)  # diameter whose equal-area square has side h
-    return np.column_stack([x + uu[inside], y + vv[inside], np.full(k, z), np.full(k, side_d),
-                            np.full(k, 1.0 / k)])
+    return np.column_stack(
+        [x + uu[inside], y + vv[inside], np.full(k, z), np.full(k, side_d), np.full(k, 1.0 / k)]
+    )
 
 
 def rel_l1(p, q):
@@ -42,7 +47,9 @@ def rel_l1(p, q):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--depths", default="-3.55,-1.7,-0.5,0,0.5,1.7,3.55,10")
     args = ap.parse_args(argv)
     cam = Camera.from_config(load_config(ROOT / "configs" / "tiny.toml"))

@@ -1,4 +1,4 @@
-"""Command line: ``python -m lfsim {config,psf} ...``.
+"""Command line: ``python -m lfsim {config,psf,render,inspect} ...``.
 
 Subcommands are thin: parse, call the library, report. Exit status 2 for bad input (config,
 arguments), with a message naming the field or file; nothing is written then.
@@ -11,10 +11,12 @@ import json
 import sys
 import warnings
 from collections.abc import Sequence
+from pathlib import Path
 
 from lfsim.config import Config, ConfigError, ConfigWarning, load_config, to_toml
 
 EXIT_BAD_INPUT = 2
+_ROOT = Path(__file__).resolve().parents[1]
 
 
 class _BadInput(Exception):
@@ -135,6 +137,111 @@ def cmd_psf(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---- lfsim render ---------------------------------------------------------------------------
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    import signal
+
+    from lfsim.dataset import RunError, RunSettings, render_dataset
+    from lfsim.noise import NoiseSpec
+    from lfsim.render import DEFAULT_RAYS
+
+    if args.count is None or args.count <= 0:
+        raise _BadInput(f"--count must be a positive number of samples (got {args.count})")
+    if args.samples_per_shard <= 0:
+        raise _BadInput(f"--samples-per-shard must be > 0 (got {args.samples_per_shard})")
+    if args.workers < 1:
+        raise _BadInput(f"--workers must be >= 1 (got {args.workers})")
+    if (args.shard_index is None) != (args.num_shards is None):
+        raise _BadInput("--shard-index and --num-shards go together")
+    num_shards = args.num_shards or 1
+    shard_index = args.shard_index or 0
+    if num_shards < 1 or not 0 <= shard_index < num_shards:
+        raise _BadInput(
+            f"--shard-index must lie in [0, --num-shards) (got {shard_index} of {num_shards})"
+        )
+    if args.concentration is not None and not args.concentration > 0:
+        raise _BadInput(f"--concentration must be > 0 ppm (got {args.concentration})")
+    if args.renderer == "analytic" and (args.rays is not None or args.sampling != "independent"):
+        raise _BadInput("--rays and --sampling do not apply to --renderer analytic (it is exact)")
+    if args.renderer == "ptracer" and args.sampling != "independent":
+        raise _BadInput(
+            "--sampling applies to --renderer mitsuba only (ptracer uses its own sampler)"
+        )
+    if args.rays is not None and args.rays < 1:
+        raise _BadInput(f"--rays must be >= 1 (got {args.rays})")
+    if args.seed < 0:
+        raise _BadInput(f"--seed must be >= 0 (got {args.seed})")
+    try:
+        noise = NoiseSpec.parse(args.noise)
+    except ValueError as exc:
+        raise _BadInput(f"--noise: {exc}") from None
+    if args.variant is not None and args.renderer == "analytic":
+        raise _BadInput("--variant applies to the Mitsuba renderers only")
+    cfg = _load(args.config)
+    run = RunSettings(
+        count=args.count,
+        seed=args.seed,
+        renderer=args.renderer,
+        rays_per_particle=0 if args.renderer == "analytic" else (args.rays or DEFAULT_RAYS),
+        sampling=args.sampling,
+        concentration_ppm=args.concentration or 0.0,
+        samples_per_shard=args.samples_per_shard,
+        format=args.format,
+        noise=noise.to_text(),
+    )
+    out = Path(args.out) if args.out else Path("data") / (cfg.name or Path(cfg.source).stem)
+
+    def on_term(signum, frame):  # SIGTERM (a scheduler's kill) cleans up like Ctrl-C
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
+    if args.variant:
+        from lfsim.mitsuba_env import use_variant
+
+        try:
+            use_variant(args.variant)
+        except ValueError as exc:
+            raise _BadInput(str(exc)) from None
+    try:
+        rep = render_dataset(
+            cfg,
+            run,
+            out,
+            workers=args.workers,
+            shard_index=shard_index,
+            num_shards=num_shards,
+            variant=args.variant,
+            progress=not args.quiet,
+        )
+    except RunError as exc:
+        raise _BadInput(str(exc)) from None
+    except KeyboardInterrupt:
+        print(
+            "lfsim render: interrupted; finished shards are kept, run the same command to resume",
+            file=sys.stderr,
+        )
+        return 130
+    except OSError as exc:
+        print(f"lfsim render: error: {exc.filename or out}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
+    print(
+        f"lfsim render: {len(rep.rendered)} shard(s) rendered ({rep.samples} samples), "
+        f"{len(rep.kept)} kept, {len(rep.replaced)} corrupt re-rendered -> {out}"
+    )
+    return 0
+
+
+# ---- lfsim inspect --------------------------------------------------------------------------
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from lfsim.inspect import inspect_path
+
+    return inspect_path(args.path, png=args.png, sample=args.sample)
+
+
 # ---- parser ---------------------------------------------------------------------------------
 
 
@@ -190,6 +297,82 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="FILE.h5", help="output HDF5 file")
     p.add_argument("--png", metavar="FILE.png", help="also save a picture of the PSF")
     p.set_defaults(func=cmd_psf)
+
+    p = sub.add_parser(
+        "render",
+        help="render a dataset of raw light-field images into HDF5/EXR shards",
+        description="Render --count random particle fields (concentrations cycling over the "
+        "config's list) into OUT/shard-NNNNN.h5 (or .exr), K samples per shard. Resumable: run "
+        "the same command again and finished shards are verified and kept, corrupt ones "
+        "re-rendered. The same --seed gives the same bytes whatever --workers, batching or "
+        "restarts. Split a run over a cluster with --shard-index/--num-shards (docs/render.md).",
+    )
+    p.add_argument(
+        "--config",
+        default=str(_ROOT / "configs" / "paper.toml"),
+        metavar="FILE",
+        help="TOML config (default: configs/paper.toml)",
+    )
+    p.add_argument("--count", type=int, required=True, help="number of samples (images)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: data/<config name>)")
+    p.add_argument(
+        "--renderer",
+        choices=["mitsuba", "ptracer", "analytic"],
+        default="mitsuba",
+        help="mitsuba: batched forward light tracing (default); ptracer: Mitsuba's "
+        "particle tracer (cross-check); analytic: the exact expectation",
+    )
+    p.add_argument(
+        "--rays",
+        type=int,
+        metavar="N",
+        help="rays per particle for the Mitsuba renderers (default 65536 = 2^16)",
+    )
+    p.add_argument(
+        "--sampling",
+        choices=["independent", "stratified"],
+        default="independent",
+        help="aperture sampling of the mitsuba renderer",
+    )
+    p.add_argument("--seed", type=int, default=0, help="master seed of the run (default 0)")
+    p.add_argument(
+        "--concentration",
+        type=float,
+        metavar="PPM",
+        help="fix the concentration instead of cycling over the config's list",
+    )
+    p.add_argument("--samples-per-shard", type=int, default=100, metavar="K")
+    p.add_argument("--format", choices=["hdf5", "exr"], default="hdf5")
+    p.add_argument(
+        "--noise",
+        default="none",
+        metavar="SPEC",
+        help="bake noise into the images: none (default), gaussian:MU, or "
+        "camera[:key=value,...] (docs/shards.md)",
+    )
+    p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    p.add_argument("--shard-index", type=int, metavar="I", help="render shards s with s %% n == I")
+    p.add_argument("--num-shards", type=int, metavar="N", help="how many ways the run is split")
+    p.add_argument(
+        "--variant",
+        choices=["llvm_ad_mono", "cuda_ad_mono"],
+        help="Mitsuba variant (default: cuda_ad_mono when CUDA works, else llvm_ad_mono)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser(
+        "inspect",
+        help="summarise and verify a shard (or a folder of shards)",
+        description="Print a shard's samples, concentrations, particle counts and config, verify "
+        "it, and with --png save a picture of one sample (whole raw image and a zoom on a few lenses).",
+    )
+    p.add_argument("path", metavar="PATH", help="a shard file or a folder of shards")
+    p.add_argument("--png", metavar="FILE.png", help="picture of a sample")
+    p.add_argument(
+        "--sample", type=int, metavar="ID", help="which sample to picture (default: the first)"
+    )
+    p.set_defaults(func=cmd_inspect)
     return parser
 
 

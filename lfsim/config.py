@@ -162,7 +162,8 @@ def _coerce(value: Any, tp: Any, path: str, src: str) -> Any:
                 src, path, f"must be {_type_name(tp)} (got {len(value)} values: {value!r})"
             )
         return tuple(
-            _coerce(v, a, f"{path}[{i}]", src) for i, (v, a) in enumerate(zip(value, args, strict=True))
+            _coerce(v, a, f"{path}[{i}]", src)
+            for i, (v, a) in enumerate(zip(value, args, strict=True))
         )
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):

@@ -1,0 +1,213 @@
+"""Rendering one raw light-field image of a particle field: Mitsuba forward light tracing (the fast
+batched Dr.Jit kernel, or Mitsuba's own ``ptracer`` as a cross-check) or the analytic tracer.
+
+Forward light tracing (DESIGN.md §3): particle -> aperture point -> MLA -> pixel. Backward tracing
+hits a 10 um particle with ~3e-4 of rays, so the sensor plugin only supports this direction.
+
+Exact, deterministic accumulation. Every particle sends the same number of rays N
+(``rays_per_particle``); a ray carries the particle's intensity as a fixed-point integer
+(``round(intensity * 2^24)``) and lands in a uint64 image with ``dr.scatter_reduce``. Integer
+addition does not depend on order, so the image is the same bit for bit whatever the batch size,
+thread count or restart. Random numbers are counter-based (TEA hashes of the sample seed, the
+particle index and the ray index), so any particle's rays - and any sample - can be re-rendered
+alone. The image in flux units is ``counts / (2^24 N)``: an unbiased estimate of the analytic
+image (:func:`lfsim.analytic.render_image`), with shot noise ~ 1/sqrt(rays per pixel).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+Renderer = Literal["mitsuba", "ptracer", "analytic"]
+Sampling = Literal["independent", "stratified"]
+RENDERERS: tuple[str, ...] = ("mitsuba", "ptracer", "analytic")
+SAMPLINGS: tuple[str, ...] = ("independent", "stratified")
+
+#: fixed-point scale of a ray's weight: intensity 1 -> 2^24 (float32's resolution)
+WEIGHT_ONE = 1 << 24
+#: rays per kernel launch (DESIGN.md §3: ~1e7 per launch runs fastest on 2 cores)
+BATCH_RAYS = 1 << 23
+#: default rays per particle; see docs/render.md for the speed/error trade-off
+DEFAULT_RAYS = 1 << 16
+# 2^32 / golden ratio: the Weyl increment of the per-ray counter
+_GOLDEN = 0x9E3779B9
+
+
+def _fmix32(x):
+    """murmur3's 32-bit finaliser: a bijective avalanche mix (wrapping uint32 arithmetic).
+
+    Used instead of ``mi.sample_tea_32``: TEA with its default 4 rounds is visibly correlated over
+    consecutive ray indices (a chi-square test against the analytic image fails by ~20 sigma),
+    and 8 rounds cost a third of the kernel's speed."""
+    import mitsuba as mi
+
+    x = x ^ (x >> 16)
+    x = x * mi.UInt32(0x85EBCA6B)
+    x = x ^ (x >> 13)
+    x = x * mi.UInt32(0xC2B2AE35)
+    return x ^ (x >> 16)
+
+
+@dataclass(frozen=True)
+class RenderResult:
+    image: np.ndarray  # (rows, cols) float64, flux units (particle intensities)
+    flux_total: float
+    flux_on_sensor: float
+    rays: int  # rays traced (0 for the analytic renderer)
+    seconds: float
+
+
+def _seed_words(seed: int) -> tuple[int, int]:
+    seed = int(seed) & ((1 << 64) - 1)
+    return seed & 0xFFFFFFFF, seed >> 32
+
+
+def render_mitsuba(
+    scene,
+    table: np.ndarray,
+    rays_per_particle: int = DEFAULT_RAYS,
+    seed: int = 0,
+    sampling: Sampling = "independent",
+    batch_rays: int = BATCH_RAYS,
+) -> RenderResult:
+    """Forward-trace ``rays_per_particle`` rays from every particle through the scene's sensor.
+
+    Args:
+        scene: a scene from :func:`lfsim.scene.load_scene` (its particle emitter is set here).
+        table: (P, 5) particle table (x_mm, y_mm, z_mm, diameter_mm, intensity).
+        rays_per_particle: N >= 1.
+        seed: the sample's seed (any 64-bit integer).
+        sampling: ``independent`` aperture points, or ``stratified`` (an m x m jittered grid of
+            the unit square, m = floor(sqrt(N)), mapped to the disc concentrically; the rest
+            independent).
+        batch_rays: rays per kernel launch (changes speed, never the result).
+
+    Returns:
+        :class:`RenderResult`; ``image`` in flux units.
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    from lfsim.scene import sensor_of, set_particles
+
+    if rays_per_particle < 1:
+        raise ValueError(f"rays_per_particle must be >= 1 (got {rays_per_particle})")
+    if sampling not in SAMPLINGS:
+        raise ValueError(f"sampling must be one of {SAMPLINGS} (got {sampling!r})")
+    t0 = time.perf_counter()
+    table = np.asarray(table, dtype=np.float64).reshape(-1, 5)
+    set_particles(scene, table)
+    sensor = sensor_of(scene)
+    cam = sensor.camera
+    cols, rows = cam.pixels
+    n = int(rays_per_particle)
+    P = table.shape[0]
+    weights = np.rint(np.maximum(table[:, 4], 0.0) * WEIGHT_ONE).astype(np.uint64)
+    if P and float(weights.max()) * P * n >= 2.0**63:
+        raise ValueError(
+            "too many rays x intensity for the uint64 accumulator: lower the ray count"
+        )
+    image = dr.zeros(mi.UInt64, rows * cols)
+    emitter = scene.emitters()[0]
+    s_lo, s_hi = _seed_words(seed)
+    m = int(np.floor(np.sqrt(n))) if sampling == "stratified" else 0
+    per_batch = max(1, batch_rays // n)
+    w_all = mi.UInt64(weights) if P else None
+    # per-particle keys from the seed, once: (k0, k1) = TEA(TEA(pid, seed_lo) ^ seed_hi)
+    k0_all, k1_all = mi.sample_tea_32(dr.arange(mi.UInt32, max(P, 1)), mi.UInt32(s_lo))
+    k0_all, k1_all = mi.sample_tea_32(k0_all ^ mi.UInt32(s_hi), k1_all)
+    dr.eval(k0_all, k1_all)
+    for p0 in range(0, P, per_batch):
+        p1 = min(P, p0 + per_batch)
+        count = (p1 - p0) * n
+        j = dr.arange(mi.UInt32, count)
+        local = j // n
+        s = j - local * n
+        # opaque: a Python int would be baked into the kernel and recompile it every batch
+        pid = local + dr.opaque(mi.UInt32, p0)
+        # four 32-bit random words per ray: a Weyl sequence over the ray index, offset by the
+        # particle's key, through the murmur3 finaliser (counter-based, batch independent)
+        key = dr.gather(mi.UInt32, k0_all, pid)
+        base = key + s * mi.UInt32((4 * _GOLDEN) & 0xFFFFFFFF)
+        r0 = _fmix32(base)
+        r1 = _fmix32(base + mi.UInt32(_GOLDEN))
+        r2 = _fmix32(base + mi.UInt32(2 * _GOLDEN & 0xFFFFFFFF))
+        r3 = _fmix32(base + mi.UInt32(3 * _GOLDEN & 0xFFFFFFFF))
+        inv = 2.0**-24
+        u0 = mi.Float(r0 >> 8) * inv
+        u1 = mi.Float(r1 >> 8) * inv
+        if m > 0:
+            strat = s < m * m
+            cx = mi.Float(s % m)
+            cy = mi.Float(s // m)
+            u0 = dr.select(strat, (cx + u0) * (1.0 / m), u0)
+            u1 = dr.select(strat, (cy + u1) * (1.0 / m), u1)
+        a, b = sensor.aperture_point(mi.Point2f(u0, u1))
+        hs = dr.gather(mi.Float, emitter.half_size, pid)
+        p = mi.Point3f(
+            dr.gather(mi.Float, emitter.x, pid) + (mi.Float(r2 >> 8) * (2.0 * inv) - 1.0) * hs,
+            dr.gather(mi.Float, emitter.y, pid) + (mi.Float(r3 >> 8) * (2.0 * inv) - 1.0) * hs,
+            dr.gather(mi.Float, emitter.z, pid),
+        )
+        uv, ok = sensor.transfer(p, a, b)
+        flat = mi.UInt32(uv.y) * cols + mi.UInt32(uv.x)
+        w = dr.gather(mi.UInt64, w_all, pid)
+        # Direct: one atomic per lane, measured fastest here (Auto 95, Local 100, Expand 68,
+        # Direct 117 M rays/s on 2 cores, paper camera)
+        dr.scatter_reduce(dr.ReduceOp.Add, image, w, flat, ok, mode=dr.ReduceMode.Direct)
+        dr.eval(image)
+    counts = np.asarray(image, dtype=np.uint64).reshape(rows, cols)
+    flux = counts.astype(np.float64) / (float(WEIGHT_ONE) * n)
+    total = float(weights.sum()) / WEIGHT_ONE
+    return RenderResult(flux, total, float(flux.sum()), P * n, time.perf_counter() - t0)
+
+
+def render_ptracer(
+    scene, table: np.ndarray, rays_per_particle: int = DEFAULT_RAYS, seed: int = 0
+) -> RenderResult:
+    """Mitsuba's built-in ``ptracer`` on the same scene (the cross-check of the fast kernel).
+
+    ``ptracer`` splats flux x W x H per sample; the total number of samples is W H spp, so the
+    image is divided by spp to get flux units. spp is chosen so that about ``rays_per_particle``
+    rays leave each particle on average. Not bitwise reproducible (float32 splatting).
+    """
+    import mitsuba as mi
+
+    from lfsim.scene import sensor_of, set_particles
+
+    t0 = time.perf_counter()
+    table = np.asarray(table, dtype=np.float64).reshape(-1, 5)
+    set_particles(scene, table)
+    cam = sensor_of(scene).camera
+    cols, rows = cam.pixels
+    total = float(table[:, 4].sum())
+    if table.shape[0] == 0 or total <= 0:
+        return RenderResult(np.zeros((rows, cols)), 0.0, 0.0, 0, time.perf_counter() - t0)
+    spp = max(1, int(round(rays_per_particle * table.shape[0] / (cols * rows))))
+    integrator = mi.load_dict({"type": "ptracer", "max_depth": 2, "hide_emitters": False})
+    img = mi.render(scene, integrator=integrator, spp=spp, seed=int(seed) & 0x7FFFFFFF)
+    arr = np.asarray(img, dtype=np.float64).reshape(rows, cols)
+    # ptracer's sample weight is the emitter's total intensity; the film averages over W H spp
+    flux = arr / (cols * rows)
+    return RenderResult(flux, total, float(flux.sum()), cols * rows * spp, time.perf_counter() - t0)
+
+
+def render_analytic(cam, table: np.ndarray) -> RenderResult:
+    """The exact expectation (:func:`lfsim.analytic.render_image`), in the same form."""
+    from lfsim.analytic import render_image
+
+    t0 = time.perf_counter()
+    img, st = render_image(cam, table)
+    return RenderResult(img, st.flux_total, st.flux_on_sensor, 0, time.perf_counter() - t0)
+
+
+def normalise(image: np.ndarray) -> tuple[np.ndarray, float]:
+    """Raw image in [0, 1] as float32: divided by its maximum. Returns (raw, raw_scale), where
+    ``raw_scale`` is the flux per unit of raw value (1 for an empty image)."""
+    peak = float(image.max()) if image.size else 0.0
+    scale = peak if peak > 0 else 1.0
+    return (image / scale).astype(np.float32), scale
