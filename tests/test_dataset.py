@@ -269,3 +269,43 @@ def test_library_call_matches_the_generator(tmp_path, tiny_cfg):
 
     want = generate_particles(tiny_cfg, s.concentration_ppm, seed_for(0, 1, 0)).astype(np.float32)
     np.testing.assert_array_equal(s.particles, want)
+
+
+def test_inspect_summarises_verifies_and_pictures(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert render(out, count=3, k=2) == 0
+    capsys.readouterr()
+    png = tmp_path / "s.png"
+    assert run_cli(["inspect", str(out), "--png", str(png), "--sample", "2"]) == 0
+    text = capsys.readouterr().out
+    assert "shard-00000.h5: ok" in text and "2 samples, ids 0..1" in text
+    assert "concentrations (ppm): 0.2, 0.4" in text and "renderer mitsuba" in text
+    assert "picture of sample 2" in text and png.stat().st_size > 10_000
+    # a corrupt shard is reported, with exit status 1
+    f = out / "shard-00001.h5"
+    with open(f, "r+b") as fh:
+        fh.truncate(f.stat().st_size // 3)
+    assert run_cli(["inspect", str(f)]) == 1
+    assert "CORRUPT" in capsys.readouterr().out
+    assert run_cli(["inspect", str(tmp_path / "nothing")]) == 2
+
+
+def test_small_scale_end_to_end(tmp_path):
+    out = tmp_path / "small"
+    args = ["render", "--config", str(CONFIGS / "small.toml"), "--count", "2", "--out", str(out),
+            "--rays", "4096", "--quiet"]
+    assert run_cli(args) == 0
+    with shards.open_shard(out / "shard-00000.h5") as r:
+        s = r.read(1)
+    assert s.raw.shape == (601, 601) and s.particles.shape[0] == round(0.2 * 625)
+
+
+@pytest.mark.slow
+def test_paper_scale_end_to_end(tmp_path):
+    out = tmp_path / "paper"
+    args = ["render", "--config", str(CONFIGS / "paper.toml"), "--count", "2", "--out", str(out),
+            "--rays", "1024", "--quiet"]
+    assert run_cli(args) == 0
+    with shards.open_shard(out / "shard-00000.h5") as r:
+        s = r.read(0)
+    assert s.raw.shape == (3001, 3001) and s.particles.shape[0] == 1988
