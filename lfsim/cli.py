@@ -373,6 +373,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--sample", type=int, metavar="ID", help="which sample to picture (default: the first)"
     )
     p.set_defaults(func=cmd_inspect)
+
+    from lfsim.white import add_white_parser
+
+    add_white_parser(sub)
     return parser
 
 
