@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -19,20 +17,13 @@ from lfsim.analytic import render_image
 from lfsim.config import load_config
 from lfsim.optics import Camera
 from lfsim.particles import generate_particles
+from lfsim.sysinfo import machine_name
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{cpu}, {len(os.sched_getaffinity(0))} CPUs available"
+    return machine_name()
 
 
 def run(repeats: int = 5, threads: int | None = None, config: str = "paper") -> list[dict]:

@@ -72,12 +72,29 @@ def cmd_config(args: argparse.Namespace) -> int:
 # ---- lfsim psf ------------------------------------------------------------------------------
 
 
+def _int_list(text: str, name: str) -> list[int]:
+    try:
+        values = [int(float(v)) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise _BadInput(f"{name}: expected comma-separated integers (got {text!r})") from None
+    if any(v < 1 for v in values):
+        raise _BadInput(f"{name}: every value must be >= 1 (got {text!r})")
+    return values
+
+
+def _samplers(text: str | None, default: list[str]) -> list[str]:
+    from lfsim.render import SAMPLINGS
+
+    if text is None:
+        return default
+    values = [v.strip() for v in text.split(",") if v.strip()]
+    bad = [v for v in values if v not in SAMPLINGS]
+    if bad or not values:
+        raise _BadInput(f"--sampling: choose from {', '.join(SAMPLINGS)} (got {text!r})")
+    return values
+
+
 def cmd_psf(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from lfsim.analytic import render_psf
-    from lfsim.optics import Camera
-
     cfg = _load(args.config)
     if args.diameter_um is not None and not (0 <= args.diameter_um <= cfg.mla.pitch_um):
         raise _BadInput(
@@ -85,11 +102,45 @@ def cmd_psf(args: argparse.Namespace) -> int:
         )
     if not args.flux > 0:
         raise _BadInput(f"--flux must be > 0 (got {args.flux})")
+    if (args.point is None) == (not args.sweep):
+        raise _BadInput("give either --point X,Y,Z or --sweep")
     diameter_um = cfg.particles.diameter_um if args.diameter_um is None else args.diameter_um
+    if args.sweep:
+        return _psf_sweep(args, cfg, diameter_um)
+    return _psf_point(args, cfg, diameter_um)
+
+
+def _psf_point(args, cfg, diameter_um: float) -> int:
+    import numpy as np
+
+    from lfsim.analytic import render_psf
+    from lfsim.optics import Camera
+
     cam = Camera.from_config(cfg)
     x, y, z = args.point
+    if args.renderer == "analytic" and (args.rays is not None or args.sampling is not None):
+        raise _BadInput("--rays and --sampling apply to --renderer mitsuba only")
     psf = render_psf(cam, x, y, z, diameter_um * 1e-3, flux=args.flux)
     st = psf.stats
+    rays = 0
+    if args.renderer == "mitsuba" and psf.image.size:
+        from lfsim.analytic import Psf
+        from lfsim.psf import _window
+        from lfsim.render import DEFAULT_RAYS, DEFAULT_SAMPLING, render_mitsuba
+        from lfsim.scene import load_scene
+
+        rays = _int_list(args.rays, "--rays")[0] if args.rays else DEFAULT_RAYS
+        sampling = _samplers(args.sampling, [DEFAULT_SAMPLING])[0]
+        r0, c0, h, w = _window(psf, cam)
+        res = render_mitsuba(
+            load_scene(cfg),
+            np.array([[x, y, z, diameter_um * 1e-3, args.flux]]),
+            rays,
+            seed=args.seed,
+            sampling=sampling,
+            crop=(r0, c0, h, w),
+        )
+        psf = Psf(res.image, r0, c0, st)
 
     import h5py
 
@@ -109,6 +160,7 @@ def cmd_psf(args: argparse.Namespace) -> int:
             "flux_off_sensor": st.flux_off_sensor,
             "flux_off_mla": st.flux_off_mla,
             "renderer": args.renderer,
+            "rays_per_particle": rays,
             "config_toml": to_toml(cfg),
         }
         f.attrs.update(attrs)
@@ -121,7 +173,7 @@ def cmd_psf(args: argparse.Namespace) -> int:
     h, w = psf.image.shape
     print(
         f"psf {h}x{w} at row0={psf.row0} col0={psf.col0}: {int((psf.image > 1e-12).sum())} lit px, "
-        f"sum {st.flux_on_sensor:.6g} of flux {args.flux:g} -> {args.out}"
+        f"sum {float(psf.image.sum()):.6g} of flux {args.flux:g} -> {args.out}"
     )
     if st.flux_on_sensor == 0:
         print(
@@ -137,6 +189,83 @@ def cmd_psf(args: argparse.Namespace) -> int:
     return 0
 
 
+def _psf_sweep(args, cfg, diameter_um: float) -> int:
+    import platform
+
+    from lfsim import psf as psfmod
+
+    if args.png or args.renderer != "analytic":
+        raise _BadInput("--png and --renderer apply to --point only (the sweep renders all)")
+    try:
+        depths = psfmod.parse_range(args.depths)
+    except ValueError as exc:
+        raise _BadInput(f"--depths: {exc}") from None
+    if args.positions:
+        try:
+            pts = [
+                tuple(float(v) for v in p.split(","))
+                for p in args.positions.split(";")
+                if p.strip()
+            ]
+            if not pts or any(len(p) != 2 for p in pts):
+                raise ValueError
+        except ValueError:
+            raise _BadInput(
+                f"--positions: expected X,Y;X,Y in mm (got {args.positions!r})"
+            ) from None
+        positions = {f"({x:g}, {y:g})": (x, y) for x, y in pts}
+    else:
+        positions = dict(psfmod.POSITIONS)
+    st = psfmod.SweepSettings(
+        depths_mm=depths,
+        positions=positions,
+        rays=_int_list(args.rays or "256,4096,65536,1048576", "--rays"),
+        samplers=_samplers(args.sampling, ["independent", "stratified", "lowdiscrepancy"]),
+        image_rays=_int_list(args.image_rays, "--image-rays") if args.image_rays.strip() else [],
+        image_concentration=args.image_concentration,
+        diameter_mm=diameter_um * 1e-3,
+        seed=args.seed,
+    )
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise _BadInput(f"--out {out}: exists and is not a folder (the sweep writes a folder)")
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(depths) * len(positions), unit="psf", desc="psf sweep", file=sys.stderr)
+    rows = psfmod.sweep(cfg, st, progress=bar.update)
+    bar.close()
+    if st.image_rays:
+        rows += psfmod.image_pareto(cfg, st, log=lambda m: print(m, file=sys.stderr))
+    import mitsuba as mi
+
+    from lfsim.sysinfo import machine_name
+
+    meta = {
+        "config": cfg.source,
+        "config_toml": to_toml(cfg),
+        "machine": machine_name(),
+        "platform": platform.platform(),
+        "variant": mi.variant(),
+        "settings": {
+            k: (list(v) if isinstance(v, tuple | list) else v) for k, v in vars(st).items()
+        },
+        "summary": psfmod.summarise(rows),
+    }
+    psfmod.write_report(out, rows, meta)
+    made = psfmod.figures(out, rows, cfg, st)
+    summary = meta["summary"]
+    print(
+        f"lfsim psf: {len(rows)} rows -> {out}/report.json, report.csv; figures: "
+        + ", ".join(p.name for p in made)
+    )
+    for key, worst in summary["psf_worst_ssim"].items():
+        print(
+            f"  worst SSIM over depth and position, {key} rays: {worst:.4f}; "
+            f"median rel L1 {summary['psf_median_rel_l1'][key]:.4f}"
+        )
+    return 0
+
+
 # ---- lfsim render ---------------------------------------------------------------------------
 
 
@@ -145,7 +274,7 @@ def cmd_render(args: argparse.Namespace) -> int:
 
     from lfsim.dataset import RunError, RunSettings, render_dataset
     from lfsim.noise import NoiseSpec
-    from lfsim.render import DEFAULT_RAYS
+    from lfsim.render import DEFAULT_RAYS, DEFAULT_SAMPLING
 
     if args.count is None or args.count <= 0:
         raise _BadInput(f"--count must be a positive number of samples (got {args.count})")
@@ -163,9 +292,9 @@ def cmd_render(args: argparse.Namespace) -> int:
         )
     if args.concentration is not None and not args.concentration > 0:
         raise _BadInput(f"--concentration must be > 0 ppm (got {args.concentration})")
-    if args.renderer == "analytic" and (args.rays is not None or args.sampling != "independent"):
+    if args.renderer == "analytic" and (args.rays is not None or args.sampling is not None):
         raise _BadInput("--rays and --sampling do not apply to --renderer analytic (it is exact)")
-    if args.renderer == "ptracer" and args.sampling != "independent":
+    if args.renderer == "ptracer" and args.sampling is not None:
         raise _BadInput(
             "--sampling applies to --renderer mitsuba only (ptracer uses its own sampler)"
         )
@@ -185,7 +314,8 @@ def cmd_render(args: argparse.Namespace) -> int:
         seed=args.seed,
         renderer=args.renderer,
         rays_per_particle=0 if args.renderer == "analytic" else (args.rays or DEFAULT_RAYS),
-        sampling=args.sampling,
+        sampling=args.sampling
+        or (DEFAULT_SAMPLING if args.renderer == "mitsuba" else "independent"),
         concentration_ppm=args.concentration or 0.0,
         samples_per_shard=args.samples_per_shard,
         format=args.format,
@@ -265,26 +395,30 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "psf",
-        help="render the exact PSF of one particle into HDF5",
-        description="Render one particle's image (its point-spread function) and write dataset "
-        "'psf' (float32 crop of the sensor) with attributes row0, col0 (the crop's top-left "
-        "pixel), depth_mm, x_mm, y_mm, diameter_um and where the light went. A particle of "
-        "flux 1 sums to 1 when none of its light leaves the sensor.",
+        help="one particle's PSF into HDF5, or the PSF cross-check sweep (--sweep)",
+        description="One point (--point): render one particle's image (its point-spread "
+        "function) and write dataset 'psf' (float32 crop of the sensor) with attributes row0, "
+        "col0 (the crop's top-left pixel), depth_mm, x_mm, y_mm, diameter_um and where the "
+        "light went; a particle of flux 1 sums to 1 when none of its light leaves the sensor. "
+        "Sweep (--sweep): depths x lateral positions x (analytic, Mitsuba at a ladder of rays "
+        "per particle and samplers), each compared with the analytic PSF (SSIM, relative L1, "
+        "flux, peak/centroid offsets, seconds), plus speed against error for a paper-scale "
+        "image; writes report.json, report.csv, meta.json and figures into --out DIR.",
     )
     p.add_argument("--config", required=True, metavar="FILE", help="TOML config (see configs/)")
     p.add_argument(
         "--point",
-        required=True,
         type=_point,
         metavar="X,Y,Z",
         help="particle position in mm; Z = depth from the focal plane, positive away from the "
         "camera (write --point=-1,0,2 when X is negative)",
     )
+    p.add_argument("--sweep", action="store_true", help="the cross-check sweep (see above)")
     p.add_argument(
         "--renderer",
-        choices=["analytic"],
+        choices=["analytic", "mitsuba"],
         default="analytic",
-        help="analytic: the exact area-integration tracer (default)",
+        help="with --point: analytic (the exact tracer, default) or mitsuba (--rays, --sampling)",
     )
     p.add_argument(
         "--diameter-um",
@@ -294,8 +428,45 @@ def build_parser() -> argparse.ArgumentParser:
         help="particle diameter in um (default: the config's; 0 = ideal point)",
     )
     p.add_argument("--flux", type=float, default=1.0, help="flux into the aperture (default 1)")
-    p.add_argument("--out", required=True, metavar="FILE.h5", help="output HDF5 file")
-    p.add_argument("--png", metavar="FILE.png", help="also save a picture of the PSF")
+    p.add_argument(
+        "--out", required=True, metavar="PATH", help="FILE.h5 with --point, a folder with --sweep"
+    )
+    p.add_argument("--png", metavar="FILE.png", help="with --point: also save a picture")
+    p.add_argument(
+        "--rays",
+        default=None,
+        metavar="N[,N...]",
+        help="rays per particle: one with --point (default 2^14), a ladder with "
+        "--sweep (default 256,4096,65536,1048576)",
+    )
+    p.add_argument(
+        "--sampling",
+        default=None,
+        metavar="S[,S...]",
+        help="independent, stratified, lowdiscrepancy: one with --point (default "
+        "independent), a list with --sweep (default all three)",
+    )
+    p.add_argument(
+        "--depths",
+        default="-10:10:0.5",
+        metavar="A:B:STEP",
+        help="--sweep depths in mm (default -10:10:0.5) or a comma list",
+    )
+    p.add_argument(
+        "--positions",
+        default=None,
+        metavar="X,Y;X,Y...",
+        help="--sweep lateral positions in mm (default: lens centre, lens edge, lens "
+        "corner, field edge)",
+    )
+    p.add_argument(
+        "--image-rays",
+        default="256,1024,4096,16384,65536",
+        metavar="N[,N...]",
+        help="--sweep: ladder for the whole-image speed/error study ('' to skip)",
+    )
+    p.add_argument("--image-concentration", type=float, default=0.5, metavar="PPM")
+    p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_psf)
 
     p = sub.add_parser(
@@ -326,13 +497,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--rays",
         type=int,
         metavar="N",
-        help="rays per particle for the Mitsuba renderers (default 65536 = 2^16)",
+        help="rays per particle for the Mitsuba renderers (default 16384 = 2^14; docs/psf.md)",
     )
     p.add_argument(
         "--sampling",
-        choices=["independent", "stratified"],
-        default="independent",
-        help="aperture sampling of the mitsuba renderer",
+        choices=["independent", "stratified", "lowdiscrepancy"],
+        default=None,
+        help="aperture sampling of the mitsuba renderer (default lowdiscrepancy; docs/psf.md "
+        "compares them)",
     )
     p.add_argument("--seed", type=int, default=0, help="master seed of the run (default 0)")
     p.add_argument(

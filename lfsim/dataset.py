@@ -31,7 +31,7 @@ from lfsim.config import Config, parse_config, to_toml
 from lfsim.io import atomic_output
 from lfsim.noise import NoiseSpec
 from lfsim.particles import generate_particles
-from lfsim.render import DEFAULT_RAYS, normalise
+from lfsim.render import DEFAULT_RAYS, DEFAULT_SAMPLING, normalise
 
 RUN_FILE = "run.toml"
 
@@ -48,7 +48,7 @@ class RunSettings:
     seed: int = 0
     renderer: str = "mitsuba"  # mitsuba | ptracer | analytic
     rays_per_particle: int = DEFAULT_RAYS
-    sampling: str = "independent"
+    sampling: str = DEFAULT_SAMPLING
     concentration_ppm: float = 0.0  # 0: cycle over the config's list
     samples_per_shard: int = 100
     format: str = "hdf5"

@@ -23,16 +23,20 @@ from typing import Literal
 import numpy as np
 
 Renderer = Literal["mitsuba", "ptracer", "analytic"]
-Sampling = Literal["independent", "stratified"]
+Sampling = Literal["independent", "stratified", "lowdiscrepancy"]
 RENDERERS: tuple[str, ...] = ("mitsuba", "ptracer", "analytic")
-SAMPLINGS: tuple[str, ...] = ("independent", "stratified")
+SAMPLINGS: tuple[str, ...] = ("independent", "stratified", "lowdiscrepancy")
 
 #: fixed-point scale of a ray's weight: intensity 1 -> 2^24 (float32's resolution)
 WEIGHT_ONE = 1 << 24
 #: rays per kernel launch (DESIGN.md §3: ~1e7 per launch runs fastest on 2 cores)
 BATCH_RAYS = 1 << 23
-#: default rays per particle; see docs/render.md for the speed/error trade-off
-DEFAULT_RAYS = 1 << 16
+#: default rays per particle and aperture sampling, chosen from the measured speed/error curve
+#: (docs/psf.md): 2^14 low-discrepancy rays give 2.6 % relative L1 against the exact image at
+#: C = 0.5 on the paper camera in 0.94 s, below the mildest augmentation noise (mu = 0.002:
+#: 4.9 %); 2^16 independent rays took 7.3 s for 4.9 %
+DEFAULT_RAYS = 1 << 14
+DEFAULT_SAMPLING = "lowdiscrepancy"
 # 2^32 / golden ratio: the Weyl increment of the per-ray counter
 _GOLDEN = 0x9E3779B9
 
@@ -71,8 +75,9 @@ def render_mitsuba(
     table: np.ndarray,
     rays_per_particle: int = DEFAULT_RAYS,
     seed: int = 0,
-    sampling: Sampling = "independent",
+    sampling: Sampling = DEFAULT_SAMPLING,
     batch_rays: int = BATCH_RAYS,
+    crop: tuple[int, int, int, int] | None = None,
 ) -> RenderResult:
     """Forward-trace ``rays_per_particle`` rays from every particle through the scene's sensor.
 
@@ -81,10 +86,14 @@ def render_mitsuba(
         table: (P, 5) particle table (x_mm, y_mm, z_mm, diameter_mm, intensity).
         rays_per_particle: N >= 1.
         seed: the sample's seed (any 64-bit integer).
-        sampling: ``independent`` aperture points, or ``stratified`` (an m x m jittered grid of
+        sampling: ``independent`` aperture points; ``stratified`` (an m x m jittered grid of
             the unit square, m = floor(sqrt(N)), mapped to the disc concentrically; the rest
-            independent).
+            independent); or ``lowdiscrepancy`` (the (0, 2)-sequence of Mitsuba's ``ldsampler``,
+            ``radical_inverse_2`` x ``sobol_2``, XOR-scrambled per particle; its aligned
+            blocks of indices tied to an 8 x 8 grid of strata over the particle's square).
         batch_rays: rays per kernel launch (changes speed, never the result).
+        crop: (row0, col0, height, width): accumulate only this window of the sensor (a PSF
+            study needs no 3001^2 buffer); light outside it counts as off the sensor.
 
     Returns:
         :class:`RenderResult`; ``image`` in flux units.
@@ -104,6 +113,13 @@ def render_mitsuba(
     sensor = sensor_of(scene)
     cam = sensor.camera
     cols, rows = cam.pixels
+    row0, col0 = 0, 0
+    if crop is not None:
+        row0, col0, rows_c, cols_c = (int(v) for v in crop)
+        if rows_c <= 0 or cols_c <= 0:
+            raise ValueError(f"crop must have a positive size (got {crop})")
+    else:
+        rows_c, cols_c = rows, cols
     n = int(rays_per_particle)
     P = table.shape[0]
     weights = np.rint(np.maximum(table[:, 4], 0.0) * WEIGHT_ONE).astype(np.uint64)
@@ -111,10 +127,13 @@ def render_mitsuba(
         raise ValueError(
             "too many rays x intensity for the uint64 accumulator: lower the ray count"
         )
-    image = dr.zeros(mi.UInt64, rows * cols)
+    image = dr.zeros(mi.UInt64, rows_c * cols_c)
     emitter = scene.emitters()[0]
     s_lo, s_hi = _seed_words(seed)
     m = int(np.floor(np.sqrt(n))) if sampling == "stratified" else 0
+    # particle strata of the low-discrepancy sampler: 8 x 8 once each keeps >= 64 rays
+    ld_grid = 8 if n >= 4096 else (4 if n >= 256 else 1)
+    ld_block = max(1, n // (ld_grid * ld_grid))
     per_batch = max(1, batch_rays // n)
     w_all = mi.UInt64(weights) if P else None
     # per-particle keys from the seed, once: (k0, k1) = TEA(TEA(pid, seed_lo) ^ seed_hi)
@@ -140,6 +159,15 @@ def render_mitsuba(
         inv = 2.0**-24
         u0 = mi.Float(r0 >> 8) * inv
         u1 = mi.Float(r1 >> 8) * inv
+        if sampling == "lowdiscrepancy":
+            # one scrambled (0, 2)-sequence per particle for the aperture, and its aligned
+            # blocks of n / g^2 indices (each a (0, m, 2)-net itself) tied to the g x g strata
+            # of the particle's square: a lens edge through the particle thins only the strata
+            # it crosses, and every other stratum keeps a whole net on either side
+            q = s // ld_block
+            k1 = dr.gather(mi.UInt32, k1_all, pid)
+            u0 = mi.radical_inverse_2(s, _fmix32(k1))
+            u1 = mi.sobol_2(s, _fmix32(k1 + mi.UInt32(_GOLDEN)))
         if m > 0:
             strat = s < m * m
             cx = mi.Float(s % m)
@@ -147,20 +175,31 @@ def render_mitsuba(
             u0 = dr.select(strat, (cx + u0) * (1.0 / m), u0)
             u1 = dr.select(strat, (cy + u1) * (1.0 / m), u1)
         a, b = sensor.aperture_point(mi.Point2f(u0, u1))
+        v0 = mi.Float(r2 >> 8) * inv
+        v1 = mi.Float(r3 >> 8) * inv
+        if sampling == "lowdiscrepancy" and ld_grid > 1:
+            v0 = (mi.Float(q % ld_grid) + v0) * (1.0 / ld_grid)
+            v1 = (mi.Float(q // ld_grid) + v1) * (1.0 / ld_grid)
         hs = dr.gather(mi.Float, emitter.half_size, pid)
         p = mi.Point3f(
-            dr.gather(mi.Float, emitter.x, pid) + (mi.Float(r2 >> 8) * (2.0 * inv) - 1.0) * hs,
-            dr.gather(mi.Float, emitter.y, pid) + (mi.Float(r3 >> 8) * (2.0 * inv) - 1.0) * hs,
+            dr.gather(mi.Float, emitter.x, pid) + (2.0 * v0 - 1.0) * hs,
+            dr.gather(mi.Float, emitter.y, pid) + (2.0 * v1 - 1.0) * hs,
             dr.gather(mi.Float, emitter.z, pid),
         )
         uv, ok = sensor.transfer(p, a, b)
-        flat = mi.UInt32(uv.y) * cols + mi.UInt32(uv.x)
+        if crop is None:
+            flat = mi.UInt32(uv.y) * cols + mi.UInt32(uv.x)
+        else:
+            r = mi.Int32(dr.floor(uv.y)) - row0
+            c = mi.Int32(dr.floor(uv.x)) - col0
+            ok &= (r >= 0) & (r < rows_c) & (c >= 0) & (c < cols_c)
+            flat = mi.UInt32(r * cols_c + c)
         w = dr.gather(mi.UInt64, w_all, pid)
         # Direct: one atomic per lane, measured fastest here (Auto 95, Local 100, Expand 68,
         # Direct 117 M rays/s on 2 cores, paper camera)
         dr.scatter_reduce(dr.ReduceOp.Add, image, w, flat, ok, mode=dr.ReduceMode.Direct)
         dr.eval(image)
-    counts = np.asarray(image, dtype=np.uint64).reshape(rows, cols)
+    counts = np.asarray(image, dtype=np.uint64).reshape(rows_c, cols_c)
     flux = counts.astype(np.float64) / (float(WEIGHT_ONE) * n)
     total = float(weights.sum()) / WEIGHT_ONE
     return RenderResult(flux, total, float(flux.sum()), P * n, time.perf_counter() - t0)

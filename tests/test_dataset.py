@@ -292,8 +292,18 @@ def test_inspect_summarises_verifies_and_pictures(tmp_path, capsys):
 
 def test_small_scale_end_to_end(tmp_path):
     out = tmp_path / "small"
-    args = ["render", "--config", str(CONFIGS / "small.toml"), "--count", "2", "--out", str(out),
-            "--rays", "4096", "--quiet"]
+    args = [
+        "render",
+        "--config",
+        str(CONFIGS / "small.toml"),
+        "--count",
+        "2",
+        "--out",
+        str(out),
+        "--rays",
+        "4096",
+        "--quiet",
+    ]
     assert run_cli(args) == 0
     with shards.open_shard(out / "shard-00000.h5") as r:
         s = r.read(1)
@@ -303,8 +313,18 @@ def test_small_scale_end_to_end(tmp_path):
 @pytest.mark.slow
 def test_paper_scale_end_to_end(tmp_path):
     out = tmp_path / "paper"
-    args = ["render", "--config", str(CONFIGS / "paper.toml"), "--count", "2", "--out", str(out),
-            "--rays", "1024", "--quiet"]
+    args = [
+        "render",
+        "--config",
+        str(CONFIGS / "paper.toml"),
+        "--count",
+        "2",
+        "--out",
+        str(out),
+        "--rays",
+        "1024",
+        "--quiet",
+    ]
     assert run_cli(args) == 0
     with shards.open_shard(out / "shard-00000.h5") as r:
         s = r.read(0)

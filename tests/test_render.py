@@ -47,7 +47,7 @@ def test_fast_kernel_matches_analytic_within_noise(tiny_scene, tiny_cfg, tiny_ca
     table = field(tiny_cfg, 0.6)
     exact, st = render_image(tiny_cam, table)
     n = 1 << 17
-    res = render_mitsuba(tiny_scene, table, n, seed=11)
+    res = render_mitsuba(tiny_scene, table, n, seed=11, sampling="independent")
     # flux: every ray carries its particle's quantised intensity; the rays that miss the MLA
     # are the only ones lost
     assert res.flux_total == pytest.approx(table[:, 4].sum(), rel=1e-6)
@@ -62,7 +62,7 @@ def test_fast_kernel_matches_analytic_within_noise(tiny_scene, tiny_cfg, tiny_ca
 def test_criterion_rejects_a_wrong_image(tiny_scene, tiny_cfg, tiny_cam):
     table = field(tiny_cfg, 0.6)
     exact, _ = render_image(tiny_cam, table)
-    res = render_mitsuba(tiny_scene, table, 1 << 17, seed=11)
+    res = render_mitsuba(tiny_scene, table, 1 << 17, seed=11, sampling="independent")
     # the image one pixel off, or 5 % too bright, is told apart from noise
     assert chi2_score(np.roll(res.image, 1, axis=1), exact, 1 << 17)[0] > 50
     assert chi2_score(res.image * 1.05, exact, 1 << 17)[0] > 10

@@ -1,0 +1,444 @@
+"""PSF cross-check: the Mitsuba renderer against the analytic tracer across depth, and the render
+speed against its error (``python -m lfsim psf --sweep``; docs/psf.md).
+
+Metrics of an image ``img`` against the exact ``ref`` (same window, flux units):
+
+* ``ssim``: mean structural similarity (Wang et al. 2004: 11 x 11 Gaussian window, sigma 1.5,
+  K1 = 0.01, K2 = 0.03, data range = the reference's peak) over the reference's lit bounding box
+  plus a 4-pixel margin — as the paper's Fig. 13 compares PSFs;
+* ``rel_l1`` = sum |img - ref| / sum ref;  ``flux_diff`` = (sum img - sum ref) / sum ref;
+* ``peak_offset_px``: distance between the brightest pixels (flat-topped sub-images make this
+  coarse); ``centroid_offset_px``: distance between the intensity centroids.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lfsim.analytic import render_image, render_psf
+from lfsim.config import Config
+from lfsim.io import atomic_output
+from lfsim.optics import Camera
+
+#: default lateral positions (object space, mm): on a lens's conjugate centre, edge and corner
+#: (x0 = 0.05 mm images onto the edge between two lenses at M = -1), and near the field's corner
+POSITIONS: dict[str, tuple[float, float]] = {
+    "lens centre": (0.0, 0.0),
+    "lens edge": (0.05, 0.0),
+    "lens corner": (0.05, 0.05),
+    "field edge": (7.0, 7.0),
+}
+MARGIN_PX = 4
+
+
+def _gauss_filter(img: np.ndarray, sigma: float = 1.5, radius: int = 5) -> np.ndarray:
+    x = np.arange(-radius, radius + 1)
+    k = np.exp(-0.5 * (x / sigma) ** 2)
+    k /= k.sum()
+    pad = np.pad(img, radius, mode="constant")
+    out = np.apply_along_axis(lambda r: np.convolve(r, k, mode="valid"), 1, pad)
+    return np.apply_along_axis(lambda c: np.convolve(c, k, mode="valid"), 0, out)
+
+
+def ssim(img: np.ndarray, ref: np.ndarray, data_range: float | None = None) -> float:
+    """Mean SSIM of two equally shaped images (Wang et al. 2004, Gaussian window)."""
+    img = np.asarray(img, dtype=np.float64)
+    ref = np.asarray(ref, dtype=np.float64)
+    if img.shape != ref.shape:
+        raise ValueError(f"shapes differ: {img.shape} vs {ref.shape}")
+    L = float(data_range if data_range is not None else ref.max() - ref.min())
+    if L <= 0:
+        return 1.0 if np.array_equal(img, ref) else 0.0
+    c1, c2 = (0.01 * L) ** 2, (0.03 * L) ** 2
+    mu_x, mu_y = _gauss_filter(img), _gauss_filter(ref)
+    sxx = _gauss_filter(img * img) - mu_x**2
+    syy = _gauss_filter(ref * ref) - mu_y**2
+    sxy = _gauss_filter(img * ref) - mu_x * mu_y
+    s = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x**2 + mu_y**2 + c1) * (sxx + syy + c2))
+    return float(s.mean())
+
+
+def _centroid(img: np.ndarray) -> np.ndarray:
+    tot = img.sum()
+    if tot <= 0:
+        return np.array([np.nan, np.nan])
+    r, c = np.indices(img.shape)
+    return np.array([(r * img).sum() / tot, (c * img).sum() / tot])
+
+
+def compare(img: np.ndarray, ref: np.ndarray) -> dict[str, float]:
+    """The metrics of the module docstring (``img`` and ``ref`` on the same window)."""
+    tot = float(ref.sum())
+    peak_i = np.array(np.unravel_index(int(np.argmax(img)), img.shape))
+    peak_r = np.array(np.unravel_index(int(np.argmax(ref)), ref.shape))
+    return {
+        "ssim": ssim(img, ref, data_range=float(ref.max())),
+        "rel_l1": float(np.abs(img - ref).sum() / tot) if tot > 0 else float("nan"),
+        "flux_diff": float((img.sum() - tot) / tot) if tot > 0 else float("nan"),
+        "peak_offset_px": float(np.hypot(*(peak_i - peak_r))),
+        "centroid_offset_px": float(np.hypot(*(_centroid(img) - _centroid(ref)))),
+    }
+
+
+def parse_range(text: str) -> list[float]:
+    """``a:b:step`` (inclusive of b) or a comma list, in mm."""
+    try:
+        if ":" in text:
+            a, b, step = (float(v) for v in text.split(":"))
+            if step <= 0 or b < a:
+                raise ValueError
+            n = int(math.floor((b - a) / step + 1e-9)) + 1
+            return [round(a + i * step, 10) for i in range(n)]
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(
+            f"expected A:B:STEP with STEP > 0 and B >= A, or a comma list (got {text!r})"
+        ) from None
+
+
+@dataclass
+class SweepSettings:
+    depths_mm: Sequence[float]
+    positions: dict[str, tuple[float, float]]
+    rays: Sequence[int]  # the PSF ladder
+    samplers: Sequence[str]
+    image_rays: Sequence[int]  # the paper-scale image ladder (C = image_concentration)
+    image_concentration: float = 0.5
+    diameter_mm: float = 0.010
+    seed: int = 0
+
+
+def _window(psf, cam: Camera) -> tuple[int, int, int, int]:
+    h, w = psf.image.shape
+    r0 = max(0, psf.row0 - MARGIN_PX)
+    c0 = max(0, psf.col0 - MARGIN_PX)
+    r1 = min(cam.pixels[1], psf.row0 + h + MARGIN_PX)
+    c1 = min(cam.pixels[0], psf.col0 + w + MARGIN_PX)
+    return r0, c0, r1 - r0, c1 - c0
+
+
+def sweep(cfg: Config, st: SweepSettings, progress=None) -> list[dict]:
+    """PSF rows (``kind = "psf"``): every depth x position x (analytic, sampler x rays)."""
+    from lfsim.render import render_mitsuba
+    from lfsim.scene import load_scene
+
+    cam = Camera.from_config(cfg)
+    scene = load_scene(cfg)
+    rows: list[dict] = []
+    for name, (x, y) in st.positions.items():
+        for z in st.depths_mm:
+            t0 = time.perf_counter()
+            psf = render_psf(cam, x, y, z, st.diameter_mm)
+            t_an = time.perf_counter() - t0
+            base = {"kind": "psf", "position": name, "x_mm": x, "y_mm": y, "depth_mm": z}
+            if psf.image.size == 0:
+                rows.append(
+                    {
+                        **base,
+                        "renderer": "analytic",
+                        "rays": 0,
+                        "sampler": "exact",
+                        "ssim": float("nan"),
+                        "rel_l1": float("nan"),
+                        "seconds": t_an,
+                        "note": "no light on the sensor",
+                    }
+                )
+                continue
+            r0, c0, h, w = _window(psf, cam)
+            ref = psf.full(cam)[r0 : r0 + h, c0 : c0 + w]
+            rows.append(
+                {
+                    **base,
+                    "renderer": "analytic",
+                    "rays": 0,
+                    "sampler": "exact",
+                    **compare(ref, ref),
+                    "seconds": t_an,
+                }
+            )
+            table = np.array([[x, y, z, st.diameter_mm, 1.0]])
+            for sampler in st.samplers:
+                for n in st.rays:
+                    res = render_mitsuba(
+                        scene, table, n, seed=st.seed, sampling=sampler, crop=(r0, c0, h, w)
+                    )
+                    rows.append(
+                        {
+                            **base,
+                            "renderer": "mitsuba",
+                            "rays": int(n),
+                            "sampler": sampler,
+                            **compare(res.image, ref),
+                            "seconds": res.seconds,
+                        }
+                    )
+            if progress:
+                progress(1)
+    return rows
+
+
+def image_pareto(cfg: Config, st: SweepSettings, log=print) -> list[dict]:
+    """Image rows (``kind = "image"``): one field at C = ``image_concentration``, analytic and
+    Mitsuba at each sampler x ``image_rays``, error against the analytic image, seconds."""
+    from lfsim.particles import generate_particles
+    from lfsim.render import render_mitsuba
+    from lfsim.scene import load_scene
+
+    cam = Camera.from_config(cfg)
+    scene = load_scene(cfg)
+    table = generate_particles(cfg, st.image_concentration, seed=st.seed)
+    t0 = time.perf_counter()
+    ref, _ = render_image(cam, table)
+    t_an = time.perf_counter() - t0
+    base = {
+        "kind": "image",
+        "position": f"C = {st.image_concentration} ppm",
+        "x_mm": float("nan"),
+        "y_mm": float("nan"),
+        "depth_mm": float("nan"),
+    }
+    rows = [
+        {
+            **base,
+            "renderer": "analytic",
+            "rays": 0,
+            "sampler": "exact",
+            "ssim": 1.0,
+            "rel_l1": 0.0,
+            "flux_diff": 0.0,
+            "seconds": t_an,
+        }
+    ]
+    render_mitsuba(scene, table[:10], 256, seed=0)  # compile outside the timings
+    for sampler in st.samplers:
+        for n in st.image_rays:
+            res = render_mitsuba(scene, table, n, seed=st.seed, sampling=sampler)
+            tot = float(ref.sum())
+            rows.append(
+                {
+                    **base,
+                    "renderer": "mitsuba",
+                    "rays": int(n),
+                    "sampler": sampler,
+                    "ssim": float("nan"),  # SSIM of a 3001^2 image: not computed (slow)
+                    "rel_l1": float(np.abs(res.image - ref).sum() / tot),
+                    "flux_diff": float((res.image.sum() - tot) / tot),
+                    "seconds": res.seconds,
+                }
+            )
+            log(
+                f"  image C={st.image_concentration}: {sampler} 2^{int(round(math.log2(n)))} rays: "
+                f"rel L1 {rows[-1]['rel_l1']:.4f} in {res.seconds:.2f} s"
+            )
+    return rows
+
+
+# --------------------------------------------------------------------------------------------
+# report and figures
+
+
+COLUMNS = [
+    "kind",
+    "position",
+    "x_mm",
+    "y_mm",
+    "depth_mm",
+    "renderer",
+    "rays",
+    "sampler",
+    "ssim",
+    "rel_l1",
+    "flux_diff",
+    "peak_offset_px",
+    "centroid_offset_px",
+    "seconds",
+]
+
+
+def write_report(out: Path, rows: list[dict], meta: dict) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    with atomic_output(out / "report.json") as tmp:
+        tmp.write_text(json.dumps(rows, indent=1, allow_nan=True))
+    with atomic_output(out / "meta.json") as tmp:
+        tmp.write_text(json.dumps(meta, indent=1))
+    with atomic_output(out / "report.csv") as tmp, open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k, "") for k in COLUMNS})
+
+
+def summarise(rows: list[dict]) -> dict:
+    """Worst SSIM over depth and position per (sampler, rays), and the image-level errors."""
+    out: dict = {"psf_worst_ssim": {}, "psf_median_rel_l1": {}, "image": []}
+    for r in rows:
+        if r["kind"] != "psf" or r["renderer"] != "mitsuba":
+            continue
+        key = f"{r['sampler']} {r['rays']}"
+        out["psf_worst_ssim"][key] = min(out["psf_worst_ssim"].get(key, 1.0), r["ssim"])
+        out["psf_median_rel_l1"].setdefault(key, []).append(r["rel_l1"])
+    out["psf_median_rel_l1"] = {k: float(np.median(v)) for k, v in out["psf_median_rel_l1"].items()}
+    out["image"] = [
+        {k: r[k] for k in ("renderer", "sampler", "rays", "rel_l1", "seconds")}
+        for r in rows
+        if r["kind"] == "image"
+    ]
+    return out
+
+
+def figures(out: Path, rows: list[dict], cfg: Config, st: SweepSettings) -> list[Path]:
+    from lfsim.plots import _pyplot
+    from lfsim.render import render_mitsuba
+    from lfsim.scene import load_scene
+
+    plt = _pyplot()
+    made = []
+    psf_rows = [r for r in rows if r["kind"] == "psf" and r["renderer"] == "mitsuba"]
+    # 1. SSIM against depth, one panel per position (paper Fig. 13)
+    if psf_rows:
+        names = list(st.positions)
+        fig, axes = plt.subplots(
+            1, len(names), figsize=(4.2 * len(names), 3.6), dpi=110, squeeze=False
+        )
+        cmap = plt.get_cmap("viridis")
+        styles = {"independent": ":", "stratified": "--", "lowdiscrepancy": "-"}
+        for ax, name in zip(axes[0], names, strict=True):
+            for sampler in st.samplers:
+                for i, n in enumerate(st.rays):
+                    sel = [
+                        r
+                        for r in psf_rows
+                        if r["position"] == name and r["sampler"] == sampler and r["rays"] == n
+                    ]
+                    if not sel:
+                        continue
+                    ax.semilogy(
+                        [r["depth_mm"] for r in sel],
+                        [max(1e-5, 1.0 - r["ssim"]) for r in sel],
+                        styles.get(sampler, "-"),
+                        color=cmap(i / max(1, len(st.rays) - 1)),
+                        lw=1.0,
+                        label=f"2^{int(round(math.log2(n)))}"
+                        if sampler == st.samplers[0]
+                        else None,
+                    )
+            ax.axhline(0.01, color="k", lw=0.6)
+            ax.set_title(name, fontsize=9)
+            ax.set_xlabel("depth z (mm)")
+            ax.grid(True, which="major", alpha=0.3)
+        axes[0][0].set_ylabel("1 - SSIM vs analytic PSF")
+        handles, labels = axes[0][-1].get_legend_handles_labels()
+        for sampler in st.samplers:
+            handles.append(plt.Line2D([], [], color="k", ls=styles.get(sampler, "-")))
+            labels.append(sampler)
+        axes[0][-1].legend(
+            handles, labels, fontsize=6, loc="lower right", title="rays, sampler", title_fontsize=6
+        )
+        fig.suptitle("Mitsuba PSF against the analytic PSF: 1 - SSIM, lower is better (black line: SSIM = 0.99)", fontsize=10)
+        fig.tight_layout()
+        made.append(_save(fig, out / "ssim_vs_depth.png", plt))
+
+    # 2. thumbnails: analytic beside rendered (highest ray count, first sampler), by depth
+    cam = Camera.from_config(cfg)
+    scene = load_scene(cfg)
+    depths = [
+        z
+        for z in (-10.0, -5.0, -3.55, -1.7, 0.0, 1.7, 3.55, 5.0, 10.0)
+        if min(st.depths_mm) - 1e-9 <= z <= max(st.depths_mm) + 1e-9
+    ] or list(st.depths_mm)[:9]
+    for name, (x, y) in st.positions.items():
+        fig, axes = plt.subplots(
+            2, len(depths), figsize=(1.6 * len(depths), 3.6), dpi=110, squeeze=False
+        )
+        for j, z in enumerate(depths):
+            psf = render_psf(cam, x, y, z, st.diameter_mm)
+            if psf.image.size == 0:
+                continue
+            r0, c0, h, w = _window(psf, cam)
+            ref = psf.full(cam)[r0 : r0 + h, c0 : c0 + w]
+            res = render_mitsuba(
+                scene,
+                np.array([[x, y, z, st.diameter_mm, 1.0]]),
+                max(st.rays),
+                seed=st.seed,
+                sampling=st.samplers[0],
+                crop=(r0, c0, h, w),
+            )
+            vmax = float(ref.max())
+            for i, img in enumerate((ref, res.image)):
+                axes[i][j].imshow(img, cmap="magma", vmin=0, vmax=vmax, interpolation="nearest")
+                axes[i][j].set_xticks([])
+                axes[i][j].set_yticks([])
+            axes[0][j].set_title(f"z = {z:g}", fontsize=8)
+        axes[0][0].set_ylabel("analytic", fontsize=8)
+        axes[1][0].set_ylabel(f"Mitsuba 2^{int(round(math.log2(max(st.rays))))}", fontsize=8)
+        fig.suptitle(f"PSF at the {name} ({x:g}, {y:g}) mm", fontsize=9)
+        fig.tight_layout()
+        made.append(_save(fig, out / f"psf_thumbnails_{name.replace(' ', '_')}.png", plt))
+
+    # 3. Pareto: error against seconds, per PSF and per paper-scale image
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), dpi=110)
+    for ax, kind, title in (
+        (axes[0], "psf", "per PSF (median over depths and positions)"),
+        (axes[1], "image", f"per image, C = {st.image_concentration} ppm"),
+    ):
+        sel = [r for r in rows if r["kind"] == kind]
+        if not sel:
+            ax.set_visible(False)
+            continue
+        for sampler in st.samplers:
+            pts = {}
+            for r in sel:
+                if r["renderer"] == "mitsuba" and r["sampler"] == sampler:
+                    pts.setdefault(r["rays"], []).append((r["seconds"], r["rel_l1"]))
+            if not pts:
+                continue
+            ns = sorted(pts)
+            t = [np.median([p[0] for p in pts[n]]) for n in ns]
+            e = [np.median([p[1] for p in pts[n]]) for n in ns]
+            ax.loglog(t, e, "o-", label=sampler)
+            for n, ti, ei in zip(ns, t, e, strict=True):
+                ax.annotate(
+                    f"2^{int(round(math.log2(n)))}",
+                    (ti, ei),
+                    fontsize=6,
+                    xytext=(3, 3),
+                    textcoords="offset points",
+                )
+        an = [r["seconds"] for r in sel if r["renderer"] == "analytic"]
+        if an:
+            floor = ax.get_ylim()[0]
+            ax.scatter(
+                [np.median(an)],
+                [floor],
+                marker="*",
+                s=160,
+                color="k",
+                zorder=5,
+                label="analytic (exact: error 0)",
+                clip_on=False,
+            )
+        ax.set_xlabel("seconds")
+        ax.set_ylabel("relative L1 error vs analytic")
+        ax.set_title(title, fontsize=9)
+        ax.legend(fontsize=7)
+        ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    made.append(_save(fig, out / "pareto.png", plt))
+    return made
+
+
+def _save(fig, path: Path, plt) -> Path:
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return path
