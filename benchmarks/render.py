@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def bare_kernel_rays_per_s(n_rays: int, batch: int, repeats: int) -> float:
     """A forward kernel with nothing but the physics: hash RNG, disc sample, the ray transfer
-    of one particle per 2^16 rays, uint64 scatter into a 3001^2 image (DESIGN.md §3's ~250 M/s)."""
+    of one particle per 2^14 rays, uint64 scatter into a 3001^2 image (DESIGN.md §3's ~250 M/s)."""
     import drjit as dr
     import mitsuba as mi
 
@@ -34,7 +34,7 @@ def bare_kernel_rays_per_s(n_rays: int, batch: int, repeats: int) -> float:
 
     def launch(start):
         j = dr.arange(mi.UInt32, batch) + dr.opaque(mi.UInt32, start)
-        pid = j >> 16
+        pid = j >> 14  # 2^14 rays per particle, consecutive blocks on different particles
         base = _fmix32(pid) + j * mi.UInt32(0x9E3779B9 * 4 & 0xFFFFFFFF)
         u0 = mi.Float(_fmix32(base) >> 8) * 2.0**-24
         u1 = mi.Float(_fmix32(base + mi.UInt32(0x9E3779B9)) >> 8) * 2.0**-24
@@ -81,7 +81,7 @@ def main(argv=None) -> int:
     from lfsim import shards
     from lfsim.config import load_config, to_toml
     from lfsim.particles import generate_particles
-    from lfsim.render import BATCH_RAYS, DEFAULT_RAYS, normalise, render_mitsuba
+    from lfsim.render import BATCH_RAYS, DEFAULT_RAYS, DEFAULT_SAMPLING, normalise, render_mitsuba
     from lfsim.scene import load_scene
 
     rays = args.rays or DEFAULT_RAYS
@@ -91,29 +91,36 @@ def main(argv=None) -> int:
     import mitsuba as mi
 
     print(f"render benchmark, paper config, {machine()}, Mitsuba variant {mi.variant()}")
-    print(f"rays per particle {rays}, {BATCH_RAYS} rays per launch, median of {repeats}")
+    print(
+        f"rays per particle {rays} (default sampling {DEFAULT_SAMPLING}), {BATCH_RAYS} rays per "
+        f"launch, median of {repeats}"
+    )
 
     concs = (0.1,) if args.quick else (0.1, 0.5, 1.0)
     rows = []
     sample_for_io = None
-    for c in concs:
-        table = generate_particles(cfg, c, seed=99)
-        render_mitsuba(scene, table[:50], rays, seed=1)  # warm-up / compile
-        times = []
-        for r in range(repeats):
-            res = render_mitsuba(scene, table, rays, seed=r)
-            times.append(res.seconds)
-        med = statistics.median(times)
-        rows.append((c, table.shape[0], med, res.rays / med))
-        sample_for_io = (table, res.image)
+    for sampling in (DEFAULT_SAMPLING, "independent"):
+        for c in concs:
+            table = generate_particles(cfg, c, seed=99)
+            render_mitsuba(scene, table[:50], rays, seed=1, sampling=sampling)  # compile
+            times = []
+            for r in range(repeats):
+                res = render_mitsuba(scene, table, rays, seed=r, sampling=sampling)
+                times.append(res.seconds)
+            med = statistics.median(times)
+            rows.append((sampling, c, table.shape[0], med, res.rays / med))
+            if sampling == DEFAULT_SAMPLING:
+                sample_for_io = (table, res.image)
     bare = bare_kernel_rays_per_s(
-        rows[-1][1] * rays if args.quick else 1 << 27, BATCH_RAYS, repeats
+        rows[-1][2] * rays if args.quick else 1 << 27, BATCH_RAYS, repeats
     )
 
-    print(f"{'C (ppm)':>8} {'particles':>9} {'s/image':>8} {'M rays/s':>9} {'vs bare':>8}")
-    for c, n, med, rps in rows:
-        print(f"{c:>8.1f} {n:>9d} {med:>8.2f} {rps / 1e6:>9.1f} {rps / bare:>7.0%}")
-    print(f"bare Dr.Jit forward kernel: {bare / 1e6:.1f} M rays/s")
+    print(
+        f"{'sampling':>15} {'C (ppm)':>8} {'particles':>9} {'s/image':>8} {'M rays/s':>9} {'vs bare':>8}"
+    )
+    for sampling, c, n, med, rps in rows:
+        print(f"{sampling:>15} {c:>8.1f} {n:>9d} {med:>8.2f} {rps / 1e6:>9.1f} {rps / bare:>7.0%}")
+    print(f"bare Dr.Jit forward kernel (independent samples): {bare / 1e6:.1f} M rays/s")
 
     # bytes per sample, each format
     table, image = sample_for_io
@@ -141,9 +148,10 @@ def main(argv=None) -> int:
 
     # projected wall time of the default dataset: concentrations cycle 0.1 ... 1.0, and the
     # render time is linear in the particle count (measured above)
-    if len(rows) > 1:
-        cs = np.array([r[0] for r in rows])
-        ts = np.array([r[2] for r in rows])
+    main_rows = [r[1:] for r in rows if r[0] == DEFAULT_SAMPLING]
+    if len(main_rows) > 1:
+        cs = np.array([r[0] for r in main_rows])
+        ts = np.array([r[2] for r in main_rows])
         slope, icpt = np.polyfit(cs, ts, 1)
         mean_t = icpt + slope * np.mean(cfg.particles.concentration_ppm)
         print(

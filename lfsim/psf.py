@@ -307,7 +307,7 @@ def figures(out: Path, rows: list[dict], cfg: Config, st: SweepSettings) -> list
     if psf_rows:
         names = list(st.positions)
         fig, axes = plt.subplots(
-            1, len(names), figsize=(4.2 * len(names), 3.6), dpi=110, squeeze=False
+            1, len(names), figsize=(4.2 * len(names), 3.6), dpi=80, squeeze=False
         )
         cmap = plt.get_cmap("viridis")
         styles = {"independent": ":", "stratified": "--", "lowdiscrepancy": "-"}

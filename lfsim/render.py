@@ -37,6 +37,8 @@ BATCH_RAYS = 1 << 23
 #: 4.9 %); 2^16 independent rays took 7.3 s for 4.9 %
 DEFAULT_RAYS = 1 << 14
 DEFAULT_SAMPLING = "lowdiscrepancy"
+#: rays of one particle per block of the interleaved ray order (see render_mitsuba)
+INTERLEAVE_BLOCK = 1 << 14
 # 2^32 / golden ratio: the Weyl increment of the per-ray counter
 _GOLDEN = 0x9E3779B9
 
@@ -134,7 +136,13 @@ def render_mitsuba(
     # particle strata of the low-discrepancy sampler: 8 x 8 once each keeps >= 64 rays
     ld_grid = 8 if n >= 4096 else (4 if n >= 256 else 1)
     ld_block = max(1, n // (ld_grid * ld_grid))
-    per_batch = max(1, batch_rays // n)
+    # Rays go out in blocks of B: consecutive blocks belong to different particles, so the two
+    # (or more) threads, which take consecutive blocks, scatter into different parts of the
+    # image. One particle's rays in a row made the threads fight over the same cache lines:
+    # 83 M rays/s against 250 M rays/s interleaved (2 cores, paper camera, 2^16 rays).
+    block = min(n, INTERLEAVE_BLOCK)
+    blocks_per_particle = -(-n // block)
+    per_batch = max(1, batch_rays // (blocks_per_particle * block))
     w_all = mi.UInt64(weights) if P else None
     # per-particle keys from the seed, once: (k0, k1) = TEA(TEA(pid, seed_lo) ^ seed_hi)
     k0_all, k1_all = mi.sample_tea_32(dr.arange(mi.UInt32, max(P, 1)), mi.UInt32(s_lo))
@@ -142,10 +150,12 @@ def render_mitsuba(
     dr.eval(k0_all, k1_all)
     for p0 in range(0, P, per_batch):
         p1 = min(P, p0 + per_batch)
-        count = (p1 - p0) * n
-        j = dr.arange(mi.UInt32, count)
-        local = j // n
-        s = j - local * n
+        np_ = p1 - p0
+        j = dr.arange(mi.UInt32, np_ * blocks_per_particle * block)
+        blk = j // block
+        local = blk % np_
+        s = (blk // np_) * block + (j - blk * block)
+        live = s < n  # the last block of a particle may be partly empty
         # opaque: a Python int would be baked into the kernel and recompile it every batch
         pid = local + dr.opaque(mi.UInt32, p0)
         # four 32-bit random words per ray: a Weyl sequence over the ray index, offset by the
@@ -197,7 +207,7 @@ def render_mitsuba(
         w = dr.gather(mi.UInt64, w_all, pid)
         # Direct: one atomic per lane, measured fastest here (Auto 95, Local 100, Expand 68,
         # Direct 117 M rays/s on 2 cores, paper camera)
-        dr.scatter_reduce(dr.ReduceOp.Add, image, w, flat, ok, mode=dr.ReduceMode.Direct)
+        dr.scatter_reduce(dr.ReduceOp.Add, image, w, flat, ok & live, mode=dr.ReduceMode.Direct)
         dr.eval(image)
     counts = np.asarray(image, dtype=np.uint64).reshape(rows_c, cols_c)
     flux = counts.astype(np.float64) / (float(WEIGHT_ONE) * n)
