@@ -25,30 +25,12 @@ import numpy as np
 
 from lfsim.analytic import render_psf
 from lfsim.config import load_config
+from lfsim.diffraction import airy_radius, apply, pixel_kernel
 from lfsim.optics import Camera
 from lfsim.psf import POSITIONS, compare
 
 ROOT = Path(__file__).resolve().parents[1]
 LAMBDA_MM = 532e-6
-
-
-def airy_kernel(radius_mm: float, step_mm: float) -> np.ndarray:
-    """Normalised Airy intensity on a grid of ``step_mm`` out to 3 first-zero radii."""
-    from math import pi
-
-    n = int(math.ceil(3 * radius_mm / step_mm))
-    x = np.arange(-n, n + 1) * step_mm
-    r = np.hypot(*np.meshgrid(x, x))
-    v = 3.8317 * r / radius_mm  # first zero of J1 at the Airy radius
-    # J1 by its integral, accurate enough for a kernel (sum over 200 nodes)
-    t = np.linspace(0, pi, 201)
-    j1 = (
-        np.trapezoid(np.cos(t[None, None, :] - v[..., None] * np.sin(t[None, None, :])), t, axis=-1)
-        / pi
-    )
-    with np.errstate(invalid="ignore", divide="ignore"):
-        k = np.where(v > 0, (2 * j1 / v) ** 2, 1.0)
-    return k / k.sum()
 
 
 def conv2(img: np.ndarray, k: np.ndarray) -> np.ndarray:
@@ -74,8 +56,8 @@ def with_microlens_diffraction(cam: Camera, x, y, z, d) -> tuple[np.ndarray, np.
     img = np.pad(
         img, ((a, (f - (img.shape[0] + a) % f) % f), (b, (f - (img.shape[1] + b) % f) % f))
     )
-    radius = 1.22 * LAMBDA_MM * cam.mla_focal_length / cam.mla_pitch
-    blurred = conv2(img, airy_kernel(radius, fine.pixel))
+    radius = airy_radius(cam, LAMBDA_MM * 1e6)
+    blurred = conv2(img, pixel_kernel(fine.pixel, radius, supersample=1))
 
     def binned(m):
         return m.reshape(m.shape[0] // f, f, m.shape[1] // f, f).sum(axis=(1, 3))
@@ -138,6 +120,8 @@ def main(argv=None) -> int:
             ps = compare(point, model.image)
             plain, blurred = with_microlens_diffraction(cam, x, y, z, d)
             md = compare(blurred, plain)
+            # the --diffraction-nm option (pixel-level kernel on the binned PSF) vs the fine grid
+            opt = compare(apply(cam, plain, LAMBDA_MM * 1e6), blurred)
             wide = render_psf(cam, x, y, z, d_wide).full(cam)[r0 : r0 + h, c0 : c0 + w]
             mm = compare(wide, full[r0 : r0 + h, c0 : c0 + w])
             c_plain, c_w = with_cos4(cam, x, y, z, d)
@@ -152,6 +136,7 @@ def main(argv=None) -> int:
                     "microlens_diffraction": md,
                     "main_lens_diffraction": mm,
                     "cos4": c4,
+                    "diffraction_option_error": opt,
                 }
             )
             print(
@@ -159,7 +144,13 @@ def main(argv=None) -> int:
                 f"{md['ssim']:>8.4f} ({md['rel_l1']:5.3f}) {mm['ssim']:>8.4f} ({mm['rel_l1']:5.3f}) "
                 f"{c4['ssim']:>8.4f} ({c4['rel_l1']:5.3f})"
             )
-    for key in ("particle_size", "microlens_diffraction", "main_lens_diffraction", "cos4"):
+    for key in (
+        "particle_size",
+        "microlens_diffraction",
+        "main_lens_diffraction",
+        "cos4",
+        "diffraction_option_error",
+    ):
         worst = min(rows, key=lambda r: r[key]["ssim"])
         print(
             f"worst {key}: SSIM {worst[key]['ssim']:.4f}, rel L1 {worst[key]['rel_l1']:.4f} "

@@ -306,6 +306,8 @@ def cmd_render(args: argparse.Namespace) -> int:
         noise = NoiseSpec.parse(args.noise)
     except ValueError as exc:
         raise _BadInput(f"--noise: {exc}") from None
+    if not 0 <= args.diffraction_nm <= 2000:
+        raise _BadInput(f"--diffraction-nm must lie in [0, 2000] nm (got {args.diffraction_nm})")
     if args.variant is not None and args.renderer == "analytic":
         raise _BadInput("--variant applies to the Mitsuba renderers only")
     cfg = _load(args.config)
@@ -320,6 +322,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         samples_per_shard=args.samples_per_shard,
         format=args.format,
         noise=noise.to_text(),
+        diffraction_nm=args.diffraction_nm,
     )
     out = Path(args.out) if args.out else Path("data") / (cfg.name or Path(cfg.source).stem)
 
@@ -521,6 +524,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SPEC",
         help="bake noise into the images: none (default), gaussian:MU, or "
         "camera[:key=value,...] (docs/shards.md)",
+    )
+    p.add_argument(
+        "--diffraction-nm",
+        type=float,
+        default=0.0,
+        metavar="LAMBDA",
+        help="add microlens diffraction at this wavelength (e.g. 532; default 0: geometric "
+        "optics only; docs/psf.md measures what it changes)",
     )
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     p.add_argument("--shard-index", type=int, metavar="I", help="render shards s with s %% n == I")

@@ -53,6 +53,7 @@ class RunSettings:
     samples_per_shard: int = 100
     format: str = "hdf5"
     noise: str = "none"
+    diffraction_nm: float = 0.0  # microlens diffraction (lfsim.diffraction); 0: geometric only
 
     def to_toml(self) -> str:
         lines = ["[run]"]
@@ -131,12 +132,16 @@ class _Renderer:
             res = render.render_mitsuba(
                 self.scene, table, run.rays_per_particle, rseed, run.sampling
             )
-        raw, scale = normalise(res.image)
+        from lfsim import diffraction
+
+        image = diffraction.apply(self.cam, res.image, run.diffraction_nm)
+        raw, scale = normalise(image)
         spec = NoiseSpec.parse(run.noise)
         attrs: dict = {
             "raw_scale": scale,
             "flux_total": res.flux_total,
             "flux_on_sensor": res.flux_on_sensor,
+            "diffraction_nm": float(run.diffraction_nm),
         }
         if spec.kind != "none":
             raw = spec.apply(raw, np.random.default_rng(seed_for(run.seed, sample_id, 2))).astype(

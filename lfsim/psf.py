@@ -343,7 +343,10 @@ def figures(out: Path, rows: list[dict], cfg: Config, st: SweepSettings) -> list
         axes[0][-1].legend(
             handles, labels, fontsize=6, loc="lower right", title="rays, sampler", title_fontsize=6
         )
-        fig.suptitle("Mitsuba PSF against the analytic PSF: 1 - SSIM, lower is better (black line: SSIM = 0.99)", fontsize=10)
+        fig.suptitle(
+            "Mitsuba PSF against the analytic PSF: 1 - SSIM, lower is better (black line: SSIM = 0.99)",
+            fontsize=10,
+        )
         fig.tight_layout()
         made.append(_save(fig, out / "ssim_vs_depth.png", plt))
 

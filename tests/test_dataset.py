@@ -329,3 +329,17 @@ def test_paper_scale_end_to_end(tmp_path):
     with shards.open_shard(out / "shard-00000.h5") as r:
         s = r.read(0)
     assert s.raw.shape == (3001, 3001) and s.particles.shape[0] == 1988
+
+
+def test_diffraction_option_is_applied_and_recorded(tmp_path, tiny_cam):
+    from lfsim.diffraction import apply
+
+    out = tmp_path / "dif"
+    assert render(out, "--renderer", "analytic", "--diffraction-nm", "532", count=1, k=1) == 0
+    with shards.open_shard(out / "shard-00000.h5") as r:
+        s = r.read(0)
+    assert s.attrs["diffraction_nm"] == 532.0
+    exact, _ = render_image(tiny_cam, s.particles.astype(np.float64))
+    want = apply(tiny_cam, exact, 532) / s.attrs["raw_scale"]
+    np.testing.assert_allclose(s.raw, want, rtol=1e-6, atol=1e-7)
+    assert render(tmp_path / "bad", "--diffraction-nm", "-1", count=1, k=1) == 2
