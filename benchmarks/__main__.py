@@ -1,5 +1,17 @@
-"""``python -m benchmarks``: every benchmark, one after the other."""
+"""``python -m benchmarks``: every benchmark, one after the other (each also runs alone:
+``python -m benchmarks.analytic``, ``.render``, ``.particle_model``, ``.left_out``, ``.decode``)."""
 
-from benchmarks import analytic
+import importlib
+import sys
 
-raise SystemExit(analytic.main([]))
+NAMES = ("analytic", "render", "particle_model", "left_out", "decode")
+
+for name in NAMES:
+    try:
+        mod = importlib.import_module(f"benchmarks.{name}")
+    except ModuleNotFoundError:
+        continue
+    print(f"\n=== benchmarks.{name} ===", flush=True)
+    rc = mod.main([])
+    if rc:
+        sys.exit(rc)

@@ -1,0 +1,457 @@
+"""Training the LF-DNN (paper §3.4): Adam at 1e-4, cosine annealing, batch 32, hybrid loss,
+validation every epoch, best and last checkpoints, exact resume.
+
+A checkpoint is a plain dict saved with ``torch.save`` and loaded with ``weights_only=True``:
+tensors, numbers, strings, lists and dicts only (never pickled objects): ``model`` (state dict),
+``optimizer``, ``scheduler``, ``epoch`` (finished epochs), ``step``, ``best_val``, ``rng``
+(torch, numpy and Python states), ``model_config``, ``fit_config`` (the resolved training
+settings) and ``camera_toml`` (the shards' resolved camera config), so a run describes itself.
+
+Determinism. The order of training samples in epoch e comes from ``torch.Generator`` seeded with
+(seed, e) and the augmentation noise from (seed, epoch, sample) in the dataset, so an epoch does
+not depend on what ran before it; a resumed run restarts at the epoch after its last checkpoint
+and, on the CPU, ends with the same weights as an uninterrupted run (tested).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import random
+import sys
+import time
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from lftrain.loss import hybrid_loss, quality
+from lftrain.model import LFDNN, ModelSpec, model_size_mb, parameter_count
+
+CHECKPOINT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Training settings, from a TOML file's [model] and [train] tables (configs/fit-*.toml)."""
+
+    preset: str = "small"
+    width: int = 0  # 0: the preset's
+    enc_blocks: int = -1  # -1: the preset's
+    dec_blocks: int = -1
+    epochs: int = 20
+    batch_size: int = 32
+    micro_batch: int = 0  # 0: the whole batch at once; else accumulate gradients
+    lr: float = 1e-4
+    lr_min: float = 0.0
+    alpha: float = 2.0
+    seed: int = 0
+    workers: int = 0
+    augment: bool = True  # the paper's Gaussian noise, mu log-uniform in [0.002, 0.02]
+    amp: str = "auto"  # auto: bf16/fp16 autocast + channels-last on CUDA, fp32 on CPU; or off/bf16
+    max_train_samples: int = 0  # 0: all of the training split
+
+    def spec(self) -> ModelSpec:
+        base = ModelSpec.preset(self.preset)
+        return ModelSpec(
+            self.width or base.width,
+            base.enc_blocks if self.enc_blocks < 0 else self.enc_blocks,
+            base.dec_blocks if self.dec_blocks < 0 else self.dec_blocks,
+        )
+
+
+class FitError(Exception):
+    """Bad training input; the message names the file or option."""
+
+
+def load_fit_config(path: str | Path, overrides: dict[str, Any] | None = None) -> FitConfig:
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise FitError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise FitError(f"{path}: invalid TOML: {exc}") from None
+    known = {f.name: f for f in dataclasses.fields(FitConfig)}
+    flat: dict[str, Any] = {}
+    for table, body in data.items():
+        if table not in ("model", "train") or not isinstance(body, dict):
+            raise FitError(f"{path}: {table}: unknown table (expected [model] and [train])")
+        for k, v in body.items():
+            if k not in known:
+                raise FitError(f"{path}: {table}.{k}: unknown key")
+            want = type(known[k].default)
+            if want is float and isinstance(v, int) and not isinstance(v, bool):
+                v = float(v)
+            if not isinstance(v, want) or (want is int and isinstance(v, bool)):
+                raise FitError(f"{path}: {table}.{k}: must be {want.__name__} (got {v!r})")
+            flat[k] = v
+    flat.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    cfg = FitConfig(**flat)
+    for name in ("epochs", "batch_size"):
+        if getattr(cfg, name) < 1:
+            raise FitError(f"{path}: train.{name}: must be >= 1 (got {getattr(cfg, name)})")
+    if not cfg.lr > 0 or not math.isfinite(cfg.lr):
+        raise FitError(f"{path}: train.lr: must be > 0 (got {cfg.lr})")
+    if cfg.amp not in ("auto", "off", "bf16"):
+        raise FitError(f"{path}: train.amp: must be auto, off or bf16 (got {cfg.amp!r})")
+    try:
+        cfg.spec()
+    except ValueError as exc:
+        raise FitError(f"{path}: model.preset: {exc}") from None
+    return cfg
+
+
+# --------------------------------------------------------------------------------------------
+# distributed (torchrun) helpers
+
+
+@dataclass
+class Dist:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_dist() -> Dist:
+    """DDP when launched by torchrun (WORLD_SIZE > 1): NCCL on CUDA, gloo on CPU."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Dist()
+    import torch.distributed as tdist
+
+    backend = "nccl" if torch.cuda.is_available() else "gloo"
+    tdist.init_process_group(backend)
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if torch.cuda.is_available():
+        torch.cuda.set_device(local)
+    return Dist(tdist.get_rank(), world, local)
+
+
+# --------------------------------------------------------------------------------------------
+# checkpoints
+
+
+def _rng_state() -> dict:
+    return {
+        "torch": torch.get_rng_state(),
+        # the legacy global generator: saved because libraries may draw from it
+        "numpy": np.random.get_state()[1].tolist(),  # noqa: NPY002
+        "numpy_pos": int(np.random.get_state()[2]),  # noqa: NPY002
+        "python": list(random.getstate()[1]),
+    }
+
+
+def _set_rng_state(s: dict) -> None:
+    torch.set_rng_state(s["torch"])
+    np.random.set_state(("MT19937", np.array(s["numpy"], dtype=np.uint32), s["numpy_pos"], 0, 0.0))  # noqa: NPY002
+    random.setstate((3, tuple(s["python"]), None))
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    from lfsim.io import atomic_output
+
+    with atomic_output(path) as tmp:
+        torch.save(state, tmp)
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
+    """Load a checkpoint with ``weights_only=True`` (no arbitrary unpickling)."""
+    path = Path(path)
+    if not path.exists():
+        raise FitError(f"{path}: no such checkpoint")
+    try:
+        ck = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - a corrupt file is reported, never half-loaded
+        raise FitError(f"{path}: not a readable lftrain checkpoint ({exc})") from None
+    if not isinstance(ck, dict) or ck.get("version") != CHECKPOINT_VERSION:
+        raise FitError(f"{path}: not an lftrain checkpoint of version {CHECKPOINT_VERSION}")
+    return ck
+
+
+def model_from_checkpoint(ck: dict, device: str | torch.device = "cpu") -> LFDNN:
+    m = LFDNN.from_config(ck["model_config"])
+    m.load_state_dict(ck["model"])
+    return m.to(device).eval()
+
+
+# --------------------------------------------------------------------------------------------
+# training
+
+
+def _autocast(device: torch.device, amp: str):
+    if amp == "off" or (amp == "auto" and device.type != "cuda"):
+        return torch.autocast(device.type, enabled=False)
+    dtype = torch.bfloat16
+    if device.type == "cuda" and amp == "auto" and not torch.cuda.is_bf16_supported():
+        dtype = torch.float16
+    return torch.autocast(device.type, dtype=dtype)
+
+
+def _batches(n: int, batch: int, generator: torch.Generator, dist: Dist) -> list[list[int]]:
+    order = torch.randperm(n, generator=generator).tolist()
+    order = order[dist.rank :: dist.world]  # DDP: each rank a disjoint share, same order
+    return [order[i : i + batch] for i in range(0, len(order), batch)]
+
+
+def _stack(ds, idx: list[int], device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    items = [ds[i] for i in idx]
+    x = torch.stack([torch.as_tensor(it["views"]) for it in items]).to(device)
+    y = torch.stack([torch.as_tensor(it["target"]) for it in items]).to(device)
+    c = torch.tensor([float(it["concentration_ppm"]) for it in items], device=device)
+    return x, y, c
+
+
+@torch.no_grad()
+def evaluate(model, ds, device, batch: int, amp: str = "off") -> dict[str, float]:
+    """Mean hybrid loss and Q over a dataset (no augmentation: the dataset decides)."""
+    model.eval()
+    losses, qs = [], []
+    for i in range(0, len(ds), batch):
+        x, y, c = _stack(ds, list(range(i, min(len(ds), i + batch))), device)
+        if device.type == "cuda":
+            x = x.contiguous(memory_format=torch.channels_last)
+        with _autocast(device, amp):
+            out = model(x)
+        losses.append(float(hybrid_loss(out, y, c)) * len(c))
+        qs.extend(quality(out, y).tolist())
+    n = max(1, len(ds))
+    return {"loss": sum(losses) / n, "q": float(np.mean(qs)) if qs else float("nan")}
+
+
+@dataclass
+class FitResult:
+    epochs: int
+    best_val: float
+    history: list[dict] = field(default_factory=list)
+
+
+def fit(
+    cfg: FitConfig,
+    train_ds,
+    val_ds,
+    out: str | Path,
+    *,
+    camera_toml: str = "",
+    resume: bool = False,
+    device: str | None = None,
+    progress: bool = True,
+    log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
+    dataset_info: dict | None = None,
+    stop_after: int | None = None,
+) -> FitResult:
+    """Train on ``train_ds`` (items: dict with ``views`` (V, H, W), ``target`` (K, fH, fW),
+    ``concentration_ppm``, and an ``epoch`` attribute or ``set_epoch`` for the augmentation),
+    validate on ``val_ds`` every epoch, write ``out/{last,best}.pt``, ``log.csv``, ``curve.png``.
+    ``stop_after``: stop after that many epochs of this call (an interruption, for tests)."""
+    out = Path(out)
+    dist = init_dist()
+    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    if dev.type == "cuda" and dist.world > 1:
+        dev = torch.device("cuda", dist.local_rank)
+    torch.manual_seed(cfg.seed)
+    first = train_ds[0]
+    views, rows, cols = tuple(first["views"].shape)
+    slices, vrows, vcols = tuple(first["target"].shape)
+    if vrows % rows or vcols % cols or vrows // rows != vcols // cols:
+        raise FitError(
+            f"voxel grid {vrows}x{vcols} is not a whole multiple of the lens grid {rows}x{cols}"
+        )
+    model = LFDNN(views, slices, cfg.spec(), upsample=vrows // rows).to(dev)
+    if dev.type == "cuda":
+        model = model.to(memory_format=torch.channels_last)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs, eta_min=cfg.lr_min)
+    start_epoch, step, best_val = 0, 0, math.inf
+    history: list[dict] = []
+    if resume:
+        path = out / "last.pt"
+        ck = load_checkpoint(path, dev)
+        if ck["model_config"] != model.config():
+            raise FitError(
+                f"{path}: the checkpoint's model {ck['model_config']} differs from {model.config()}"
+            )
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        sched.load_state_dict(ck["scheduler"])
+        start_epoch, step, best_val = int(ck["epoch"]), int(ck["step"]), float(ck["best_val"])
+        history = list(ck.get("history", []))
+        _set_rng_state(ck["rng"])
+        log(f"lftrain fit: resuming {path} after epoch {start_epoch}")
+    elif (out / "last.pt").exists():
+        raise FitError(
+            f"--out {out}: holds a run already (last.pt); use --resume or another folder"
+        )
+    if dist.main:
+        out.mkdir(parents=True, exist_ok=True)
+        n_par = parameter_count(model)
+        log(
+            f"lftrain fit: LF-DNN {model.config()}: {n_par:,} parameters, {model_size_mb(model):.1f} MB; "
+            f"{len(train_ds)} training and {len(val_ds)} validation samples on {dev}"
+        )
+        (out / "fit.json").write_text(
+            json.dumps(
+                {
+                    "fit_config": dataclasses.asdict(cfg),
+                    "model_config": model.config(),
+                    "parameters": n_par,
+                    "dataset": dataset_info or {},
+                },
+                indent=1,
+            )
+        )
+    ddp_model = model
+    if dist.world > 1:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        ddp_model = DDP(model, device_ids=[dist.local_rank] if dev.type == "cuda" else None)
+
+    micro = cfg.micro_batch or cfg.batch_size
+    n_train = (
+        len(train_ds) if not cfg.max_train_samples else min(len(train_ds), cfg.max_train_samples)
+    )
+    bar = None
+    if progress and dist.main:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=(cfg.epochs - start_epoch) * n_train,
+            unit="sample",
+            desc="fit",
+            dynamic_ncols=True,
+            file=sys.stderr,
+        )
+    last_epoch = cfg.epochs if stop_after is None else min(cfg.epochs, start_epoch + stop_after)
+    for epoch in range(start_epoch, last_epoch):
+        t0 = time.perf_counter()
+        ddp_model.train()
+        if hasattr(train_ds, "set_epoch"):
+            train_ds.set_epoch(epoch)
+        gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
+        run_loss, seen = 0.0, 0
+        for batch in _batches(n_train, cfg.batch_size, gen, dist):
+            opt.zero_grad(set_to_none=True)
+            for j in range(0, len(batch), micro):
+                part = batch[j : j + micro]
+                x, y, c = _stack(train_ds, part, dev)
+                if dev.type == "cuda":
+                    x = x.contiguous(memory_format=torch.channels_last)
+                with _autocast(dev, cfg.amp):
+                    out_ = ddp_model(x)
+                loss = hybrid_loss(out_, y, c, cfg.alpha) * (len(part) / len(batch))
+                loss.backward()
+                run_loss += float(loss.detach()) * len(batch)
+                seen += len(part)
+                if bar:
+                    bar.update(len(part) * dist.world)
+            opt.step()
+            step += 1
+        sched.step()
+        val = (
+            evaluate(model, val_ds, dev, micro, cfg.amp)
+            if len(val_ds)
+            else {"loss": float("nan"), "q": float("nan")}
+        )
+        row = {
+            "epoch": epoch + 1,
+            "step": step,
+            "lr": opt.param_groups[0]["lr"],
+            "train_loss": run_loss / max(1, seen),
+            "val_loss": val["loss"],
+            "val_q": val["q"],
+            "seconds": time.perf_counter() - t0,
+        }
+        history.append(row)
+        if dist.main:
+            is_best = val["loss"] < best_val
+            best_val = min(best_val, val["loss"]) if math.isfinite(val["loss"]) else best_val
+            state = {
+                "version": CHECKPOINT_VERSION,
+                "model": model.state_dict(),
+                "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict(),
+                "epoch": epoch + 1,
+                "step": step,
+                "best_val": best_val,
+                "rng": _rng_state(),
+                "model_config": model.config(),
+                "fit_config": dataclasses.asdict(cfg),
+                "camera_toml": camera_toml,
+                "history": history,
+            }
+            save_checkpoint(out / "last.pt", state)
+            if is_best:
+                save_checkpoint(out / "best.pt", state)
+            _write_log(out, history)
+            if bar:
+                bar.set_postfix(loss=f"{row['train_loss']:.4f}", val_q=f"{row['val_q']:.3f}")
+            else:
+                log(
+                    f"epoch {epoch + 1}: train {row['train_loss']:.4f}, val {row['val_loss']:.4f}, Q {row['val_q']:.3f}"
+                )
+    if bar:
+        bar.close()
+    if dist.main:
+        _tensorboard(out, history)
+        _curve(out, history)
+    if dist.world > 1:
+        import torch.distributed as tdist
+
+        tdist.destroy_process_group()
+    return FitResult(cfg.epochs, best_val, history)
+
+
+def _write_log(out: Path, history: list[dict]) -> None:
+    from lfsim.io import atomic_output
+
+    with atomic_output(out / "log.csv") as tmp, open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(history[0]))
+        w.writeheader()
+        w.writerows(history)
+
+
+def _tensorboard(out: Path, history: list[dict]) -> None:
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except Exception:  # noqa: BLE001 - TensorBoard is optional
+        return
+    with SummaryWriter(str(out / "tensorboard")) as w:
+        for r in history:
+            for k in ("train_loss", "val_loss", "val_q", "lr"):
+                w.add_scalar(k, r[k], r["epoch"])
+
+
+def _curve(out: Path, history: list[dict]) -> None:
+    from lfsim.io import atomic_output
+    from lfsim.plots import _pyplot
+
+    plt = _pyplot()
+    ep = [r["epoch"] for r in history]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5), dpi=100)
+    a.plot(ep, [r["train_loss"] for r in history], "o-", label="train")
+    a.plot(ep, [r["val_loss"] for r in history], "s-", label="validation")
+    a.set_xlabel("epoch")
+    a.set_ylabel("hybrid loss (Eq. 6)")
+    a.set_yscale("log")
+    a.legend()
+    b.plot(ep, [r["val_q"] for r in history], "s-", color="C2")
+    b.set_xlabel("epoch")
+    b.set_ylabel("validation Q (Eq. 5)")
+    b.set_ylim(0, 1)
+    for ax in (a, b):
+        ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    with atomic_output(out / "curve.png") as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)

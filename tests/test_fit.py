@@ -1,0 +1,123 @@
+"""lftrain fit: trains, validates, checkpoints (weights_only), resumes to the same weights."""
+
+import numpy as np
+import pytest
+import torch
+
+from lftrain.fit import (
+    FitConfig,
+    FitError,
+    fit,
+    load_checkpoint,
+    load_fit_config,
+    model_from_checkpoint,
+)
+
+
+class ToyData:
+    """Views of 4 channels on a 6 x 6 lens grid; the target puts a bright voxel where the views
+    are brightest. Items depend only on (index, epoch), like the real dataset's augmentation."""
+
+    def __init__(self, n, seed=0):
+        self.n, self.seed, self.epoch = n, seed, 0
+
+    def set_epoch(self, e):
+        self.epoch = e
+
+    def __len__(self):
+        return self.n
+
+    def __getitem__(self, i):
+        rng = np.random.default_rng([self.seed, i])
+        views = np.zeros((4, 6, 6), np.float32)
+        target = np.zeros((3, 6, 6), np.float32)
+        r, c, k = rng.integers(0, 6), rng.integers(0, 6), rng.integers(0, 3)
+        views[:, r, c] = 1.0
+        target[k, r, c] = 1.0
+        noise = np.random.default_rng([self.seed, i, self.epoch]).normal(0, 0.01, views.shape)
+        return {
+            "views": torch.from_numpy(views + noise.astype(np.float32)),
+            "target": torch.from_numpy(target),
+            "concentration_ppm": 0.1 + 0.1 * (i % 10),
+        }
+
+
+CFG = FitConfig(preset="tiny", epochs=3, batch_size=4, lr=1e-3, seed=1)
+
+
+def test_fit_writes_checkpoints_log_and_curve(tmp_path):
+    res = fit(
+        CFG,
+        ToyData(12),
+        ToyData(4, seed=9),
+        tmp_path / "run",
+        camera_toml="[mla]\n",
+        progress=False,
+    )
+    assert len(res.history) == 3 and res.history[-1]["train_loss"] < res.history[0]["train_loss"]
+    for name in ("last.pt", "best.pt", "log.csv", "curve.png", "fit.json"):
+        assert (tmp_path / "run" / name).exists()
+    ck = load_checkpoint(tmp_path / "run" / "last.pt")  # weights_only=True inside
+    assert ck["epoch"] == 3 and ck["camera_toml"] == "[mla]\n" and ck["fit_config"]["seed"] == 1
+    m = model_from_checkpoint(ck)
+    assert m(torch.zeros(1, 4, 6, 6)).shape == (1, 3, 6, 6)
+    lines = (tmp_path / "run" / "log.csv").read_text().splitlines()
+    assert lines[0].startswith("epoch,step,lr,train_loss,val_loss,val_q") and len(lines) == 4
+    with pytest.raises(FitError, match="--resume"):
+        fit(CFG, ToyData(12), ToyData(4), tmp_path / "run", progress=False)
+
+
+def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tmp_path):
+    full = fit(CFG, ToyData(12), ToyData(4, seed=9), tmp_path / "full", progress=False)
+    # interrupted after epoch 1, then resumed with the same command
+    fit(CFG, ToyData(12), ToyData(4, seed=9), tmp_path / "cut", progress=False, stop_after=1)
+    assert load_checkpoint(tmp_path / "cut" / "last.pt")["epoch"] == 1
+    fit(CFG, ToyData(12), ToyData(4, seed=9), tmp_path / "cut", resume=True, progress=False)
+    a = load_checkpoint(tmp_path / "full" / "last.pt")["model"]
+    b = load_checkpoint(tmp_path / "cut" / "last.pt")["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert full.history[-1]["val_loss"] == pytest.approx(
+        load_checkpoint(tmp_path / "cut" / "last.pt")["history"][-1]["val_loss"], rel=0, abs=0
+    )
+
+
+def test_gradient_accumulation_matches_the_whole_batch(tmp_path):
+    whole = fit(CFG, ToyData(8), ToyData(2), tmp_path / "w", progress=False)
+    acc = FitConfig(**{**CFG.__dict__, "micro_batch": 2})
+    parts = fit(acc, ToyData(8), ToyData(2), tmp_path / "a", progress=False)
+    a = load_checkpoint(tmp_path / "w" / "last.pt")["model"]
+    b = load_checkpoint(tmp_path / "a" / "last.pt")["model"]
+    # the same gradients up to float32 summation order
+    assert all(torch.allclose(a[k], b[k], atol=1e-5) for k in a)
+    assert whole.history[-1]["train_loss"] == pytest.approx(
+        parts.history[-1]["train_loss"], rel=1e-4
+    )
+
+
+def test_checkpoint_refuses_pickled_objects(tmp_path):
+    class Evil:
+        def __reduce__(self):
+            return (print, ("pwned",))
+
+    torch.save({"version": 1, "x": Evil()}, tmp_path / "evil.pt")
+    with pytest.raises(FitError, match="not a readable"):
+        load_checkpoint(tmp_path / "evil.pt")
+
+
+def test_fit_config_validation(tmp_path):
+    good = tmp_path / "fit.toml"
+    good.write_text('[model]\npreset = "tiny"\n[train]\nepochs = 2\nlr = 1\n')
+    cfg = load_fit_config(good, {"epochs": 5})
+    assert cfg.epochs == 5 and cfg.lr == 1.0 and cfg.preset == "tiny"
+    for text, words in (
+        ("[train]\nepoch = 2\n", "train.epoch: unknown key"),
+        ("[train]\nepochs = 0\n", "train.epochs"),
+        ("[train]\nlr = -1.0\n", "train.lr"),
+        ('[model]\npreset = "huge"\n', "model.preset"),
+        ("[optim]\nx = 1\n", "unknown table"),
+        ('[train]\nepochs = "2"\n', "must be int"),
+    ):
+        bad = tmp_path / "bad.toml"
+        bad.write_text(text)
+        with pytest.raises(FitError, match=words):
+            load_fit_config(bad)
