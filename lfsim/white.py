@@ -1,5 +1,264 @@
-"""White (uniformly lit) images of a camera, for calibrating sub-image centres (placeholder)."""
+"""White (uniformly lit) images of a camera, for calibrating the sub-image centres.
+
+A uniformly radiant object filling the field (a diffuser) sends the same radiance through every
+aperture point to every lens, so each lens's sub-image is the image of the main-lens aperture
+through that lens (paraxial, thin lenses; ``docs/conventions.md``):
+
+* A ray from aperture point a through MLA point x_mla of lens k (centre c_k) lands on the sensor
+  at ``x_mla (1 - s_mu/f_m) + (s_mu/f_m) c_k + s_mu (x_mla - a) / s_i`` (per axis). For a fixed
+  x_mla the aperture disc (radius R) maps to a disc of radius ``rho = R s_mu / s_i`` (the
+  sub-image diameter D s_mu / s_i: 100 um = 18.18 px on the paper camera) centred at
+  ``c_k (s_i + s_mu)/s_i + (x_mla - c_k) g`` with ``g = 1 - s_mu/f_m + s_mu/s_i``.
+* Averaged over the lens cell (x_mla - c_k uniform in [-p_m/2, p_m/2]^2, the light reaching a
+  lens is uniform over it) the sub-image is that disc, centred at the sub-image centre
+  ``c_k (s_i + s_mu)/s_i``, smeared by a square of side ``p_m g`` (0.4 um = 0.073 px on the paper
+  camera: it softens the rim by 0.04 px).
+* A pixel's value is the mean over the lens cell of the area of (disc ∩ pixel) over the pixel's
+  area, summed over lenses: a pixel wholly inside a sub-image is 1. The mean is computed in
+  closed form (:func:`white_image`), not by quadrature: the area has a square-root kink where a
+  pixel edge is tangent to the disc, and a 3-point Gauss rule is still off by 3e-4 there.
+  ``lens_cell=False`` gives the sharp disc instead (up to 6e-3 different at the rim).
+* Nothing else is modelled: no cos^4 fall-off (<= 2 %, DESIGN.md §2) and no mechanical
+  vignetting. At the MLA border the sub-images of the outermost lenses are cut by the sensor's
+  edge (165 x 18.25 px = 3012 px > 3001 px on the paper camera: 5.5 px of each edge lens are
+  lost), and where the MLA is smaller than the sensor the border stays dark.
+
+When sub-images overlap (image-side f-number below the microlens one) the overlaps add and the
+image is divided by its maximum; the factor is returned (``raw = flux / scale``).
+
+``python -m lfsim white --config FILE --out WHITE.h5`` writes the image as dataset ``raw`` (float32,
+rows x cols) at the root of an HDF5 file, with the config and the geometry as attributes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+
+from lfsim.analytic import disc_rect_moments
+from lfsim.optics import Camera
+
+__all__ = ["white_image", "add_white_parser", "cmd_white"]
+
+
+def _axis_windows(cam: Camera, axis: int, reach_px: float):
+    """Per lens along ``axis``: the pixels a sub-image can touch, as (lens, window) arrays.
+
+    Returns (idx, lo, ok): pixel indices (n_lens, W), the pixel's lower edge relative to the
+    sub-image centre in px, and whether the pixel is on the sensor.
+    """
+    n_pix = cam.pixels[axis]
+    k = np.arange(cam.lenses[axis])
+    centre = np.asarray(cam.subimage_centre(k, axis)) / cam.pixel + (n_pix - 1) / 2  # px
+    first = np.ceil(centre - reach_px - 0.5).astype(np.int64)
+    width = int(math.ceil(2 * reach_px)) + 2
+    idx = first[:, None] + np.arange(width)[None, :]
+    lo = idx - 0.5 - centre[:, None]
+    ok = (idx >= 0) & (idx < n_pix)
+    return np.clip(idx, 0, n_pix - 1), lo, ok
+
+
+def _trapezoid_pieces(lo: np.ndarray, h: float):
+    """The pixel [lo, lo + 1] (px) convolved with a box of width h, over h: T(y) / h.
+
+    ``T(y) = |[lo, lo + 1] ∩ [y - h/2, y + h/2]|`` is a trapezoid; returns its three linear
+    pieces as (start, end, weight at start, weight at end), each of shape lo.shape + (3,).
+    """
+    if h <= 0:  # the sharp disc: T / h is the pixel's indicator
+        z = np.zeros(lo.shape + (3,))
+        start = np.stack([lo, lo, lo + 1], axis=-1)
+        end = np.stack([lo, lo + 1, lo + 1], axis=-1)
+        w = np.stack([np.zeros_like(lo), np.ones_like(lo), np.zeros_like(lo)], axis=-1)
+        return start, end, w + z, w + z
+    top = min(h, 1.0) / h
+    b = np.stack(
+        [lo - h / 2, lo + min(h, 1.0) - h / 2, lo + 1 - min(h, 1.0) + h / 2, lo + 1 + h / 2]
+    )
+    b = np.moveaxis(b, 0, -1)
+    start, end = b[..., :-1], b[..., 1:]
+    w0 = np.broadcast_to(np.array([0.0, top, top]), start.shape)
+    w1 = np.broadcast_to(np.array([top, top, 0.0]), start.shape)
+    return start, end, w0, w1
+
+
+def white_image(cam: Camera, *, lens_cell: bool = True) -> tuple[np.ndarray, float]:
+    """The exact white image of a camera (module docstring).
+
+    A pixel's value is ``(1/h^2) ∫∫ [pixel] [lens-cell smear] [disc]``: with the smear a square of
+    side h, this is the integral over the disc of ``Tx(x) Ty(y) / h^2``, where T is the pixel
+    convolved with the smear (a trapezoid per axis): piecewise linear, so the integral is a sum
+    of closed-form first moments over disc ∩ rectangles (:func:`lfsim.analytic.disc_rect_moments`).
+
+    Args:
+        cam: the camera.
+        lens_cell: average over the lens cell (True, exact for a uniformly lit object); False
+            gives the sharp disc at the sub-image centre (the rim differs by up to ~6e-3 of a
+            pixel's value on the paper camera).
+
+    Returns:
+        (raw, scale): raw (rows, cols) float32 in [0, 1], ``raw[row, col]``, a pixel wholly inside
+        one sub-image = 1; and ``scale``, the lit fraction per unit of raw (1 unless sub-images
+        overlap).
+    """
+    si, smu, fm = cam.image_distance, cam.mla_distance, cam.mla_focal_length
+    rho = cam.aperture_radius * smu / si / cam.pixel  # disc radius, px
+    g = 1.0 - smu / fm + smu / si
+    h = cam.mla_pitch * abs(g) / cam.pixel if lens_cell else 0.0  # side of the smear, px
+    reach = rho + h / 2
+    ix, xlo, xok = _axis_windows(cam, 0, reach)
+    iy, ylo, yok = _axis_windows(cam, 1, reach)
+    xs, xe, xw0, xw1 = _trapezoid_pieces(xlo, h)  # (Kx, Wx, 3)
+    ys, ye, yw0, yw1 = _trapezoid_pieces(ylo, h)  # (Ky, Wy, 3)
+    cols, rows = cam.pixels
+    image = np.zeros((rows, cols))
+    r2 = rho * rho
+    # the support of a pixel's weight is the pixel grown by h/2: wholly inside the disc -> 1,
+    # wholly outside -> 0; only the rim needs areas
+    far_x = np.maximum(np.abs(xlo - h / 2), np.abs(xlo + 1 + h / 2))
+    near_x = np.maximum(0.0, np.maximum(xlo - h / 2, -(xlo + 1 + h / 2)))
+    far_y = np.maximum(np.abs(ylo - h / 2), np.abs(ylo + 1 + h / 2))
+    near_y = np.maximum(0.0, np.maximum(ylo - h / 2, -(ylo + 1 + h / 2)))
+    for ky in range(cam.lenses[1]):
+        inside = far_y[ky][:, None, None] ** 2 + far_x[None] ** 2 <= r2  # (Wy, Kx, Wx)
+        outside = near_y[ky][:, None, None] ** 2 + near_x[None] ** 2 >= r2
+        value = inside.astype(np.float64)
+        wy, kx, wx = np.nonzero(~inside & ~outside)
+        if wy.size:
+            acc = np.zeros(wy.size)
+            for py in range(3):
+                b0, b1 = ys[ky, wy, py], ye[ky, wy, py]
+                vy0, vy1 = yw0[ky, wy, py], yw1[ky, wy, py]
+                for px in range(3):
+                    a0, a1 = xs[kx, wx, px], xe[kx, wx, px]
+                    vx0, vx1 = xw0[kx, wx, px], xw1[kx, wx, px]
+                    acc += _linear_rect_integral(a0, a1, vx0, vx1, b0, b1, vy0, vy1, rho)
+            value[wy, kx, wx] = acc
+        value = np.where(yok[ky][:, None, None] & xok[None], value, 0.0)
+        r = np.broadcast_to(iy[ky][:, None, None], value.shape)
+        c = np.broadcast_to(ix[None], value.shape)
+        np.add.at(image, (r.ravel(), c.ravel()), value.ravel())
+    peak = float(image.max())
+    # a pixel's value is a lit fraction, so it exceeds 1 only where sub-images overlap
+    scale = peak if peak > 1.0 + 1e-6 else 1.0
+    return np.clip(image / scale, 0.0, 1.0).astype(np.float32), scale
+
+
+def _linear_rect_integral(a0, a1, wa0, wa1, b0, b1, wb0, wb1, R):
+    """∫ over disc(R) ∩ [a0, a1] x [b0, b1] of wx(a) wy(b), each weight linear between its ends."""
+    out = np.zeros(np.shape(a0))
+    ok = (a1 > a0) & (b1 > b0)
+    far = np.maximum(np.abs(a0), np.abs(a1)) ** 2 + np.maximum(np.abs(b0), np.abs(b1)) ** 2
+    near = np.maximum(0.0, np.maximum(a0, -a1)) ** 2 + np.maximum(0.0, np.maximum(b0, -b1)) ** 2
+    # a rectangle wholly inside the disc integrates to the product of the 1-D integrals
+    whole = ok & (far <= R * R)
+    out[whole] = (
+        0.5 * (wa0 + wa1)[whole] * (a1 - a0)[whole] * 0.5 * (wb0 + wb1)[whole] * (b1 - b0)[whole]
+    )
+    cut = np.nonzero(ok & ~whole & (near < R * R))[0]
+    if not cut.size:
+        return out
+    a0, a1, wa0, wa1 = a0[cut], a1[cut], wa0[cut], wa1[cut]
+    b0, b1, wb0, wb1 = b0[cut], b1[cut], wb0[cut], wb1[cut]
+    m00, m10, m01, m11 = disc_rect_moments(a0, a1, b0, b1, R)
+    am, bm = 0.5 * (a0 + a1), 0.5 * (b0 + b1)
+    xm, ym = 0.5 * (wa0 + wa1), 0.5 * (wb0 + wb1)
+    qx, qy = (wa1 - wa0) / (a1 - a0), (wb1 - wb0) / (b1 - b0)
+    # ∫ (xm + qx (a - am)) (ym + qy (b - bm)), as in lfsim.analytic.contributions
+    c10 = m10 - am * m00
+    c01 = m01 - bm * m00
+    c11 = m11 - am * m01 - bm * m10 + am * bm * m00
+    out[cut] = np.maximum(xm * ym * m00 + xm * qy * c01 + qx * ym * c10 + qx * qy * c11, 0.0)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# python -m lfsim white
+
+
+def cmd_white(args: argparse.Namespace) -> int:
+    import h5py
+
+    from lfsim.cli import _BadInput, _load
+    from lfsim.config import to_toml
+    from lfsim.io import atomic_output
+
+    cfg = _load(args.config)
+    cam = Camera.from_config(cfg)
+    out = Path(args.out)
+    if out.is_dir():
+        raise _BadInput(f"--out {out} is a folder, not a file")
+    raw, scale = white_image(cam, lens_cell=not args.sharp)
+    with atomic_output(out) as tmp, h5py.File(tmp, "w") as f:
+        f.create_dataset(
+            "raw",
+            data=raw,
+            chunks=(min(64, raw.shape[0]), raw.shape[1]),
+            compression="gzip",
+            compression_opts=4,
+        )
+        f.attrs.update(
+            {
+                "kind": "white",
+                "config_toml": to_toml(cfg),
+                "raw_scale": scale,
+                "lens_cell": int(not args.sharp),
+                "subimage_pitch_px": cam.subimage_pitch / cam.pixel,
+                "subimage_diameter_px": cam.subimage_diameter / cam.pixel,
+            }
+        )
+    if args.png:
+        from lfsim.plots import _pyplot
+
+        plt = _pyplot()
+        rows, cols = raw.shape
+        n = min(rows, cols, 100)
+        r0, c0 = (rows - n) // 2, (cols - n) // 2
+        fig, axes = plt.subplots(1, 2, figsize=(9, 4.4), dpi=120)
+        axes[0].imshow(raw, cmap="gray", vmin=0, vmax=1, interpolation="nearest")
+        axes[0].set_title("white image", fontsize=9)
+        axes[1].imshow(
+            raw[r0 : r0 + n, c0 : c0 + n],
+            cmap="gray",
+            vmin=0,
+            vmax=1,
+            interpolation="nearest",
+            extent=(c0 - 0.5, c0 + n - 0.5, r0 + n - 0.5, r0 - 0.5),
+        )
+        axes[1].set_title(f"centre, {n} x {n} px", fontsize=9)
+        for ax in axes:
+            ax.set_xlabel("column (px)")
+            ax.set_ylabel("row (px)")
+        fig.tight_layout()
+        with atomic_output(args.png) as tmp:
+            fig.savefig(tmp, format="png")
+        plt.close(fig)
+    print(
+        f"white image {raw.shape[0]}x{raw.shape[1]}: sub-images {cam.subimage_diameter / cam.pixel:.4f} px "
+        f"across on a {cam.subimage_pitch / cam.pixel:.4f} px pitch, mean {float(raw.mean()):.4f} -> {out}"
+    )
+    return 0
 
 
 def add_white_parser(sub) -> None:
-    """Register ``python -m lfsim white`` on the subcommand parser (filled in by the white-image work)."""
+    """Register ``python -m lfsim white`` on the subcommand parser."""
+    p = sub.add_parser(
+        "white",
+        help="render the exact white (uniformly lit) image of a camera, for calibration",
+        description="Render the image of a uniformly lit object: every lens's sub-image is the "
+        "main-lens aperture's image, a disc of diameter D s_mu / s_i centred on the sub-image "
+        "centre (averaged over the lens cell), cut by the sensor's edge. Writes dataset 'raw' "
+        "(float32, rows x cols, 1 = a fully lit pixel) at the root of an HDF5 file, for "
+        "'python -m lftrain calibrate'.",
+    )
+    p.add_argument("--config", required=True, metavar="FILE", help="TOML config (see configs/)")
+    p.add_argument("--out", required=True, metavar="WHITE.h5", help="output HDF5 file")
+    p.add_argument(
+        "--sharp",
+        action="store_true",
+        help="the sharp aperture disc, without the lens cell's 0.07 px smear of the rim",
+    )
+    p.add_argument("--png", metavar="FILE.png", help="also save a picture")
+    p.set_defaults(func=cmd_white)

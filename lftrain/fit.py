@@ -205,28 +205,54 @@ def _batches(n: int, batch: int, generator: torch.Generator, dist: Dist) -> list
     return [order[i : i + batch] for i in range(0, len(order), batch)]
 
 
-def _stack(ds, idx: list[int], device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    items = [ds[i] for i in idx]
-    x = torch.stack([torch.as_tensor(it["views"]) for it in items]).to(device)
-    y = torch.stack([torch.as_tensor(it["target"]) for it in items]).to(device)
-    c = torch.tensor([float(it["concentration_ppm"]) for it in items], device=device)
-    return x, y, c
+def _collate(items: list) -> dict | None:
+    """Stack items, leaving out the ones a dataset skipped (None: a corrupt sample)."""
+    kept = [it for it in items if it is not None]
+    if not kept:
+        return None
+    return {
+        "views": torch.stack([torch.as_tensor(it["views"]) for it in kept]),
+        "target": torch.stack([torch.as_tensor(it["target"]) for it in kept]),
+        "concentration_ppm": torch.tensor([float(it["concentration_ppm"]) for it in kept]),
+    }
+
+
+def _to(batch: dict, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    x = batch["views"].to(device)
+    if device.type == "cuda":
+        x = x.contiguous(memory_format=torch.channels_last)
+    return x, batch["target"].to(device), batch["concentration_ppm"].to(device)
+
+
+def _loader(ds, index_batches: list[list], workers: int):
+    """Batches in the given order; items are fetched by (epoch, index) so that a worker's copy
+    of the dataset needs no state."""
+    return torch.utils.data.DataLoader(
+        ds,
+        batch_sampler=index_batches,
+        collate_fn=_collate,
+        num_workers=workers,
+        multiprocessing_context="spawn" if workers else None,
+    )
 
 
 @torch.no_grad()
-def evaluate(model, ds, device, batch: int, amp: str = "off") -> dict[str, float]:
+def evaluate(model, ds, device, batch: int, amp: str = "off", workers: int = 0) -> dict[str, float]:
     """Mean hybrid loss and Q over a dataset (no augmentation: the dataset decides)."""
     model.eval()
     losses, qs = [], []
-    for i in range(0, len(ds), batch):
-        x, y, c = _stack(ds, list(range(i, min(len(ds), i + batch))), device)
-        if device.type == "cuda":
-            x = x.contiguous(memory_format=torch.channels_last)
+    batches = [
+        [(0, i) for i in range(j, min(len(ds), j + batch))] for j in range(0, len(ds), batch)
+    ]
+    for b in _loader(ds, batches, workers):
+        if b is None:
+            continue
+        x, y, c = _to(b, device)
         with _autocast(device, amp):
             out = model(x)
         losses.append(float(hybrid_loss(out, y, c)) * len(c))
         qs.extend(quality(out, y).tolist())
-    n = max(1, len(ds))
+    n = max(1, len(qs))
     return {"loss": sum(losses) / n, "q": float(np.mean(qs)) if qs else float("nan")}
 
 
@@ -251,8 +277,8 @@ def fit(
     dataset_info: dict | None = None,
     stop_after: int | None = None,
 ) -> FitResult:
-    """Train on ``train_ds`` (items: dict with ``views`` (V, H, W), ``target`` (K, fH, fW),
-    ``concentration_ppm``, and an ``epoch`` attribute or ``set_epoch`` for the augmentation),
+    """Train on ``train_ds`` (indexed by (epoch, i); items: dict with ``views`` (V, H, W),
+    ``target`` (K, fH, fW), ``concentration_ppm``; None for a skipped sample),
     validate on ``val_ds`` every epoch, write ``out/{last,best}.pt``, ``log.csv``, ``curve.png``.
     ``stop_after``: stop after that many epochs of this call (an interruption, for tests)."""
     out = Path(out)
@@ -261,7 +287,9 @@ def fit(
     if dev.type == "cuda" and dist.world > 1:
         dev = torch.device("cuda", dist.local_rank)
     torch.manual_seed(cfg.seed)
-    first = train_ds[0]
+    first = next((it for i in range(len(train_ds)) if (it := train_ds[(0, i)]) is not None), None)
+    if first is None:
+        raise FitError("the training split has no readable sample")
     views, rows, cols = tuple(first["views"].shape)
     slices, vrows, vcols = tuple(first["target"].shape)
     if vrows % rows or vcols % cols or vrows // rows != vcols // cols:
@@ -340,23 +368,29 @@ def fit(
             train_ds.set_epoch(epoch)
         gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
         run_loss, seen = 0.0, 0
-        for batch in _batches(n_train, cfg.batch_size, gen, dist):
-            opt.zero_grad(set_to_none=True)
+        batches = _batches(n_train, cfg.batch_size, gen, dist)
+        # micro-batches in order, each tagged with the size of its batch and whether it ends it
+        parts, tags = [], []
+        for batch in batches:
             for j in range(0, len(batch), micro):
-                part = batch[j : j + micro]
-                x, y, c = _stack(train_ds, part, dev)
-                if dev.type == "cuda":
-                    x = x.contiguous(memory_format=torch.channels_last)
+                parts.append([(epoch, i) for i in batch[j : j + micro]])
+                tags.append((len(batch), j + micro >= len(batch)))
+        opt.zero_grad(set_to_none=True)
+        for b, (size, last) in zip(_loader(train_ds, parts, cfg.workers), tags, strict=True):
+            if b is not None:
+                x, y, c = _to(b, dev)
                 with _autocast(dev, cfg.amp):
                     out_ = ddp_model(x)
-                loss = hybrid_loss(out_, y, c, cfg.alpha) * (len(part) / len(batch))
+                loss = hybrid_loss(out_, y, c, cfg.alpha) * (len(c) / size)
                 loss.backward()
-                run_loss += float(loss.detach()) * len(batch)
-                seen += len(part)
+                run_loss += float(loss.detach()) * size
+                seen += len(c)
                 if bar:
-                    bar.update(len(part) * dist.world)
-            opt.step()
-            step += 1
+                    bar.update(len(c) * dist.world)
+            if last:
+                opt.step()
+                opt.zero_grad(set_to_none=True)
+                step += 1
         sched.step()
         val = (
             evaluate(model, val_ds, dev, micro, cfg.amp)
@@ -388,6 +422,7 @@ def fit(
                 "model_config": model.config(),
                 "fit_config": dataclasses.asdict(cfg),
                 "camera_toml": camera_toml,
+                "data": dataset_info or {},
                 "history": history,
             }
             save_checkpoint(out / "last.pt", state)

@@ -135,7 +135,7 @@ def run_cli(argv):
         (["--point", "nan,0,0"], "finite"),
         (["--point", "0,0,0", "--diameter-um", "-1"], "--diameter-um"),
         (["--point", "0,0,0", "--flux", "0"], "--flux"),
-        (["--point", "0,0,0", "--renderer", "mitsuba"], "invalid choice"),
+        (["--point", "0,0,0", "--renderer", "ptracer"], "invalid choice"),
     ],
 )
 def test_psf_bad_arguments_exit_2_and_write_nothing(tmp_path, capsys, args, words):

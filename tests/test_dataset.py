@@ -341,5 +341,6 @@ def test_diffraction_option_is_applied_and_recorded(tmp_path, tiny_cam):
     assert s.attrs["diffraction_nm"] == 532.0
     exact, _ = render_image(tiny_cam, s.particles.astype(np.float64))
     want = apply(tiny_cam, exact, 532) / s.attrs["raw_scale"]
-    np.testing.assert_allclose(s.raw, want, rtol=1e-6, atol=1e-7)
+    # raw is float32: its values (<= 1) carry ~6e-8 rounding, the blur adds a few ulps
+    np.testing.assert_allclose(s.raw, want, rtol=1e-6, atol=1e-6)
     assert render(tmp_path / "bad", "--diffraction-nm", "-1", count=1, k=1) == 2

@@ -27,14 +27,15 @@ class ToyData:
     def __len__(self):
         return self.n
 
-    def __getitem__(self, i):
+    def __getitem__(self, index):
+        epoch, i = index if isinstance(index, tuple) else (self.epoch, index)
         rng = np.random.default_rng([self.seed, i])
         views = np.zeros((4, 6, 6), np.float32)
         target = np.zeros((3, 6, 6), np.float32)
         r, c, k = rng.integers(0, 6), rng.integers(0, 6), rng.integers(0, 3)
         views[:, r, c] = 1.0
         target[k, r, c] = 1.0
-        noise = np.random.default_rng([self.seed, i, self.epoch]).normal(0, 0.01, views.shape)
+        noise = np.random.default_rng([self.seed, i, epoch]).normal(0, 0.01, views.shape)
         return {
             "views": torch.from_numpy(views + noise.astype(np.float32)),
             "target": torch.from_numpy(target),

@@ -1,0 +1,132 @@
+"""``python -m lftrain fit`` and ``python -m lftrain reconstruct`` (registered by lftrain.cli)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def _bad(msg: str) -> Exception:
+    from lftrain.cli import BadInput  # exit status 2, reported by lftrain.cli.main
+
+    return BadInput(msg)
+
+
+def cmd_fit(args: argparse.Namespace) -> int:
+    from lfsim.config import to_toml
+    from lftrain.dataset import PAPER_MU_RANGE, ShardDataset, save_split
+    from lftrain.fit import FitError, fit, load_fit_config
+
+    try:
+        cfg = load_fit_config(args.config, {"epochs": args.epochs, "workers": args.workers})
+    except FitError as exc:
+        raise _bad(str(exc)) from None
+    if args.epochs is not None and args.epochs < 1:
+        raise _bad(f"--epochs must be >= 1 (got {args.epochs})")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise _bad(f"--out {out}: exists and is not a folder")
+    if (out / "last.pt").exists() and not args.resume:
+        raise _bad(f"--out {out}: holds a run already (last.pt); add --resume to continue it")
+    if args.resume and not (out / "last.pt").exists():
+        raise _bad(f"--resume: {out / 'last.pt'} does not exist")
+    decoder = {"views": args.views, "orientation": "object", "interpolation": "bilinear"}
+    try:
+        train = ShardDataset(args.data, split="train", noise_mu=PAPER_MU_RANGE if cfg.augment else None,
+                             seed=cfg.seed, views=args.views, on_corrupt=args.on_corrupt)
+        val = ShardDataset(args.data, split="val", noise_mu=None, views=args.views,
+                           on_corrupt=args.on_corrupt)
+    except (OSError, ValueError) as exc:
+        raise _bad(f"--data {args.data}: {exc}") from None
+    if len(train) == 0:
+        raise _bad(f"--data {args.data}: the training split is empty")
+    out.mkdir(parents=True, exist_ok=True)
+    save_split(out / "split.json", train.split_record())
+    info = {"data": str(args.data), "train": len(train), "val": len(val), "decoder": decoder}
+    try:
+        res = fit(cfg, train, val, out, camera_toml=to_toml(train.config), resume=args.resume,
+                  device=args.device, progress=not args.quiet, dataset_info=info)
+    except FitError as exc:
+        raise _bad(str(exc)) from None
+    last = res.history[-1] if res.history else {}
+    print(f"lftrain fit: {res.epochs} epochs; last validation loss {last.get('val_loss', float('nan')):.4f}, "
+          f"Q {last.get('val_q', float('nan')):.3f}; best validation loss {res.best_val:.4f} -> {out}")
+    return 0
+
+
+def cmd_reconstruct(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from lftrain.calibrate import load_calibration
+    from lftrain.fit import FitError
+    from lftrain.reconstruct import load_run_checkpoint, reconstruct, write_volume
+    from lftrain.shards import read_raw
+
+    try:
+        ck = load_run_checkpoint(args.run, args.checkpoint)
+    except FitError as exc:
+        raise _bad(str(exc)) from None
+    if args.vti and Path(args.vti).is_dir():
+        raise _bad(f"--vti {args.vti} is a folder, not a file")
+    inp = read_raw(args.input, args.sample)
+    cal = load_calibration(args.calibration) if args.calibration else None
+    try:
+        rec = reconstruct(ck, np.asarray(inp.raw, dtype=np.float32), cal, device=args.device, amp=args.amp)
+    except ValueError as exc:
+        raise _bad(f"{inp.description}: {exc}") from None
+    write_volume(args.out, rec, {"input": inp.description, "run": str(args.run),
+                                 "checkpoint_epoch": int(ck["epoch"]), "camera_toml": ck["camera_toml"]})
+    if args.vti:
+        from lftrain.vtk import write_vti
+
+        write_vti(args.vti, rec.volume, rec.origin_mm, rec.spacing_mm)
+    nz, ny, nx = rec.volume.shape
+    print(f"lftrain reconstruct: {inp.description} -> volume {nx} x {ny} x {nz} voxels of "
+          f"{rec.spacing_mm[0] * 1e3:g} um in {rec.seconds:.2f} s -> {args.out}"
+          + (f", {args.vti}" if args.vti else ""))
+    return 0
+
+
+def add_train_parsers(sub) -> None:
+    p = sub.add_parser(
+        "fit",
+        help="train the LF-DNN on shards",
+        description="Train the LF-DNN (paper 3.4: Adam, cosine annealing, batch 32, hybrid loss) on "
+        "the training split of --data, validating every epoch on the validation split; writes "
+        "RUN/last.pt and best.pt (model, optimiser, scheduler, step, RNG states, configs; loaded "
+        "with weights_only), log.csv, curve.png, fit.json and split.json. --resume continues a "
+        "run from its last epoch. Multi-GPU: torchrun --nproc_per_node N -m lftrain fit ...",
+    )
+    p.add_argument("--config", required=True, metavar="FIT.toml", help="training settings (configs/fit-*.toml)")
+    p.add_argument("--data", required=True, metavar="DIR", help="shards from lfsim render")
+    p.add_argument("--out", required=True, metavar="RUN", help="run folder")
+    p.add_argument("--epochs", type=int, help="override the config's epochs")
+    p.add_argument("--resume", action="store_true", help="continue RUN from RUN/last.pt")
+    p.add_argument("--device", help="cpu, cuda, cuda:1 ... (default: cuda when available)")
+    p.add_argument("--workers", type=int, help="DataLoader workers (default: the config's)")
+    p.add_argument("--views", default="all", choices=["all", "aperture"],
+                   help="all n_p^2 views, or only those inside the circular aperture")
+    p.add_argument("--on-corrupt", default="raise", choices=["raise", "skip"],
+                   help="a corrupt sample stops the run (default) or is skipped with a warning")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_fit)
+
+    p = sub.add_parser(
+        "reconstruct",
+        help="reconstruct a particle volume from a raw image with a trained run",
+        description="Decode a raw light-field image (a shard sample, an EXR shard, or any HDF5 file "
+        "with a 2-D 'raw' dataset, e.g. a real camera image normalised to [0, 1]) with the run's "
+        "camera, reconstruct it with the run's LF-DNN and write VOLUME.h5 (dataset 'volume' "
+        "[iz, iy, ix], origin_mm, spacing_mm) and, with --vti, a VTK image for ParaView.",
+    )
+    p.add_argument("--run", required=True, metavar="RUN", help="a run folder (or a checkpoint .pt)")
+    p.add_argument("--checkpoint", default="best", choices=["best", "last"])
+    p.add_argument("--input", required=True, metavar="RAW", help="a shard (with --sample ID) or an HDF5 file with a 2-D raw dataset")
+    p.add_argument("--sample", type=int, help="sample id in a shard")
+    p.add_argument("--calibration", metavar="CAL.json", help="sub-image grid from lftrain calibrate")
+    p.add_argument("--out", required=True, metavar="VOLUME.h5")
+    p.add_argument("--vti", metavar="VOLUME.vti", help="also write a VTK ImageData file")
+    p.add_argument("--device", help="cpu, cuda ... (default: cuda when available)")
+    p.add_argument("--amp", default="off", choices=["off", "bf16"],
+                   help="bf16 autocast (faster on recent CPUs; docs/model.md measures the Q it costs)")
+    p.set_defaults(func=cmd_reconstruct)

@@ -1,0 +1,592 @@
+"""Raw light-field image -> sub-aperture (perspective) images: paper section 3.3, Eq. 7-8.
+
+A sub-aperture image fixes the angular coordinates (u, v) and varies the spatial ones (s, t):
+``I_{u,v}(s, t) = L(s, t, u, v)`` (paper Eq. 7). In a plenoptic 1.0 camera the spatial coordinate
+is the lens (s, t) = (kx, ky) and the angular one is the position inside the lens's sub-image, so
+view (u, v) of lens k is the raw image at ``sub-image centre of k + (u, v)`` (paper Eq. 8: n_p x n_p
+views). Conventions (``docs/conventions.md``; the decoder's own in ``docs/decode.md``):
+
+* **Pixel-index coordinates** (px): pixel (row, col) has its centre at (x, y) = (col, row); a
+  sensor position s (mm) along an axis of N pixels is at ``s / p_x + (N - 1) / 2`` px.
+* **Sub-image centres**: lens k (0-based, k = (n - 1)/2 on the axis) has its sub-image centre at
+  ``centre_px + pitch_px * (k - (n - 1) / 2)`` per axis. From the geometry (:meth:`SubimageGrid.
+  from_camera`): ``c_k (s_i + s_mu) / s_i`` mm, pitch 18.2545 px and centre 1500 px on the paper
+  camera; from a white image: :mod:`lftrain.calibrate`.
+* **Views**: ``n_p`` per axis (``floor(sub-image diameter / pixel)``, 18 on the paper camera).
+  View ``v = jy * n_p + jx`` has the offset ``uv[v] = (jx - (n_p - 1) / 2, jy - (n_p - 1) / 2)`` px
+  (x then y) from the sub-image centre: -8.5 ... 8.5 px in steps of one pixel. ``views = "aperture"``
+  keeps the views whose sample point lies inside the sub-image disc (``|uv| <= diameter / 2``).
+* **Sign**: view offset (u, v) px sees the main-lens aperture point
+  ``(a, b) = -(u, v) p_x s_i / s_mu`` mm (:func:`view_aperture_points`): the image is inverted
+  twice, so a view at +x on the sensor looks through the -x side of the main lens. A point at
+  depth z moves across views by :func:`disparity_slope` lenses per pixel of view offset.
+* **Output**: ``views[v, row, col]``, float32, (V, lens rows, lens cols), cropped to the lenses the
+  volume images onto (:func:`volume_crop`). ``orientation = "sensor"`` keeps the raw image's axes
+  (col grows with +x on the MLA, i.e. -x in object space, M < 0); ``"object"`` flips both lens
+  axes so that col grows with object +x and row with object +y, like the voxel targets
+  (:mod:`lftrain.targets`).
+
+**Interpolation** is bilinear (``interpolation = "nearest"`` for comparison): the sub-image pitch
+is 18.25 px, not a whole number, so the sample points drift through every sub-pixel phase; a
+bilinear sample is exact for light fields linear in (u, v) between pixel centres, continuous in the
+centre positions (a calibration error of 0.01 px moves a value by at most 1 % of a pixel-to-pixel
+step) and costs two taps per axis. Its error on exact particle images is measured in
+``docs/decode.md``. The taps and weights are computed once per (grid, crop, views, orientation,
+interpolation) and cached (:func:`decoder_for`); the gather is separable (columns, then rows), so
+a 3001^2 image decodes in ~30 ms on 2 CPU cores (numpy) and a batch decodes on any torch device
+(:meth:`Decoder.torch`).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+
+if TYPE_CHECKING:  # pragma: no cover
+    import torch
+
+    from lfsim.config import Config
+    from lfsim.optics import Camera
+
+__all__ = [
+    "SubimageGrid",
+    "Decoder",
+    "decoder_for",
+    "volume_crop",
+    "view_offsets",
+    "view_aperture_points",
+    "disparity_slope",
+    "refocus",
+    "encode_views",
+    "Views",
+    "Orientation",
+    "Interpolation",
+]
+
+Views = Literal["all", "aperture"]
+Orientation = Literal["sensor", "object"]
+Interpolation = Literal["bilinear", "nearest"]
+_VIEWS = ("all", "aperture")
+_ORIENTATIONS = ("sensor", "object")
+_INTERPOLATIONS = ("bilinear", "nearest")
+
+#: a crop of the lens grid: ((first lens along x, count), (first lens along y, count))
+Crop = tuple[tuple[int, int], tuple[int, int]]
+
+#: rows per block of the column pass (32 rows x 2538 samples = 325 kB: stays in L2; 2.6x faster
+#: than one pass over the whole 26 MB block on the 2-core development machine)
+_ROW_BLOCK = 32
+
+
+def _choice(value: str, allowed: tuple[str, ...], name: str) -> str:
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {', '.join(allowed)} (got {value!r})")
+    return value
+
+
+@dataclass(frozen=True)
+class SubimageGrid:
+    """Where the sub-images lie on the sensor: an axis-aligned grid, per axis (x, y).
+
+    Attributes:
+        pitch_px: sub-image pitch along x and y (px); p_m (s_i + s_mu) / s_i / p_x from the optics.
+        centre_px: pixel-index position (x, y) of the centre of the sub-image of the central lens
+            k = (n - 1)/2 (px; pixel (row, col) is centred at (col, row)).
+        lenses: lenses along x and y.
+        pixels: sensor pixels (cols, rows).
+        diameter_px: sub-image diameter (px); D s_mu / s_i / p_x from the optics.
+        views_per_axis: n_p, views per axis (paper Eq. 8); ``floor(diameter_px)`` by default.
+    """
+
+    pitch_px: tuple[float, float]
+    centre_px: tuple[float, float]
+    lenses: tuple[int, int]
+    pixels: tuple[int, int]
+    diameter_px: float
+    views_per_axis: int = 0
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        set_(self, "pitch_px", tuple(float(v) for v in self.pitch_px))
+        set_(self, "centre_px", tuple(float(v) for v in self.centre_px))
+        set_(self, "lenses", tuple(int(v) for v in self.lenses))
+        set_(self, "pixels", tuple(int(v) for v in self.pixels))
+        set_(self, "diameter_px", float(self.diameter_px))
+        for name in ("pitch_px", "centre_px", "lenses", "pixels"):
+            if len(getattr(self, name)) != 2:
+                raise ValueError(f"{name} must have two values (x, y)")
+        if not all(math.isfinite(v) and v > 0 for v in self.pitch_px):
+            raise ValueError(f"pitch_px must be finite and > 0 (got {self.pitch_px})")
+        if not all(math.isfinite(v) for v in self.centre_px):
+            raise ValueError(f"centre_px must be finite (got {self.centre_px})")
+        if min(self.lenses) < 1 or min(self.pixels) < 1:
+            raise ValueError(f"lenses and pixels must be >= 1 (got {self.lenses}, {self.pixels})")
+        if not (math.isfinite(self.diameter_px) and self.diameter_px >= 1):
+            raise ValueError(f"diameter_px must be finite and >= 1 (got {self.diameter_px})")
+        n_p = self.views_per_axis or int(math.floor(self.diameter_px + 1e-9))
+        if not 1 <= n_p <= math.ceil(max(self.pitch_px)):
+            raise ValueError(
+                f"views_per_axis must lie in [1, {math.ceil(max(self.pitch_px))}] (got {n_p})"
+            )
+        set_(self, "views_per_axis", int(n_p))
+
+    @classmethod
+    def from_camera(cls, cam: Camera) -> SubimageGrid:
+        """The grid the optics predict (``docs/conventions.md``, "Grids and pixel centres")."""
+        centre = [float(cam.subimage_centre((n - 1) / 2, a)) for a, n in enumerate(cam.lenses)]
+        return cls(
+            pitch_px=(cam.subimage_pitch / cam.pixel,) * 2,
+            centre_px=tuple(
+                c / cam.pixel + (n - 1) / 2 for c, n in zip(centre, cam.pixels, strict=True)
+            ),
+            lenses=cam.lenses,
+            pixels=cam.pixels,
+            diameter_px=cam.subimage_diameter / cam.pixel,
+            views_per_axis=cam.views_per_axis,
+        )
+
+    def centres_px(self, axis: int) -> np.ndarray:
+        """Sub-image centres of every lens along ``axis`` (0 = x, 1 = y), (lenses[axis],) px."""
+        n = self.lenses[axis]
+        return self.centre_px[axis] + self.pitch_px[axis] * (np.arange(n) - (n - 1) / 2)
+
+    @property
+    def radius_px(self) -> float:
+        return 0.5 * self.diameter_px
+
+
+# --------------------------------------------------------------------------------------------
+# geometry helpers
+
+
+def volume_crop(cfg: Config, lenses: tuple[int, int] | None = None) -> Crop:
+    """The lenses the measurement volume images onto, centred on the axis: ((x0, nx), (y0, ny)).
+
+    The volume spans +-size/2 and images onto +-size |M| / 2 on the MLA; the crop is the lenses
+    whose cells [c_k - p/2, c_k + p/2) overlap that span, symmetric about the central lens:
+    ``n = 2 floor(size |M| / (2 p) + 1/2 - 1e-9) + 1`` (141 x 141 from lens 12 on the paper
+    camera). This equals :func:`lfsim.optics.lens_grid` whenever that is odd; an even one
+    (a volume edge through a lens centre) gets one lens more, since a crop of an even number of
+    lenses cannot be centred on the axis.
+
+    Light from particles near the volume's lateral faces reaches up to half the defocus blur
+    (2.2 lenses at z = +-3.55 mm on the paper camera) beyond the crop in the outermost views; the
+    crop drops it, as the paper's 141 x 141 sub-aperture images do.
+    """
+    pitch = cfg.mla.pitch_um * 1e-3
+    m = abs(cfg.main_lens.magnification)
+    lenses = lenses or cfg.mla.lenses
+    out = []
+    for axis in (0, 1):
+        half = cfg.volume.size_mm[axis] * m / (2 * pitch)
+        n = 2 * int(math.floor(half + 0.5 - 1e-9)) + 1
+        total = lenses[axis]
+        if n > total:
+            raise ValueError(
+                f"volume.size_mm[{axis}]: the volume images onto {n} lenses but the MLA has {total}"
+            )
+        out.append(((total - n) // 2, n))
+    return (out[0], out[1])
+
+
+def view_offsets(views_per_axis: int) -> np.ndarray:
+    """Offsets (u, v) in px of the n_p^2 views from the sub-image centre, (n_p^2, 2) float64.
+
+    View ``v = jy * n_p + jx`` has ``uv[v] = (jx - (n_p - 1) / 2, jy - (n_p - 1) / 2)``: row-major,
+    x fastest, so ``views.reshape(n_p, n_p, ...)[jy, jx]`` is laid out like the sub-image itself.
+    """
+    n = int(views_per_axis)
+    off = np.arange(n) - (n - 1) / 2
+    u, v = np.meshgrid(off, off)  # v varies along rows (jy), u along columns (jx)
+    return np.column_stack([u.ravel(), v.ravel()])
+
+
+def view_aperture_points(cam: Camera, uv: np.ndarray) -> np.ndarray:
+    """The main-lens aperture point each view sees, (V, 2) mm: ``(a, b) = -(u, v) p_x s_i / s_mu``.
+
+    Derivation (per axis, ``docs/conventions.md`` ray transfer): a ray leaving aperture point a
+    reaches MLA point x_mla in lens k with slope (x_mla - a) / s_i; the microlens (focal length
+    f_m, centre c_k) and the gap s_mu put it on the sensor at
+    ``x_mla (1 - s_mu/f_m) + (s_mu/f_m) c_k + s_mu (x_mla - a) / s_i``. Relative to the sub-image
+    centre c_k (s_i + s_mu)/s_i the offset is ``-a s_mu / s_i + (x_mla - c_k)(1 - s_mu/f_m + s_mu/s_i)``;
+    the second term is at most p_m s_mu / (2 s_i) = 0.2 um (0.04 px) on the paper camera, so
+    offset u (mm) <-> a = -u s_i / s_mu. One pixel of offset is 1.375 mm of aperture there.
+    """
+    uv = np.asarray(uv, dtype=np.float64)
+    return -uv * cam.pixel * cam.image_distance / cam.mla_distance
+
+
+def disparity_slope(cam: Camera, z: Any) -> np.ndarray:
+    """How far a point at depth z moves across views: lenses per pixel of view offset.
+
+    A point at lateral u0 and depth z crosses the MLA at ``x_mla = A a + m0`` (``A = -s_i z /
+    (L s_o)``, ``L = s_o + z``, :meth:`lfsim.optics.Camera.axis_map`); view offset u px sees
+    aperture point a = -u p_x s_i / s_mu (:func:`view_aperture_points`), so its image in that view
+    sits at ``m0 - A u p_x s_i / s_mu``: linear in the view index with the slope
+
+        d(x_mla / p_m) / du = s_i^2 z p_x / ((s_o + z) s_o s_mu p_m)   [lenses per px]
+
+    in sensor orientation (lens index growing with +x on the MLA); negate it for
+    ``orientation = "object"``. Positive for z > 0 (beyond the focal plane): 0.2398 lenses per
+    view at z = 3.55 mm on the paper camera, 4.3 lenses across the 18 views.
+    """
+    z = np.asarray(z, dtype=np.float64)
+    si, so, smu = cam.image_distance, cam.object_distance, cam.mla_distance
+    return si * si * z * cam.pixel / ((so + z) * so * smu * cam.mla_pitch)
+
+
+# --------------------------------------------------------------------------------------------
+# the decoder
+
+
+@dataclass(frozen=True)
+class _Axis:
+    """1-D taps of one axis: output sample s (view-major: j * K + k) reads pixels i0[s], i1[s]."""
+
+    i0: np.ndarray  # (J*K,) intp
+    i1: np.ndarray  # (J*K,) intp
+    w0: np.ndarray  # (J*K,) float32
+    w1: np.ndarray  # (J*K,) float32
+    lo: int  # first pixel any tap reads
+    hi: int  # last pixel any tap reads (inclusive)
+
+
+def _axis_taps(
+    centres_px: np.ndarray, offsets_px: np.ndarray, n_pixels: int, interpolation: str
+) -> _Axis:
+    pos = (offsets_px[:, None] + centres_px[None, :]).ravel()  # (J*K,), view-major
+    if interpolation == "nearest":
+        i0 = np.floor(pos + 0.5).astype(np.intp)
+        w = np.zeros_like(pos)
+    else:
+        i0 = np.floor(pos).astype(np.intp)
+        w = pos - i0
+    i1 = i0 + 1
+    # taps off the sensor read 0 (their weight is 0, their index clamped to the sensor)
+    w0 = np.where((i0 >= 0) & (i0 < n_pixels), 1.0 - w, 0.0)
+    w1 = np.where((i1 >= 0) & (i1 < n_pixels) & (w > 0), w, 0.0)
+    i0c = np.clip(i0, 0, n_pixels - 1)
+    i1c = np.clip(i1, 0, n_pixels - 1)
+    used = np.concatenate([i0c[w0 > 0], i1c[w1 > 0]])
+    lo = int(used.min()) if used.size else 0
+    hi = int(used.max()) if used.size else 0
+    return _Axis(
+        i0=i0c - lo,
+        i1=i1c - lo,
+        w0=w0.astype(np.float32),
+        w1=w1.astype(np.float32),
+        lo=lo,
+        hi=hi,
+    )
+
+
+class Decoder:
+    """Decodes raw images of one sub-image grid into sub-aperture stacks (paper Eq. 7-8).
+
+    Build it with :func:`decoder_for` (cached). Call it on a numpy image, or use :meth:`torch`
+    on a tensor of any device.
+
+    Attributes:
+        grid: the :class:`SubimageGrid`.
+        crop: ((x0, nx), (y0, ny)): the lenses decoded (MLA lens indices).
+        uv: (V, 2) float64, each view's offset (u, v) from the sub-image centre, px.
+        view_index: (V, 2) int, (jx, jy) of each view on the n_p x n_p grid.
+        lens_x, lens_y: (nx,), (ny,) int, the MLA lens index of each output column / row.
+        shape: (V, ny, nx), the output shape.
+        footprint: the part of the raw image read.
+    """
+
+    def __init__(
+        self,
+        grid: SubimageGrid,
+        crop: Crop | None = None,
+        views: Views = "all",
+        orientation: Orientation = "sensor",
+        interpolation: Interpolation = "bilinear",
+    ):
+        self.grid = grid
+        self.views = _choice(views, _VIEWS, "views")
+        self.orientation = _choice(orientation, _ORIENTATIONS, "orientation")
+        self.interpolation = _choice(interpolation, _INTERPOLATIONS, "interpolation")
+        if crop is None:
+            crop = ((0, grid.lenses[0]), (0, grid.lenses[1]))
+        crop = (tuple(int(v) for v in crop[0]), tuple(int(v) for v in crop[1]))
+        for axis, (start, count) in enumerate(crop):
+            if count < 1 or start < 0 or start + count > grid.lenses[axis]:
+                raise ValueError(
+                    f"crop along {'xy'[axis]} ({start}, {count}) does not fit {grid.lenses[axis]} lenses"
+                )
+        self.crop: Crop = crop  # type: ignore[assignment]
+        n_p = grid.views_per_axis
+        offsets = np.arange(n_p) - (n_p - 1) / 2
+        uv_all = view_offsets(n_p)
+        if self.views == "aperture":
+            keep = np.hypot(uv_all[:, 0], uv_all[:, 1]) <= grid.radius_px + 1e-9
+            self._select: np.ndarray | None = np.nonzero(keep)[0]
+        else:
+            self._select = None
+        sel = self._select if self._select is not None else np.arange(n_p * n_p)
+        self.uv = uv_all[sel]
+        self.view_index = np.column_stack([sel % n_p, sel // n_p])
+        lens = []
+        for start, count in crop:
+            k = np.arange(start, start + count)
+            lens.append(k[::-1] if self.orientation == "object" else k)
+        self.lens_x, self.lens_y = lens
+        self._ax = [
+            _axis_taps(grid.centres_px(a)[lens[a]], offsets, grid.pixels[a], self.interpolation)
+            for a in (0, 1)
+        ]
+        self.shape = (len(sel), len(self.lens_y), len(self.lens_x))
+        self._torch_cache: dict[Any, tuple[Any, ...]] = {}
+
+    @property
+    def footprint(self) -> tuple[slice, slice]:
+        """(rows, cols) slices of the raw image the decoder reads: nothing outside matters."""
+        ax, ay = self._ax
+        return slice(ay.lo, ay.hi + 1), slice(ax.lo, ax.hi + 1)
+
+    def __repr__(self) -> str:
+        return (
+            f"<Decoder {self.shape[0]} views x {self.shape[1]} x {self.shape[2]} lenses, "
+            f"{self.interpolation}, {self.orientation} orientation>"
+        )
+
+    # -- numpy ------------------------------------------------------------------------------
+
+    def _check_shape(self, shape: tuple[int, ...]) -> None:
+        want = (self.grid.pixels[1], self.grid.pixels[0])
+        if tuple(shape[-2:]) != want:
+            raise ValueError(
+                f"raw image is {shape[-2]} x {shape[-1]} (rows x cols) but the grid's sensor is "
+                f"{want[0]} x {want[1]}"
+            )
+
+    def __call__(self, raw: np.ndarray) -> np.ndarray:
+        """Decode one raw image.
+
+        Args:
+            raw: (rows, cols) array, any real dtype (computed in float32), ``raw[row, col]``.
+
+        Returns:
+            (V, ny, nx) float32 sub-aperture images: ``out[v, r, c]`` is view ``uv[v]`` of lens
+            (``lens_x[c]``, ``lens_y[r]``).
+        """
+        raw = np.asarray(raw)
+        if raw.ndim != 2:
+            raise ValueError(f"raw must be a 2-D (rows, cols) image (got shape {raw.shape})")
+        self._check_shape(raw.shape)
+        ax, ay = self._ax
+        n_p = self.grid.views_per_axis
+        ny, nx = len(self.lens_y), len(self.lens_x)
+        block = raw[ay.lo : ay.hi + 1, ax.lo : ax.hi + 1].astype(np.float32, copy=False)
+        bilinear = self.interpolation == "bilinear"
+        # columns first, (rows used, n_p * nx) view-major (jx, kx), in blocks of rows that stay
+        # in cache (np.take with out= and mode="clip" writes in place; the indices are in range)
+        cols = np.empty((block.shape[0], ax.i0.size), dtype=np.float32)
+        tmp = np.empty((_ROW_BLOCK, ax.i0.size), dtype=np.float32)
+        for r in range(0, block.shape[0], _ROW_BLOCK):
+            src = block[r : r + _ROW_BLOCK]
+            dst = cols[r : r + src.shape[0]]
+            np.take(src, ax.i0, axis=1, out=dst, mode="clip")
+            dst *= ax.w0
+            if bilinear:
+                t = tmp[: src.shape[0]]
+                np.take(src, ax.i1, axis=1, out=t, mode="clip")
+                t *= ax.w1
+                dst += t
+        # then rows, one view row jy at a time, written straight into (jx, row, col) order
+        out = np.empty((n_p, n_p, ny, nx), dtype=np.float32)
+        top = np.empty((ny, n_p * nx), dtype=np.float32)
+        below = np.empty((ny, n_p * nx), dtype=np.float32)
+        for jy in range(n_p):
+            s = slice(jy * ny, (jy + 1) * ny)
+            dst = out[jy].transpose(1, 0, 2)  # (ny, n_p, nx) view
+            np.take(cols, ay.i0[s], axis=0, out=top, mode="clip")
+            top *= ay.w0[s, None]
+            if bilinear:
+                np.take(cols, ay.i1[s], axis=0, out=below, mode="clip")
+                below *= ay.w1[s, None]
+                np.add(top.reshape(ny, n_p, nx), below.reshape(ny, n_p, nx), out=dst)
+            else:
+                dst[...] = top.reshape(ny, n_p, nx)
+        out = out.reshape(n_p * n_p, ny, nx)
+        return out if self._select is None else out[self._select]
+
+    # -- torch ------------------------------------------------------------------------------
+
+    def _torch_taps(self, device: Any, dtype: Any) -> tuple[Any, ...]:
+        import torch
+
+        key = (str(device), dtype)
+        if key not in self._torch_cache:
+            t = []
+            for a in self._ax:
+                t += [
+                    torch.as_tensor(a.i0, dtype=torch.long, device=device),
+                    torch.as_tensor(a.i1, dtype=torch.long, device=device),
+                    torch.as_tensor(a.w0, device=device).to(dtype),
+                    torch.as_tensor(a.w1, device=device).to(dtype),
+                ]
+            sel = None
+            if self._select is not None:
+                sel = torch.as_tensor(self._select, dtype=torch.long, device=device)
+            self._torch_cache[key] = (*t, sel)
+        return self._torch_cache[key]
+
+    def torch(self, raw: torch.Tensor) -> torch.Tensor:
+        """Decode a tensor of raw images on its own device (CPU or CUDA), differentiably.
+
+        Args:
+            raw: (..., rows, cols) floating tensor (float32, float16, bfloat16, float64).
+
+        Returns:
+            (..., V, ny, nx) tensor of the same dtype and device, equal to :meth:`__call__`
+            up to rounding.
+        """
+        import torch
+
+        if not isinstance(raw, torch.Tensor) or not raw.is_floating_point():
+            raise TypeError("raw must be a floating-point torch.Tensor")
+        if raw.ndim < 2:
+            raise ValueError(f"raw must be (..., rows, cols) (got shape {tuple(raw.shape)})")
+        self._check_shape(tuple(raw.shape))
+        xi0, xi1, xw0, xw1, yi0, yi1, yw0, yw1, sel = self._torch_taps(raw.device, raw.dtype)
+        ax, ay = self._ax
+        n_p = self.grid.views_per_axis
+        ny, nx = len(self.lens_y), len(self.lens_x)
+        block = raw[..., ay.lo : ay.hi + 1, ax.lo : ax.hi + 1]
+        cols = block.index_select(-1, xi0) * xw0
+        if self.interpolation == "bilinear":
+            cols = cols + block.index_select(-1, xi1) * xw1
+        rows = cols.index_select(-2, yi0) * yw0[:, None]
+        if self.interpolation == "bilinear":
+            rows = rows + cols.index_select(-2, yi1) * yw1[:, None]
+        lead = rows.shape[:-2]
+        out = rows.reshape(*lead, n_p, ny, n_p, nx).transpose(-3, -2)
+        out = out.reshape(*lead, n_p * n_p, ny, nx)
+        return out if sel is None else out.index_select(-3, sel)
+
+
+@functools.lru_cache(maxsize=16)
+def decoder_for(
+    grid: SubimageGrid,
+    crop: Crop | None = None,
+    views: Views = "all",
+    orientation: Orientation = "sensor",
+    interpolation: Interpolation = "bilinear",
+) -> Decoder:
+    """The :class:`Decoder` of a grid, built once per process and argument set (LRU cache)."""
+    return Decoder(grid, crop, views, orientation, interpolation)
+
+
+# --------------------------------------------------------------------------------------------
+# shift-and-add refocusing
+
+
+def _shift_1d(img: np.ndarray, shift: float, axis: int) -> np.ndarray:
+    """``out[k] = img[k + shift]`` along ``axis`` by linear interpolation, 0 outside."""
+    n = img.shape[axis]
+    pos = np.arange(n) + shift
+    i0 = np.floor(pos).astype(np.intp)
+    w = pos - i0
+    out = np.zeros_like(img)
+    for i, wt in ((i0, 1.0 - w), (i0 + 1, w)):
+        ok = (i >= 0) & (i < n) & (wt > 0)
+        taken = np.take(img, np.clip(i, 0, n - 1), axis=axis)
+        shape = [1] * img.ndim
+        shape[axis] = n
+        out += taken * np.where(ok, wt, 0.0).reshape(shape).astype(img.dtype)
+    return out
+
+
+def refocus(views: np.ndarray, uv: np.ndarray, slope: float) -> np.ndarray:
+    """Shift-and-add refocusing: the mean over views of view v shifted by ``slope * uv[v]``.
+
+    ``out[r, c] = mean_v views[v](r + slope * v_v, c + slope * u_v)`` (bilinear in the lens grid,
+    0 outside). With ``slope = disparity_slope(cam, z)`` (sensor orientation; its negative in
+    object orientation) every view's image of a point at depth z is moved back onto the lens it
+    crosses at ``u = 0``, so points at z come out sharp and points elsewhere blurred over
+    ``|slope(z) - slope(z')| * (n_p - 1)`` lenses.
+
+    Args:
+        views: (V, ny, nx) sub-aperture stack.
+        uv: (V, 2) view offsets in px (:attr:`Decoder.uv`).
+        slope: lenses per px of view offset.
+
+    Returns:
+        (ny, nx) float64 refocused image.
+    """
+    views = np.asarray(views, dtype=np.float64)
+    uv = np.asarray(uv, dtype=np.float64)
+    if views.ndim != 3 or uv.shape != (views.shape[0], 2):
+        raise ValueError(f"views (V, ny, nx) and uv (V, 2) do not match: {views.shape}, {uv.shape}")
+    acc = np.zeros(views.shape[1:])
+    for img, (u, v) in zip(views, uv, strict=True):
+        acc += _shift_1d(_shift_1d(img, slope * u, axis=1), slope * v, axis=0)
+    return acc / views.shape[0]
+
+
+# --------------------------------------------------------------------------------------------
+# the inverse, for tests: a light field written into a raw image
+
+
+def encode_views(views: np.ndarray, decoder: Decoder) -> np.ndarray:
+    """Write a light field into a raw image: the reference inverse of the decoder.
+
+    Each pixel belongs to the lens of the crop whose sub-image centre is nearest (per axis: the
+    sub-image cell of half-width pitch/2); its value is the light field of that lens at the
+    pixel's offset from the centre, interpolated bilinearly between the view offsets (and
+    extrapolated linearly beyond the outermost views). Pixels outside the crop's cells are 0.
+
+    For a light field that is bilinear in (u, v) per lens, ``decoder(encode_views(V, decoder))``
+    returns ``V`` exactly (to float32 rounding) at every view whose interpolation taps lie in the
+    lens's own cell (``|u| + 1 < pitch/2`` px always does): bilinear interpolation reproduces a
+    bilinear function.
+
+    Args:
+        views: (n_p^2, ny, nx) light field in the decoder's layout (``views = "all"``).
+        decoder: the decoder whose grid, crop and orientation define the layout.
+
+    Returns:
+        (rows, cols) float32 raw image.
+    """
+    if decoder.views != "all":
+        raise ValueError("encode_views needs a decoder with views='all'")
+    views = np.asarray(views, dtype=np.float64)
+    if views.shape != decoder.shape:
+        raise ValueError(f"views must have shape {decoder.shape} (got {views.shape})")
+    g = decoder.grid
+    n_p = g.views_per_axis
+    lf = views.reshape(n_p, n_p, *views.shape[1:])  # [jy, jx, row, col]
+    per_axis = []
+    for axis, lens in enumerate((decoder.lens_x, decoder.lens_y)):
+        n_pix, n_lens = g.pixels[axis], g.lenses[axis]
+        x = np.arange(n_pix, dtype=np.float64)
+        k = np.floor((x - g.centre_px[axis]) / g.pitch_px[axis] + (n_lens - 1) / 2 + 0.5)
+        k = k.astype(np.intp)
+        where = np.full(n_lens + 2, -1, dtype=np.intp)  # MLA lens -> output index, -1: none
+        where[lens + 1] = np.arange(lens.size)
+        out_idx = where[np.clip(k, -1, n_lens) + 1]
+        offset = x - g.centres_px(axis)[np.clip(k, 0, n_lens - 1)]
+        f = offset + (n_p - 1) / 2
+        j0 = np.clip(np.floor(f), 0, max(n_p - 2, 0)).astype(np.intp)
+        t = f - j0 if n_p > 1 else np.zeros_like(f)
+        per_axis.append((out_idx, j0, t))
+    (cx, jx0, tx), (cy, jy0, ty) = per_axis
+    raw = np.zeros((g.pixels[1], g.pixels[0]))
+    rows = np.nonzero(cy >= 0)[0]
+    cols = np.nonzero(cx >= 0)[0]
+    R, C = np.meshgrid(rows, cols, indexing="ij")
+    jx1 = np.minimum(jx0 + 1, n_p - 1)
+    jy1 = np.minimum(jy0 + 1, n_p - 1)
+    val = np.zeros(R.shape)
+    for jy, wy in ((jy0[R], 1.0 - ty[R]), (jy1[R], ty[R])):
+        for jx, wx in ((jx0[C], 1.0 - tx[C]), (jx1[C], tx[C])):
+            val += wy * wx * lf[jy, jx, cy[R], cx[C]]
+    raw[R, C] = val
+    return raw.astype(np.float32)

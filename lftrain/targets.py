@@ -1,0 +1,167 @@
+"""Voxel targets: particle table -> particle volume on the config's voxel grid (DESIGN.md §4).
+
+The grid (``docs/conventions.md``, "Volume, voxels"): voxels of ``volume.voxel_um`` tile the
+volume ``x in +-size_x/2, y in +-size_y/2, z in +-size_z/2`` exactly; voxel (ix, iy, iz) spans
+``[-size/2 + i h, -size/2 + (i + 1) h)`` per axis, its centre at ``-size/2 + (i + 1/2) h``. The
+target is an array ``[iz, iy, ix]`` (depth slices as channels, the LF-DNN's output layout; 71 x
+141 x 141 at paper scale), in object space: ix grows with +x, iy with +y, iz with z (away from the
+camera). Decoded views in ``orientation="object"`` have the same lateral axes.
+
+**Intensity model.** A particle (10 um) is a tenth of a voxel (100 um) across, so how its light is
+given to voxels is a choice:
+
+* ``"trilinear"`` (default, cloud-in-cell): the particle's intensity goes to the 8 voxels whose
+  centres surround it, with weights ``prod(1 - |x - x_i| / h)``. Why: (1) the total is the
+  particle's intensity, exactly; (2) the intensity-weighted centroid of the 8 voxels is the
+  particle's position, exactly, so sub-voxel positions survive into the target (volumetric PIV
+  resolves displacements to ~0.1 voxel); (3) the target is continuous in the particle's position,
+  so two almost identical images never have very different targets (a particle crossing a voxel
+  border moves its light gradually, instead of jumping a whole voxel); (4) the peak is the voxel
+  containing the particle (the weight is largest at the nearest centre), so "regional maximum =
+  particle" still holds. The price: a particle's peak value varies from 1/8 (at a voxel corner) to
+  1 (at a centre) of its intensity.
+* ``"box"``: the particle as a cube of its volume (side d (pi/6)^(1/3)) and each voxel receives
+  the fraction of the cube inside it: the voxel's integrated emission, i.e. the E_j of paper Eq. 2
+  that MART reconstructs. A 10 um particle splits only within 4 um of a border (d = 0: the
+  containing voxel).
+
+**Edges.** A particle on the volume's lateral or depth face belongs to the volume (the faces are
+closed); weight that would fall in a voxel outside the grid (a particle within half a voxel of a
+face, under ``"trilinear"``) is given to the edge voxel instead, so the total is still the
+particle's intensity. Particles more than 1 nm outside the volume (not from :mod:`lfsim.particles`,
+whose positions lie inside; float32 tables round by < 1 nm at paper scale) are dropped and
+counted (:attr:`Target.outside`).
+
+**Normalisation** to [0, 1]: the volume is divided by its maximum voxel, like the raw images,
+which ``lfsim`` divides by their maximum pixel; ``Target.scale`` (intensity per unit of target)
+keeps the absolute level: ``sum(volume) * scale = sum(intensity)`` of the particles inside.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+
+if TYPE_CHECKING:  # pragma: no cover
+    from lfsim.config import Config
+
+__all__ = ["Target", "VoxelGrid", "voxelize", "Spread"]
+
+Spread = Literal["trilinear", "box"]
+_SPREADS = ("trilinear", "box")
+#: a particle this far outside a face (mm) is on it: float32 particle tables round by < 1 nm
+_FACE_TOL_MM = 1e-6
+
+
+@dataclass(frozen=True)
+class VoxelGrid:
+    """The voxel grid: ``shape`` (nz, ny, nx) voxels of side ``voxel`` mm over ``size`` (x, y, z) mm."""
+
+    size: tuple[float, float, float]
+    voxel: float
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> VoxelGrid:
+        return cls(tuple(cfg.volume.size_mm), cfg.volume.voxel_um * 1e-3)  # type: ignore[arg-type]
+
+    @property
+    def counts(self) -> tuple[int, int, int]:
+        """Voxels along (x, y, z), like :func:`lfsim.optics.voxel_grid`."""
+        return tuple(int(round(s / self.voxel)) for s in self.size)  # type: ignore[return-value]
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """Array shape (nz, ny, nx)."""
+        nx, ny, nz = self.counts
+        return (nz, ny, nx)
+
+    def centres(self, axis: int) -> np.ndarray:
+        """Voxel centres along axis 0 = x, 1 = y, 2 = z (mm)."""
+        n = self.counts[axis]
+        return -0.5 * self.size[axis] + (np.arange(n) + 0.5) * self.voxel
+
+
+@dataclass(frozen=True)
+class Target:
+    """A voxel target."""
+
+    volume: np.ndarray  # (nz, ny, nx) float32 in [0, 1]
+    scale: float  # intensity per unit of volume (1 for an empty volume)
+    outside: int  # particles dropped because they lie outside the volume
+
+
+def _axis_weights(x: np.ndarray, lo: float, n: int, h: float, spread: str, half_side: np.ndarray):
+    """Per particle, the voxels along one axis and their weights: (idx (P, T), w (P, T))."""
+    f = (x - lo) / h  # position in voxel units from the face
+    if spread == "trilinear":
+        g = f - 0.5  # in units of voxel centres
+        i0 = np.floor(g)
+        w1 = g - i0
+        idx = np.stack([i0, i0 + 1], axis=1).astype(np.int64)
+        w = np.stack([1.0 - w1, w1], axis=1)
+    else:
+        s = half_side / h  # half-side in voxel units
+        a, b = f - s, f + s
+        i0 = np.floor(a)
+        # a cube smaller than a voxel touches at most 2 voxels per axis
+        idx = np.stack([i0, i0 + 1], axis=1).astype(np.int64)
+        left = np.clip(np.minimum(b, i0 + 1) - a, 0.0, None)
+        right = np.clip(b - (i0 + 1), 0.0, None)
+        width = b - a
+        point = width <= 0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            w = np.stack([left, right], axis=1) / np.where(point, 1.0, width)[:, None]
+        # an ideal point: the voxel containing it (the far face belongs to the last voxel)
+        w[point] = [1.0, 0.0]
+    # the faces are closed: weight beyond the grid folds onto the edge voxel
+    return np.clip(idx, 0, n - 1), w
+
+
+def voxelize(particles: np.ndarray, grid: VoxelGrid, *, spread: Spread = "trilinear") -> Target:
+    """The voxel target of a particle table (module docstring).
+
+    Args:
+        particles: (P, 5) table ``x_mm, y_mm, z_mm, diameter_mm, intensity`` (P may be 0).
+        grid: the voxel grid (:meth:`VoxelGrid.from_config`).
+        spread: ``"trilinear"`` (default) or ``"box"``.
+
+    Returns:
+        :class:`Target` with a (nz, ny, nx) float32 volume in [0, 1].
+    """
+    if spread not in _SPREADS:
+        raise ValueError(f"spread must be one of {', '.join(_SPREADS)} (got {spread!r})")
+    P = (
+        np.asarray(particles, dtype=np.float64).reshape(-1, 5)
+        if np.size(particles)
+        else np.zeros((0, 5))
+    )
+    if not np.all(np.isfinite(P)):
+        raise ValueError("particle table has NaN/Inf values")
+    nx, ny, nz = grid.counts
+    half = 0.5 * np.asarray(grid.size)
+    pos = P[:, :3]
+    inside = np.all(np.abs(pos) <= half + _FACE_TOL_MM, axis=1)
+    outside = int(P.shape[0] - inside.sum())
+    P = P[inside]
+    volume = np.zeros(nz * ny * nx)
+    if P.shape[0]:
+        pos = np.clip(P[:, :3], -half, half)
+        half_side = 0.5 * P[:, 3] * (math.pi / 6) ** (1 / 3)
+        ix, wx = _axis_weights(pos[:, 0], -half[0], nx, grid.voxel, spread, half_side)
+        iy, wy = _axis_weights(pos[:, 1], -half[1], ny, grid.voxel, spread, half_side)
+        iz, wz = _axis_weights(pos[:, 2], -half[2], nz, grid.voxel, spread, half_side)
+        flat = (iz[:, :, None, None] * ny + iy[:, None, :, None]) * nx + ix[:, None, None, :]
+        w = (
+            wz[:, :, None, None]
+            * wy[:, None, :, None]
+            * wx[:, None, None, :]
+            * P[:, 4, None, None, None]
+        )
+        volume = np.bincount(flat.ravel(), weights=w.ravel(), minlength=volume.size)
+    volume = volume.reshape(nz, ny, nx)
+    peak = float(volume.max()) if volume.size else 0.0
+    scale = peak if peak > 0 else 1.0
+    return Target(volume=(volume / scale).astype(np.float32), scale=scale, outside=outside)

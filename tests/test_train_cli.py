@@ -1,0 +1,66 @@
+"""``python -m lftrain fit`` / ``reconstruct`` end to end on shards from ``lfsim render``."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from lfsim.cli import main as lfsim_main
+from lftrain.cli import main
+from lftrain.fit import load_checkpoint
+from lftrain.vtk import read_vti
+
+from .conftest import CONFIGS, ROOT
+
+
+@pytest.fixture(scope="module")
+def shards_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data") / "tiny"
+    rc = lfsim_main(["render", "--config", str(CONFIGS / "tiny.toml"), "--count", "24",
+                     "--samples-per-shard", "12", "--rays", "1024", "--out", str(out), "--quiet"])
+    assert rc == 0
+    return out
+
+
+def test_fit_resume_and_reconstruct(shards_dir, tmp_path, capsys):
+    run = tmp_path / "run"
+    base = ["fit", "--config", str(ROOT / "configs" / "fit-tiny.toml"), "--data", str(shards_dir),
+            "--out", str(run), "--quiet"]
+    assert main([*base, "--epochs", "1"]) == 0
+    assert main([*base, "--epochs", "1"]) == 2  # a run is there: --resume or another folder
+    assert "--resume" in capsys.readouterr().err
+    assert main([*base, "--epochs", "2", "--resume"]) == 0
+    ck = load_checkpoint(run / "last.pt")
+    assert ck["epoch"] == 2 and "[mla]" in ck["camera_toml"] and ck["data"]["decoder"]["views"] == "all"
+    split = json.loads((run / "split.json").read_text())
+    assert sum(len(split["ids"][k]) for k in ("train", "val", "test")) == 24
+    assert (run / "curve.png").stat().st_size > 5000
+    assert len((run / "log.csv").read_text().splitlines()) == 3
+
+    out, vti = tmp_path / "vol.h5", tmp_path / "vol.vti"
+    rc = main(["reconstruct", "--run", str(run), "--input", str(shards_dir / "shard-00001.h5"),
+               "--sample", "13", "--out", str(out), "--vti", str(vti)])
+    assert rc == 0
+    with h5py.File(out) as f:
+        vol = f["volume"][...]
+        assert vol.shape == (71, 5, 5) and vol.dtype == np.float32
+        np.testing.assert_allclose(f.attrs["origin_mm"], [-0.2, -0.2, -3.5])
+        np.testing.assert_allclose(f.attrs["spacing_mm"], [0.1, 0.1, 0.1])
+    v, origin, spacing = read_vti(vti)
+    np.testing.assert_array_equal(v, vol)
+    assert origin == pytest.approx((-0.2, -0.2, -3.5)) and spacing == pytest.approx((0.1, 0.1, 0.1))
+
+
+def test_fit_bad_input(shards_dir, tmp_path, capsys):
+    cfg = str(ROOT / "configs" / "fit-tiny.toml")
+    assert main(["fit", "--config", cfg, "--data", str(tmp_path / "none"), "--out", str(tmp_path / "r")]) == 2
+    assert "--data" in capsys.readouterr().err
+    assert main(["fit", "--config", cfg, "--data", str(shards_dir), "--out", str(tmp_path / "r"), "--resume"]) == 2
+    assert "last.pt" in capsys.readouterr().err
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[train]\nepochs = 0\n")
+    assert main(["fit", "--config", str(bad), "--data", str(shards_dir), "--out", str(tmp_path / "r")]) == 2
+    assert "train.epochs" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+    assert main(["reconstruct", "--run", str(tmp_path / "nothing"), "--input", "x.h5", "--out", str(tmp_path / "v.h5")]) == 2
