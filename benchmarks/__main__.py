@@ -1,10 +1,11 @@
 """``python -m benchmarks``: every benchmark, one after the other (each also runs alone:
-``python -m benchmarks.analytic``, ``.render``, ``.particle_model``, ``.left_out``, ``.decode``)."""
+``python -m benchmarks.analytic``, ``.render``, ``.particle_model``, ``.left_out``, ``.decode``,
+``.train``)."""
 
 import importlib
 import sys
 
-NAMES = ("analytic", "render", "particle_model", "left_out", "decode")
+NAMES = ("analytic", "render", "particle_model", "left_out", "decode", "train")
 
 for name in NAMES:
     try:

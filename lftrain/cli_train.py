@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 
@@ -41,7 +42,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     if len(train) == 0:
         raise _bad(f"--data {args.data}: the training split is empty")
     out.mkdir(parents=True, exist_ok=True)
-    save_split(out / "split.json", train.split_record())
+    if int(os.environ.get("RANK", "0")) == 0:
+        save_split(out / "split.json", train.split_record())
     info = {"data": str(args.data), "train": len(train), "val": len(val), "decoder": decoder}
     try:
         res = fit(cfg, train, val, out, camera_toml=to_toml(train.config), resume=args.resume,
@@ -49,6 +51,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     except FitError as exc:
         raise _bad(str(exc)) from None
     last = res.history[-1] if res.history else {}
+    if int(os.environ.get("RANK", "0")) != 0:
+        return 0
     print(f"lftrain fit: {res.epochs} epochs; last validation loss {last.get('val_loss', float('nan')):.4f}, "
           f"Q {last.get('val_q', float('nan')):.3f}; best validation loss {res.best_val:.4f} -> {out}")
     return 0

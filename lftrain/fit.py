@@ -201,7 +201,9 @@ def _autocast(device: torch.device, amp: str):
 
 def _batches(n: int, batch: int, generator: torch.Generator, dist: Dist) -> list[list[int]]:
     order = torch.randperm(n, generator=generator).tolist()
-    order = order[dist.rank :: dist.world]  # DDP: each rank a disjoint share, same order
+    # DDP: each rank a disjoint share of the same order, all of the same length (a rank with one
+    # batch more than the others would wait for them forever)
+    order = order[: len(order) - len(order) % dist.world][dist.rank :: dist.world]
     return [order[i : i + batch] for i in range(0, len(order), batch)]
 
 

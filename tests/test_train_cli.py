@@ -64,3 +64,17 @@ def test_fit_bad_input(shards_dir, tmp_path, capsys):
     assert "train.epochs" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
     assert main(["reconstruct", "--run", str(tmp_path / "nothing"), "--input", "x.h5", "--out", str(tmp_path / "v.h5")]) == 2
+
+
+@pytest.mark.slow
+def test_torchrun_ddp_on_cpu(shards_dir, tmp_path):
+    import subprocess
+    import sys
+
+    run = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "lftrain", "fit", "--config", str(ROOT / "configs" / "fit-tiny.toml"), "--data",
+           str(shards_dir), "--out", str(run), "--epochs", "1", "--quiet"]
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert load_checkpoint(run / "last.pt")["epoch"] == 1
