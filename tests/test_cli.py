@@ -12,6 +12,7 @@ from lfsim.analytic import render_psf
 from lfsim.cli import main
 
 from .conftest import CONFIGS, ROOT
+from .helpers import run_cli as _run_cli
 
 
 def test_help_lists_every_subcommand():
@@ -120,11 +121,7 @@ def test_psf_reports_light_leaving_the_sensor(tmp_path, capsys):
 
 
 def run_cli(argv):
-    """main()'s exit status, whether argparse exits or main returns."""
-    try:
-        return main(argv)
-    except SystemExit as exc:
-        return exc.code
+    return _run_cli(main, argv)
 
 
 @pytest.mark.parametrize(

@@ -17,15 +17,13 @@ from lfsim.dataset import RunSettings, render_dataset
 from lfsim.particles import generate_particles
 
 from .conftest import CONFIGS, ROOT
+from .helpers import run_cli as _run_cli
 
 TINY = str(CONFIGS / "tiny.toml")
 
 
 def run_cli(argv):
-    try:
-        return main(argv)
-    except SystemExit as exc:
-        return exc.code
+    return _run_cli(main, argv)
 
 
 def render(out, *extra, count=5, k=2, rays=2048):

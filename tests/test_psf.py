@@ -14,6 +14,7 @@ from lfsim.render import render_mitsuba, render_ptracer
 from lfsim.scene import load_scene, sensor_of
 
 from .conftest import CONFIGS
+from .helpers import chi2_score
 
 D10 = 0.010
 
@@ -52,13 +53,6 @@ def test_parse_range():
         parse_range("1:0:1")
 
 
-def chi2_score(mc, exact, rays):
-    lit = exact > 0
-    x = float((((mc[lit] - exact[lit]) ** 2) / (exact[lit] / rays)).sum())
-    k = int(lit.sum())
-    return (x - k) / np.sqrt(2 * k)
-
-
 HARD = {
     "focus, lens centre": (0.0, 0.0, 0.0),
     "focus, lens edge": (0.05, 0.3, 0.0),
@@ -80,7 +74,7 @@ def test_mitsuba_psf_matches_analytic_at_the_hard_cases(paper_scene, paper_cam, 
     table = np.array([[x, y, z, D10, 1.0]])
     ind = render_mitsuba(paper_scene, table, n, seed=1, sampling="independent", crop=(r0, c0, h, w))
     # independent rays: a chi-square test against the exact PSF within binomial noise
-    assert chi2_score(ind.image, ref, n) < 5
+    assert chi2_score(ind.image, ref, n)[0] < 5
     assert ind.image.sum() == pytest.approx(ref.sum(), abs=1e-12)  # all light in the window
     # the low-discrepancy sampler is closer at the same ray count
     ld = render_mitsuba(
@@ -108,7 +102,7 @@ def test_light_spilling_off_the_sensor(paper_scene, paper_cam):
     full = psf.full(paper_cam)
     assert res.flux_on_sensor == pytest.approx(psf.stats.flux_on_sensor, abs=5 * np.sqrt(0.25 / n))
     r0, c0, h, w = _window(psf, paper_cam)
-    assert chi2_score(res.image[r0 : r0 + h, c0 : c0 + w], full[r0 : r0 + h, c0 : c0 + w], n) < 5
+    assert chi2_score(res.image[r0 : r0 + h, c0 : c0 + w], full[r0 : r0 + h, c0 : c0 + w], n)[0] < 5
 
 
 @pytest.mark.parametrize("sampling", ["independent", "lowdiscrepancy"])
@@ -200,7 +194,7 @@ def test_ptracer_matches_at_a_hard_case(paper_cam):
     table = np.array([[0.05, 0.05, 0.0, D10, 1.0], [0.0, 0.0, 3.0, D10, 1.0]])
     exact, _ = render_image(cam, table)
     pt = render_ptracer(tiny, table, 1 << 17, seed=3)
-    assert chi2_score(pt.image, exact, pt.rays / 2) < 5
+    assert chi2_score(pt.image, exact, pt.rays / 2)[0] < 5
 
 
 def test_sweep_command_writes_report_and_figures(tmp_path, capsys):

@@ -9,6 +9,7 @@ from lfsim.render import WEIGHT_ONE, render_mitsuba, render_ptracer
 from lfsim.scene import load_scene, sensor_of
 
 from .conftest import CONFIGS
+from .helpers import chi2_score
 
 D10 = 0.010
 
@@ -20,21 +21,6 @@ def tiny_scene():
 
 def field(cfg, c=1.0, seed=3):
     return generate_particles(cfg, c, seed)
-
-
-def chi2_score(mc, exact, rays_per_unit_flux):
-    """Standardised chi-square of an MC image against its expectation.
-
-    A pixel receiving expected flux f gets ~Poisson(f * rays_per_unit_flux) rays (binomial,
-    slightly less variance), so sum (mc - f)^2 / (f / rays) over lit pixels is ~chi^2 with k
-    degrees of freedom: return (X - k) / sqrt(2 k), ~N(0, 1) (an upper bound in spirit: binomial
-    variance is smaller, which only lowers the score)."""
-    lit = exact > 0
-    var = exact[lit] / rays_per_unit_flux
-    x = float((((mc[lit] - exact[lit]) ** 2) / var).sum())
-    k = int(lit.sum())
-    dark = float(mc[~lit].sum())
-    return (x - k) / np.sqrt(2 * k), dark
 
 
 def test_scene_loads_from_xml_with_config_numbers(tiny_scene, tiny_cam):
