@@ -211,8 +211,9 @@ def cmd_split(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m lftrain",
-        description="Decode raw light-field images, calibrate sub-image centres, and prepare "
-        "datasets for the LF-DNN (docs/decode.md).",
+        description="Decode raw light-field images, calibrate sub-image centres, prepare "
+        "datasets, train the LF-DNN and reconstruct particle volumes (docs/decode.md, "
+        "docs/model.md).",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
