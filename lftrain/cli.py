@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.util
 import sys
 import warnings
 from collections.abc import Sequence
@@ -288,11 +287,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="SPLIT.json")
     p.set_defaults(func=cmd_split)
 
-    # the training stage registers its own subcommands (fit, reconstruct) when it is present
-    if importlib.util.find_spec("lftrain.cli_train") is not None:
-        from lftrain.cli_train import add_train_parsers
+    # the training stage registers its own subcommands (fit, reconstruct)
+    from lftrain.cli_train import add_train_parsers
 
-        add_train_parsers(sub)
+    add_train_parsers(sub)
     return parser
 
 
