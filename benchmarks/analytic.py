@@ -22,10 +22,6 @@ from lfsim.sysinfo import machine_name
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def machine() -> str:
-    return machine_name()
-
-
 def run(repeats: int = 5, threads: int | None = None, config: str = "paper") -> list[dict]:
     cfg = load_config(ROOT / "configs" / f"{config}.toml")
     cam = Camera.from_config(cfg)
@@ -66,7 +62,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
     args = ap.parse_args(argv)
     rows = run(args.repeats, args.threads, args.config)
-    print(f"analytic tracer, {args.config} config, {machine()}, median of {args.repeats}")
+    print(f"analytic tracer, {args.config} config, {machine_name()}, median of {args.repeats}")
     print(
         f"{'C (ppm)':>8} {'particles':>9} {'s/image':>8} {'[min, max]':>15} {'Meval/s':>8} {'kpart/s':>8}"
     )
@@ -79,7 +75,7 @@ def main(argv=None) -> int:
     base = rows[0]["median_s"]
     print("ratio of s/image to C = 0.1: " + ", ".join(f"{r['median_s'] / base:.2f}" for r in rows))
     if args.json:
-        Path(args.json).write_text(json.dumps({"machine": machine(), "rows": rows}, indent=2))
+        Path(args.json).write_text(json.dumps({"machine": machine_name(), "rows": rows}, indent=2))
     return 0
 
 

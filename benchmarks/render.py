@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.analytic import machine
+from lfsim.sysinfo import machine_name
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -90,7 +90,7 @@ def main(argv=None) -> int:
     scene = load_scene(ROOT / "scenes" / "paper.xml")
     import mitsuba as mi
 
-    print(f"render benchmark, paper config, {machine()}, Mitsuba variant {mi.variant()}")
+    print(f"render benchmark, paper config, {machine_name()}, Mitsuba variant {mi.variant()}")
     print(
         f"rays per particle {rays} (default sampling {DEFAULT_SAMPLING}), {BATCH_RAYS} rays per "
         f"launch, median of {repeats}"

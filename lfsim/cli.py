@@ -9,11 +9,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
-from lfsim.config import Config, ConfigError, ConfigWarning, load_config, to_toml
+from lfsim.config import Config, ConfigError, load_config, printed_warnings, to_toml
 
 EXIT_BAD_INPUT = 2
 _ROOT = Path(__file__).resolve().parents[1]
@@ -35,12 +34,8 @@ def _point(text: str) -> tuple[float, float, float]:
 
 def _load(path: str) -> Config:
     """Load a config, printing its warnings (f-number mismatch) to stderr."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", ConfigWarning)
-        cfg = load_config(path)
-    for w in caught:
-        print(f"lfsim: warning: {w.message}", file=sys.stderr)
-    return cfg
+    with printed_warnings("lfsim"):
+        return load_config(path)
 
 
 # ---- lfsim config ---------------------------------------------------------------------------

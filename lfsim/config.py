@@ -12,10 +12,14 @@ Derived quantities (s_o, s_i, aperture, sub-image pitch, ...) are never stored h
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+import sys
 import tomllib
 import typing
+import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -32,6 +36,7 @@ __all__ = [
     "load_config",
     "parse_config",
     "to_toml",
+    "printed_warnings",
 ]
 
 
@@ -260,6 +265,17 @@ def parse_config(data: dict[str, Any], source: str | Path | None = None) -> Conf
     _check_fields(cfg, src)
     check_consistency(cfg)
     return cfg
+
+
+@contextlib.contextmanager
+def printed_warnings(prog: str) -> Iterator[None]:
+    """Run the block with warnings recorded, then print them as ``PROG: warning: ...`` (how the
+    command-line tools report an f-number mismatch without a traceback)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ConfigWarning)
+        yield
+    for w in caught:
+        print(f"{prog}: warning: {w.message}", file=sys.stderr)
 
 
 def load_config(path: str | Path) -> Config:

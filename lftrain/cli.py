@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
-import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -22,26 +21,18 @@ class BadInput(Exception):
 
 
 def _load_config(path: str):
-    from lfsim.config import ConfigWarning, load_config
+    from lfsim.config import load_config, printed_warnings
 
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", ConfigWarning)
-        cfg = load_config(path)
-    for w in caught:
-        print(f"lftrain: warning: {w.message}", file=sys.stderr)
-    return cfg
+    with printed_warnings("lftrain"):
+        return load_config(path)
 
 
 def _config_from_text(text: str, source: str):
-    from lfsim.config import ConfigWarning
+    from lfsim.config import printed_warnings
     from lftrain.shards import config_from_toml
 
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", ConfigWarning)
-        cfg = config_from_toml(text, source)
-    for w in caught:
-        print(f"lftrain: warning: {w.message}", file=sys.stderr)
-    return cfg
+    with printed_warnings("lftrain"):
+        return config_from_toml(text, source)
 
 
 def _check_out(path: str, *, what: str = "--out") -> Path:
