@@ -1,0 +1,317 @@
+"""The tomographic weight matrix w_ij of paper Eq. 2, from the analytic ray tracer.
+
+``I_i = sum_j w_ij E_j``: pixel i of the raw image (flat index ``row * cols + col``) receives
+``w_ij`` of voxel j's intensity E_j (voxels flat ``(iz * ny + iy) * nx + ix`` on the grid of
+:mod:`lftrain.targets`). Column j is the exact image (:func:`lfsim.analytic.contributions`) of a
+unit-intensity source in voxel j, so ``W E`` is what the camera would record of the volume E; a
+column sums to the flux of a unit source that reaches the sensor (1 minus vignetting).
+
+**Basis** (what "a voxel" emits), a choice the paper does not state:
+
+* ``"point"`` (default): a tracer particle of the config's diameter at the voxel's centre. A
+  volume E is then the trilinear (cloud-in-cell) picture of the particles that
+  :func:`lftrain.targets.voxelize` gives the LF-DNN; one column has ~300-800 non-zeros.
+* ``"box"``: the voxel's integrated emission, a uniform cube of side h (``s^3`` sub-cubes of
+  side h/s, each an equal-area square source at its centre depth; s = ``box_samples``, default
+  2). Laterally exact; in depth a midpoint rule. Its footprint is 2-4x a 10 um particle's, so
+  the sharp geometric images of sparse particles are not in its range: measured in
+  ``docs/mart.md``, it fits images worse and costs ~3x the non-zeros and ~25x the build time.
+
+**Layout.** Only pixels some voxel reaches are kept (``pixel``: their flat sensor indices). Rows
+are grouped by sub-aperture view: the pixel's offset from its sub-image centre, rounded
+(:func:`pixel_views`), so block b holds the pixels of one view in every lens; MART sweeps the
+blocks in turn. Inside a block the rows are in sensor order. Per block the matrix is held as CSR
+(rows x voxels) and its transpose as CSR (voxels x rows): float32 values, int32 indices, so
+8 bytes per non-zero twice (:attr:`WeightMatrix.nbytes`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+
+from lftrain.targets import VoxelGrid
+
+if TYPE_CHECKING:  # pragma: no cover
+    import scipy.sparse
+
+    from lfsim.config import Config
+    from lfsim.optics import Camera
+
+__all__ = ["WeightMatrix", "build_weights", "pixel_views", "load_weights", "BASES"]
+
+Basis = Literal["point", "box"]
+BASES = ("point", "box")
+FORMAT_VERSION = 1
+
+
+def pixel_views(cam: Camera) -> np.ndarray:
+    """Sub-aperture view of every pixel: (rows, cols) int64 ``(oy + H) * (2H + 1) + (ox + H)``,
+    with (ox, oy) the pixel's offset from the nearest sub-image centre rounded to whole pixels
+    and H = ceil(pitch_px / 2). Pixels of one view in different lenses look along parallel
+    lines of sight (``docs/decode.md``)."""
+    from lftrain.decode import SubimageGrid
+
+    grid = SubimageGrid.from_camera(cam)
+    half = int(math.ceil(max(grid.pitch_px) / 2))
+    offs = []
+    for axis in (0, 1):
+        pos = np.arange(grid.pixels[axis], dtype=np.float64)
+        n = grid.lenses[axis]
+        k = np.rint((pos - grid.centre_px[axis]) / grid.pitch_px[axis] + (n - 1) / 2)
+        k = np.clip(k, 0, n - 1)
+        centre = grid.centre_px[axis] + grid.pitch_px[axis] * (k - (n - 1) / 2)
+        offs.append(np.clip(np.rint(pos - centre).astype(np.int64), -half, half) + half)
+    ox, oy = offs
+    return oy[:, None] * (2 * half + 1) + ox[None, :]
+
+
+@dataclass
+class WeightMatrix:
+    """w_ij of paper Eq. 2, sparse, grouped by sub-aperture view (module docstring).
+
+    Attributes:
+        sensor: (rows, cols) of the raw image.
+        grid_shape: (nz, ny, nx) of the voxel grid.
+        basis: ``"point"`` or ``"box"``.
+        pixel: (R,) int64 flat sensor index of each kept row, grouped by block.
+        block_ptr: (B + 1,) int64: block b is rows ``block_ptr[b]:block_ptr[b + 1]``.
+        indptr: (R + 1,) int64, indices (nnz,) int32 voxel, data (nnz,) float32: the CSR rows.
+        build_seconds: wall time of :func:`build_weights` (0 when loaded).
+    """
+
+    sensor: tuple[int, int]
+    grid_shape: tuple[int, int, int]
+    basis: str
+    pixel: np.ndarray
+    block_ptr: np.ndarray
+    indptr: np.ndarray
+    indices: np.ndarray
+    data: np.ndarray
+    build_seconds: float = 0.0
+
+    @property
+    def n_voxels(self) -> int:
+        nz, ny, nx = self.grid_shape
+        return nz * ny * nx
+
+    @property
+    def nnz(self) -> int:
+        return int(self.data.size)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the matrix and its transpose as MART holds them (both CSR)."""
+        one = self.data.nbytes + self.indices.nbytes + self.indptr.nbytes
+        return int(2 * one + (self.n_voxels + 1) * 8 * (self.block_ptr.size - 1))
+
+    def csr(self) -> scipy.sparse.csr_matrix:
+        """The kept rows as a scipy CSR matrix (R x voxels), no copy of the arrays."""
+        import scipy.sparse as sp
+
+        return sp.csr_matrix(
+            (self.data, self.indices, self.indptr), shape=(self.pixel.size, self.n_voxels)
+        )
+
+    def project(self, volume: np.ndarray) -> np.ndarray:
+        """``W E``: the raw image (rows, cols) float64 of a volume (nz, ny, nx) (any units)."""
+        v = np.asarray(volume, dtype=np.float32).reshape(-1)
+        if v.size != self.n_voxels:
+            raise ValueError(f"volume has {v.size} voxels, the matrix {self.n_voxels}")
+        img = np.zeros(self.sensor[0] * self.sensor[1])
+        img[self.pixel] = self.csr() @ v
+        return img.reshape(self.sensor)
+
+    def rows_of(self, image: np.ndarray) -> np.ndarray:
+        """The kept pixels of a raw image (rows, cols): (R,) float32."""
+        img = np.asarray(image)
+        if img.shape != self.sensor:
+            raise ValueError(f"image is {img.shape}, the matrix's sensor {self.sensor}")
+        return img.reshape(-1)[self.pixel].astype(np.float32)
+
+    def stats(self) -> dict:
+        return {
+            "basis": self.basis,
+            "voxels": self.n_voxels,
+            "pixels_kept": int(self.pixel.size),
+            "blocks": int(self.block_ptr.size - 1),
+            "nnz": self.nnz,
+            "nnz_per_voxel": self.nnz / max(1, self.n_voxels),
+            "bytes": self.nbytes,
+            "build_seconds": self.build_seconds,
+        }
+
+    def save(self, path: str | Path) -> None:
+        """Write an ``.npz`` (uncompressed, atomically)."""
+        from lfsim.io import atomic_output
+
+        with atomic_output(Path(path)) as tmp, open(tmp, "wb") as f:
+            np.savez(
+                f,
+                version=FORMAT_VERSION,
+                sensor=np.array(self.sensor),
+                grid_shape=np.array(self.grid_shape),
+                basis=np.array(self.basis),
+                pixel=self.pixel,
+                block_ptr=self.block_ptr,
+                indptr=self.indptr,
+                indices=self.indices,
+                data=self.data,
+            )
+
+
+def load_weights(path: str | Path) -> WeightMatrix:
+    """Read a matrix written by :meth:`WeightMatrix.save` (ValueError names the file)."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if int(z["version"]) != FORMAT_VERSION:
+                raise ValueError(f"format version {int(z['version'])}, expected {FORMAT_VERSION}")
+            return WeightMatrix(
+                sensor=tuple(int(v) for v in z["sensor"]),  # type: ignore[arg-type]
+                grid_shape=tuple(int(v) for v in z["grid_shape"]),  # type: ignore[arg-type]
+                basis=str(z["basis"]),
+                pixel=z["pixel"],
+                block_ptr=z["block_ptr"],
+                indptr=z["indptr"],
+                indices=z["indices"],
+                data=z["data"],
+            )
+    except (OSError, KeyError, ValueError) as exc:
+        raise ValueError(f"{path}: not a weight matrix file ({exc})") from exc
+
+
+def _sources(cfg: Config, grid: VoxelGrid, voxels: np.ndarray, basis: str, s: int) -> np.ndarray:
+    """Particle table (len(voxels) * n_sub, 5) of the basis sources of the given flat voxels."""
+    nz, ny, nx = grid.shape
+    iz, rem = np.divmod(voxels, ny * nx)
+    iy, ix = np.divmod(rem, nx)
+    centre = np.stack([grid.centres(0)[ix], grid.centres(1)[iy], grid.centres(2)[iz]], axis=1)
+    h = grid.voxel
+    if basis == "point":
+        offs = np.zeros((1, 3))
+        d = cfg.particles.diameter_um * 1e-3
+    else:
+        o = ((np.arange(s) + 0.5) / s - 0.5) * h
+        offs = np.stack(np.meshgrid(o, o, o, indexing="ij"), axis=-1).reshape(-1, 3)
+        d = 2.0 * (h / s) / math.sqrt(math.pi)  # equal-area square of side h / s
+    n_sub = offs.shape[0]
+    P = np.empty((voxels.size * n_sub, 5))
+    P[:, :3] = (centre[:, None, :] + offs[None, :, :]).reshape(-1, 3)
+    P[:, 3] = d
+    P[:, 4] = 1.0 / n_sub
+    return P
+
+
+def build_weights(
+    cfg: Config,
+    *,
+    basis: Basis = "point",
+    box_samples: int = 2,
+    chunk: int = 1024,
+    threads: int | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> WeightMatrix:
+    """Build W for a config, vectorised over voxels and threaded over chunks.
+
+    Args:
+        cfg: the config (camera and voxel grid).
+        basis: ``"point"`` or ``"box"`` (module docstring).
+        box_samples: sub-cubes per axis of the ``"box"`` basis.
+        chunk: voxels per batch of the tracer (bounds memory: ~1 MB per voxel in flight).
+        threads: worker threads (numpy releases the GIL); default: the CPUs (at most 8).
+        progress: called with the number of voxels finished after each chunk.
+
+    Returns:
+        :class:`WeightMatrix`. The result does not depend on ``chunk`` or ``threads``.
+    """
+    from lfsim.analytic import contributions
+    from lfsim.optics import Camera
+
+    if basis not in BASES:
+        raise ValueError(f"basis must be one of {', '.join(BASES)} (got {basis!r})")
+    if box_samples < 1:
+        raise ValueError(f"box_samples must be >= 1 (got {box_samples})")
+    t0 = time.perf_counter()
+    cam = Camera.from_config(cfg)
+    grid = VoxelGrid.from_config(cfg)
+    cols, rows = cam.pixels
+    n_vox = int(np.prod(grid.shape))
+    view = pixel_views(cam).reshape(-1)
+    n_blocks = int(view.max()) + 1
+    threads = threads or max(1, min(len(__import__("os").sched_getaffinity(0)), 8))
+
+    def work(start: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        vox = np.arange(start, min(n_vox, start + chunk))
+        P = _sources(cfg, grid, vox, basis, box_samples)
+        c = contributions(cam, P)
+        on = c.on((rows, cols))
+        pix = c.row[on] * cols + c.col[on]
+        n_sub = P.shape[0] // vox.size
+        v = vox[c.pid[on] // n_sub]
+        # one entry per (voxel, pixel): box sub-sources (and a lens edge) can repeat a pixel
+        key = v * (rows * cols) + pix
+        key, inv = np.unique(key, return_inverse=True)
+        val = np.bincount(inv, weights=c.value[on]).astype(np.float32)
+        v, pix = np.divmod(key, rows * cols)
+        keep = val > 0
+        return pix[keep], v[keep].astype(np.int32), val[keep]
+
+    starts = list(range(0, n_vox, chunk))
+    pix_parts, vox_parts, val_parts = [], [], []
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        for start, (p, v, w) in zip(starts, pool.map(work, starts), strict=True):
+            pix_parts.append(p.astype(np.int32))
+            vox_parts.append(v)
+            val_parts.append(w)
+            if progress:
+                progress(min(chunk, n_vox - start))
+
+    def cat(parts: list, dtype) -> np.ndarray:
+        out = np.concatenate(parts) if parts else np.zeros(0, dtype)
+        parts.clear()
+        return out
+
+    # The chunks come in voxel order and, within a voxel, in pixel order: a CSC matrix. scipy's
+    # CSC -> CSR conversion (a counting sort) then costs only the output's memory, which keeps
+    # the paper-scale build (~0.6 G non-zeros) within ~2.5x the matrix's own size.
+    pix = cat(pix_parts, np.int32)
+    col_ptr = np.zeros(n_vox + 1, dtype=np.int64)
+    np.cumsum(np.bincount(cat(vox_parts, np.int32), minlength=n_vox), out=col_ptr[1:])
+    val = cat(val_parts, np.float32)
+
+    # rows: the pixels any voxel reaches, grouped by view, in sensor order inside a view
+    kept = np.unique(pix).astype(np.int64)
+    kept = kept[np.argsort(view[kept], kind="stable")]
+    row_of = np.full(rows * cols, -1, dtype=np.int32)
+    row_of[kept] = np.arange(kept.size, dtype=np.int32)
+    r = row_of[pix]
+    del pix, row_of
+    import scipy.sparse as sp
+
+    csr = sp.csc_matrix((val, r, col_ptr), shape=(kept.size, n_vox)).tocsr()
+    del val, r, col_ptr
+    csr.sort_indices()
+    indptr = csr.indptr.astype(np.int64)
+    indices = csr.indices.astype(np.int32, copy=False)
+    data = csr.data.astype(np.float32, copy=False)
+    del csr
+    block_ptr = np.searchsorted(view[kept], np.arange(n_blocks + 1), side="left").astype(np.int64)
+    return WeightMatrix(
+        sensor=(rows, cols),
+        grid_shape=grid.shape,
+        basis=basis,
+        pixel=kept,
+        block_ptr=block_ptr,
+        indptr=indptr,
+        indices=indices,
+        data=data,
+        build_seconds=time.perf_counter() - t0,
+    )
