@@ -1,11 +1,11 @@
 """``python -m benchmarks``: every benchmark, one after the other (each also runs alone:
 ``python -m benchmarks.analytic``, ``.render``, ``.particle_model``, ``.left_out``, ``.decode``,
-``.train``)."""
+``.train``, ``.mart``)."""
 
 import importlib
 import sys
 
-NAMES = ("analytic", "render", "particle_model", "left_out", "decode", "train")
+NAMES = ("analytic", "render", "particle_model", "left_out", "decode", "train", "mart")
 
 for name in NAMES:
     try:

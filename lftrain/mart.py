@@ -120,25 +120,26 @@ class MartOperator:
         self.device = torch.device(device)
         nv = weights.n_voxels
         self.blocks: list[tuple[int, int, torch.Tensor, torch.Tensor, torch.Tensor]] = []
-        A = weights.csr()
-        bp = weights.block_ptr
+        bp, ptr = weights.block_ptr, weights.indptr
+        colsum = np.zeros(nv, dtype=np.float64)
         for b in range(bp.size - 1):
             r0, r1 = int(bp[b]), int(bp[b + 1])
-            if r1 == r0:
+            p0, p1 = int(ptr[r0]), int(ptr[r1])
+            if r1 == r0 or p1 == p0:
                 continue
-            sub = A[r0:r1]
-            if sub.nnz == 0:
-                continue
-            fwd = _csr(sub.indptr, sub.indices, sub.data, sub.shape, self.device)
-            t = sp.csr_matrix(sub.T)
+            # the block's rows are contiguous in W: its arrays are views, not copies
+            ip = (ptr[r0 : r1 + 1] - p0).astype(np.int32)
+            ind, dat = weights.indices[p0:p1], weights.data[p0:p1]
+            fwd = _csr(ip, ind, dat, (r1 - r0, nv), self.device)
+            t = sp.csr_matrix((dat, ind, ip), shape=(r1 - r0, nv)).T.tocsr()
             t.sort_indices()
             bwd = _csr(t.indptr, t.indices, t.data, (nv, r1 - r0), self.device)
-            den = torch.from_numpy(np.asarray(t.sum(axis=1), dtype=np.float32).ravel())
-            den = torch.where(den > 0, den, torch.ones_like(den)).to(self.device)
-            self.blocks.append((r0, r1, fwd, bwd, den))
-        self.colsum = torch.from_numpy(np.asarray(A.sum(axis=0), dtype=np.float32).ravel()).to(
-            self.device
-        )
+            den_np = np.asarray(t.sum(axis=1), dtype=np.float64).ravel()
+            colsum += den_np
+            den = torch.from_numpy(np.where(den_np > 0, den_np, 1.0).astype(np.float32))
+            self.blocks.append((r0, r1, fwd, bwd, den.to(self.device)))
+            del t
+        self.colsum = torch.from_numpy(colsum.astype(np.float32)).to(self.device)
         self.setup_seconds = time.perf_counter() - t0
 
     def _sync(self) -> None:
@@ -187,9 +188,10 @@ class MartOperator:
         """
         s = settings
         w = self.weights
-        I_np = w.rows_of(image)
-        if not np.all(np.isfinite(I_np)) or (I_np < 0).any():
+        full = np.asarray(image)
+        if full.shape == w.sensor and (not np.all(np.isfinite(full)) or (full < 0).any()):
             raise ValueError("image must be finite and non-negative")
+        I_np = w.rows_of(full)
         seconds = {"pre_recognition": 0.0, "init": 0.0, "iterations": 0.0}
         nz, ny, nx = w.grid_shape
         img_t = torch.from_numpy(I_np).to(self.device)

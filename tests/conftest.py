@@ -29,3 +29,15 @@ def tiny_cfg():
 @pytest.fixture(scope="session")
 def tiny_cam(tiny_cfg):
     return Camera.from_config(tiny_cfg)
+
+
+@pytest.fixture(scope="session")
+def tiny_shards(tmp_path_factory):
+    """24 tiny samples from ``lfsim render`` (Mitsuba, 1024 rays), in two shards."""
+    from lfsim.cli import main as lfsim_main
+
+    out = tmp_path_factory.mktemp("data") / "tiny"
+    rc = lfsim_main(["render", "--config", str(CONFIGS / "tiny.toml"), "--count", "24",
+                     "--samples-per-shard", "12", "--rays", "1024", "--out", str(out), "--quiet"])
+    assert rc == 0
+    return out

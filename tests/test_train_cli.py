@@ -6,21 +6,16 @@ import h5py
 import numpy as np
 import pytest
 
-from lfsim.cli import main as lfsim_main
 from lftrain.cli import main
 from lftrain.fit import load_checkpoint
 from lftrain.vtk import read_vti
 
-from .conftest import CONFIGS, ROOT
+from .conftest import ROOT
 
 
 @pytest.fixture(scope="module")
-def shards_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("data") / "tiny"
-    rc = lfsim_main(["render", "--config", str(CONFIGS / "tiny.toml"), "--count", "24",
-                     "--samples-per-shard", "12", "--rays", "1024", "--out", str(out), "--quiet"])
-    assert rc == 0
-    return out
+def shards_dir(tiny_shards):
+    return tiny_shards
 
 
 def test_fit_resume_and_reconstruct(shards_dir, tmp_path, capsys):

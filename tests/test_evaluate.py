@@ -1,0 +1,75 @@
+"""``python -m lftrain evaluate`` end to end: a tiny run against MART and PR-MART."""
+
+import json
+
+import pytest
+
+from lftrain.cli import main
+
+from .conftest import ROOT
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tiny_shards, tmp_path_factory):
+    run = tmp_path_factory.mktemp("run") / "run"
+    rc = main(["fit", "--config", str(ROOT / "configs" / "fit-tiny.toml"), "--data",
+               str(tiny_shards), "--out", str(run), "--epochs", "1", "--quiet"])  # fmt: skip
+    assert rc == 0
+    return run
+
+
+def test_evaluate_writes_report_tables_and_figures(tiny_run, tiny_shards, tmp_path):
+    out = tmp_path / "report"
+    rc = main(["evaluate", "--run", str(tiny_run), "--data", str(tiny_shards), "--out", str(out),
+               "--per-c", "1", "--noise", "0.01,0.2", "--noise-samples", "1",
+               "--curve-iterations", "3", "--iterations", "2",
+               "--weights", str(tmp_path / "w.npz")])  # fmt: skip
+    assert rc == 0
+    rep = json.loads((out / "report.json").read_text())
+    methods = {r["method"] for r in rep["results"]}
+    assert methods == {"lfdnn", "mart", "pr-mart"}
+    kinds = {(r["condition"], r["value"]) for r in rep["results"]}
+    assert ("mu", 0.01) in kinds and ("mu", 0.2) in kinds and any(k == "C" for k, _ in kinds)
+    for r in rep["results"]:
+        assert 0 <= r["q"] <= 1 and r["residual"] >= 0 and r["seconds"] > 0
+        assert r["samples"] >= 1
+    assert {r["renderer"] for r in rep["cross_renderer"]} == {"mitsuba", "analytic"}
+    assert [p["iterations"] for p in rep["quality_vs_time"]["mart"]] == [1, 2, 3]
+    secs = [p["seconds"] for p in rep["quality_vs_time"]["mart"]]
+    assert secs == sorted(secs)
+    t = rep["timing"]
+    assert t["weight_matrix_s"] > 0 and t["training_s"] > 0
+    assert t["total_100_pairs_s"]["mart"] > 200 * t["seconds_per_image"]["mart"]
+    md = (out / "report.md").read_text()
+    assert "Table 3" in md and "PR-MART" in md and "| 0.2 |" in md
+    for name in ("fig11.png", "slices.png", "quality_time.png"):
+        assert (out / name).stat().st_size > 10_000, name
+    assert (tmp_path / "w.npz").exists()
+    # the saved matrix is reused
+    rc = main(["evaluate", "--run", str(tiny_run), "--data", str(tiny_shards), "--out", str(out),
+               "--per-c", "1", "--noise", "", "--no-cross-renderer", "--methods", "mart",
+               "--curve-iterations", "1", "--weights", str(tmp_path / "w.npz")])  # fmt: skip
+    assert rc == 0
+    rep2 = json.loads((out / "report.json").read_text())
+    assert {r["method"] for r in rep2["results"]} == {"mart"}
+    assert rep2["weights"]["build_seconds"] == 0.0
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [(["--methods", "sart"], "methods"), (["--relax", "5"], "relax"),
+     (["--noise", "0.5,abc"], "could not convert")],
+)  # fmt: skip
+def test_evaluate_rejects_bad_options(tiny_run, tiny_shards, tmp_path, capsys, extra, message):
+    rc = main(["evaluate", "--run", str(tiny_run), "--data", str(tiny_shards),
+               "--out", str(tmp_path / "r"), *extra])  # fmt: skip
+    assert rc == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "r" / "report.json").exists()
+
+
+def test_evaluate_names_a_missing_run(tiny_shards, tmp_path, capsys):
+    rc = main(["evaluate", "--run", str(tmp_path / "none"), "--data", str(tiny_shards),
+               "--out", str(tmp_path / "r")])  # fmt: skip
+    assert rc == 2
+    assert "none" in capsys.readouterr().err
