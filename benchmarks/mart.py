@@ -11,7 +11,12 @@ in <= 10 min and held in <= 16 GB, 5 MART iterations in <= 2 min on the 2-core C
    W_B^T log r per block) over its time, the effective memory bandwidth, beside a STREAM-like
    numpy copy measured in the same run.
 
-Run: ``.venv/bin/python -m benchmarks.mart [--config small|paper] [--repeats 3] [--json FILE]``.
+4. with ``--sweep``: MART's quality (Q, recall, ghost rate, against the trilinear target) over a
+   grid of relaxation, dark-pixel floor, PR dilation and basis, on exact images at C = 0.1, 0.5,
+   1 (3 seeds each): the measurement behind the defaults (``docs/mart.md``).
+
+Run: ``.venv/bin/python -m benchmarks.mart [--config small|paper] [--repeats 3] [--sweep]
+[--json FILE]``.
 """
 
 from __future__ import annotations
@@ -55,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--config", default="small")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--sweep", action="store_true", help="also the settings sweep (item 4)")
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args(argv)
     cfg = load_config(ROOT / "configs" / f"{args.config}.toml")
@@ -87,9 +93,75 @@ def main(argv: list[str] | None = None) -> int:
     out = {"machine": machine_name(), "config": cfg.name, "weights": st,
            "peak_rss_gb": _peak_rss_gb(), "setup_s": op.setup_seconds, "seconds": res,
            "iteration_s": it, "streamed_gb": streamed / 1e9, "copy_gbs": bw}  # fmt: skip
+    print("the ground truth's own reprojection residual through W (how far from the image the "
+          "best point-basis volume can be):")  # fmt: skip
+    out["truth_residual"] = {}
+    from lftrain.mart import reprojection_residual
+    from lftrain.targets import VoxelGrid, voxelize
+
+    grid = VoxelGrid.from_config(cfg)
+    for c in (0.1, 0.5, 1.0):
+        parts = generate_particles(cfg, c, 7)
+        im, _ = render_image(cam, parts)
+        rr = {sp: reprojection_residual(W, voxelize(parts, grid, spread=sp).volume, im)
+              for sp in ("trilinear", "box")}  # fmt: skip
+        out["truth_residual"][str(c)] = rr
+        print(f"  C = {c:g}: trilinear target {rr['trilinear']:.3f}, box target {rr['box']:.3f}")
+    if args.sweep:
+        out["sweep"] = sweep(cfg, W, op)
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
     return 0
+
+
+SWEEP = [
+    ("point", dict(relax=1.0, floor=0.01)),
+    ("point", dict(relax=1.0, floor=0.03)),
+    ("point", dict(relax=0.5, floor=0.03)),
+    ("point", dict(relax=0.25, floor=0.03)),
+    ("point", dict(relax=0.25, floor=0.01)),
+    ("point", dict(relax=0.25, floor=0.1)),
+    ("point", dict(relax=0.25, floor=0.03, iterations=1)),
+    ("point", dict(relax=0.25, floor=0.03, iterations=10)),
+    ("point", dict(relax=0.25, floor=0.03, pre_recognition=True, pr_dilate_px=0)),
+    ("point", dict(relax=0.25, floor=0.03, pre_recognition=True, pr_dilate_px=3)),
+    ("point", dict(relax=0.25, floor=0.03, pre_recognition=True, pr_dilate_px=6)),
+    ("point", dict(relax=0.25, floor=0.03, pre_recognition=True, pr_dilate_px=10)),
+    ("box", dict(relax=0.25, floor=0.03)),
+    ("box", dict(relax=1.0, floor=0.01)),
+]
+
+
+def sweep(cfg, W, op) -> list[dict]:
+    """Mean Q / recall / ghost rate of each setting of :data:`SWEEP` (item 4)."""
+    from lftrain.metrics import score
+    from lftrain.targets import VoxelGrid, voxelize
+
+    cam = Camera.from_config(cfg)
+    grid = VoxelGrid.from_config(cfg)
+    cases = []
+    for c in (0.1, 0.5, 1.0):
+        for seed in (11, 12, 13):
+            parts = generate_particles(cfg, c, seed)
+            img, _ = render_image(cam, parts)
+            cases.append((c, parts, img / img.max(), voxelize(parts, grid).volume))
+    ops = {"point": op}
+    rows = []
+    print("\nsettings sweep (exact images, 3 seeds x C = 0.1, 0.5, 1; mean over all 9):")
+    print(f"{'basis':6} {'settings':62} {'Q':>6} {'recall':>7} {'ghost':>6}")
+    for basis, kw in SWEEP:
+        if basis not in ops:
+            ops[basis] = MartOperator(build_weights(cfg, basis=basis))
+        s = MartSettings(**kw)
+        sc = [score(ops[basis].reconstruct(img, s).volume, t, p, grid.size, grid.voxel)
+              for _, p, img, t in cases]  # fmt: skip
+        row = {"basis": basis, **s.to_dict(), "q": float(np.mean([x.q for x in sc])),
+               "recall": float(np.mean([x.recall for x in sc])),
+               "ghost_rate": float(np.mean([x.ghost_rate for x in sc]))}  # fmt: skip
+        rows.append(row)
+        desc = ", ".join(f"{k}={v}" for k, v in kw.items())
+        print(f"{basis:6} {desc:62} {row['q']:6.3f} {row['recall']:7.2f} {row['ghost_rate']:6.2f}")
+    return rows
 
 
 if __name__ == "__main__":

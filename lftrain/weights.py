@@ -108,9 +108,18 @@ class WeightMatrix:
 
     @property
     def nbytes(self) -> int:
-        """Bytes of the matrix and its transpose as MART holds them (both CSR)."""
-        one = self.data.nbytes + self.indices.nbytes + self.indptr.nbytes
-        return int(2 * one + (self.n_voxels + 1) * 8 * (self.block_ptr.size - 1))
+        """Bytes as :class:`lftrain.mart.MartOperator` holds the matrix: these arrays, each
+        block's int32 row offsets, and each block's transpose (values, int32 voxel-major
+        offsets and indices)."""
+        blocks = int(np.count_nonzero(np.diff(self.block_ptr)))
+        own = self.data.nbytes + self.indices.nbytes + self.indptr.nbytes
+        return int(
+            own
+            + 4 * (self.pixel.size + blocks)
+            + self.data.nbytes
+            + self.indices.nbytes
+            + 4 * (self.n_voxels + 1) * blocks
+        )
 
     def csr(self) -> scipy.sparse.csr_matrix:
         """The kept rows as a scipy CSR matrix (R x voxels), no copy of the arrays."""
@@ -283,7 +292,9 @@ def build_weights(
     # CSC -> CSR conversion (a counting sort) then costs only the output's memory, which keeps
     # the paper-scale build (~0.6 G non-zeros) within ~2.5x the matrix's own size.
     pix = cat(pix_parts, np.int32)
-    col_ptr = np.zeros(n_vox + 1, dtype=np.int64)
+    # int32 offsets while they fit: scipy would otherwise copy the int32 row indices to int64
+    ptr_t = np.int32 if pix.size < np.iinfo(np.int32).max else np.int64
+    col_ptr = np.zeros(n_vox + 1, dtype=ptr_t)
     np.cumsum(np.bincount(cat(vox_parts, np.int32), minlength=n_vox), out=col_ptr[1:])
     val = cat(val_parts, np.float32)
 
