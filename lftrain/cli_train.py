@@ -227,8 +227,9 @@ def add_train_parsers(sub) -> None:
     p.add_argument(
         "--pr-threshold",
         type=float,
-        default=0.0,
-        help="PR: pixels at or below this fraction of the maximum are dark (default 0)",
+        default=None,
+        help="PR: pixels at or below this fraction of the maximum are dark (default: estimated "
+        "per image as the median + 3 robust sigma, which is 0 for a noise-free image)",
     )
     p.add_argument(
         "--pr-dilate", type=int, default=6, help="PR: dilate the lit pixels by N px (default 6)"
@@ -243,6 +244,13 @@ def add_train_parsers(sub) -> None:
         "--no-cross-renderer", action="store_true", help="skip the other renderer's images"
     )
     p.add_argument("--basis", default="point", choices=["point", "box"], help="voxel basis of W")
+    p.add_argument(
+        "--supersample",
+        type=int,
+        default=1,
+        help="build MART's W on the voxel grid refined K times per axis and sum the result "
+        "back (K^3 the memory; default 1, the paper's grid; docs/mart.md)",
+    )
     p.add_argument(
         "--weights", metavar="W.npz", help="load W from this file, or build and save it there"
     )
@@ -270,7 +278,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             mart=MartSettings(**common),
             pr_mart=MartSettings(**common, pre_recognition=True, pr_threshold=args.pr_threshold,
                                  pr_dilate_px=args.pr_dilate),
-            weights=args.weights or "", basis=args.basis, device=args.device,
+            weights=args.weights or "", basis=args.basis, supersample=args.supersample,
+            device=args.device,
         )  # fmt: skip
     except ValueError as exc:
         raise _bad(str(exc)) from None

@@ -51,6 +51,7 @@ class EvalSettings:
     pr_mart: MartSettings = field(default_factory=lambda: MartSettings(pre_recognition=True))
     weights: str = ""
     basis: str = "point"
+    supersample: int = 1
     device: str = "cpu"
     seed: int = 0
 
@@ -62,6 +63,8 @@ class EvalSettings:
         bad = [m for m in self.methods if m not in METHODS]
         if bad or not self.methods:
             raise ValueError(f"methods must be among {', '.join(METHODS)} (got {self.methods})")
+        if not (isinstance(self.supersample, int) and self.supersample >= 1):
+            raise ValueError(f"supersample must be an integer >= 1 (got {self.supersample!r})")
         for mu in self.noise_levels:
             if not 0 < mu <= 1:
                 raise ValueError(f"noise levels must lie in (0, 1] (got {mu})")
@@ -134,24 +137,32 @@ def evaluate(
     grid = VoxelGrid.from_config(cfg)
     spread = ck.get("data", {}).get("spread", "trilinear")
 
-    # ---- the weight matrix ---------------------------------------------------------------
-    need_w = True  # the reprojection residual of every method needs it
-    W = None
-    if need_w:
-        wpath = Path(s.weights) if s.weights else None
-        if wpath and wpath.exists():
-            W = load_weights(wpath)
-            if W.sensor != (cam.pixels[1], cam.pixels[0]) or W.grid_shape != grid.shape:
-                raise ValueError(f"{wpath}: the weight matrix is for another camera or grid")
-            log(f"weight matrix: loaded {wpath} ({W.nnz:,} non-zeros)")
-        else:
-            log("weight matrix: building ...")
-            W = build_weights(cfg, basis=s.basis)  # type: ignore[arg-type]
-            log(
-                f"weight matrix: {W.nnz:,} non-zeros, {W.nbytes / 1e9:.2f} GB, {W.build_seconds:.1f} s"
-            )
-            if wpath:
-                W.save(wpath)
+    # ---- the weight matrices: MART's (maybe supersampled), and the config grid's for the
+    # reprojection residual of every method (the same matrix unless supersampled) ----------
+    sensor = (cam.pixels[1], cam.pixels[0])
+
+    def get_weights(k: int, path: Path | None):
+        if path and path.exists():
+            w = load_weights(path)
+            want = tuple(n * k for n in grid.shape)
+            if (w.sensor, w.grid_shape, w.supersample, w.basis) != (sensor, want, k, s.basis):
+                raise ValueError(
+                    f"{path}: the weight matrix is for another camera, grid, supersampling or "
+                    f"basis (it has {w.grid_shape} voxels, supersample {w.supersample}, "
+                    f"basis {w.basis})"
+                )
+            log(f"weight matrix: loaded {path} ({w.nnz:,} non-zeros)")
+            return w
+        log(f"weight matrix ({s.basis} basis, supersample {k}): building ...")
+        w = build_weights(cfg, basis=s.basis, supersample=k)  # type: ignore[arg-type]
+        log(f"weight matrix: {w.nnz:,} non-zeros, {w.nbytes / 1e9:.2f} GB, {w.build_seconds:.1f} s")
+        if path:
+            w.save(path)
+        return w
+
+    wpath = Path(s.weights) if s.weights else None
+    W = get_weights(s.supersample, wpath)
+    W_res = W if s.supersample == 1 else get_weights(1, None)
     op = MartOperator(W, s.device)
     net = LFDNNReconstructor(ck, device=s.device)
 
@@ -197,7 +208,7 @@ def evaluate(
             row = {
                 "condition": kind, "value": value, "id": i, "concentration_ppm": c,
                 "method": m, "seconds": sec, **sc.to_dict(), **extra,
-                "residual": reprojection_residual(W, np.maximum(vol, 0), raw),
+                "residual": reprojection_residual(W_res, np.maximum(vol, 0), raw),
             }  # fmt: skip
             rows.append(row)
             vols[m] = vol
@@ -207,7 +218,7 @@ def evaluate(
     # ---- LF-DNN across renderers -----------------------------------------------------------
     cross: list[dict] = []
     if s.cross_renderer and "lfdnn" in s.methods:
-        cross = _cross_renderer(cfg, cam, grid, spread, chosen, read, net, W, log)
+        cross = _cross_renderer(cfg, cam, grid, spread, chosen, read, net, W_res, log)
 
     # ---- quality against time: MART as its iterations grow, the LF-DNN's point -------------
     curve = _quality_curve(op, s, noise_set or next(iter(chosen.values())), read, grid, spread)
@@ -409,7 +420,8 @@ def _markdown(rep: dict) -> str:
     row("Reconstruction / image", [_fmt(t["seconds_per_image"][m], 2) + " s" for m in ms])
     row("Total for 100 image pairs", [_fmt(t["total_100_pairs_s"][m] / 3600, 3) + " h" for m in ms])
     w = rep["weights"]
-    L += ["", f"Weight matrix: {w['basis']} basis, {w['voxels']:,} voxels, {w['nnz']:,} non-zeros "
+    L += ["", f"Weight matrix: {w['basis']} basis, supersample {w['supersample']}, "
+          f"{w['voxels']:,} voxels, {w['nnz']:,} non-zeros "
           f"({w['nnz_per_voxel']:.0f} per voxel), {w['bytes'] / 1e9:.2f} GB as MART holds it.", ""]  # fmt: skip
     L += ["Figures: `fig11.png` (the panels of paper Fig. 11), `slices.png` (x-z maximum "
           "projections, Fig. 3/10), `quality_time.png`.", ""]  # fmt: skip

@@ -20,9 +20,14 @@ of W. One iteration sweeps every block once. ``f`` = ``floor`` x max(I) keeps a 
 
 **PR-MART** first runs the line-of-sight pre-recognition: every voxel whose footprint meets a
 dark pixel is set to 0 (and stays 0 under the multiplicative update); dark = not above
-``pr_threshold`` x max(I) after the lit pixels are dilated by ``pr_dilate_px`` pixels (a
+the threshold after the lit pixels are dilated by ``pr_dilate_px`` pixels (a
 particle inside a voxel but off its centre lights pixels next to the voxel's point-basis
-footprint, which a strict test would call dark), then MART.
+footprint, which a strict test would call dark), then MART. The threshold is ``pr_threshold`` x
+max(I), or by default (``pr_threshold=None``) estimated from the image: the median plus 3
+robust standard deviations (1.4826 MAD) of its pixels, which are mostly background. For a
+noise-free image that is 0 (only exactly dark pixels are dark); for the paper's noise
+N(mu, mu^2) it is ~4 mu, above ~99.9 % of the background. The same rule needs no knowledge of
+the noise, so it works on real images.
 
 **Initialisation**: ``"uniform"`` (every voxel the same, the total projected flux equal to the
 image's) or ``"mlos"`` (multiplicative line of sight: the weighted geometric mean of the pixels a
@@ -59,7 +64,7 @@ class MartSettings:
     floor: float = 0.03
     init: str = "uniform"
     pre_recognition: bool = False
-    pr_threshold: float = 0.0
+    pr_threshold: float | None = None
     pr_dilate_px: int = 6
 
     def __post_init__(self) -> None:
@@ -71,7 +76,7 @@ class MartSettings:
             raise ValueError(f"floor must lie in (0, 1) (got {self.floor})")
         if self.init not in INITS:
             raise ValueError(f"init must be one of {', '.join(INITS)} (got {self.init!r})")
-        if not 0.0 <= float(self.pr_threshold) < 1.0:
+        if self.pr_threshold is not None and not 0.0 <= float(self.pr_threshold) < 1.0:
             raise ValueError(f"pr_threshold must lie in [0, 1) (got {self.pr_threshold})")
         if not (isinstance(self.pr_dilate_px, int) and self.pr_dilate_px >= 0):
             raise ValueError(f"pr_dilate_px must be an integer >= 0 (got {self.pr_dilate_px!r})")
@@ -83,7 +88,8 @@ class MartSettings:
 @dataclass
 class MartResult:
     """A reconstruction: ``volume`` (nz, ny, nx) float32; ``seconds`` of each stage
-    (``pre_recognition``, ``init``, ``iterations``); ``residual``: relative L1 reprojection
+    (``pre_recognition``, ``init``, ``iterations``); the volume is on the config's grid (summed
+    from W's finer grid when W is supersampled); ``residual``: relative L1 reprojection
     residual ``|W E - I|_1 / |I|_1`` after each iteration (when tracked); ``kept_voxels``: voxels
     left by the pre-recognition (all without it)."""
 
@@ -160,12 +166,23 @@ class MartOperator:
             out += bwd @ v[r0:r1]
         return out
 
-    def dark_voxels(self, image: np.ndarray, threshold: float, dilate_px: int) -> torch.Tensor:
+    @staticmethod
+    def dark_level(image: np.ndarray, threshold: float | None = None) -> float:
+        """The level at or below which a pixel is dark (module docstring)."""
+        img = np.asarray(image, dtype=np.float64)
+        if threshold is not None:
+            return float(threshold) * float(img.max())
+        med = float(np.median(img))
+        return med + 3.0 * 1.4826 * float(np.median(np.abs(img - med)))
+
+    def dark_voxels(
+        self, image: np.ndarray, threshold: float | None, dilate_px: int
+    ) -> torch.Tensor:
         """(nv,) bool: voxels whose footprint meets a dark pixel (the pre-recognition)."""
         from scipy import ndimage
 
         img = np.asarray(image, dtype=np.float64)
-        lit = img > threshold * float(img.max()) if img.max() > 0 else np.zeros(img.shape, bool)
+        lit = img > self.dark_level(img, threshold)
         if dilate_px:
             lit = ndimage.binary_dilation(
                 lit, structure=np.ones((3, 3), bool), iterations=dilate_px
@@ -194,10 +211,11 @@ class MartOperator:
         I_np = w.rows_of(full)
         seconds = {"pre_recognition": 0.0, "init": 0.0, "iterations": 0.0}
         nz, ny, nx = w.grid_shape
+        cz, cy, cx = w.coarse_shape
         img_t = torch.from_numpy(I_np).to(self.device)
         peak = float(I_np.max()) if I_np.size else 0.0
         if peak <= 0:
-            return MartResult(np.zeros((nz, ny, nx), np.float32), seconds, [], 0)
+            return MartResult(np.zeros((cz, cy, cx), np.float32), seconds, [], 0)
         fl = s.floor * peak
         logI = torch.log(torch.clamp(img_t, min=fl))
 
@@ -234,8 +252,9 @@ class MartOperator:
             if track_residual:
                 residual.append(float((self.project(E) - img_t).abs().sum()) / norm)
             if callback is not None:
-                callback(it + 1, E.reshape(nz, ny, nx).cpu().numpy(), self.total(seconds))
-        vol = E.reshape(nz, ny, nx).cpu().numpy().astype(np.float32)
+                fine = E.reshape(nz, ny, nx).cpu().numpy()
+                callback(it + 1, w.coarsen(fine), self.total(seconds))
+        vol = w.coarsen(E.reshape(nz, ny, nx).cpu().numpy()).astype(np.float32)
         kept = int(w.n_voxels - (int(kill.sum()) if kill is not None else 0))
         return MartResult(vol, seconds, residual, kept)
 

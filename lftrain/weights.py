@@ -49,7 +49,7 @@ __all__ = ["WeightMatrix", "build_weights", "pixel_views", "load_weights", "BASE
 
 Basis = Literal["point", "box"]
 BASES = ("point", "box")
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 
 def pixel_views(cam: Camera) -> np.ndarray:
@@ -79,7 +79,8 @@ class WeightMatrix:
 
     Attributes:
         sensor: (rows, cols) of the raw image.
-        grid_shape: (nz, ny, nx) of the voxel grid.
+        grid_shape: (nz, ny, nx) of the voxel grid W is built on (the config's grid refined
+            ``supersample`` times per axis).
         basis: ``"point"`` or ``"box"``.
         pixel: (R,) int64 flat sensor index of each kept row, grouped by block.
         block_ptr: (B + 1,) int64: block b is rows ``block_ptr[b]:block_ptr[b + 1]``.
@@ -96,6 +97,22 @@ class WeightMatrix:
     indices: np.ndarray
     data: np.ndarray
     build_seconds: float = 0.0
+    supersample: int = 1
+
+    @property
+    def coarse_shape(self) -> tuple[int, int, int]:
+        """(nz, ny, nx) of the config's voxel grid (volumes are reported on it)."""
+        k = self.supersample
+        nz, ny, nx = self.grid_shape
+        return (nz // k, ny // k, nx // k)
+
+    def coarsen(self, volume: np.ndarray) -> np.ndarray:
+        """A volume on W's grid summed onto the config's grid (k^3 fine voxels per voxel)."""
+        k = self.supersample
+        if k == 1:
+            return volume
+        nz, ny, nx = self.coarse_shape
+        return volume.reshape(nz, k, ny, k, nx, k).sum(axis=(1, 3, 5))
 
     @property
     def n_voxels(self) -> int:
@@ -155,6 +172,7 @@ class WeightMatrix:
             "nnz_per_voxel": self.nnz / max(1, self.n_voxels),
             "bytes": self.nbytes,
             "build_seconds": self.build_seconds,
+            "supersample": self.supersample,
         }
 
     def save(self, path: str | Path) -> None:
@@ -167,6 +185,7 @@ class WeightMatrix:
                 version=FORMAT_VERSION,
                 sensor=np.array(self.sensor),
                 grid_shape=np.array(self.grid_shape),
+                supersample=self.supersample,
                 basis=np.array(self.basis),
                 pixel=self.pixel,
                 block_ptr=self.block_ptr,
@@ -192,6 +211,7 @@ def load_weights(path: str | Path) -> WeightMatrix:
                 indptr=z["indptr"],
                 indices=z["indices"],
                 data=z["data"],
+                supersample=int(z["supersample"]),
             )
     except (OSError, KeyError, ValueError) as exc:
         raise ValueError(f"{path}: not a weight matrix file ({exc})") from exc
@@ -224,6 +244,7 @@ def build_weights(
     *,
     basis: Basis = "point",
     box_samples: int = 2,
+    supersample: int = 1,
     chunk: int = 1024,
     threads: int | None = None,
     progress: Callable[[int], None] | None = None,
@@ -234,6 +255,10 @@ def build_weights(
         cfg: the config (camera and voxel grid).
         basis: ``"point"`` or ``"box"`` (module docstring).
         box_samples: sub-cubes per axis of the ``"box"`` basis.
+        supersample: build W on the config's voxel grid refined k times per axis (k^3 times
+            the voxels and non-zeros); :class:`lftrain.mart.MartOperator` then returns volumes
+            summed back onto the config's grid. The sharp images of particles smaller than a
+            voxel fit a finer grid far better (``docs/mart.md``).
         chunk: voxels per batch of the tracer (bounds memory: ~1 MB per voxel in flight).
         threads: worker threads (numpy releases the GIL); default: the CPUs (at most 8).
         progress: called with the number of voxels finished after each chunk.
@@ -246,11 +271,14 @@ def build_weights(
 
     if basis not in BASES:
         raise ValueError(f"basis must be one of {', '.join(BASES)} (got {basis!r})")
+    if not (isinstance(supersample, int) and supersample >= 1):
+        raise ValueError(f"supersample must be an integer >= 1 (got {supersample!r})")
     if box_samples < 1:
         raise ValueError(f"box_samples must be >= 1 (got {box_samples})")
     t0 = time.perf_counter()
     cam = Camera.from_config(cfg)
     grid = VoxelGrid.from_config(cfg)
+    grid = VoxelGrid(grid.size, grid.voxel / supersample)
     cols, rows = cam.pixels
     n_vox = int(np.prod(grid.shape))
     view = pixel_views(cam).reshape(-1)
@@ -319,6 +347,7 @@ def build_weights(
         sensor=(rows, cols),
         grid_shape=grid.shape,
         basis=basis,
+        supersample=supersample,
         pixel=kept,
         block_ptr=block_ptr,
         indptr=indptr,

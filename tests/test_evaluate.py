@@ -53,6 +53,15 @@ def test_evaluate_writes_report_tables_and_figures(tiny_run, tiny_shards, tmp_pa
     rep2 = json.loads((out / "report.json").read_text())
     assert {r["method"] for r in rep2["results"]} == {"mart"}
     assert rep2["weights"]["build_seconds"] == 0.0
+    # MART on a supersampled grid; a saved matrix of another grid is refused, naming the file
+    args = ["evaluate", "--run", str(tiny_run), "--data", str(tiny_shards), "--out", str(out),
+            "--per-c", "1", "--noise", "", "--no-cross-renderer", "--methods", "mart,pr-mart",
+            "--curve-iterations", "1", "--supersample", "2"]  # fmt: skip
+    assert main([*args, "--weights", str(tmp_path / "w.npz")]) == 2
+    assert main(args) == 0
+    rep3 = json.loads((out / "report.json").read_text())
+    assert rep3["weights"]["supersample"] == 2 and rep3["weights"]["voxels"] == 8 * 71 * 25
+    assert all(0 <= r["q"] <= 1 for r in rep3["results"])
 
 
 @pytest.mark.parametrize(

@@ -180,3 +180,36 @@ def test_cuda_matches_cpu(W, op, tiny_cfg):  # pragma: no cover - needs a GPU
     a = op.reconstruct(img, MartSettings(pre_recognition=True)).volume
     b = MartOperator(W, "cuda").reconstruct(img, MartSettings(pre_recognition=True)).volume
     assert np.abs(a - b).max() < 1e-4 * a.max()
+
+
+def test_the_dark_level_sits_above_the_noise_and_is_zero_without_it(tiny_cfg, tiny_cam):
+    from lfsim.noise import gaussian_noise
+    from lfsim.particles import generate_particles
+
+    img, _ = render_image(tiny_cam, generate_particles(tiny_cfg, 0.6, 2))
+    img = (img / img.max()).astype(np.float32)
+    assert MartOperator.dark_level(img) == 0.0
+    noisy = gaussian_noise(img, 0.02, np.random.default_rng(0))
+    level = MartOperator.dark_level(noisy)
+    assert 0.06 < level < 0.12  # ~4 mu: the background is N(mu, mu^2)
+    background = noisy[img == 0]
+    assert (background > level).mean() < 0.005
+    assert MartOperator.dark_level(img, 0.1) == pytest.approx(0.1)
+
+
+def test_supersampled_matrix_returns_volumes_on_the_config_grid(tiny_cfg):
+    grid = VoxelGrid.from_config(tiny_cfg)
+    W2 = build_weights(tiny_cfg, supersample=2)
+    assert W2.grid_shape == tuple(2 * n for n in grid.shape) and W2.coarse_shape == grid.shape
+    assert np.allclose(np.asarray(W2.csr().sum(axis=0)).ravel(), 1.0, atol=1e-5)
+    fine = np.zeros(W2.grid_shape, np.float32)
+    fine[2 * 50 + 1, 2 * 3, 2 * 1 + 1] = 1.0  # in coarse voxel (50, 3, 1)
+    img = W2.project(fine)
+    r = MartOperator(W2).reconstruct(
+        img / img.max(), MartSettings(iterations=10, pre_recognition=True)
+    )
+    assert r.volume.shape == grid.shape
+    assert np.unravel_index(np.argmax(r.volume), grid.shape) == (50, 3, 1)
+    assert W2.coarsen(fine).sum() == 1.0
+    with pytest.raises(ValueError, match="supersample"):
+        build_weights(tiny_cfg, supersample=0)
