@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -299,40 +300,63 @@ def build_weights(
         val = np.bincount(inv, weights=c.value[on]).astype(np.float32)
         v, pix = np.divmod(key, rows * cols)
         keep = val > 0
-        return pix[keep], v[keep].astype(np.int32), val[keep]
+        # pixels as int32 (a sensor has < 2^31 of them); per voxel of the chunk, its count
+        return (
+            pix[keep].astype(np.int32),
+            np.bincount(v[keep] - start, minlength=vox.size),
+            val[keep],
+        )
 
+    # Memory: only the pixel (int32) and value (float32) of each entry are kept while tracing,
+    # with at most 2 chunks per thread in flight; the rest is counts and masks of the sensor.
+    # The chunks come in voxel order and, within a voxel, in pixel order: a CSC matrix, whose
+    # conversion to CSR (scipy's counting sort) costs only the output. Peak: ~3x the matrix.
     starts = list(range(0, n_vox, chunk))
-    pix_parts, vox_parts, val_parts = [], [], []
+    pix_parts: list[np.ndarray] = []
+    val_parts: list[np.ndarray] = []
+    counts = np.zeros(n_vox, dtype=np.int64)
+    seen = np.zeros(rows * cols, dtype=bool)
     with ThreadPoolExecutor(max_workers=threads) as pool:
-        for start, (p, v, w) in zip(starts, pool.map(work, starts), strict=True):
-            pix_parts.append(p.astype(np.int32))
-            vox_parts.append(v)
+        pending: deque = deque()
+        todo = iter(starts)
+        for start in todo:
+            pending.append((start, pool.submit(work, start)))
+            if len(pending) >= 2 * threads:
+                break
+        while pending:
+            start, fut = pending.popleft()
+            nxt = next(todo, None)
+            if nxt is not None:
+                pending.append((nxt, pool.submit(work, nxt)))
+            p, cnt, w = fut.result()
+            pix_parts.append(p)
             val_parts.append(w)
+            counts[start : start + cnt.size] = cnt
+            seen[p] = True
             if progress:
-                progress(min(chunk, n_vox - start))
+                progress(cnt.size)
+    nnz = int(counts.sum())
+    # int32 offsets while they fit: scipy would otherwise copy the int32 row indices to int64
+    ptr_t = np.int32 if nnz < np.iinfo(np.int32).max else np.int64
+    col_ptr = np.zeros(n_vox + 1, dtype=ptr_t)
+    np.cumsum(counts, out=col_ptr[1:])
+
+    # rows: the pixels any voxel reaches, grouped by view, in sensor order inside a view
+    kept = np.nonzero(seen)[0]
+    kept = kept[np.argsort(view[kept], kind="stable")]
+    row_of = np.full(rows * cols, -1, dtype=np.int32)
+    row_of[kept] = np.arange(kept.size, dtype=np.int32)
+    for k, part in enumerate(pix_parts):  # pixel -> row, in place, part by part
+        pix_parts[k] = row_of[part]
+    del row_of
 
     def cat(parts: list, dtype) -> np.ndarray:
         out = np.concatenate(parts) if parts else np.zeros(0, dtype)
         parts.clear()
         return out
 
-    # The chunks come in voxel order and, within a voxel, in pixel order: a CSC matrix. scipy's
-    # CSC -> CSR conversion (a counting sort) then costs only the output's memory, which keeps
-    # the paper-scale build (~0.6 G non-zeros) within ~2.5x the matrix's own size.
-    pix = cat(pix_parts, np.int32)
-    # int32 offsets while they fit: scipy would otherwise copy the int32 row indices to int64
-    ptr_t = np.int32 if pix.size < np.iinfo(np.int32).max else np.int64
-    col_ptr = np.zeros(n_vox + 1, dtype=ptr_t)
-    np.cumsum(np.bincount(cat(vox_parts, np.int32), minlength=n_vox), out=col_ptr[1:])
+    r = cat(pix_parts, np.int32)
     val = cat(val_parts, np.float32)
-
-    # rows: the pixels any voxel reaches, grouped by view, in sensor order inside a view
-    kept = np.unique(pix).astype(np.int64)
-    kept = kept[np.argsort(view[kept], kind="stable")]
-    row_of = np.full(rows * cols, -1, dtype=np.int32)
-    row_of[kept] = np.arange(kept.size, dtype=np.int32)
-    r = row_of[pix]
-    del pix, row_of
     import scipy.sparse as sp
 
     csr = sp.csc_matrix((val, r, col_ptr), shape=(kept.size, n_vox)).tocsr()
