@@ -45,6 +45,17 @@ def _peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # kB on Linux
 
 
+def _rss_gb() -> float:
+    """Current resident size (GB), from /proc (0 where there is none)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1e6
+    except OSError:  # pragma: no cover
+        pass
+    return 0.0
+
+
 def _copy_bandwidth_gbs(n: int = 1 << 27) -> float:
     a = np.ones(n, dtype=np.float32)
     b = np.empty_like(a)
@@ -72,7 +83,9 @@ def main(argv: list[str] | None = None) -> int:
           f"non-zeros ({st['nnz_per_voxel']:.0f}/voxel), {st['bytes'] / 1e9:.2f} GB; peak RSS "
           f"{rss_build:.1f} GB")  # fmt: skip
     op = MartOperator(W)
-    print(f"operator setup: {op.setup_seconds:.1f} s; peak RSS {_peak_rss_gb():.1f} GB")
+    rss_setup = _rss_gb()
+    print(f"operator setup: {op.setup_seconds:.1f} s; peak RSS {_peak_rss_gb():.1f} GB, "
+          f"now {rss_setup:.1f} GB")  # fmt: skip
     cam = Camera.from_config(cfg)
     img, _ = render_image(cam, generate_particles(cfg, 0.5, 7))
     img /= img.max()
@@ -91,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         f"numpy copy in the same run: {bw:.1f} GB/s (ratio {streamed / it / 1e9 / bw:.2f})"
     )
     out = {"machine": machine_name(), "config": cfg.name, "weights": st,
-           "peak_rss_gb": _peak_rss_gb(), "setup_s": op.setup_seconds, "seconds": res,
+           "peak_rss_gb": _peak_rss_gb(), "rss_after_setup_gb": rss_setup, "setup_s": op.setup_seconds, "seconds": res,
            "iteration_s": it, "streamed_gb": streamed / 1e9, "copy_gbs": bw}  # fmt: skip
     print("the ground truth's own reprojection residual through W (how far from the image the "
           "best point-basis volume can be):")  # fmt: skip

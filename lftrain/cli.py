@@ -1,5 +1,5 @@
 """Command line: ``python -m lftrain {decode,calibrate,split} ...`` (and the training stage's
-``fit``, ``reconstruct``: :mod:`lftrain.cli_train`).
+``fit``, ``reconstruct``, ``evaluate``: :mod:`lftrain.cli_train`).
 
 Subcommands are thin: parse, call the library, report. Bad input (a config, a file, an argument)
 exits with status 2 and a message naming the file and the field; nothing is written then.
@@ -202,8 +202,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m lftrain",
         description="Decode raw light-field images, calibrate sub-image centres, prepare "
-        "datasets, train the LF-DNN and reconstruct particle volumes (docs/decode.md, "
-        "docs/model.md).",
+        "datasets, train the LF-DNN, reconstruct particle volumes and evaluate them against "
+        "MART / PR-MART (docs/decode.md, docs/model.md, docs/mart.md).",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 

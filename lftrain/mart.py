@@ -48,7 +48,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
-from lftrain.weights import WeightMatrix
+from lftrain.weights import WeightMatrix, release_freed_memory
 
 __all__ = ["MartSettings", "MartOperator", "MartResult", "INITS"]
 
@@ -146,6 +146,7 @@ class MartOperator:
             self.blocks.append((r0, r1, fwd, bwd, den.to(self.device)))
             del t
         self.colsum = torch.from_numpy(colsum.astype(np.float32)).to(self.device)
+        release_freed_memory()
         self.setup_seconds = time.perf_counter() - t0
 
     def _sync(self) -> None:

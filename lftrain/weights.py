@@ -218,6 +218,20 @@ def load_weights(path: str | Path) -> WeightMatrix:
         raise ValueError(f"{path}: not a weight matrix file ({exc})") from exc
 
 
+def release_freed_memory() -> None:
+    """Hand freed heap memory back to the OS (glibc ``malloc_trim``; a no-op elsewhere).
+
+    The build frees thousands of chunk-sized arrays; glibc keeps much of that memory in its heap,
+    so the process's resident size would stay GBs above what it holds at paper scale."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # pragma: no cover - not glibc
+        pass
+
+
 def _sources(cfg: Config, grid: VoxelGrid, voxels: np.ndarray, basis: str, s: int) -> np.ndarray:
     """Particle table (len(voxels) * n_sub, 5) of the basis sources of the given flat voxels."""
     nz, ny, nx = grid.shape
@@ -367,6 +381,7 @@ def build_weights(
     data = csr.data.astype(np.float32, copy=False)
     del csr
     block_ptr = np.searchsorted(view[kept], np.arange(n_blocks + 1), side="left").astype(np.int64)
+    release_freed_memory()
     return WeightMatrix(
         sensor=(rows, cols),
         grid_shape=grid.shape,
