@@ -119,7 +119,6 @@ def evaluate(
 
     s = settings or EvalSettings()
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     ck = load_run_checkpoint(run)
     config_toml, samples = _test_samples(
@@ -228,8 +227,12 @@ def evaluate(
     report = _report(
         s, cfg, W, op, ck, run, data, rows, cross, curve, time.perf_counter() - t_start
     )
-    (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
-    (out / "report.md").write_text(_markdown(report))
+    from lfsim.io import atomic_output
+
+    for name, text in (("report.json", json.dumps(report, indent=1, default=float)),
+                       ("report.md", _markdown(report))):  # fmt: skip
+        with atomic_output(out / name) as tmp:
+            Path(tmp).write_text(text)
     _figures(out, report, examples.get("slices"), grid)
     log(f"wrote {out / 'report.json'}, {out / 'report.md'} and figures")
     return report

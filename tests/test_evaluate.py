@@ -82,3 +82,4 @@ def test_evaluate_names_a_missing_run(tiny_shards, tmp_path, capsys):
                "--out", str(tmp_path / "r")])  # fmt: skip
     assert rc == 2
     assert "none" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()  # nothing half-written
