@@ -220,7 +220,7 @@ def evaluate(
         cross = _cross_renderer(cfg, cam, grid, spread, chosen, read, net, W_res, log)
 
     # ---- quality against time: MART as its iterations grow, the LF-DNN's point -------------
-    curve = _quality_curve(op, s, noise_set or next(iter(chosen.values())), read, grid, spread)
+    curve = _quality_curve(op, s, noise_set or next(iter(chosen.values())), read, grid, spread, net)
     for r in readers.values():
         r.close()
 
@@ -270,7 +270,7 @@ def _cross_renderer(cfg, cam, grid, spread, chosen, read, net, W, log) -> list[d
     return rows
 
 
-def _quality_curve(op, s, smps, read, grid, spread) -> dict:
+def _quality_curve(op, s, smps, read, grid, spread, net) -> dict:
     from lftrain.metrics import quality
     from lftrain.targets import voxelize
 
@@ -287,6 +287,9 @@ def _quality_curve(op, s, smps, read, grid, spread) -> dict:
 
         op.reconstruct(smp.raw, st, callback=keep)
         curve[name] = [{"iterations": a, "seconds": b, "q": q} for a, b, q in pts]
+    if "lfdnn" in s.methods:
+        r = net(smp.raw)
+        curve["lfdnn"] = {"seconds": r.seconds, "q": quality(np.maximum(r.volume, 0), tgt)}
     return curve
 
 
@@ -425,7 +428,9 @@ def _markdown(rep: dict) -> str:
     w = rep["weights"]
     L += ["", f"Weight matrix: {w['basis']} basis, supersample {w['supersample']}, "
           f"{w['voxels']:,} voxels, {w['nnz']:,} non-zeros "
-          f"({w['nnz_per_voxel']:.0f} per voxel), {w['bytes'] / 1e9:.2f} GB as MART holds it.", ""]  # fmt: skip
+          f"({w['nnz_per_voxel']:.0f} per voxel), {w['bytes'] / 1e9:.2f} GB as MART holds it"
+          + (f"; loaded from `{w['loaded_from']}` (its build time is the one recorded in the file)."
+             if w.get("loaded_from") else "."), ""]  # fmt: skip
     L += ["Figures: `fig11.png` (the panels of paper Fig. 11), `slices.png` (x-z maximum "
           "projections, Fig. 3/10), `quality_time.png`.", ""]  # fmt: skip
     return "\n".join(L)
@@ -436,6 +441,7 @@ def _figures(out: Path, rep: dict, example, grid) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
 
     res = rep["results"]
     methods = [m for m in METHODS if any(r["method"] == m for r in res)]
@@ -490,13 +496,15 @@ def _figures(out: Path, rep: dict, example, grid) -> None:
                 "o-",
                 label=f"{LABELS[m]} (1..{len(pts)} it.)",
             )
-    lf = [r for r in res if r["method"] == "lfdnn" and r["condition"] == "C"]
-    if lf:
-        ax.plot([_mean(lf, "seconds")], [_mean(lf, "q")], "*", ms=14, label="LF-DNN (mean over C)")
+    if curve.get("lfdnn"):
+        ax.plot([curve["lfdnn"]["seconds"]], [curve["lfdnn"]["q"]], "*", ms=14, label="LF-DNN")
     ax.set_xscale("log")
+    ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("seconds per image")
     ax.set_ylabel("Q")
-    ax.set_title(f"quality against time, C = {curve['concentration_ppm']:g} ppm")
+    ax.set_title(
+        f"quality against time, sample {curve['id']}, C = {curve['concentration_ppm']:g} ppm"
+    )
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()

@@ -86,7 +86,9 @@ class WeightMatrix:
         pixel: (R,) int64 flat sensor index of each kept row, grouped by block.
         block_ptr: (B + 1,) int64: block b is rows ``block_ptr[b]:block_ptr[b + 1]``.
         indptr: (R + 1,) int64, indices (nnz,) int32 voxel, data (nnz,) float32: the CSR rows.
-        build_seconds: wall time of :func:`build_weights` (0 when loaded).
+        build_seconds: wall time of :func:`build_weights` (kept in the file when saved).
+        supersample: the refinement of the config's voxel grid W is built on.
+        loaded_from: the file it was read from ("" when built here).
     """
 
     sensor: tuple[int, int]
@@ -99,6 +101,7 @@ class WeightMatrix:
     data: np.ndarray
     build_seconds: float = 0.0
     supersample: int = 1
+    loaded_from: str = ""
 
     @property
     def coarse_shape(self) -> tuple[int, int, int]:
@@ -174,6 +177,7 @@ class WeightMatrix:
             "bytes": self.nbytes,
             "build_seconds": self.build_seconds,
             "supersample": self.supersample,
+            "loaded_from": self.loaded_from,
         }
 
     def save(self, path: str | Path) -> None:
@@ -187,6 +191,7 @@ class WeightMatrix:
                 sensor=np.array(self.sensor),
                 grid_shape=np.array(self.grid_shape),
                 supersample=self.supersample,
+                build_seconds=self.build_seconds,
                 basis=np.array(self.basis),
                 pixel=self.pixel,
                 block_ptr=self.block_ptr,
@@ -213,6 +218,8 @@ def load_weights(path: str | Path) -> WeightMatrix:
                 indices=z["indices"],
                 data=z["data"],
                 supersample=int(z["supersample"]),
+                build_seconds=float(z["build_seconds"]) if "build_seconds" in z else 0.0,
+                loaded_from=str(path),
             )
     except (OSError, KeyError, ValueError) as exc:
         raise ValueError(f"{path}: not a weight matrix file ({exc})") from exc

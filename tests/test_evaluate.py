@@ -52,7 +52,8 @@ def test_evaluate_writes_report_tables_and_figures(tiny_run, tiny_shards, tmp_pa
     assert rc == 0
     rep2 = json.loads((out / "report.json").read_text())
     assert {r["method"] for r in rep2["results"]} == {"mart"}
-    assert rep2["weights"]["build_seconds"] == 0.0
+    assert rep2["weights"]["loaded_from"] == str(tmp_path / "w.npz")
+    assert rep2["weights"]["build_seconds"] == rep["weights"]["build_seconds"] > 0
     # MART on a supersampled grid; a saved matrix of another grid is refused, naming the file
     args = ["evaluate", "--run", str(tiny_run), "--data", str(tiny_shards), "--out", str(out),
             "--per-c", "1", "--noise", "", "--no-cross-renderer", "--methods", "mart,pr-mart",

@@ -82,6 +82,7 @@ def test_save_and_load_round_trip(W, tmp_path):
     W.save(tmp_path / "w.npz")
     back = load_weights(tmp_path / "w.npz")
     assert back.grid_shape == W.grid_shape and back.sensor == W.sensor
+    assert back.build_seconds == W.build_seconds and back.loaded_from == str(tmp_path / "w.npz")
     assert np.array_equal(back.data, W.data) and np.array_equal(back.indices, W.indices)
     (tmp_path / "bad.npz").write_bytes(b"not a matrix")
     with pytest.raises(ValueError, match="bad.npz"):
