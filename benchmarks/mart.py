@@ -13,7 +13,9 @@ in <= 10 min and held in <= 16 GB, 5 MART iterations in <= 2 min on the 2-core C
 
 4. with ``--sweep``: MART's quality (Q, recall, ghost rate, against the trilinear target) over a
    grid of relaxation, dark-pixel floor, PR dilation and basis, on exact images at C = 0.1, 0.5,
-   1 (3 seeds each): the measurement behind the defaults (``docs/mart.md``).
+   1 (3 seeds each): the measurement behind the defaults (``docs/mart.md``); and the block
+   update of :mod:`lftrain.mart` against a plain pixel-by-pixel loop of Elsinga's update (one
+   seed per C).
 
 Run: ``.venv/bin/python -m benchmarks.mart [--config small|paper] [--repeats 3] [--sweep]
 [--json FILE]``.
@@ -129,6 +131,7 @@ def main(argv: list[str] | None = None) -> int:
 
 SWEEP = [
     ("point", dict(relax=1.0, floor=0.01)),
+    ("point", dict(relax=0.1, floor=0.03)),
     ("point", dict(relax=1.0, floor=0.03)),
     ("point", dict(relax=0.5, floor=0.03)),
     ("point", dict(relax=0.25, floor=0.03)),
@@ -174,7 +177,40 @@ def sweep(cfg, W, op) -> list[dict]:
         rows.append(row)
         desc = ", ".join(f"{k}={v}" for k, v in kw.items())
         print(f"{basis:6} {desc:62} {row['q']:6.3f} {row['recall']:7.2f} {row['ghost_rate']:6.2f}")
+    print("\nblock update against Elsinga's pixel-by-pixel loop (defaults, seed 11):")
+    s = MartSettings()
+    for c, p, img, t in cases[::3]:
+        t0 = time.perf_counter()
+        ref = sequential_mart(W, img, s)
+        t_ref = time.perf_counter() - t0
+        a = score(ref, t, p, grid.size, grid.voxel)
+        b = score(op.reconstruct(img, s).volume, t, p, grid.size, grid.voxel)
+        rows.append({"reference_c": c, "q_loop": a.q, "q_block": b.q, "loop_s": t_ref})
+        print(
+            f"  C = {c:g}: Q loop {a.q:.3f} ({t_ref:.1f} s), block {b.q:.3f}; recall "
+            f"{a.recall:.2f} / {b.recall:.2f}; ghost rate {a.ghost_rate:.2f} / {b.ghost_rate:.2f}"
+        )
     return rows
+
+
+def sequential_mart(W, image, s: MartSettings) -> np.ndarray:
+    """Elsinga's MART as a plain loop over the pixels (the reference for the block update):
+    E_j <- E_j (max(I_i, f) / max(sum_k w_ik E_k, f))^(mu w_ij / max_k w_ik), uniform start."""
+    A = W.csr()
+    img = W.rows_of(image).astype(np.float64)
+    fl = s.floor * img.max()
+    E = np.ones(W.n_voxels)
+    E *= img.sum() / float(np.asarray(A.sum(axis=0)).ravel() @ E)
+    ip, ind, dat = A.indptr, A.indices, A.data.astype(np.float64)
+    for _ in range(s.iterations):
+        for i in range(A.shape[0]):
+            a, b = ip[i], ip[i + 1]
+            if a == b:
+                continue
+            j, w = ind[a:b], dat[a:b]
+            r = max(img[i], fl) / max(float(w @ E[j]), fl)
+            E[j] *= r ** (s.relax * w / w.max())
+    return E.reshape(W.grid_shape).astype(np.float32)
 
 
 if __name__ == "__main__":

@@ -5,16 +5,19 @@ Given the weight matrix W of paper Eq. 2 (:mod:`lftrain.weights`) and a raw imag
 
     E_j <- E_j (I_i / sum_k w_ik E_k)^(mu w_ij),
 
-applied pixel after pixel; mu is the relaxation. Here the pixels are taken a block at a time,
-one block per sub-aperture view (:func:`lftrain.weights.pixel_views`): the pixels of one view
-look along parallel, disjoint lines of sight, so a voxel meets ~1 pixel of a block and the
-block update is Elsinga's update of those pixels in one step. Within a block the exponents are
-normalised by the voxel's weight in the block,
+applied pixel after pixel, with the weights of each pixel scaled so that its largest is 1 (w in
+[0, 1], as Elsinga's line-of-sight weights; W itself is in flux units); mu is the relaxation.
+Here the pixels are taken a block at a time, one block per sub-aperture view
+(:func:`lftrain.weights.pixel_views`): the pixels of one view look along parallel, disjoint lines
+of sight, so a voxel meets ~1 pixel of a block, and the block applies the product of its pixels'
+updates with the ratios computed once for the block,
 
-    E_j <- E_j exp(mu sum_i w_ij log r_i / sum_i w_ij),   r_i = max(I_i, f) / max((W E)_i, f),
+    E_j <- E_j exp(mu sum_i w^_ij log r_i),   w^_ij = w_ij / max_k w_ik,
+    r_i = max(I_i, f) / max((W E)_i, f).
 
-so a voxel that meets one pixel gets r^mu, Elsinga's update with w = 1, whatever the flux units
-of W. One iteration sweeps every block once. ``f`` = ``floor`` x max(I) keeps a dark pixel
+On the small camera this gives the same Q as the pixel-by-pixel loop to 3 decimals
+(``benchmarks.mart``), at the speed of two sparse products per block. One iteration sweeps every
+block once. ``f`` = ``floor`` x max(I) keeps a dark pixel
 (I_i = 0, common: the geometric images of particles are sharp) from setting a voxel to exactly
 0 in one step; without it one dark pixel in a voxel's footprint would zero the voxel for good.
 
@@ -113,7 +116,8 @@ def _csr(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, shape, devic
 
 
 class MartOperator:
-    """W split into its view blocks, each as CSR and transposed CSR, on ``device``.
+    """W split into its view blocks, each as CSR and transposed CSR, on ``device``, and each
+    pixel's largest weight (Elsinga's normalisation).
 
     Memory: about :attr:`WeightMatrix.nbytes` on the device (8 bytes per non-zero, twice).
     """
@@ -125,7 +129,7 @@ class MartOperator:
         self.weights = weights
         self.device = torch.device(device)
         nv = weights.n_voxels
-        self.blocks: list[tuple[int, int, torch.Tensor, torch.Tensor, torch.Tensor]] = []
+        self.blocks: list[tuple[int, int, torch.Tensor, torch.Tensor]] = []
         bp, ptr = weights.block_ptr, weights.indptr
         colsum = np.zeros(nv, dtype=np.float64)
         for b in range(bp.size - 1):
@@ -140,12 +144,19 @@ class MartOperator:
             t = sp.csr_matrix((dat, ind, ip), shape=(r1 - r0, nv)).T.tocsr()
             t.sort_indices()
             bwd = _csr(t.indptr, t.indices, t.data, (nv, r1 - r0), self.device)
-            den_np = np.asarray(t.sum(axis=1), dtype=np.float64).ravel()
-            colsum += den_np
-            den = torch.from_numpy(np.where(den_np > 0, den_np, 1.0).astype(np.float32))
-            self.blocks.append((r0, r1, fwd, bwd, den.to(self.device)))
+            colsum += np.asarray(t.sum(axis=1), dtype=np.float64).ravel()
+            self.blocks.append((r0, r1, fwd, bwd))
             del t
         self.colsum = torch.from_numpy(colsum.astype(np.float32)).to(self.device)
+        # Elsinga's weights are w_ij / max_k w_ik (the pixel's largest weight is 1): per pixel,
+        # 1 / its largest weight, applied to log r so that W^T serves as it is
+        ptr = weights.indptr
+        nonempty = np.diff(ptr) > 0
+        rowmax = np.zeros(weights.pixel.size, dtype=np.float64)
+        if weights.nnz:
+            rowmax[nonempty] = np.maximum.reduceat(weights.data, ptr[:-1][nonempty])
+        inv = np.where(rowmax > 0, 1.0 / np.where(rowmax > 0, rowmax, 1.0), 0.0)
+        self.inv_rowmax = torch.from_numpy(inv.astype(np.float32)).to(self.device)
         release_freed_memory()
         self.setup_seconds = time.perf_counter() - t0
 
@@ -156,14 +167,14 @@ class MartOperator:
     def project(self, E: torch.Tensor) -> torch.Tensor:
         """(R,) forward projection of a flat volume (nv,) on the kept pixels."""
         out = torch.empty(self.weights.pixel.size, device=self.device)
-        for r0, r1, fwd, _, _ in self.blocks:
+        for r0, r1, fwd, _ in self.blocks:
             out[r0:r1] = fwd @ E
         return out
 
     def backproject(self, v: torch.Tensor) -> torch.Tensor:
         """(nv,) ``W^T v`` of a (R,) vector on the kept pixels."""
         out = torch.zeros(self.weights.n_voxels, device=self.device)
-        for r0, r1, _, bwd, _ in self.blocks:
+        for r0, r1, _, bwd in self.blocks:
             out += bwd @ v[r0:r1]
         return out
 
@@ -244,10 +255,10 @@ class MartOperator:
         norm = float(img_t.sum())
         for it in range(s.iterations):
             t0 = time.perf_counter()
-            for r0, r1, fwd, bwd, den in self.blocks:
+            for r0, r1, fwd, bwd in self.blocks:
                 p = fwd @ E
-                lr = logI[r0:r1] - torch.log(torch.clamp(p, min=fl))
-                E *= torch.exp((s.relax * (bwd @ lr)) / den)
+                lr = (logI[r0:r1] - torch.log(torch.clamp(p, min=fl))) * self.inv_rowmax[r0:r1]
+                E *= torch.exp(s.relax * (bwd @ lr))
             self._sync()
             seconds["iterations"] += time.perf_counter() - t0
             if track_residual:
