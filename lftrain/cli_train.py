@@ -216,7 +216,7 @@ def add_train_parsers(sub) -> None:
     p.add_argument(
         "--iterations", type=int, default=5, help="MART iterations (default 5, as the paper)"
     )
-    p.add_argument("--relax", type=float, default=0.25, help="MART relaxation mu (default 0.25)")
+    p.add_argument("--relax", type=float, default=0.1, help="MART relaxation mu (default 0.1)")
     p.add_argument(
         "--floor",
         type=float,

@@ -63,7 +63,7 @@ class MartSettings:
     """Options of :meth:`MartOperator.reconstruct` (module docstring)."""
 
     iterations: int = 5
-    relax: float = 0.25
+    relax: float = 0.1
     floor: float = 0.03
     init: str = "uniform"
     pre_recognition: bool = False
