@@ -163,7 +163,7 @@ def evaluate(
     W = get_weights(s.supersample, wpath)
     W_res = W if s.supersample == 1 else get_weights(1, None)
     op = MartOperator(W, s.device)
-    net = LFDNNReconstructor(ck, device=s.device)
+    net = LFDNNReconstructor(ck, device=s.device) if "lfdnn" in s.methods else None
 
     # ---- which samples, which conditions ---------------------------------------------------
     by_c: dict[float, list] = defaultdict(list)
