@@ -123,10 +123,30 @@ def main(argv: list[str] | None = None) -> int:
         out["truth_residual"][str(c)] = rr
         print(f"  C = {c:g}: trilinear target {rr['trilinear']:.3f}, box target {rr['box']:.3f}")
     if args.sweep:
+        out["truth_residual_supersample_2"] = truth_residual_fine(cfg, cam)
         out["sweep"] = sweep(cfg, W, op)
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
     return 0
+
+
+def truth_residual_fine(cfg, cam) -> dict:
+    """The truth's residual through W built on the grid refined twice per axis (the target on
+    that grid too): how much of the mismatch the 0.1 mm grid causes."""
+    from lftrain.mart import reprojection_residual
+    from lftrain.targets import VoxelGrid, voxelize
+
+    W2 = build_weights(cfg, supersample=2)
+    g = VoxelGrid.from_config(cfg)
+    fine = VoxelGrid(g.size, g.voxel / 2)
+    res = {}
+    print("the truth's residual with W on the grid refined twice (--supersample 2):")
+    for c in (0.1, 0.5, 1.0):
+        parts = generate_particles(cfg, c, 7)
+        im, _ = render_image(cam, parts)
+        res[str(c)] = reprojection_residual(W2, voxelize(parts, fine).volume, im)
+        print(f"  C = {c:g}: {res[str(c)]:.3f}")
+    return res
 
 
 SWEEP = [

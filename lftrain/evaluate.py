@@ -241,7 +241,7 @@ def evaluate(
 def _cross_renderer(cfg, cam, grid, spread, chosen, read, net, W, log) -> list[dict]:
     from lfsim.render import normalise, render_analytic, render_mitsuba
     from lfsim.scene import load_scene
-    from lftrain.metrics import score
+    from lftrain.metrics import quality, score
     from lftrain.targets import voxelize
 
     scene = None
@@ -260,13 +260,21 @@ def _cross_renderer(cfg, cam, grid, spread, chosen, read, net, W, log) -> list[d
             else:
                 other = render_analytic(cam, parts).image
                 other_name = "analytic"
-            for name, raw in ((smp.renderer, smp.raw), (other_name, normalise(other)[0])):
+            other = normalise(other)[0]
+            base = np.abs(smp.raw.astype(np.float64)).sum()
+            image_l1 = float(np.abs(other - smp.raw).sum() / base) if base > 0 else 0.0
+            vols = []
+            for name, raw in ((smp.renderer, smp.raw), (other_name, other)):
                 r = net(raw.astype(np.float32))
-                sc = score(np.maximum(r.volume, 0), tgt, parts, grid.size, grid.voxel)
+                vols.append(np.maximum(r.volume, 0))
+                sc = score(vols[-1], tgt, parts, grid.size, grid.voxel)
                 rows.append(
                     {"renderer": name, "id": i, "concentration_ppm": c, **sc.to_dict(),
-                     "residual": reprojection_residual(W, np.maximum(r.volume, 0), raw)}
+                     "residual": reprojection_residual(W, vols[-1], raw)}
                 )  # fmt: skip
+            # how far the other renderer moves the image and the network's volume
+            rows[-1]["image_l1_vs_stored"] = image_l1
+            rows[-1]["volume_q_vs_stored"] = quality(vols[1], vols[0])
     return rows
 
 
@@ -314,7 +322,10 @@ def _report(s, cfg, W, op, ck, run, data, rows, cross, curve, wall) -> dict:
             {
                 "renderer": name,
                 "samples": len(rs),
-                **{k: _mean(rs, k) for k in (*METRICS, "residual")},
+                **{
+                    k: _mean(rs, k)
+                    for k in (*METRICS, "residual", "image_l1_vs_stored", "volume_q_vs_stored")
+                },
             }
         )
     per_image = {m: _mean([r for r in rows if r["method"] == m], "seconds") for m in s.methods}
@@ -399,6 +410,14 @@ def _markdown(rep: dict) -> str:
                 f"| {r['renderer']} | {r['samples']} | {_fmt(r['q'])} | {_fmt(r['recall'], 2)} | "
                 f"{_fmt(r['ghost_rate'], 2)} | {_fmt(r['precision'], 2)} | {_fmt(r['residual'])} |"
             )
+        other = [
+            r for r in rep["cross_renderer"] if math.isfinite(r.get("volume_q_vs_stored", math.nan))
+        ]
+        if other:
+            o = other[0]
+            L += ["", f"The {o['renderer']} images differ from the stored ones by "
+                  f"{100 * o['image_l1_vs_stored']:.1f} % L1 (mean), and the network's volumes "
+                  f"from its volumes of the stored images by Q {o['volume_q_vs_stored']:.5f}."]  # fmt: skip
         L.append("")
     t = rep["timing"]
     ms = [m for m in METHODS if m in t["seconds_per_image"]]

@@ -34,6 +34,9 @@ def test_evaluate_writes_report_tables_and_figures(tiny_run, tiny_shards, tmp_pa
         assert 0 <= r["q"] <= 1 and r["residual"] >= 0 and r["seconds"] > 0
         assert r["samples"] >= 1
     assert {r["renderer"] for r in rep["cross_renderer"]} == {"mitsuba", "analytic"}
+    other = [r for r in rep["cross_renderer"] if r["renderer"] == "analytic"][0]
+    # the tiny shards use 1024 rays: the exact images differ by a few % L1, the volumes less
+    assert 0 < other["image_l1_vs_stored"] < 0.5 and 0.9 < other["volume_q_vs_stored"] <= 1
     assert [p["iterations"] for p in rep["quality_vs_time"]["mart"]] == [1, 2, 3]
     secs = [p["seconds"] for p in rep["quality_vs_time"]["mart"]]
     assert secs == sorted(secs)
