@@ -265,6 +265,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     if Path(args.out).is_file():
         raise _bad(f"--out {args.out} is a file, not a folder")
+    import torch
+
+    try:
+        dev = torch.device(args.device)
+    except RuntimeError:
+        raise _bad(f"--device {args.device}: not a torch device (cpu, cuda, cuda:1 ...)") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise _bad(f"--device {args.device}: no CUDA device is available here")
     try:
         noise = tuple(float(v) for v in args.noise.split(",") if v.strip())
         common = dict(

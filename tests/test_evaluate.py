@@ -71,7 +71,7 @@ def test_evaluate_writes_report_tables_and_figures(tiny_run, tiny_shards, tmp_pa
 @pytest.mark.parametrize(
     "extra, message",
     [(["--methods", "sart"], "methods"), (["--relax", "5"], "relax"),
-     (["--noise", "0.5,abc"], "could not convert")],
+     (["--noise", "0.5,abc"], "could not convert"), (["--device", "gpu7"], "--device")],
 )  # fmt: skip
 def test_evaluate_rejects_bad_options(tiny_run, tiny_shards, tmp_path, capsys, extra, message):
     rc = main(["evaluate", "--run", str(tiny_run), "--data", str(tiny_shards),
