@@ -278,7 +278,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="SPLIT.json")
     p.set_defaults(func=cmd_split)
 
-    # the training stage registers its own subcommands (fit, reconstruct)
+    # the training stage registers its own subcommands (fit, reconstruct, evaluate)
     from lftrain.cli_train import add_train_parsers
 
     add_train_parsers(sub)

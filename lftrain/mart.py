@@ -150,7 +150,6 @@ class MartOperator:
         self.colsum = torch.from_numpy(colsum.astype(np.float32)).to(self.device)
         # Elsinga's weights are w_ij / max_k w_ik (the pixel's largest weight is 1): per pixel,
         # 1 / its largest weight, applied to log r so that W^T serves as it is
-        ptr = weights.indptr
         nonempty = np.diff(ptr) > 0
         rowmax = np.zeros(weights.pixel.size, dtype=np.float64)
         if weights.nnz:

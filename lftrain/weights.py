@@ -288,7 +288,7 @@ def build_weights(
     Returns:
         :class:`WeightMatrix`. The result does not depend on ``chunk`` or ``threads``.
     """
-    from lfsim.analytic import contributions
+    from lfsim.analytic import _default_threads, contributions
     from lfsim.optics import Camera
 
     if basis not in BASES:
@@ -305,7 +305,7 @@ def build_weights(
     n_vox = int(np.prod(grid.shape))
     view = pixel_views(cam).reshape(-1)
     n_blocks = int(view.max()) + 1
-    threads = threads or max(1, min(len(__import__("os").sched_getaffinity(0)), 8))
+    threads = threads or _default_threads()
 
     def work(start: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         vox = np.arange(start, min(n_vox, start + chunk))
