@@ -16,6 +16,7 @@ Mitsuba). Every number is a mean over the samples of its condition (their count 
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import time
@@ -127,13 +128,11 @@ def evaluate(
     if not samples:
         raise ValueError(f"{data}: no {s.split} samples")
     cfg = config_from_toml(config_toml, f"{data}:config_toml")
-    ck_cfg = config_from_toml(ck["camera_toml"], "checkpoint") if ck.get("camera_toml") else cfg
-    if Camera.from_config(ck_cfg) != Camera.from_config(cfg) or VoxelGrid.from_config(
-        ck_cfg
-    ) != VoxelGrid.from_config(cfg):
-        raise ValueError(f"{run}: the run was trained on another camera or volume than {data}")
     cam = Camera.from_config(cfg)
     grid = VoxelGrid.from_config(cfg)
+    ck_cfg = config_from_toml(ck["camera_toml"], "checkpoint") if ck.get("camera_toml") else cfg
+    if Camera.from_config(ck_cfg) != cam or VoxelGrid.from_config(ck_cfg) != grid:
+        raise ValueError(f"{run}: the run was trained on another camera or volume than {data}")
     spread = ck.get("data", {}).get("spread", "trilinear")
 
     # ---- the weight matrices: MART's (maybe supersampled), and the config grid's for the
@@ -184,6 +183,9 @@ def evaluate(
 
     rows: list[dict] = []
     examples: dict[str, Any] = {}
+    # the LF-DNN on the stored images (id -> (volume, seconds)), reused by the renderer
+    # comparison and the quality-time point instead of running the network again
+    stored: dict[int, tuple[np.ndarray, float]] = {}
     for kind, value, (f, i, c) in tqdm(jobs, desc="evaluate", unit="image", disable=None):
         smp = read(f, i)
         raw = smp.raw.astype(np.float32)
@@ -197,6 +199,8 @@ def evaluate(
             if m == "lfdnn":
                 r = net(raw)
                 vol, sec, extra = r.volume, r.seconds, {}
+                if kind == "C":
+                    stored[i] = (vol, sec)
             else:
                 st = s.mart if m == "mart" else s.pr_mart
                 r = op.reconstruct(raw, st)
@@ -217,10 +221,12 @@ def evaluate(
     # ---- LF-DNN across renderers -----------------------------------------------------------
     cross: list[dict] = []
     if s.cross_renderer and "lfdnn" in s.methods:
-        cross = _cross_renderer(cfg, cam, grid, spread, chosen, read, net, W_res, log)
+        cross = _cross_renderer(cfg, cam, grid, spread, chosen, read, net, W_res, stored)
 
     # ---- quality against time: MART as its iterations grow, the LF-DNN's point -------------
-    curve = _quality_curve(op, s, noise_set or next(iter(chosen.values())), read, grid, spread, net)
+    curve = _quality_curve(
+        op, s, noise_set or next(iter(chosen.values())), read, grid, spread, stored
+    )
     for r in readers.values():
         r.close()
 
@@ -238,7 +244,7 @@ def evaluate(
     return report
 
 
-def _cross_renderer(cfg, cam, grid, spread, chosen, read, net, W, log) -> list[dict]:
+def _cross_renderer(cfg, cam, grid, spread, chosen, read, net, W, stored) -> list[dict]:
     from lfsim.render import normalise, render_analytic, render_mitsuba
     from lfsim.scene import load_scene
     from lftrain.metrics import quality, score
@@ -265,8 +271,8 @@ def _cross_renderer(cfg, cam, grid, spread, chosen, read, net, W, log) -> list[d
             image_l1 = float(np.abs(other - smp.raw).sum() / base) if base > 0 else 0.0
             vols = []
             for name, raw in ((smp.renderer, smp.raw), (other_name, other)):
-                r = net(raw.astype(np.float32))
-                vols.append(np.maximum(r.volume, 0))
+                vol = stored[i][0] if name == smp.renderer else net(raw.astype(np.float32)).volume
+                vols.append(np.maximum(vol, 0))
                 sc = score(vols[-1], tgt, parts, grid.size, grid.voxel)
                 rows.append(
                     {"renderer": name, "id": i, "concentration_ppm": c, **sc.to_dict(),
@@ -278,7 +284,7 @@ def _cross_renderer(cfg, cam, grid, spread, chosen, read, net, W, log) -> list[d
     return rows
 
 
-def _quality_curve(op, s, smps, read, grid, spread, net) -> dict:
+def _quality_curve(op, s, smps, read, grid, spread, stored) -> dict:
     from lftrain.metrics import quality
     from lftrain.targets import voxelize
 
@@ -295,9 +301,9 @@ def _quality_curve(op, s, smps, read, grid, spread, net) -> dict:
 
         op.reconstruct(smp.raw, st, callback=keep)
         curve[name] = [{"iterations": a, "seconds": b, "q": q} for a, b, q in pts]
-    if "lfdnn" in s.methods:
-        r = net(smp.raw)
-        curve["lfdnn"] = {"seconds": r.seconds, "q": quality(np.maximum(r.volume, 0), tgt)}
+    if i in stored:  # the curve's sample is the first of its C: the network has seen it
+        vol, sec = stored[i]
+        curve["lfdnn"] = {"seconds": sec, "q": quality(np.maximum(vol, 0), tgt)}
     return curve
 
 
@@ -338,11 +344,8 @@ def _report(s, cfg, W, op, ck, run, data, rows, cross, curve, wall) -> dict:
     train_s = 0.0
     log_csv = Path(run) / "log.csv" if Path(run).is_dir() else None
     if log_csv and log_csv.exists():
-        lines = log_csv.read_text().strip().splitlines()
-        head = lines[0].split(",") if lines else []
-        if "seconds" in head:
-            k = head.index("seconds")
-            train_s = float(sum(float(line.split(",")[k]) for line in lines[1:]))
+        with open(log_csv, newline="") as f:
+            train_s = float(sum(float(row.get("seconds") or 0) for row in csv.DictReader(f)))
     w_s = W.build_seconds
     timing = {
         "weight_matrix_s": w_s,
