@@ -14,15 +14,14 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import math
 import sys
-import tomllib
-import typing
 import warnings
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
+
+from lfsim.settings import ConfigError, ConfigWarning, build, internal, load_toml, positive
 
 __all__ = [
     "ConfigError",
@@ -40,31 +39,12 @@ __all__ = [
 ]
 
 
-class ConfigError(ValueError):
-    """A config that cannot be used. ``str()`` reads ``FILE: FIELD: message``."""
-
-    def __init__(self, source: str | Path | None, field_path: str, message: str):
-        self.source = str(source) if source is not None else "<config>"
-        self.field = field_path
-        self.message = message
-        super().__init__(f"{self.source}: {field_path}: {message}")
-
-
-class ConfigWarning(UserWarning):
-    """A config that works but wastes pixels or mixes light between sub-images."""
-
-
-def _positive(**kw: Any) -> Any:
-    """Field metadata: the value (or every element) must be > 0."""
-    return field(metadata={"check": "positive"}, **kw)
-
-
 @dataclass(frozen=True)
 class MainLens:
     """Thin main lens (paper Table 2)."""
 
-    focal_length_mm: float = _positive()
-    f_number: float = _positive()
+    focal_length_mm: float = positive()
+    f_number: float = positive()
     #: lateral magnification M of the focal plane onto the MLA; < 0 (real, inverted image)
     magnification: float = -1.0
 
@@ -73,19 +53,19 @@ class MainLens:
 class MLA:
     """Square microlenses on a square grid, centred on the optical axis."""
 
-    pitch_um: float = _positive()
-    focal_length_um: float = _positive()
+    pitch_um: float = positive()
+    focal_length_um: float = positive()
     #: number of lenses along x (columns) and y (rows); odd, so a lens sits on the axis
-    lenses: tuple[int, int] = _positive()
+    lenses: tuple[int, int] = positive()
 
 
 @dataclass(frozen=True)
 class Sensor:
     """Pixel grid one microlens focal length behind the MLA (unfocused plenoptic 1.0)."""
 
-    pixel_um: float = _positive()
+    pixel_um: float = positive()
     #: pixels along x (columns) and y (rows)
-    pixels: tuple[int, int] = _positive()
+    pixels: tuple[int, int] = positive()
 
 
 @dataclass(frozen=True)
@@ -93,8 +73,8 @@ class Volume:
     """Measurement volume centred on the axis and on the focal plane (z = 0)."""
 
     #: extent along x, y and z (depth)
-    size_mm: tuple[float, float, float] = _positive()
-    voxel_um: float = _positive(default=100.0)
+    size_mm: tuple[float, float, float] = positive()
+    voxel_um: float = positive(default=100.0)
 
 
 @dataclass(frozen=True)
@@ -102,7 +82,7 @@ class Particles:
     """Random tracer-particle fields (see :mod:`lfsim.particles`)."""
 
     #: seeding concentrations C (particles per microlens, ppm) a dataset cycles over
-    concentration_ppm: tuple[float, ...] = _positive(
+    concentration_ppm: tuple[float, ...] = positive(
         default=(0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
     )
     #: particle diameter (the median when log-normal); 0 only for ideal points in tests
@@ -127,100 +107,7 @@ class Config:
     particles: Particles = Particles()
     name: str = ""
     #: the file it came from (not a TOML key); used in error messages
-    source: str = field(default="", compare=False, metadata={"internal": True})
-
-
-# --------------------------------------------------------------------------------------------
-# schema-driven parsing
-
-
-def _type_name(tp: Any) -> str:
-    origin = typing.get_origin(tp)
-    if origin is Literal:
-        return " | ".join(repr(a) for a in typing.get_args(tp))
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if len(args) == 2 and args[1] is Ellipsis:
-            return f"a list of {_type_name(args[0])}"
-        plural = {float: "numbers", int: "integers", str: "strings"}.get(args[0], str(args[0]))
-        return f"a list of {len(args)} {plural}"
-    return {float: "a number", int: "an integer", str: "a string"}.get(tp, str(tp))
-
-
-def _coerce(value: Any, tp: Any, path: str, src: str) -> Any:
-    """Check ``value`` against the annotation ``tp`` and return it in canonical form."""
-    origin = typing.get_origin(tp)
-    if origin is Literal:
-        if value not in typing.get_args(tp):
-            raise ConfigError(src, path, f"must be one of {_type_name(tp)} (got {value!r})")
-        return value
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(value, list | tuple):
-            raise ConfigError(src, path, f"must be {_type_name(tp)} (got {value!r})")
-        if len(args) == 2 and args[1] is Ellipsis:
-            if len(value) == 0:
-                raise ConfigError(src, path, "must not be empty")
-            return tuple(_coerce(v, args[0], f"{path}[{i}]", src) for i, v in enumerate(value))
-        if len(value) != len(args):
-            raise ConfigError(
-                src, path, f"must be {_type_name(tp)} (got {len(value)} values: {value!r})"
-            )
-        return tuple(
-            _coerce(v, a, f"{path}[{i}]", src)
-            for i, (v, a) in enumerate(zip(value, args, strict=True))
-        )
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(src, path, f"must be a number (got {value!r})")
-        value = float(value)
-        if not math.isfinite(value):
-            raise ConfigError(src, path, f"must be finite (got {value!r})")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(src, path, f"must be an integer (got {value!r})")
-        return value
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(src, path, f"must be a string (got {value!r})")
-        return value
-    if dataclasses.is_dataclass(tp):
-        return _build(tp, value, path, src)
-    raise TypeError(f"unsupported config type {tp!r} at {path}")  # pragma: no cover
-
-
-def _check_positive(value: Any, path: str, src: str) -> None:
-    values = value if isinstance(value, tuple) else (value,)
-    for i, v in enumerate(values):
-        if not v > 0:
-            where = f"{path}[{i}]" if isinstance(value, tuple) else path
-            raise ConfigError(src, where, f"must be > 0 (got {v!r})")
-
-
-def _build(cls: type, data: Any, path: str, src: str) -> Any:
-    if not isinstance(data, dict):
-        raise ConfigError(src, path or "<root>", f"must be a table (got {data!r})")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
-    prefix = f"{path}." if path else ""
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        raise ConfigError(
-            src, prefix + unknown[0], f"unknown key (known: {', '.join(sorted(fields))})"
-        )
-    kwargs = {}
-    for name, f in fields.items():
-        fpath = prefix + name
-        if name not in data:
-            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-                raise ConfigError(src, fpath, "missing (required)")
-            continue
-        value = _coerce(data[name], hints[name], fpath, src)
-        if f.metadata.get("check") == "positive":
-            _check_positive(value, fpath, src)
-        kwargs[name] = value
-    return cls(**kwargs)
+    source: str = internal(default="")
 
 
 def _check_fields(cfg: Config, src: str) -> None:
@@ -260,7 +147,7 @@ def parse_config(data: dict[str, Any], source: str | Path | None = None) -> Conf
     from lfsim.optics import check_consistency  # optics builds on config
 
     src = str(source) if source is not None else "<config>"
-    cfg = _build(Config, data, "", src)
+    cfg = build(Config, data, src)
     cfg = dataclasses.replace(cfg, source=src)
     _check_fields(cfg, src)
     check_consistency(cfg)
@@ -280,16 +167,7 @@ def printed_warnings(prog: str) -> Iterator[None]:
 
 def load_config(path: str | Path) -> Config:
     """Read a TOML config file; see :func:`parse_config`."""
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(path, "<file>", f"cannot read: {exc.strerror or exc}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(path, "<toml>", f"invalid TOML: {exc}") from None
-    return parse_config(data, path)
+    return parse_config(load_toml(path), path)
 
 
 # --------------------------------------------------------------------------------------------
