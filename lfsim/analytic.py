@@ -13,8 +13,8 @@ same area (side d sqrt(pi) / 2), which keeps the problem separable per axis.  It
 ray's MLA crossing by ``mla_per_object`` (about -1 mm/mm), so the lens a ray passes becomes a
 *fraction* phi_k(a) that ramps linearly from 0 to 1 across each lens edge, and the pixel value is
 the integral of phi_k(a) phi_l(b) over disc ∩ rectangle: a first-moment integral, also closed form
-(:func:`disc_rect_moments`).  This makes the image continuous as a particle crosses a lens edge,
-at focus too.  What the particle's extent does on the *sensor* is neglected: it moves a ray there
+(:func:`lfsim.geometry.disc_rect_bilinear`).  This makes the image continuous as a particle
+crosses a lens edge, at focus too.  What the particle's extent does on the *sensor* is neglected: it moves a ray there
 by ``s_mu / L`` per mm (0.004), at most 0.02 um = 0.003 px for a 10 um particle.
 
 Every length is in mm; arrays are float64.
@@ -30,83 +30,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lfsim.geometry import disc_rect_area, disc_rect_bilinear, particle_square_side
 from lfsim.optics import Camera
 
 __all__ = [
-    "disc_rect_area",
-    "disc_rect_moments",
     "Contributions",
     "RenderStats",
     "Psf",
     "contributions",
     "render_image",
     "render_psf",
-    "particle_square_side",
 ]
 
 #: columns of the particle table (see lfsim.particles)
 X, Y, Z, DIAMETER, INTENSITY = range(5)
-
-
-def particle_square_side(diameter):
-    """Side of the square with the area of a disc of ``diameter`` (the particle model)."""
-    return np.asarray(diameter) * (math.sqrt(math.pi) / 2)
-
-
-# --------------------------------------------------------------------------------------------
-# disc ∩ rectangle: area and first moments in closed form
-
-
-def _corner_moments(x: np.ndarray, y: np.ndarray, R: float, first: bool):
-    """Signed integrals over {0<=u<=x, 0<=v<=y (signed), u^2+v^2<=R^2} of 1 (and u, v, uv).
-
-    With X = min(|x|, R), Y = min(|y|, R) and u* = min(X, sqrt(R^2 - Y^2)) the region is the
-    rectangle [0, u*] x [0, Y] plus the part of the disc over (u*, X]:
-        F00 = Y u* + P(X) - P(u*),  P(t) = (t sqrt(R^2 - t^2) + R^2 asin(t/R)) / 2.
-    F_mn is odd in x for m = 0 and even for m = 1 (likewise for y and n).
-    """
-    R2 = R * R
-    sx, sy = np.sign(x), np.sign(y)
-    X = np.minimum(np.abs(x), R)
-    Y = np.minimum(np.abs(y), R)
-    us = np.minimum(X, np.sqrt(np.maximum(R2 - Y * Y, 0.0)))
-    hX = np.sqrt(np.maximum(R2 - X * X, 0.0))
-    hu = np.sqrt(np.maximum(R2 - us * us, 0.0))
-    ratio_X = np.minimum(X / R, 1.0)
-    ratio_u = np.minimum(us / R, 1.0)
-    f00 = Y * us + 0.5 * (X * hX - us * hu + R2 * (np.arcsin(ratio_X) - np.arcsin(ratio_u)))
-    if not first:
-        return (sx * sy * f00,)
-    us2, X2, Y2 = us * us, X * X, Y * Y
-    f10 = 0.5 * Y * us2 + (hu**3 - hX**3) / 3.0
-    f01 = 0.5 * Y2 * us + 0.5 * (R2 * (X - us) - (X2 * X - us2 * us) / 3.0)
-    f11 = 0.25 * Y2 * us2 + 0.25 * R2 * (X2 - us2) - (X2 * X2 - us2 * us2) / 8.0
-    return sx * sy * f00, sy * f10, sx * f01, f11
-
-
-def _rect(corner, a0, a1, b0, b1, R, first):
-    c11 = corner(a1, b1, R, first)
-    c01 = corner(a0, b1, R, first)
-    c10 = corner(a1, b0, R, first)
-    c00 = corner(a0, b0, R, first)
-    return tuple(p - q - r + s for p, q, r, s in zip(c11, c01, c10, c00, strict=True))
-
-
-def disc_rect_area(a0, a1, b0, b1, R: float) -> np.ndarray:
-    """Area of the disc of radius R about the origin ∩ [a0, a1] x [b0, b1] (a0 <= a1, b0 <= b1).
-
-    Exact up to rounding (~1e-16 R^2, clamped at 0: an area is never negative).
-    """
-    a0, a1, b0, b1 = (np.asarray(v, dtype=np.float64) for v in (a0, a1, b0, b1))
-    (m00,) = _rect(_corner_moments, a0, a1, b0, b1, R, False)
-    return np.maximum(m00, 0.0)
-
-
-def disc_rect_moments(a0, a1, b0, b1, R: float):
-    """(∫1, ∫a, ∫b, ∫ab) over disc(R) ∩ [a0, a1] x [b0, b1]; the area is clamped at 0."""
-    a0, a1, b0, b1 = (np.asarray(v, dtype=np.float64) for v in (a0, a1, b0, b1))
-    m00, m10, m01, m11 = _rect(_corner_moments, a0, a1, b0, b1, R, True)
-    return np.maximum(m00, 0.0), m10, m01, m11
 
 
 # --------------------------------------------------------------------------------------------
@@ -286,15 +223,8 @@ def contributions(cam: Camera, particles: np.ndarray) -> Contributions:
     f = np.nonzero(flat)[0]
     rim_value[f] = wxm[f] * wym[f] * disc_rect_area(a0[f], a1[f], b0[f], b1[f], R)
     g = np.nonzero(~flat)[0]
-    m00, m10, m01, m11 = disc_rect_moments(a0[g], a1[g], b0[g], b1[g], R)
-    am, bm = 0.5 * (a0[g] + a1[g]), 0.5 * (b0[g] + b1[g])
     # ∫ (wxm + qx (a - am)) (wym + qy (b - bm)) over disc ∩ rectangle
-    c10 = m10 - am * m00
-    c01 = m01 - bm * m00
-    c11 = m11 - am * m01 - bm * m10 + am * bm * m00
-    rim_value[g] = (
-        wxm[g] * wym[g] * m00 + wxm[g] * qy[g] * c01 + qx[g] * wym[g] * c10 + qx[g] * qy[g] * c11
-    )
+    rim_value[g] = disc_rect_bilinear(a0[g], a1[g], b0[g], b1[g], R, wxm[g], qx[g], wym[g], qy[g])
     value[rim] = rim_value
     pid = sx.pid[ix]
     value = np.maximum(value, 0.0) * (P[:, INTENSITY] / (math.pi * R2))[pid]

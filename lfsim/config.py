@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from lfsim.optics import check_consistency
 from lfsim.settings import ConfigError, ConfigWarning, build, internal, load_toml, positive
 
 __all__ = [
@@ -144,8 +145,6 @@ def parse_config(data: dict[str, Any], source: str | Path | None = None) -> Conf
     Raises :class:`ConfigError` naming ``source`` and the offending field; emits
     :class:`ConfigWarning` for an f-number mismatch.
     """
-    from lfsim.optics import check_consistency  # optics builds on config
-
     src = str(source) if source is not None else "<config>"
     cfg = build(Config, data, src)
     cfg = dataclasses.replace(cfg, source=src)

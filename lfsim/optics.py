@@ -29,11 +29,15 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from lfsim.config import Config, ConfigError, ConfigWarning
+from lfsim.geometry import disc_square_fraction
+from lfsim.settings import ConfigError, ConfigWarning
+
+if TYPE_CHECKING:  # lfsim.config imports this module (check_consistency); never the reverse
+    from lfsim.config import Config
 
 __all__ = [
     "Camera",
@@ -41,7 +45,6 @@ __all__ = [
     "propagation",
     "thin_lens",
     "trace_rays",
-    "disc_square_fraction",
     "check_consistency",
     "derived_quantities",
     "lens_grid",
@@ -268,16 +271,6 @@ def trace_rays(cam: Camera, x0: Any, y0: Any, z: Any, a: Any, b: Any) -> dict[st
 
 # --------------------------------------------------------------------------------------------
 # consistency of a config (called by lfsim.config.parse_config)
-
-
-def disc_square_fraction(diameter: float, side: float) -> float:
-    """Fraction of a disc's area inside the concentric square of the given side."""
-    from lfsim.analytic import disc_rect_area  # the one disc/rectangle area formula
-
-    r = 0.5 * diameter
-    h = 0.5 * side
-    area = float(disc_rect_area(np.array(-h), np.array(h), np.array(-h), np.array(h), r))
-    return area / (math.pi * r * r)
 
 
 def check_consistency(cfg: Config) -> None:

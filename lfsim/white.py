@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lfsim.analytic import disc_rect_moments
+from lfsim.geometry import disc_rect_bilinear
 from lfsim.optics import Camera
 
 __all__ = ["white_image", "add_white_parser", "cmd_white"]
@@ -90,7 +90,7 @@ def white_image(cam: Camera, *, lens_cell: bool = True) -> tuple[np.ndarray, flo
     A pixel's value is ``(1/h^2) ∫∫ [pixel] [lens-cell smear] [disc]``: with the smear a square of
     side h, this is the integral over the disc of ``Tx(x) Ty(y) / h^2``, where T is the pixel
     convolved with the smear (a trapezoid per axis): piecewise linear, so the integral is a sum
-    of closed-form first moments over disc ∩ rectangles (:func:`lfsim.analytic.disc_rect_moments`).
+    of closed-form first moments over disc ∩ rectangles (:func:`lfsim.geometry.disc_rect_bilinear`).
 
     Args:
         cam: the camera.
@@ -162,15 +162,10 @@ def _linear_rect_integral(a0, a1, wa0, wa1, b0, b1, wb0, wb1, R):
         return out
     a0, a1, wa0, wa1 = a0[cut], a1[cut], wa0[cut], wa1[cut]
     b0, b1, wb0, wb1 = b0[cut], b1[cut], wb0[cut], wb1[cut]
-    m00, m10, m01, m11 = disc_rect_moments(a0, a1, b0, b1, R)
-    am, bm = 0.5 * (a0 + a1), 0.5 * (b0 + b1)
     xm, ym = 0.5 * (wa0 + wa1), 0.5 * (wb0 + wb1)
     qx, qy = (wa1 - wa0) / (a1 - a0), (wb1 - wb0) / (b1 - b0)
     # ∫ (xm + qx (a - am)) (ym + qy (b - bm)), as in lfsim.analytic.contributions
-    c10 = m10 - am * m00
-    c01 = m01 - bm * m00
-    c11 = m11 - am * m01 - bm * m10 + am * bm * m00
-    out[cut] = np.maximum(xm * ym * m00 + xm * qy * c01 + qx * ym * c10 + qx * qy * c11, 0.0)
+    out[cut] = np.maximum(disc_rect_bilinear(a0, a1, b0, b1, R, xm, qx, ym, qy), 0.0)
     return out
 
 

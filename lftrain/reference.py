@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from lfsim.analytic import disc_rect_area
+from lfsim.geometry import disc_rect_area
 from lfsim.optics import Camera
 from lftrain.decode import Decoder, SubimageGrid
 

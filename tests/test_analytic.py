@@ -5,7 +5,14 @@ import math
 import numpy as np
 import pytest
 
-from lfsim.analytic import disc_rect_area, disc_rect_moments, render_image, render_psf
+from lfsim.analytic import render_image, render_psf
+from lfsim.geometry import (
+    disc_rect_area,
+    disc_rect_bilinear,
+    disc_rect_moments,
+    disc_square_fraction,
+    particle_square_side,
+)
 
 R = 12.5  # paper aperture radius, mm
 D10 = 0.010  # 10 um particle
@@ -45,6 +52,32 @@ def test_disc_rect_moments_against_brute_force():
             want = grid_integral(a0, a1, b0, b1, R, fn)
             # midpoint rule on a 2000^2 grid: rim error ~ 2 pi R h^2-ish; 1e-3 of R^2 is ample
             assert float(g) == pytest.approx(want, abs=2e-3 * R * R * max(1, R) / 10)
+
+
+def test_disc_rect_bilinear_against_brute_force():
+    rng = np.random.default_rng(5)
+    for _ in range(8):
+        a0, a1 = np.sort(rng.uniform(-15, 15, 2))
+        b0, b1 = np.sort(rng.uniform(-15, 15, 2))
+        wa, qa, wb, qb = rng.uniform(-1, 1, 4)
+        am, bm = 0.5 * (a0 + a1), 0.5 * (b0 + b1)
+        got = disc_rect_bilinear(a0, a1, b0, b1, R, wa, qa, wb, qb)
+
+        def weight(a, b, wa=wa, qa=qa, wb=wb, qb=qb, am=am, bm=bm):
+            return (wa + qa * (a - am)) * (wb + qb * (b - bm))
+
+        want = grid_integral(a0, a1, b0, b1, R, weight)
+        # the same midpoint-rule error bound as the moments' test
+        assert float(got) == pytest.approx(want, abs=2e-3 * R * R * max(1, R) / 10)
+
+
+def test_disc_square_fraction_and_the_equal_area_square():
+    d = 2.0
+    assert disc_square_fraction(d, d) == pytest.approx(1.0, rel=1e-14)  # circumscribed square
+    # inscribed square (side d / sqrt 2): its area over the disc's, 2 / pi
+    assert disc_square_fraction(d, d / math.sqrt(2)) == pytest.approx(2 / math.pi, rel=1e-14)
+    side = float(particle_square_side(d))
+    assert side * side == pytest.approx(math.pi * d * d / 4, rel=1e-15)
 
 
 def test_psf_flux_is_conserved_everywhere_in_the_volume(paper_cam):

@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from lfsim.analytic import disc_rect_area, render_psf
+from lfsim.analytic import render_psf
+from lfsim.geometry import disc_rect_area
 from lfsim.optics import Camera
 from lfsim.white import white_image
 from lftrain.calibrate import (

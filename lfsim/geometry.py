@@ -1,0 +1,110 @@
+"""Area integrals of plane figures, in closed form: the aperture disc cut by rectangles.
+
+The analytic tracer (:mod:`lfsim.analytic`), the white image (:mod:`lfsim.white`), the config's
+f-number check (:func:`lfsim.optics.f_number_mismatch`) and lftrain's exact views all reduce to
+integrals over (disc of radius R about the origin) ∩ (axis-aligned rectangle); they live here,
+below every module that uses them (this module imports nothing of lfsim).
+
+The particle model: a particle of diameter d is a uniformly bright axis-aligned square of the
+same area, side ``d sqrt(pi) / 2`` (:func:`particle_square_side`; ``docs/analytic.md``).
+
+Lengths in any one unit (mm in lfsim); arrays are float64.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = [
+    "particle_square_side",
+    "disc_rect_area",
+    "disc_rect_moments",
+    "disc_rect_bilinear",
+    "disc_square_fraction",
+]
+
+
+def particle_square_side(diameter):
+    """Side of the square with the area of a disc of ``diameter`` (the particle model)."""
+    return np.asarray(diameter) * (math.sqrt(math.pi) / 2)
+
+
+# --------------------------------------------------------------------------------------------
+# disc ∩ rectangle: area and first moments in closed form
+
+
+def _corner_moments(x: np.ndarray, y: np.ndarray, R: float, first: bool):
+    """Signed integrals over {0<=u<=x, 0<=v<=y (signed), u^2+v^2<=R^2} of 1 (and u, v, uv).
+
+    With X = min(|x|, R), Y = min(|y|, R) and u* = min(X, sqrt(R^2 - Y^2)) the region is the
+    rectangle [0, u*] x [0, Y] plus the part of the disc over (u*, X]:
+        F00 = Y u* + P(X) - P(u*),  P(t) = (t sqrt(R^2 - t^2) + R^2 asin(t/R)) / 2.
+    F_mn is odd in x for m = 0 and even for m = 1 (likewise for y and n).
+    """
+    R2 = R * R
+    sx, sy = np.sign(x), np.sign(y)
+    X = np.minimum(np.abs(x), R)
+    Y = np.minimum(np.abs(y), R)
+    us = np.minimum(X, np.sqrt(np.maximum(R2 - Y * Y, 0.0)))
+    hX = np.sqrt(np.maximum(R2 - X * X, 0.0))
+    hu = np.sqrt(np.maximum(R2 - us * us, 0.0))
+    ratio_X = np.minimum(X / R, 1.0)
+    ratio_u = np.minimum(us / R, 1.0)
+    f00 = Y * us + 0.5 * (X * hX - us * hu + R2 * (np.arcsin(ratio_X) - np.arcsin(ratio_u)))
+    if not first:
+        return (sx * sy * f00,)
+    us2, X2, Y2 = us * us, X * X, Y * Y
+    f10 = 0.5 * Y * us2 + (hu**3 - hX**3) / 3.0
+    f01 = 0.5 * Y2 * us + 0.5 * (R2 * (X - us) - (X2 * X - us2 * us) / 3.0)
+    f11 = 0.25 * Y2 * us2 + 0.25 * R2 * (X2 - us2) - (X2 * X2 - us2 * us2) / 8.0
+    return sx * sy * f00, sy * f10, sx * f01, f11
+
+
+def _rect(corner, a0, a1, b0, b1, R, first):
+    c11 = corner(a1, b1, R, first)
+    c01 = corner(a0, b1, R, first)
+    c10 = corner(a1, b0, R, first)
+    c00 = corner(a0, b0, R, first)
+    return tuple(p - q - r + s for p, q, r, s in zip(c11, c01, c10, c00, strict=True))
+
+
+def disc_rect_area(a0, a1, b0, b1, R: float) -> np.ndarray:
+    """Area of the disc of radius R about the origin ∩ [a0, a1] x [b0, b1] (a0 <= a1, b0 <= b1).
+
+    Exact up to rounding (~1e-16 R^2, clamped at 0: an area is never negative).
+    """
+    a0, a1, b0, b1 = (np.asarray(v, dtype=np.float64) for v in (a0, a1, b0, b1))
+    (m00,) = _rect(_corner_moments, a0, a1, b0, b1, R, False)
+    return np.maximum(m00, 0.0)
+
+
+def disc_rect_moments(a0, a1, b0, b1, R: float):
+    """(∫1, ∫a, ∫b, ∫ab) over disc(R) ∩ [a0, a1] x [b0, b1]; the area is clamped at 0."""
+    a0, a1, b0, b1 = (np.asarray(v, dtype=np.float64) for v in (a0, a1, b0, b1))
+    m00, m10, m01, m11 = _rect(_corner_moments, a0, a1, b0, b1, R, True)
+    return np.maximum(m00, 0.0), m10, m01, m11
+
+
+def disc_rect_bilinear(a0, a1, b0, b1, R: float, wa, qa, wb, qb) -> np.ndarray:
+    """∫ (wa + qa (a - am)) (wb + qb (b - bm)) over disc(R) ∩ [a0, a1] x [b0, b1].
+
+    A weight linear along each axis, ``wa``/``wb`` its value at the rectangle's centre
+    (am, bm) and ``qa``/``qb`` its slope: the first moments of :func:`disc_rect_moments` taken
+    about the centre. Not clamped (a caller with non-negative weights clamps at 0).
+    """
+    m00, m10, m01, m11 = disc_rect_moments(a0, a1, b0, b1, R)
+    am, bm = 0.5 * (a0 + a1), 0.5 * (b0 + b1)
+    c10 = m10 - am * m00
+    c01 = m01 - bm * m00
+    c11 = m11 - am * m01 - bm * m10 + am * bm * m00
+    return wa * wb * m00 + wa * qb * c01 + qa * wb * c10 + qa * qb * c11
+
+
+def disc_square_fraction(diameter: float, side: float) -> float:
+    """Fraction of a disc's area inside the concentric square of the given side."""
+    r = 0.5 * diameter
+    h = 0.5 * side
+    area = float(disc_rect_area(np.array(-h), np.array(h), np.array(-h), np.array(h), r))
+    return area / (math.pi * r * r)
