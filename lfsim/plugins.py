@@ -8,11 +8,15 @@ world (x, y, s_o + z) (docs/conventions.md). The MLA and sensor are not geometry
 plugin maps a ray from an object point through an aperture point to a film position with the
 ray transfer of paper Eq. 1 (the same affine maps as :mod:`lfsim.optics`).
 
-* ``lfsim_plenoptic`` takes one property, ``config`` (a TOML path, resolved like Mitsuba resolves
-  files: relative to the scene file's folder), and builds its own film from it, so every number
-  lives in the config and none in the scene. ``sample_direction`` samples the aperture uniformly
-  and returns the film position of the ray (used by ``ptracer``); :meth:`transfer` is the same map
-  for the batched forward kernel of :mod:`lfsim.render`.
+* ``lfsim_plenoptic`` takes the camera as properties, every length in mm (the fields of
+  :class:`lfsim.optics.Camera`, see :data:`CAMERA_PROPERTIES`): ``focal_length_mm``, ``f_number``,
+  ``magnification``, ``mla_pitch_mm``, ``mla_focal_length_mm``, ``mla_distance_mm``, ``pixel_mm``
+  and the integers ``lenses_x``, ``lenses_y``, ``pixels_x``, ``pixels_y``. :func:`camera_properties`
+  writes them from a camera, so a scene is built from the in-memory config
+  (:func:`lfsim.scene.scene_dict`) with no file in between; it builds its own film from them.
+  ``sample_direction`` samples the aperture uniformly and returns the film position of the ray
+  (used by ``ptracer``); :meth:`transfer` is the same map for the batched forward kernel of
+  :mod:`lfsim.render`.
 * ``lfsim_particles`` holds every particle of a field in Dr.Jit arrays exposed through
   ``traverse`` (``x``, ``y``, ``z`` world positions, ``half_size`` of the particle's square,
   ``intensity``), so a new field needs no recompilation. A particle is a uniformly bright square of
@@ -22,13 +26,12 @@ ray transfer of paper Eq. 1 (the same affine maps as :mod:`lfsim.optics`).
 
 from __future__ import annotations
 
-from pathlib import Path
+from typing import Any
 
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from lfsim.config import load_config
 from lfsim.optics import Camera
 
 SENSOR = "lfsim_plenoptic"
@@ -37,11 +40,47 @@ EMITTER = "lfsim_particles"
 _registered: set[str] = set()
 
 
-def _resolve(path: str) -> Path:
-    resolved = Path(str(mi.file_resolver().resolve(path)))
-    if not resolved.exists():
-        raise ValueError(f"{SENSOR}: config file not found: {path!r}")
-    return resolved
+#: sensor property -> :class:`lfsim.optics.Camera` field (lengths in mm)
+CAMERA_PROPERTIES: dict[str, str] = {
+    "focal_length_mm": "focal_length",
+    "f_number": "f_number",
+    "magnification": "magnification",
+    "mla_pitch_mm": "mla_pitch",
+    "mla_focal_length_mm": "mla_focal_length",
+    "mla_distance_mm": "mla_distance",
+    "pixel_mm": "pixel",
+}
+#: integer pairs (x, y) of the camera, as two sensor properties each
+CAMERA_PAIRS: dict[str, tuple[str, str]] = {
+    "lenses": ("lenses_x", "lenses_y"),
+    "pixels": ("pixels_x", "pixels_y"),
+}
+
+
+def camera_properties(cam: Camera) -> dict[str, Any]:
+    """The ``lfsim_plenoptic`` properties of a camera (floats as Python floats: Mitsuba keeps
+    them in double precision, so the plugin's camera equals ``cam`` exactly)."""
+    props: dict[str, Any] = {name: float(getattr(cam, f)) for name, f in CAMERA_PROPERTIES.items()}
+    for f, (nx, ny) in CAMERA_PAIRS.items():
+        props[nx], props[ny] = (int(v) for v in getattr(cam, f))
+    return props
+
+
+def camera_from_properties(props: Any) -> Camera:
+    """The camera a sensor's properties describe; ValueError naming a missing property."""
+    if "config" in props:
+        raise ValueError(
+            f"{SENSOR}: the 'config' property (a TOML path) is gone: give the camera as properties "
+            f"({', '.join(CAMERA_PROPERTIES)}, lenses_x/y, pixels_x/y), e.g. from "
+            "lfsim.scene.scene_dict(config) or scenes/*.xml"
+        )
+    missing = [n for n in (*CAMERA_PROPERTIES, *sum(CAMERA_PAIRS.values(), ())) if n not in props]
+    if missing:
+        raise ValueError(f"{SENSOR}: missing camera properties: {', '.join(missing)}")
+    values: dict[str, Any] = {f: float(props[name]) for name, f in CAMERA_PROPERTIES.items()}
+    for f, (nx, ny) in CAMERA_PAIRS.items():
+        values[f] = (int(props[nx]), int(props[ny]))
+    return Camera(**values)
 
 
 def _classes():
@@ -49,10 +88,7 @@ def _classes():
 
     class PlenopticSensor(mi.Sensor):
         def __init__(self, props: mi.Properties):
-            if "config" not in props:
-                raise ValueError(f"{SENSOR}: property 'config' (a TOML config path) is required")
-            self.config_path = str(_resolve(props["config"]))
-            self.camera = Camera.from_config(load_config(self.config_path))
+            self.camera = camera_from_properties(props)
             cam = self.camera
             if "film" not in props:
                 props["film"] = mi.load_dict(
@@ -126,7 +162,7 @@ def _classes():
             return mi.ScalarBoundingBox3f([-r, -r, 0.0], [r, r, 0.0])
 
         def to_string(self):
-            return f"PlenopticSensor[config={self.config_path!r}]"
+            return f"PlenopticSensor[{self.camera}]"
 
     class ParticleEmitter(mi.Emitter):
         def __init__(self, props: mi.Properties):

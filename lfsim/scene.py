@@ -1,54 +1,88 @@
-"""Mitsuba scenes of the camera (scenes/*.xml) and the particle field inside them."""
+"""Mitsuba scenes of the camera, built from the in-memory :class:`~lfsim.config.Config`, and the
+particle field inside them.
+
+:func:`scene_dict` turns a config into a ``mi.load_dict`` scene: the ``lfsim_plenoptic`` sensor
+with the camera as properties (:func:`lfsim.plugins.camera_properties`) and one
+``lfsim_particles`` emitter with id ``particles``. Nothing is written to disk and the config is
+never parsed again, so a config changed in memory, or one read back from a shard, is the camera
+Mitsuba renders. ``scenes/*.xml`` are the same scenes written out as documented examples
+(:func:`scene_xml`); ``mi.load_file`` loads them once the plugins are registered, and a test
+checks them against ``configs/*.toml``.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from lfsim.analytic import particle_square_side
 from lfsim.config import Config
 from lfsim.mitsuba_env import use_variant
+from lfsim.optics import Camera
 
-ROOT = Path(__file__).resolve().parents[1]
-SCENES = ROOT / "scenes"
-
-
-def scene_path_for(cfg: Config) -> Path:
-    """The shipped scene of a config named paper/small/tiny, else a generated one beside it."""
-    shipped = SCENES / f"{cfg.name}.xml"
-    if cfg.name and shipped.exists() and _scene_config(shipped) == Path(cfg.source).resolve():
-        return shipped
-    return write_scene(cfg)
+__all__ = ["scene_dict", "scene_xml", "load_scene", "sensor_of", "emitter_of", "set_particles"]
 
 
-def _scene_config(scene: Path) -> Path | None:
-    import re
+def _camera_properties(cfg: Config) -> dict[str, Any]:
+    from lfsim.plugins import camera_properties
 
-    m = re.search(r'<string name="config" value="([^"]+)"', scene.read_text())
-    return (scene.parent / m.group(1)).resolve() if m else None
+    return camera_properties(Camera.from_config(cfg))
 
 
-def write_scene(cfg: Config, path: Path | None = None) -> Path:
-    """Write a scene whose sensor names ``cfg``'s file (for configs without a shipped scene)."""
-    src = Path(cfg.source).resolve()
-    path = path or src.with_suffix(".scene.xml")
-    text = (SCENES / "tiny.xml").read_text().replace("../configs/tiny.toml", str(src))
-    text = text.replace("The tiny camera", f"The camera of {src.name}")
-    from lfsim.io import atomic_output
+def scene_dict(cfg: Config) -> dict[str, Any]:
+    """The camera of ``cfg`` as a Mitsuba scene dictionary for ``mi.load_dict`` (needs a variant
+    set and the plugins registered: :func:`lfsim.mitsuba_env.use_variant`)."""
+    return {
+        "type": "scene",
+        "sensor": {
+            "type": "lfsim_plenoptic",
+            **_camera_properties(cfg),
+            # the forward kernel draws its own samples (lfsim.render); ptracer uses this one
+            "sampler": {"type": "independent", "sample_count": 1},
+        },
+        "particles": {"type": "lfsim_particles"},
+    }
 
-    with atomic_output(path) as tmp:
-        tmp.write_text(text)
-    return path
+
+def scene_xml(cfg: Config, source: str = "") -> str:
+    """The same scene as :func:`scene_dict`, as Mitsuba 3 XML (``scenes/NAME.xml``)."""
+    lines = [
+        '<?xml version="1.0" encoding="utf-8"?>',
+        f"<!-- The {cfg.name or 'lfsim'} camera as a Mitsuba 3 scene, written by "
+        "lfsim.scene.scene_xml" + (f" from {source}" if source else "") + ".",
+        "     Lengths in mm (the fields of lfsim.optics.Camera); the particle field is set per",
+        "     image through traverse(). Load with lfsim.scene.load_scene(PATH), or with",
+        "     mi.load_file once lfsim.mitsuba_env.use_variant() has registered the plugins.",
+        "     tests/test_scene.py checks it against the config. -->",
+        '<scene version="3.0.0">',
+        '    <sensor type="lfsim_plenoptic">',
+    ]
+    for name, value in _camera_properties(cfg).items():
+        kind = "integer" if isinstance(value, int) else "float"
+        lines.append(f'        <{kind} name="{name}" value="{value!r}"/>')
+    lines += [
+        '        <sampler type="independent">',
+        '            <integer name="sample_count" value="1"/>',
+        "        </sampler>",
+        "    </sensor>",
+        '    <emitter type="lfsim_particles" id="particles"/>',
+        "</scene>",
+        "",
+    ]
+    return "\n".join(lines)
 
 
 def load_scene(scene_or_cfg: str | Path | Config, variant: str | None = None):
-    """Load a camera scene (an XML path, or the scene of a config) with lfsim's plugins."""
+    """Load a camera scene with lfsim's plugins: from a config in memory (``mi.load_dict``), or
+    from an XML file (``mi.load_file``)."""
     use_variant(variant)
     import mitsuba as mi
 
-    path = scene_path_for(scene_or_cfg) if isinstance(scene_or_cfg, Config) else Path(scene_or_cfg)
-    return mi.load_file(str(path))
+    if isinstance(scene_or_cfg, Config):
+        return mi.load_dict(scene_dict(scene_or_cfg))
+    return mi.load_file(str(Path(scene_or_cfg)))
 
 
 def sensor_of(scene):
