@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from lfsim.analytic import particle_square_side
+from lfsim.geometry import particle_square_side
 from lfsim.config import Config
 from lfsim.mitsuba_env import use_variant
 from lfsim.optics import Camera
