@@ -379,3 +379,29 @@ class NoiseSpec:
         if self.kind == "gaussian":
             return f"gaussian:{self.mu!r}"
         return "camera:" + ",".join(f"{n}={getattr(self, n)!r}" for n in self._PARAMS["camera"])
+
+
+# --------------------------------------------------------------------------------------------
+# the paper's noise levels and the one seeding rule (owned by lftrain's refactor, issue 14)
+
+#: the paper's range of the augmentation noise level mu (section 3.3: 0.002 to 0.02)
+PAPER_MU_RANGE = (0.002, 0.02)
+#: the noise levels of the paper's noise study (Fig. 11 d-f: 0.002 ... 0.02, and 0.2)
+PAPER_MU_LEVELS = (0.002, 0.005, 0.01, 0.02, 0.2)
+
+
+def seed_sequence(seed: int, *key: int) -> np.random.SeedSequence:
+    """The one seeding rule: ``SeedSequence(seed, spawn_key=key)``.
+
+    Every random stream of a run is a function of the run's seed and a key of integers only, so
+    it does not depend on what ran before it or in which process: ``lfsim render``'s particle
+    field, render and noise of sample i (key ``(i, stream)``, :func:`lfsim.dataset.seed_for`),
+    lftrain's augmentation noise (key ``(epoch, id)``) and ``lftrain evaluate``'s noisy images
+    (key ``(id, round(mu * 1e6))``).
+    """
+    return np.random.SeedSequence(int(seed), spawn_key=tuple(int(k) for k in key))
+
+
+def rng_for(seed: int, *key: int) -> np.random.Generator:
+    """A generator of the stream ``(seed, key)`` (:func:`seed_sequence`)."""
+    return np.random.default_rng(seed_sequence(seed, *key))

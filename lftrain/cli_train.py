@@ -15,15 +15,14 @@ def _bad(msg: str) -> Exception:
 
 def cmd_fit(args: argparse.Namespace) -> int:
     from lfsim.config import to_toml
-    from lftrain.dataset import PAPER_MU_RANGE, ShardDataset, save_split
-    from lftrain.fit import FitError, fit, load_fit_config
+    from lfsim.noise import PAPER_MU_RANGE
+    from lftrain.dataset import ShardDataset, save_split
+    from lftrain.fit import FitError, fit
+    from lftrain.settings import load_fit_config
 
-    try:
-        cfg = load_fit_config(args.config, {"epochs": args.epochs, "workers": args.workers})
-    except FitError as exc:
-        raise _bad(str(exc)) from None
     if args.epochs is not None and args.epochs < 1:
         raise _bad(f"--epochs must be >= 1 (got {args.epochs})")
+    cfg = load_fit_config(args.config, {"epochs": args.epochs, "workers": args.workers})
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise _bad(f"--out {out}: exists and is not a folder")
@@ -122,6 +121,8 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
 
 
 def add_train_parsers(sub) -> None:
+    from lfsim.noise import PAPER_MU_LEVELS
+
     p = sub.add_parser(
         "fit",
         help="train the LF-DNN on shards",
@@ -204,7 +205,7 @@ def add_train_parsers(sub) -> None:
     p.add_argument("--per-c", type=int, default=2, help="samples per concentration (default 2)")
     p.add_argument(
         "--noise",
-        default="0.002,0.005,0.01,0.02,0.2",
+        default=",".join(f"{mu:g}" for mu in PAPER_MU_LEVELS),
         metavar="MU,...",
         help="noise levels mu (the paper's, default); '' for none",
     )
@@ -289,7 +290,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             weights=args.weights or "", basis=args.basis, supersample=args.supersample,
             device=args.device,
         )  # fmt: skip
-    except ValueError as exc:
+    except ValueError as exc:  # a number that does not parse, or a ConfigError naming the field
         raise _bad(str(exc)) from None
     try:
         evaluate(args.run, args.data, args.out, s)

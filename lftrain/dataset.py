@@ -46,7 +46,7 @@ import numpy as np
 import torch
 import torch.utils.data
 
-from lfsim.noise import NoiseSpec, gaussian_noise, sample_mu
+from lfsim.noise import PAPER_MU_RANGE, NoiseSpec, gaussian_noise, sample_mu
 from lfsim.shards import CorruptShardError, ShardReader, open_shard
 from lftrain.decode import (
     Interpolation,
@@ -75,8 +75,6 @@ log = logging.getLogger("lftrain.dataset")
 
 SPLITS = ("train", "val", "test")
 SPLIT_FRACTIONS = (0.70, 0.15, 0.15)
-#: the paper's range of the Gaussian noise level (normalised image units)
-PAPER_MU_RANGE = (0.002, 0.02)
 SPLIT_RULE = (
     "u = splitmix64(seed * 2^32 + id) / 2^64; train if u < 0.70, val if u < 0.85, else test"
 )

@@ -20,55 +20,77 @@ import csv
 import json
 import math
 import time
+import typing
 from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
+from lfsim.noise import PAPER_MU_LEVELS
 from lftrain.mart import MartOperator, MartSettings, reprojection_residual
+from lftrain.weights import Basis
 
-METHODS = ("lfdnn", "mart", "pr-mart")
+METHODS: tuple[str, ...] = ("lfdnn", "mart", "pr-mart")
 LABELS = {"lfdnn": "LF-DNN", "mart": "MART", "pr-mart": "PR-MART"}
 METRICS = ("q", "recall", "ghost_rate", "precision", "ghosts_per_true", "elongation_z_mm")
-PAPER_MU = (0.002, 0.005, 0.01, 0.02, 0.2)
+
+
+Method = Literal["lfdnn", "mart", "pr-mart"]
+Split = Literal["train", "val", "test"]
 
 
 @dataclass
 class EvalSettings:
-    """Options of :func:`evaluate` (``lftrain evaluate --help``)."""
+    """Options of :func:`evaluate` (``lftrain evaluate --help``). Checked when built
+    (:meth:`validate`: a :class:`lfsim.settings.ConfigError` naming the field)."""
 
-    split: str = "test"
+    split: Split = "test"
     per_c: int = 2
-    noise_levels: tuple[float, ...] = PAPER_MU
+    noise_levels: tuple[float, ...] = PAPER_MU_LEVELS
     noise_c: float = 0.5
     noise_samples: int = 2
     curve_iterations: int = 10
     cross_renderer: bool = True
-    methods: tuple[str, ...] = METHODS
+    methods: tuple[Method, ...] = METHODS
     mart: MartSettings = field(default_factory=MartSettings)
     pr_mart: MartSettings = field(default_factory=lambda: MartSettings(pre_recognition=True))
     weights: str = ""
-    basis: str = "point"
+    basis: Basis = "point"
     supersample: int = 1
     device: str = "cpu"
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.split not in ("train", "val", "test"):
-            raise ValueError(f"split must be train, val or test (got {self.split!r})")
-        if self.per_c < 1 or self.noise_samples < 0 or self.curve_iterations < 1:
-            raise ValueError("per_c and curve_iterations must be >= 1, noise_samples >= 0")
-        bad = [m for m in self.methods if m not in METHODS]
-        if bad or not self.methods:
-            raise ValueError(f"methods must be among {', '.join(METHODS)} (got {self.methods})")
+        self.validate(None)
+
+    def validate(self, source: str | None) -> None:
+        from lfsim.settings import ConfigError
+
+        def bad(name: str, message: str) -> ConfigError:
+            return ConfigError(source or "<settings>", name, message)
+
+        if self.split not in typing.get_args(Split):
+            raise bad("split", f"must be train, val or test (got {self.split!r})")
+        for name in ("per_c", "curve_iterations"):
+            if getattr(self, name) < 1:
+                raise bad(name, f"must be >= 1 (got {getattr(self, name)})")
+        if self.noise_samples < 0:
+            raise bad("noise_samples", f"must be >= 0 (got {self.noise_samples})")
+        bad_m = [m for m in self.methods if m not in METHODS]
+        if bad_m or not self.methods:
+            raise bad("methods", f"must be among {', '.join(METHODS)} (got {self.methods})")
+        if self.basis not in typing.get_args(Basis):
+            raise bad("basis", f"must be point or box (got {self.basis!r})")
         if not (isinstance(self.supersample, int) and self.supersample >= 1):
-            raise ValueError(f"supersample must be an integer >= 1 (got {self.supersample!r})")
+            raise bad("supersample", f"must be an integer >= 1 (got {self.supersample!r})")
         for mu in self.noise_levels:
             if not 0 < mu <= 1:
-                raise ValueError(f"noise levels must lie in (0, 1] (got {mu})")
+                raise bad("noise_levels", f"must lie in (0, 1] (got {mu})")
+        self.mart.validate(source, "mart.")
+        self.pr_mart.validate(source, "pr_mart.")
 
 
 def _test_samples(

@@ -23,7 +23,6 @@ import os
 import random
 import sys
 import time
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,80 +32,14 @@ import numpy as np
 import torch
 
 from lftrain.loss import hybrid_loss, quality
-from lftrain.model import LFDNN, ModelSpec, model_size_mb, parameter_count
+from lftrain.model import LFDNN, model_size_mb, parameter_count
+from lftrain.settings import FitConfig
 
 CHECKPOINT_VERSION = 1
 
 
-@dataclass(frozen=True)
-class FitConfig:
-    """Training settings, from a TOML file's [model] and [train] tables (configs/fit-*.toml)."""
-
-    preset: str = "small"
-    width: int = 0  # 0: the preset's
-    enc_blocks: int = -1  # -1: the preset's
-    dec_blocks: int = -1
-    epochs: int = 20
-    batch_size: int = 32
-    micro_batch: int = 0  # 0: the whole batch at once; else accumulate gradients
-    lr: float = 1e-4
-    lr_min: float = 0.0
-    alpha: float = 2.0
-    seed: int = 0
-    workers: int = 0
-    augment: bool = True  # the paper's Gaussian noise, mu log-uniform in [0.002, 0.02]
-    amp: str = "auto"  # auto: bf16/fp16 autocast + channels-last on CUDA, fp32 on CPU; or off/bf16
-    max_train_samples: int = 0  # 0: all of the training split
-
-    def spec(self) -> ModelSpec:
-        base = ModelSpec.preset(self.preset)
-        return ModelSpec(
-            self.width or base.width,
-            base.enc_blocks if self.enc_blocks < 0 else self.enc_blocks,
-            base.dec_blocks if self.dec_blocks < 0 else self.dec_blocks,
-        )
-
-
 class FitError(Exception):
     """Bad training input; the message names the file or option."""
-
-
-def load_fit_config(path: str | Path, overrides: dict[str, Any] | None = None) -> FitConfig:
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise FitError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise FitError(f"{path}: invalid TOML: {exc}") from None
-    known = {f.name: f for f in dataclasses.fields(FitConfig)}
-    flat: dict[str, Any] = {}
-    for table, body in data.items():
-        if table not in ("model", "train") or not isinstance(body, dict):
-            raise FitError(f"{path}: {table}: unknown table (expected [model] and [train])")
-        for k, v in body.items():
-            if k not in known:
-                raise FitError(f"{path}: {table}.{k}: unknown key")
-            want = type(known[k].default)
-            if want is float and isinstance(v, int) and not isinstance(v, bool):
-                v = float(v)
-            if not isinstance(v, want) or (want is int and isinstance(v, bool)):
-                raise FitError(f"{path}: {table}.{k}: must be {want.__name__} (got {v!r})")
-            flat[k] = v
-    flat.update({k: v for k, v in (overrides or {}).items() if v is not None})
-    cfg = FitConfig(**flat)
-    for name in ("epochs", "batch_size"):
-        if getattr(cfg, name) < 1:
-            raise FitError(f"{path}: train.{name}: must be >= 1 (got {getattr(cfg, name)})")
-    if not cfg.lr > 0 or not math.isfinite(cfg.lr):
-        raise FitError(f"{path}: train.lr: must be > 0 (got {cfg.lr})")
-    if cfg.amp not in ("auto", "off", "bf16"):
-        raise FitError(f"{path}: train.amp: must be auto, off or bf16 (got {cfg.amp!r})")
-    try:
-        cfg.spec()
-    except ValueError as exc:
-        raise FitError(f"{path}: model.preset: {exc}") from None
-    return cfg
 
 
 # --------------------------------------------------------------------------------------------
@@ -471,7 +404,7 @@ def _tensorboard(out: Path, history: list[dict]) -> None:
 
 def _curve(out: Path, history: list[dict]) -> None:
     from lfsim.io import atomic_output
-    from lfsim.plots import _pyplot
+    from lfsim.plots import pyplot as _pyplot
 
     plt = _pyplot()
     ep = [r["epoch"] for r in history]

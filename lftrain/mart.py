@@ -44,9 +44,11 @@ Runs with torch on any device (``device="cuda"`` when present); the matrix is up
 from __future__ import annotations
 
 import time
+import typing
 import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from typing import Literal
 
 import numpy as np
 import torch
@@ -55,34 +57,45 @@ from lftrain.weights import WeightMatrix, release_freed_memory
 
 __all__ = ["MartSettings", "MartOperator", "MartResult", "INITS"]
 
-INITS = ("uniform", "mlos")
+Init = Literal["uniform", "mlos"]
+INITS: tuple[str, ...] = typing.get_args(Init)
 
 
 @dataclass(frozen=True)
 class MartSettings:
-    """Options of :meth:`MartOperator.reconstruct` (module docstring)."""
+    """Options of :meth:`MartOperator.reconstruct` (module docstring). Checked when built
+    (:meth:`validate`: a :class:`lfsim.settings.ConfigError`, a ``ValueError``)."""
 
     iterations: int = 5
     relax: float = 0.1
     floor: float = 0.03
-    init: str = "uniform"
+    init: Init = "uniform"
     pre_recognition: bool = False
     pr_threshold: float | None = None
     pr_dilate_px: int = 6
 
     def __post_init__(self) -> None:
+        self.validate(None)
+
+    def validate(self, source: str | None, prefix: str = "") -> None:
+        """Check the fields; errors name ``source`` and the field (``prefix`` + name)."""
+        from lfsim.settings import ConfigError
+
+        def bad(name: str, message: str) -> ConfigError:
+            return ConfigError(source or "<settings>", prefix + name, message)
+
         if not (isinstance(self.iterations, int) and self.iterations >= 0):
-            raise ValueError(f"iterations must be an integer >= 0 (got {self.iterations!r})")
+            raise bad("iterations", f"must be an integer >= 0 (got {self.iterations!r})")
         if not 0.0 < float(self.relax) <= 2.0:
-            raise ValueError(f"relax must lie in (0, 2] (got {self.relax})")
+            raise bad("relax", f"must lie in (0, 2] (got {self.relax})")
         if not 0.0 < float(self.floor) < 1.0:
-            raise ValueError(f"floor must lie in (0, 1) (got {self.floor})")
+            raise bad("floor", f"must lie in (0, 1) (got {self.floor})")
         if self.init not in INITS:
-            raise ValueError(f"init must be one of {', '.join(INITS)} (got {self.init!r})")
+            raise bad("init", f"must be one of {', '.join(INITS)} (got {self.init!r})")
         if self.pr_threshold is not None and not 0.0 <= float(self.pr_threshold) < 1.0:
-            raise ValueError(f"pr_threshold must lie in [0, 1) (got {self.pr_threshold})")
+            raise bad("pr_threshold", f"must lie in [0, 1) (got {self.pr_threshold})")
         if not (isinstance(self.pr_dilate_px, int) and self.pr_dilate_px >= 0):
-            raise ValueError(f"pr_dilate_px must be an integer >= 0 (got {self.pr_dilate_px!r})")
+            raise bad("pr_dilate_px", f"must be an integer >= 0 (got {self.pr_dilate_px!r})")
 
     def to_dict(self) -> dict:
         return asdict(self)

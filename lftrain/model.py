@@ -27,6 +27,10 @@ from torch import nn
 Preset = Literal["paper", "small", "tiny"]
 
 
+#: the model presets (:meth:`ModelSpec.preset`)
+Preset = Literal["paper", "small", "tiny"]
+
+
 @dataclass(frozen=True)
 class ModelSpec:
     """Width and depth of an LF-DNN (the views and slices come from the camera)."""
@@ -36,7 +40,7 @@ class ModelSpec:
     dec_blocks: int = 4
 
     @classmethod
-    def preset(cls, name: str) -> ModelSpec:
+    def preset(cls, name: Preset) -> ModelSpec:
         presets = {
             "paper": cls(256, 3, 4),
             "small": cls(64, 2, 2),

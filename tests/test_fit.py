@@ -4,14 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from lftrain.fit import (
-    FitConfig,
-    FitError,
-    fit,
-    load_checkpoint,
-    load_fit_config,
-    model_from_checkpoint,
-)
+from lfsim.settings import ConfigError
+from lftrain.fit import FitError, fit, load_checkpoint, model_from_checkpoint
+from lftrain.settings import FitConfig, load_fit_config
 
 
 class ToyData:
@@ -116,9 +111,11 @@ def test_fit_config_validation(tmp_path):
         ("[train]\nlr = -1.0\n", "train.lr"),
         ('[model]\npreset = "huge"\n', "model.preset"),
         ("[optim]\nx = 1\n", "unknown table"),
-        ('[train]\nepochs = "2"\n', "must be int"),
+        ('[train]\nepochs = "2"\n', "train.epochs: must be an integer"),
+        ("[train]\nlr = 0.0\n", r"bad.toml: train.lr: must be > 0 \(got 0.0\)"),
+        ('[train]\namp = "fp8"\n', "train.amp: must be one of"),
     ):
         bad = tmp_path / "bad.toml"
         bad.write_text(text)
-        with pytest.raises(FitError, match=words):
+        with pytest.raises(ConfigError, match=words):
             load_fit_config(bad)
