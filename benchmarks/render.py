@@ -27,7 +27,7 @@ def bare_kernel_rays_per_s(n_rays: int, batch: int, repeats: int) -> float:
     import drjit as dr
     import mitsuba as mi
 
-    from lfsim.render import _fmix32
+    from lfsim.render import fmix32
 
     F, si, fm, p, px, n_l, n_p, R = 100.0, 200.0, 0.8, 0.1, 0.0055, 165, 3001, 12.5
     image = dr.zeros(mi.UInt64, n_p * n_p)
@@ -35,9 +35,9 @@ def bare_kernel_rays_per_s(n_rays: int, batch: int, repeats: int) -> float:
     def launch(start):
         j = dr.arange(mi.UInt32, batch) + dr.opaque(mi.UInt32, start)
         pid = j >> 14  # 2^14 rays per particle, consecutive blocks on different particles
-        base = _fmix32(pid) + j * mi.UInt32(0x9E3779B9 * 4 & 0xFFFFFFFF)
-        u0 = mi.Float(_fmix32(base) >> 8) * 2.0**-24
-        u1 = mi.Float(_fmix32(base + mi.UInt32(0x9E3779B9)) >> 8) * 2.0**-24
+        base = fmix32(pid) + j * mi.UInt32(0x9E3779B9 * 4 & 0xFFFFFFFF)
+        u0 = mi.Float(fmix32(base) >> 8) * 2.0**-24
+        u1 = mi.Float(fmix32(base + mi.UInt32(0x9E3779B9)) >> 8) * 2.0**-24
         d = mi.warp.square_to_uniform_disk_concentric(mi.Point2f(u0, u1)) * R
         x0 = mi.Float(pid % 141) * 0.1 - 7.0
         L = 200.0 + mi.Float(pid % 71) * 0.1 - 3.5

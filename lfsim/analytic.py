@@ -23,7 +23,6 @@ Every length is in mm; arrays are float64.
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -32,6 +31,7 @@ import numpy as np
 
 from lfsim.geometry import disc_rect_area, disc_rect_bilinear, particle_square_side
 from lfsim.optics import Camera
+from lfsim.sysinfo import default_threads
 
 __all__ = [
     "Contributions",
@@ -258,10 +258,6 @@ def _chunks(n: int, size: int) -> Iterator[slice]:
         yield slice(start, min(n, start + size))
 
 
-def _default_threads() -> int:
-    return max(1, min(len(os.sched_getaffinity(0)), 8))
-
-
 def render_image(
     cam: Camera,
     particles: np.ndarray,
@@ -283,7 +279,7 @@ def render_image(
     """
     P = np.atleast_2d(np.asarray(particles, dtype=np.float64)).reshape(-1, 5)
     cols, rows = cam.pixels
-    threads = threads or _default_threads()
+    threads = threads or default_threads()
 
     # Particles sorted by y: a chunk then lights a narrow band of rows, and its partial image
     # is a short bincount instead of a full-sensor one.

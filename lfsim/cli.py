@@ -120,13 +120,13 @@ def _psf_point(args, cfg, diameter_um: float) -> int:
     rays = 0
     if args.renderer == "mitsuba" and psf.image.size:
         from lfsim.analytic import Psf
-        from lfsim.psf import _window
+        from lfsim.psf import comparison_window
         from lfsim.render import DEFAULT_RAYS, DEFAULT_SAMPLING, render_mitsuba
         from lfsim.scene import load_scene
 
         rays = _int_list(args.rays, "--rays")[0] if args.rays else DEFAULT_RAYS
         sampling = _samplers(args.sampling, [DEFAULT_SAMPLING])[0]
-        r0, c0, h, w = _window(psf, cam)
+        r0, c0, h, w = comparison_window(psf, cam)
         res = render_mitsuba(
             load_scene(cfg),
             np.array([[x, y, z, diameter_um * 1e-3, args.flux]]),

@@ -81,9 +81,9 @@ def inspect_path(path: str | Path, png: str | Path | None = None, sample: int | 
 def save_sample_png(path: str | Path, s: shards.Sample, cfg: dict) -> None:
     """The whole raw image beside a zoom on 5 x 5 lenses around its brightest lens."""
     from lfsim.io import atomic_output
-    from lfsim.plots import _pyplot
+    from lfsim.plots import pyplot
 
-    plt = _pyplot()
+    plt = pyplot()
     raw = s.raw
     sub_px = cfg["mla"]["pitch_um"] / cfg["sensor"]["pixel_um"] * 1.004  # ~ sub-image pitch, px
     half = int(round(2.5 * sub_px))

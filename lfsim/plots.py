@@ -7,7 +7,8 @@ from pathlib import Path
 from lfsim.io import atomic_output
 
 
-def _pyplot():
+def pyplot():
+    """matplotlib.pyplot on the headless Agg backend (figures are only ever saved to files)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -18,7 +19,7 @@ def _pyplot():
 
 def save_psf_png(path: str | Path, psf, title: str = "") -> None:
     """Save a PSF crop as a PNG, axes in sensor pixels (col, row), colour bar in flux/px."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(5, 4.4), dpi=120)
     h, w = psf.image.shape
     if h and w:

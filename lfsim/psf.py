@@ -116,7 +116,9 @@ class SweepSettings:
     seed: int = 0
 
 
-def _window(psf, cam: Camera) -> tuple[int, int, int, int]:
+def comparison_window(psf, cam: Camera) -> tuple[int, int, int, int]:
+    """(row0, col0, height, width): a PSF's lit box grown by ``MARGIN_PX`` on every side, cut to
+    the sensor: the window on which a rendered PSF is compared with the exact one."""
     h, w = psf.image.shape
     r0 = max(0, psf.row0 - MARGIN_PX)
     c0 = max(0, psf.col0 - MARGIN_PX)
@@ -153,7 +155,7 @@ def sweep(cfg: Config, st: SweepSettings, progress=None) -> list[dict]:
                     }
                 )
                 continue
-            r0, c0, h, w = _window(psf, cam)
+            r0, c0, h, w = comparison_window(psf, cam)
             ref = psf.full(cam)[r0 : r0 + h, c0 : c0 + w]
             rows.append(
                 {
@@ -296,11 +298,11 @@ def summarise(rows: list[dict]) -> dict:
 
 
 def figures(out: Path, rows: list[dict], cfg: Config, st: SweepSettings) -> list[Path]:
-    from lfsim.plots import _pyplot
+    from lfsim.plots import pyplot
     from lfsim.render import render_mitsuba
     from lfsim.scene import load_scene
 
-    plt = _pyplot()
+    plt = pyplot()
     made = []
     psf_rows = [r for r in rows if r["kind"] == "psf" and r["renderer"] == "mitsuba"]
     # 1. SSIM against depth, one panel per position (paper Fig. 13)
@@ -366,7 +368,7 @@ def figures(out: Path, rows: list[dict], cfg: Config, st: SweepSettings) -> list
             psf = render_psf(cam, x, y, z, st.diameter_mm)
             if psf.image.size == 0:
                 continue
-            r0, c0, h, w = _window(psf, cam)
+            r0, c0, h, w = comparison_window(psf, cam)
             ref = psf.full(cam)[r0 : r0 + h, c0 : c0 + w]
             res = render_mitsuba(
                 scene,

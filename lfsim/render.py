@@ -43,7 +43,7 @@ INTERLEAVE_BLOCK = 1 << 14
 _GOLDEN = 0x9E3779B9
 
 
-def _fmix32(x):
+def fmix32(x):
     """murmur3's 32-bit finaliser: a bijective avalanche mix (wrapping uint32 arithmetic).
 
     Used instead of ``mi.sample_tea_32``: TEA with its default 4 rounds is visibly correlated over
@@ -162,10 +162,10 @@ def render_mitsuba(
         # particle's key, through the murmur3 finaliser (counter-based, batch independent)
         key = dr.gather(mi.UInt32, k0_all, pid)
         base = key + s * mi.UInt32((4 * _GOLDEN) & 0xFFFFFFFF)
-        r0 = _fmix32(base)
-        r1 = _fmix32(base + mi.UInt32(_GOLDEN))
-        r2 = _fmix32(base + mi.UInt32(2 * _GOLDEN & 0xFFFFFFFF))
-        r3 = _fmix32(base + mi.UInt32(3 * _GOLDEN & 0xFFFFFFFF))
+        r0 = fmix32(base)
+        r1 = fmix32(base + mi.UInt32(_GOLDEN))
+        r2 = fmix32(base + mi.UInt32(2 * _GOLDEN & 0xFFFFFFFF))
+        r3 = fmix32(base + mi.UInt32(3 * _GOLDEN & 0xFFFFFFFF))
         inv = 2.0**-24
         u0 = mi.Float(r0 >> 8) * inv
         u1 = mi.Float(r1 >> 8) * inv
@@ -176,8 +176,8 @@ def render_mitsuba(
             # it crosses, and every other stratum keeps a whole net on either side
             q = s // ld_block
             k1 = dr.gather(mi.UInt32, k1_all, pid)
-            u0 = mi.radical_inverse_2(s, _fmix32(k1))
-            u1 = mi.sobol_2(s, _fmix32(k1 + mi.UInt32(_GOLDEN)))
+            u0 = mi.radical_inverse_2(s, fmix32(k1))
+            u1 = mi.sobol_2(s, fmix32(k1 + mi.UInt32(_GOLDEN)))
         if m > 0:
             strat = s < m * m
             cx = mi.Float(s % m)

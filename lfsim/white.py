@@ -205,9 +205,9 @@ def cmd_white(args: argparse.Namespace) -> int:
             }
         )
     if args.png:
-        from lfsim.plots import _pyplot
+        from lfsim.plots import pyplot
 
-        plt = _pyplot()
+        plt = pyplot()
         rows, cols = raw.shape
         n = min(rows, cols, 100)
         r0, c0 = (rows - n) // 2, (cols - n) // 2

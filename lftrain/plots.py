@@ -29,7 +29,7 @@ def save_montage(
         title: a caption above the montage.
         gap: pixels between tiles.
     """
-    from lfsim.plots import _pyplot
+    from lfsim.plots import pyplot as _pyplot
 
     views = np.asarray(views, dtype=np.float32)
     n_v, ny, nx = views.shape

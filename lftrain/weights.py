@@ -288,8 +288,9 @@ def build_weights(
     Returns:
         :class:`WeightMatrix`. The result does not depend on ``chunk`` or ``threads``.
     """
-    from lfsim.analytic import _default_threads, contributions
+    from lfsim.analytic import contributions
     from lfsim.optics import Camera
+    from lfsim.sysinfo import default_threads as _default_threads
 
     if basis not in BASES:
         raise ValueError(f"basis must be one of {', '.join(BASES)} (got {basis!r})")

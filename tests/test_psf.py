@@ -9,7 +9,7 @@ from lfsim.analytic import render_image, render_psf
 from lfsim.cli import main
 from lfsim.optics import trace_rays
 from lfsim.particles import generate_particles
-from lfsim.psf import _window, compare, parse_range, ssim
+from lfsim.psf import compare, comparison_window, parse_range, ssim
 from lfsim.render import render_mitsuba, render_ptracer
 from lfsim.scene import load_scene, sensor_of
 
@@ -68,7 +68,7 @@ HARD = {
 def test_mitsuba_psf_matches_analytic_at_the_hard_cases(paper_scene, paper_cam, name):
     x, y, z = HARD[name]
     psf = render_psf(paper_cam, x, y, z, D10)
-    r0, c0, h, w = _window(psf, paper_cam)
+    r0, c0, h, w = comparison_window(psf, paper_cam)
     ref = psf.full(paper_cam)[r0 : r0 + h, c0 : c0 + w]
     n = 1 << 18
     table = np.array([[x, y, z, D10, 1.0]])
@@ -101,7 +101,7 @@ def test_light_spilling_off_the_sensor(paper_scene, paper_cam):
     )
     full = psf.full(paper_cam)
     assert res.flux_on_sensor == pytest.approx(psf.stats.flux_on_sensor, abs=5 * np.sqrt(0.25 / n))
-    r0, c0, h, w = _window(psf, paper_cam)
+    r0, c0, h, w = comparison_window(psf, paper_cam)
     assert chi2_score(res.image[r0 : r0 + h, c0 : c0 + w], full[r0 : r0 + h, c0 : c0 + w], n)[0] < 5
 
 
@@ -109,7 +109,7 @@ def test_light_spilling_off_the_sensor(paper_scene, paper_cam):
 def test_psf_error_converges_at_the_sampler_rate(paper_scene, paper_cam, sampling):
     x, y, z = 0.2137, -0.1432, 1.7
     psf = render_psf(paper_cam, x, y, z, D10)
-    r0, c0, h, w = _window(psf, paper_cam)
+    r0, c0, h, w = comparison_window(psf, paper_cam)
     ref = psf.full(paper_cam)[r0 : r0 + h, c0 : c0 + w]
     ns = [1 << 10, 1 << 13, 1 << 16]
     errs = []
