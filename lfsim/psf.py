@@ -1,5 +1,7 @@
 """PSF cross-check: the Mitsuba renderer against the analytic tracer across depth, and the render
-speed against its error (``python -m lfsim psf --sweep``; docs/psf.md).
+speed against its error (``python -m lfsim psf --sweep``; docs/psf.md); and one particle's PSF
+(``python -m lfsim psf --point``), written and read back as ``psf.h5`` here (:func:`write_psf`,
+:func:`read_psf`).
 
 Metrics of an image ``img`` against the exact ``ref`` (same window, flux units):
 
@@ -20,13 +22,16 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from lfsim.analytic import render_image, render_psf
-from lfsim.config import Config
+from lfsim.analytic import Psf, render_image, render_psf
+from lfsim.config import Config, to_toml
 from lfsim.io import atomic_output
 from lfsim.optics import Camera
+from lfsim.render import DEFAULT_RAYS, DEFAULT_SAMPLING, SAMPLINGS
+from lfsim.settings import ConfigError
 
 #: default lateral positions (object space, mm): on a lens's conjugate centre, edge and corner
 #: (x0 = 0.05 mm images onto the edge between two lenses at M = -1), and near the field's corner
@@ -115,6 +120,122 @@ class SweepSettings:
     diameter_mm: float = 0.010
     seed: int = 0
 
+    def validate(self, source: str | None = None) -> None:
+        """Raise :class:`ConfigError` naming the field of a value the sweep cannot use."""
+        for name in ("rays", "image_rays"):
+            values = list(getattr(self, name))
+            if any(v < 1 for v in values):
+                raise ConfigError(source, name, f"every value must be >= 1 (got {values})")
+        bad = [v for v in self.samplers if v not in SAMPLINGS]
+        if bad or not self.samplers:
+            raise ConfigError(
+                source,
+                "samplers",
+                f"choose from {', '.join(SAMPLINGS)} (got {','.join(self.samplers)!r})",
+            )
+
+
+def render_point(
+    cfg: Config,
+    x: float,
+    y: float,
+    z: float,
+    diameter_mm: float,
+    *,
+    flux: float = 1.0,
+    renderer: str = "analytic",
+    rays: int = DEFAULT_RAYS,
+    sampling: str = DEFAULT_SAMPLING,
+    seed: int = 0,
+) -> tuple[Psf, int]:
+    """One particle's PSF at (x, y, z) mm: the exact one (``renderer="analytic"``), or Mitsuba's
+    with ``rays`` rays on the exact PSF's :func:`comparison_window`.
+
+    Returns (psf, rays per particle traced: 0 when exact or when no light reaches the sensor);
+    ``psf.stats`` are the exact tracer's (where the light goes).
+    """
+    cam = Camera.from_config(cfg)
+    psf = render_psf(cam, x, y, z, diameter_mm, flux=flux)
+    if renderer == "analytic" or not psf.image.size:
+        return psf, 0
+    from lfsim.render import render_mitsuba
+    from lfsim.scene import load_scene
+
+    r0, c0, h, w = comparison_window(psf, cam)
+    res = render_mitsuba(
+        load_scene(cfg),
+        np.array([[x, y, z, diameter_mm, flux]]),
+        rays,
+        seed=seed,
+        sampling=sampling,
+        crop=(r0, c0, h, w),
+    )
+    return Psf(res.image, r0, c0, psf.stats), rays
+
+
+# --------------------------------------------------------------------------------------------
+# psf.h5: one PSF, written and read here
+
+
+@dataclass(frozen=True)
+class PsfFile:
+    """A ``psf.h5`` read back: the float32 crop, its top-left sensor pixel, the other attributes
+    (``x_mm``, ``y_mm``, ``depth_mm``, ``diameter_um``, ``flux``, ``flux_on_sensor``,
+    ``flux_off_sensor``, ``flux_off_mla``, ``renderer``, ``rays_per_particle``, ``config_toml``)."""
+
+    image: np.ndarray  # (h, w) float32; (0, 0) when no light reaches the sensor
+    row0: int
+    col0: int
+    attrs: dict[str, Any]
+
+
+def write_psf(
+    path: str | Path,
+    psf: Psf,
+    cfg: Config,
+    *,
+    point: tuple[float, float, float],
+    diameter_um: float,
+    flux: float,
+    renderer: str,
+    rays_per_particle: int,
+) -> None:
+    """Write ``psf.h5`` atomically: dataset ``psf`` (float32 crop of the sensor) and attributes
+    row0, col0 (the crop's top-left pixel), the particle, where the light went (``psf.stats``)
+    and the resolved config."""
+    import h5py
+
+    x, y, z = point
+    st = psf.stats
+    with atomic_output(path) as tmp, h5py.File(tmp, "w") as f:
+        f.create_dataset("psf", data=psf.image.astype(np.float32))
+        attrs = {
+            "row0": psf.row0,
+            "col0": psf.col0,
+            "x_mm": x,
+            "y_mm": y,
+            "depth_mm": z,
+            "diameter_um": diameter_um,
+            "flux": flux,
+            "flux_on_sensor": st.flux_on_sensor,
+            "flux_off_sensor": st.flux_off_sensor,
+            "flux_off_mla": st.flux_off_mla,
+            "renderer": renderer,
+            "rays_per_particle": rays_per_particle,
+            "config_toml": to_toml(cfg),
+        }
+        f.attrs.update(attrs)
+
+
+def read_psf(path: str | Path) -> PsfFile:
+    """Read a file written by :func:`write_psf`."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        image = f["psf"][...]
+        attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in f.attrs.items()}
+    return PsfFile(image, int(attrs.pop("row0")), int(attrs.pop("col0")), attrs)
+
 
 def comparison_window(psf, cam: Camera) -> tuple[int, int, int, int]:
     """(row0, col0, height, width): a PSF's lit box grown by ``MARGIN_PX`` on every side, cut to
@@ -125,6 +246,28 @@ def comparison_window(psf, cam: Camera) -> tuple[int, int, int, int]:
     r1 = min(cam.pixels[1], psf.row0 + h + MARGIN_PX)
     c1 = min(cam.pixels[0], psf.col0 + w + MARGIN_PX)
     return r0, c0, r1 - r0, c1 - c0
+
+
+def sweep_meta(cfg: Config, st: SweepSettings, rows: list[dict]) -> dict:
+    """``meta.json`` of a sweep: the config, the machine, the Mitsuba variant, the settings and
+    :func:`summarise` of the rows."""
+    import platform
+
+    import mitsuba as mi
+
+    from lfsim.sysinfo import machine_name
+
+    return {
+        "config": cfg.source,
+        "config_toml": to_toml(cfg),
+        "machine": machine_name(),
+        "platform": platform.platform(),
+        "variant": mi.variant(),
+        "settings": {
+            k: (list(v) if isinstance(v, tuple | list) else v) for k, v in vars(st).items()
+        },
+        "summary": summarise(rows),
+    }
 
 
 def sweep(cfg: Config, st: SweepSettings, progress=None) -> list[dict]:

@@ -26,22 +26,26 @@ through that lens (paraxial, thin lenses; ``docs/conventions.md``):
 When sub-images overlap (image-side f-number below the microlens one) the overlaps add and the
 image is divided by its maximum; the factor is returned (``raw = flux / scale``).
 
-``python -m lfsim white --config FILE --out WHITE.h5`` writes the image as dataset ``raw`` (float32,
-rows x cols) at the root of an HDF5 file, with the config and the geometry as attributes.
+``python -m lfsim white --config FILE --out WHITE.h5`` (:mod:`lfsim.cli.white`) writes the image
+as dataset ``raw`` (float32, rows x cols) at the root of an HDF5 file, with the config and the
+geometry as attributes (:func:`write_white`; :func:`read_white` reads it back).
 """
 
 from __future__ import annotations
 
-import argparse
 import math
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from lfsim.config import Config, to_toml
 from lfsim.geometry import disc_rect_bilinear
+from lfsim.io import atomic_output
 from lfsim.optics import Camera
 
-__all__ = ["white_image", "add_white_parser", "cmd_white"]
+__all__ = ["white_image", "write_white", "read_white", "WhiteFile"]
 
 
 def _axis_windows(cam: Camera, axis: int, reach_px: float):
@@ -170,23 +174,31 @@ def _linear_rect_integral(a0, a1, wa0, wa1, b0, b1, wb0, wb1, R):
 
 
 # --------------------------------------------------------------------------------------------
-# python -m lfsim white
+# white.h5: written and read here
 
 
-def cmd_white(args: argparse.Namespace) -> int:
+@dataclass(frozen=True)
+class WhiteFile:
+    """A ``white.h5`` read back (:func:`write_white`)."""
+
+    raw: np.ndarray  # (rows, cols) float32 in [0, 1], raw[row, col]
+    raw_scale: float  # lit fraction per unit of raw (1 unless sub-images overlap)
+    lens_cell: bool  # averaged over the lens cell (False: the sharp disc)
+    config_toml: str  # the resolved config it was rendered for
+    attrs: dict[str, Any]  # every attribute, as stored
+
+
+def write_white(
+    path: str | Path, cfg: Config, raw: np.ndarray, scale: float, *, lens_cell: bool
+) -> None:
+    """Write a white image of ``cfg``'s camera (:func:`white_image`'s ``raw, scale``) atomically:
+    dataset ``raw`` (float32, rows x cols, gzip) at the root of an HDF5 file, with the resolved
+    config and the sub-image geometry as attributes (what ``lftrain calibrate`` reads)."""
     import h5py
 
-    from lfsim.cli import _BadInput, _load
-    from lfsim.config import to_toml
-    from lfsim.io import atomic_output
-
-    cfg = _load(args.config)
     cam = Camera.from_config(cfg)
-    out = Path(args.out)
-    if out.is_dir():
-        raise _BadInput(f"--out {out} is a folder, not a file")
-    raw, scale = white_image(cam, lens_cell=not args.sharp)
-    with atomic_output(out) as tmp, h5py.File(tmp, "w") as f:
+
+    with atomic_output(path) as tmp, h5py.File(tmp, "w") as f:
         f.create_dataset(
             "raw",
             data=raw,
@@ -199,61 +211,24 @@ def cmd_white(args: argparse.Namespace) -> int:
                 "kind": "white",
                 "config_toml": to_toml(cfg),
                 "raw_scale": scale,
-                "lens_cell": int(not args.sharp),
+                "lens_cell": int(lens_cell),
                 "subimage_pitch_px": cam.subimage_pitch / cam.pixel,
                 "subimage_diameter_px": cam.subimage_diameter / cam.pixel,
             }
         )
-    if args.png:
-        from lfsim.plots import pyplot
-
-        plt = pyplot()
-        rows, cols = raw.shape
-        n = min(rows, cols, 100)
-        r0, c0 = (rows - n) // 2, (cols - n) // 2
-        fig, axes = plt.subplots(1, 2, figsize=(9, 4.4), dpi=120)
-        axes[0].imshow(raw, cmap="gray", vmin=0, vmax=1, interpolation="nearest")
-        axes[0].set_title("white image", fontsize=9)
-        axes[1].imshow(
-            raw[r0 : r0 + n, c0 : c0 + n],
-            cmap="gray",
-            vmin=0,
-            vmax=1,
-            interpolation="nearest",
-            extent=(c0 - 0.5, c0 + n - 0.5, r0 + n - 0.5, r0 - 0.5),
-        )
-        axes[1].set_title(f"centre, {n} x {n} px", fontsize=9)
-        for ax in axes:
-            ax.set_xlabel("column (px)")
-            ax.set_ylabel("row (px)")
-        fig.tight_layout()
-        with atomic_output(args.png) as tmp:
-            fig.savefig(tmp, format="png")
-        plt.close(fig)
-    print(
-        f"white image {raw.shape[0]}x{raw.shape[1]}: sub-images {cam.subimage_diameter / cam.pixel:.4f} px "
-        f"across on a {cam.subimage_pitch / cam.pixel:.4f} px pitch, mean {float(raw.mean()):.4f} -> {out}"
-    )
-    return 0
 
 
-def add_white_parser(sub) -> None:
-    """Register ``python -m lfsim white`` on the subcommand parser."""
-    p = sub.add_parser(
-        "white",
-        help="render the exact white (uniformly lit) image of a camera, for calibration",
-        description="Render the image of a uniformly lit object: every lens's sub-image is the "
-        "main-lens aperture's image, a disc of diameter D s_mu / s_i centred on the sub-image "
-        "centre (averaged over the lens cell), cut by the sensor's edge. Writes dataset 'raw' "
-        "(float32, rows x cols, 1 = a fully lit pixel) at the root of an HDF5 file, for "
-        "'python -m lftrain calibrate'.",
+def read_white(path: str | Path) -> WhiteFile:
+    """Read a file written by :func:`write_white`."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        raw = f["raw"][...]
+        attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in f.attrs.items()}
+    return WhiteFile(
+        raw=raw,
+        raw_scale=float(attrs["raw_scale"]),
+        lens_cell=bool(attrs["lens_cell"]),
+        config_toml=str(attrs["config_toml"]),
+        attrs=attrs,
     )
-    p.add_argument("--config", required=True, metavar="FILE", help="TOML config (see configs/)")
-    p.add_argument("--out", required=True, metavar="WHITE.h5", help="output HDF5 file")
-    p.add_argument(
-        "--sharp",
-        action="store_true",
-        help="the sharp aperture disc, without the lens cell's 0.07 px smear of the rim",
-    )
-    p.add_argument("--png", metavar="FILE.png", help="also save a picture")
-    p.set_defaults(func=cmd_white)

@@ -165,3 +165,31 @@ def test_f_number_mismatch_is_a_warning_not_an_error(tmp_path, capsys):
     cfg.write_text((CONFIGS / "paper.toml").read_text().replace("f_number = 4.0", "f_number = 2.8"))
     assert main(["config", "--config", str(cfg)]) == 0
     assert "crosstalk" in capsys.readouterr().err
+
+
+def test_psf_and_white_files_read_back_as_written(tmp_path, tiny_cam):
+    from lfsim.psf import read_psf
+    from lfsim.white import read_white, white_image
+
+    out = tmp_path / "psf.h5"
+    assert main(["psf", "--config", str(CONFIGS / "tiny.toml"), "--point", "0.1,0,0.5",
+                 "--out", str(out)]) == 0
+    got = read_psf(out)
+    want = render_psf(tiny_cam, 0.1, 0.0, 0.5, 0.010)
+    assert (got.row0, got.col0) == (want.row0, want.col0)
+    np.testing.assert_array_equal(got.image, want.image.astype(np.float32))
+    assert got.attrs["renderer"] == "analytic" and got.attrs["rays_per_particle"] == 0
+    assert got.attrs["depth_mm"] == 0.5 and "[mla]" in got.attrs["config_toml"]
+
+    white = tmp_path / "white.h5"
+    assert main(["white", "--config", str(CONFIGS / "tiny.toml"), "--out", str(white)]) == 0
+    w = read_white(white)
+    raw, scale = white_image(tiny_cam)
+    np.testing.assert_array_equal(w.raw, raw)
+    assert w.raw_scale == scale and w.lens_cell and w.attrs["kind"] == "white"
+    assert "[sensor]" in w.config_toml
+
+
+def test_white_out_folder_exits_2(tmp_path, capsys):
+    assert main(["white", "--config", str(CONFIGS / "tiny.toml"), "--out", str(tmp_path)]) == 2
+    assert "is a folder" in capsys.readouterr().err

@@ -1,0 +1,182 @@
+"""``python -m lfsim render``: a dataset of raw light-field images into shards
+(:func:`lfsim.dataset.render_dataset`)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from lfsim.cli.common import DEFAULT_CONFIG, BadInput, read_config
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "render",
+        help="render a dataset of raw light-field images into HDF5/EXR shards",
+        description="Render --count random particle fields (concentrations cycling over the "
+        "config's list) into OUT/shard-NNNNN.h5 (or .exr), K samples per shard. Resumable: run "
+        "the same command again and finished shards are verified and kept, corrupt ones "
+        "re-rendered. The same --seed gives the same bytes whatever --workers, batching or "
+        "restarts. Split a run over a cluster with --shard-index/--num-shards (docs/render.md).",
+    )
+    p.add_argument(
+        "--config",
+        default=DEFAULT_CONFIG,
+        metavar="FILE",
+        help="TOML config (default: configs/paper.toml)",
+    )
+    p.add_argument("--count", type=int, required=True, help="number of samples (images)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: data/<config name>)")
+    p.add_argument(
+        "--renderer",
+        choices=["mitsuba", "ptracer", "analytic"],
+        default="mitsuba",
+        help="mitsuba: batched forward light tracing (default); ptracer: Mitsuba's "
+        "particle tracer (cross-check); analytic: the exact expectation",
+    )
+    p.add_argument(
+        "--rays",
+        type=int,
+        metavar="N",
+        help="rays per particle for the Mitsuba renderers (default 16384 = 2^14; docs/psf.md)",
+    )
+    p.add_argument(
+        "--sampling",
+        choices=["independent", "stratified", "lowdiscrepancy"],
+        default=None,
+        help="aperture sampling of the mitsuba renderer (default lowdiscrepancy; docs/psf.md "
+        "compares them)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="master seed of the run (default 0)")
+    p.add_argument(
+        "--concentration",
+        type=float,
+        metavar="PPM",
+        help="fix the concentration instead of cycling over the config's list",
+    )
+    p.add_argument("--samples-per-shard", type=int, default=100, metavar="K")
+    p.add_argument("--format", choices=["hdf5", "exr"], default="hdf5")
+    p.add_argument(
+        "--noise",
+        default="none",
+        metavar="SPEC",
+        help="bake noise into the images: none (default), gaussian:MU, or "
+        "camera[:key=value,...] (docs/shards.md)",
+    )
+    p.add_argument(
+        "--diffraction-nm",
+        type=float,
+        default=0.0,
+        metavar="LAMBDA",
+        help="add microlens diffraction at this wavelength (e.g. 532; default 0: geometric "
+        "optics only; docs/psf.md measures what it changes)",
+    )
+    p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    p.add_argument("--shard-index", type=int, metavar="I", help="render shards s with s %% n == I")
+    p.add_argument("--num-shards", type=int, metavar="N", help="how many ways the run is split")
+    p.add_argument(
+        "--variant",
+        choices=["llvm_ad_mono", "cuda_ad_mono"],
+        help="Mitsuba variant (default: cuda_ad_mono when CUDA works, else llvm_ad_mono)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import signal
+
+    from lfsim.dataset import RunError, RunSettings, render_dataset
+    from lfsim.noise import NoiseSpec
+    from lfsim.render import DEFAULT_RAYS, DEFAULT_SAMPLING
+
+    if args.count is None or args.count <= 0:
+        raise BadInput(f"--count must be a positive number of samples (got {args.count})")
+    if args.samples_per_shard <= 0:
+        raise BadInput(f"--samples-per-shard must be > 0 (got {args.samples_per_shard})")
+    if args.workers < 1:
+        raise BadInput(f"--workers must be >= 1 (got {args.workers})")
+    if (args.shard_index is None) != (args.num_shards is None):
+        raise BadInput("--shard-index and --num-shards go together")
+    num_shards = args.num_shards or 1
+    shard_index = args.shard_index or 0
+    if num_shards < 1 or not 0 <= shard_index < num_shards:
+        raise BadInput(
+            f"--shard-index must lie in [0, --num-shards) (got {shard_index} of {num_shards})"
+        )
+    if args.concentration is not None and not args.concentration > 0:
+        raise BadInput(f"--concentration must be > 0 ppm (got {args.concentration})")
+    if args.renderer == "analytic" and (args.rays is not None or args.sampling is not None):
+        raise BadInput("--rays and --sampling do not apply to --renderer analytic (it is exact)")
+    if args.renderer == "ptracer" and args.sampling is not None:
+        raise BadInput(
+            "--sampling applies to --renderer mitsuba only (ptracer uses its own sampler)"
+        )
+    if args.rays is not None and args.rays < 1:
+        raise BadInput(f"--rays must be >= 1 (got {args.rays})")
+    if args.seed < 0:
+        raise BadInput(f"--seed must be >= 0 (got {args.seed})")
+    try:
+        noise = NoiseSpec.parse(args.noise)
+    except ValueError as exc:
+        raise BadInput(f"--noise: {exc}") from None
+    if not 0 <= args.diffraction_nm <= 2000:
+        raise BadInput(f"--diffraction-nm must lie in [0, 2000] nm (got {args.diffraction_nm})")
+    if args.variant is not None and args.renderer == "analytic":
+        raise BadInput("--variant applies to the Mitsuba renderers only")
+    cfg = read_config(args.config)
+    run = RunSettings(
+        count=args.count,
+        seed=args.seed,
+        renderer=args.renderer,
+        rays_per_particle=0 if args.renderer == "analytic" else (args.rays or DEFAULT_RAYS),
+        sampling=args.sampling
+        or (DEFAULT_SAMPLING if args.renderer == "mitsuba" else "independent"),
+        concentration_ppm=args.concentration or 0.0,
+        samples_per_shard=args.samples_per_shard,
+        format=args.format,
+        noise=noise.to_text(),
+        diffraction_nm=args.diffraction_nm,
+    )
+    out = Path(args.out) if args.out else Path("data") / (cfg.name or Path(cfg.source).stem)
+
+    def on_term(signum, frame):  # SIGTERM (a scheduler's kill) cleans up like Ctrl-C
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
+    if args.variant:
+        from lfsim.mitsuba_env import use_variant
+
+        try:
+            use_variant(args.variant)
+        except ValueError as exc:
+            raise BadInput(str(exc)) from None
+    try:
+        rep = render_dataset(
+            cfg,
+            run,
+            out,
+            workers=args.workers,
+            shard_index=shard_index,
+            num_shards=num_shards,
+            variant=args.variant,
+            progress=not args.quiet,
+        )
+    except RunError as exc:
+        raise BadInput(str(exc)) from None
+    except KeyboardInterrupt:
+        print(
+            "lfsim render: interrupted; finished shards are kept, run the same command to resume",
+            file=sys.stderr,
+        )
+        return 130
+    except OSError as exc:
+        print(f"lfsim render: error: {exc.filename or out}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
+    print(
+        f"lfsim render: {len(rep.rendered)} shard(s) rendered ({rep.samples} samples), "
+        f"{len(rep.kept)} kept, {len(rep.replaced)} corrupt re-rendered -> {out}"
+    )
+    return 0
+
