@@ -16,6 +16,7 @@ already present is verified and kept, or reported and re-rendered.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import signal
 import sys
@@ -23,6 +24,7 @@ import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -31,7 +33,19 @@ from lfsim.config import Config, parse_config, to_toml
 from lfsim.io import atomic_output
 from lfsim.noise import NoiseSpec
 from lfsim.particles import generate_particles
-from lfsim.render import DEFAULT_RAYS, DEFAULT_SAMPLING, normalise
+from lfsim.render import (
+    DEFAULT_RAYS,
+    DEFAULT_SAMPLING,
+    RENDERERS,
+    SAMPLINGS,
+    Renderer,
+    Sampling,
+    normalise,
+)
+from lfsim.settings import ConfigError, build, load_toml
+
+#: the microlens diffraction wavelengths a run may ask for (nm): 0 (none) up to the near infrared
+DIFFRACTION_RANGE_NM = (0.0, 2000.0)
 
 RUN_FILE = "run.toml"
 
@@ -42,18 +56,67 @@ class RunError(Exception):
 
 @dataclass(frozen=True)
 class RunSettings:
-    """Everything besides the config that decides the bytes of a dataset."""
+    """Everything besides the config that decides the bytes of a dataset.
+
+    Read back from ``run.toml``'s ``[run]`` table with :func:`lfsim.settings.build`; checks its
+    own fields in :meth:`validate` (which :func:`render_dataset` calls too)."""
 
     count: int
     seed: int = 0
-    renderer: str = "mitsuba"  # mitsuba | ptracer | analytic
-    rays_per_particle: int = DEFAULT_RAYS
-    sampling: str = DEFAULT_SAMPLING
+    renderer: Renderer = "mitsuba"
+    rays_per_particle: int = DEFAULT_RAYS  # 0 for the analytic renderer (it is exact)
+    sampling: Sampling = DEFAULT_SAMPLING  # used by the mitsuba renderer only
     concentration_ppm: float = 0.0  # 0: cycle over the config's list
     samples_per_shard: int = 100
-    format: str = "hdf5"
-    noise: str = "none"
+    format: Literal["hdf5", "exr"] = "hdf5"
+    noise: str = "none"  # a NoiseSpec text (lfsim.noise)
     diffraction_nm: float = 0.0  # microlens diffraction (lfsim.diffraction); 0: geometric only
+
+    def validate(self, source: str | None = None) -> None:
+        """Raise :class:`ConfigError` naming the first field (``count``, ``rays_per_particle``,
+        ...) whose value a run cannot use; the message reads after the field's name."""
+
+        def bad(field: str, message: str) -> ConfigError:
+            return ConfigError(source or "<run settings>", field, message)
+
+        if not self.count > 0:
+            raise bad("count", f"must be a positive number of samples (got {self.count})")
+        if not self.samples_per_shard > 0:
+            raise bad("samples_per_shard", f"must be > 0 (got {self.samples_per_shard})")
+        if self.renderer not in RENDERERS:
+            raise bad("renderer", f"must be one of {', '.join(RENDERERS)} (got {self.renderer!r})")
+        if self.sampling not in SAMPLINGS:
+            raise bad("sampling", f"must be one of {', '.join(SAMPLINGS)} (got {self.sampling!r})")
+        if self.format not in ("hdf5", "exr"):
+            raise bad("format", f"must be hdf5 or exr (got {self.format!r})")
+        if self.renderer == "analytic":
+            if self.rays_per_particle != 0:
+                raise bad(
+                    "rays_per_particle",
+                    f"must be 0 for renderer 'analytic' (it is exact; got {self.rays_per_particle})",
+                )
+        elif not self.rays_per_particle >= 1:
+            raise bad("rays_per_particle", f"must be >= 1 (got {self.rays_per_particle})")
+        if not self.seed >= 0:
+            raise bad("seed", f"must be >= 0 (got {self.seed})")
+        if not (math.isfinite(self.concentration_ppm) and self.concentration_ppm >= 0):
+            raise bad(
+                "concentration_ppm",
+                f"must be > 0 ppm, or 0 to cycle over the config's list (got {self.concentration_ppm})",
+            )
+        lo, hi = DIFFRACTION_RANGE_NM
+        if not lo <= self.diffraction_nm <= hi:
+            raise bad(
+                "diffraction_nm", f"must lie in [{lo:g}, {hi:g}] nm (got {self.diffraction_nm})"
+            )
+        try:
+            NoiseSpec.parse(self.noise)
+        except ValueError as exc:
+            raise bad("noise", f"is not a noise spec: {exc}") from None
+
+    def resolved(self) -> RunSettings:
+        """The same run with its noise spec in canonical text (what ``run.toml`` records)."""
+        return dataclasses.replace(self, noise=NoiseSpec.parse(self.noise).to_text())
 
     def to_toml(self) -> str:
         lines = ["[run]"]
@@ -263,7 +326,10 @@ def render_dataset(
     progress: bool = True,
     log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
 ) -> RunReport:
-    """Render this process's part of a run into ``out`` (see the module docstring)."""
+    """Render this process's part of a run into ``out`` (see the module docstring).
+
+    Raises :class:`ConfigError` (naming the field) for run settings that cannot be used."""
+    run.validate()
     out = Path(out)
     _check_writable(out)
     check_run_file(out, cfg, run)
@@ -345,8 +411,14 @@ def _progress(total: int, enabled: bool):
 
 
 def load_run(out: str | Path) -> tuple[Config, RunSettings]:
-    """Read back ``OUT/run.toml``."""
+    """Read back ``OUT/run.toml``; a bad file is a :class:`ConfigError` naming it and the field
+    (``run.count``)."""
     path = Path(out) / RUN_FILE
-    data = tomllib.loads(path.read_text())
-    run = RunSettings(**data.pop("run"))
+    data = load_toml(path)
+    table = data.pop("run", {})
+    # the config's top-level ``name = ...`` follows the [run] table in the file (see
+    # check_run_file), so TOML reads it as a key of [run]: it belongs to the config
+    if "name" in table:
+        data["name"] = table.pop("name")
+    run = build(RunSettings, table, path, "run")
     return parse_config(data, path), run

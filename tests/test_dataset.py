@@ -342,3 +342,62 @@ def test_diffraction_option_is_applied_and_recorded(tmp_path, tiny_cam):
     # raw is float32: its values (<= 1) carry ~6e-8 rounding, the blur adds a few ulps
     np.testing.assert_allclose(s.raw, want, rtol=1e-6, atol=1e-6)
     assert render(tmp_path / "bad", "--diffraction-nm", "-1", count=1, k=1) == 2
+
+
+def test_run_settings_validate_themselves_naming_the_field():
+    from lfsim.settings import ConfigError
+
+    ok = RunSettings(count=2, renderer="analytic", rays_per_particle=0)
+    ok.validate()
+    for kwargs, field in [
+        ({"count": 0}, "count"),
+        ({"count": 1, "samples_per_shard": 0}, "samples_per_shard"),
+        ({"count": 1, "rays_per_particle": 0}, "rays_per_particle"),
+        ({"count": 1, "renderer": "analytic"}, "rays_per_particle"),  # default rays, exact renderer
+        ({"count": 1, "seed": -1}, "seed"),
+        ({"count": 1, "concentration_ppm": -0.5}, "concentration_ppm"),
+        ({"count": 1, "diffraction_nm": 2500.0}, "diffraction_nm"),
+        ({"count": 1, "noise": "gaussian:x"}, "noise"),
+        ({"count": 1, "sampling": "sobol"}, "sampling"),
+    ]:
+        with pytest.raises(ConfigError) as err:
+            RunSettings(**kwargs).validate("run.toml")
+        assert err.value.field == field and str(err.value).startswith("run.toml: ")
+    with pytest.raises(ConfigError):  # render_dataset checks what a Python caller gives it too
+        render_dataset(None, RunSettings(count=0), "unused", progress=False)
+    assert RunSettings(count=1, noise="gaussian:1e-2").resolved().noise == "gaussian:0.01"
+
+
+@pytest.mark.parametrize(
+    ("extra", "words"),
+    [
+        (["--rays", "0"], "--rays must be >= 1"),
+        (["--seed", "-1"], "--seed must be >= 0"),
+        (["--diffraction-nm", "3000"], "--diffraction-nm must lie in [0, 2000] nm"),
+        (["--renderer", "ptracer", "--sampling", "stratified"], "--sampling"),
+    ],
+)
+def test_settings_errors_name_the_option(tmp_path, capsys, extra, words):
+    out = tmp_path / "out"
+    argv = ["render", "--config", TINY, "--out", str(out), "--quiet", "--count", "2", *extra]
+    assert run_cli(argv) == 2
+    assert words in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_run_toml_reads_back_with_the_settings_loader(tmp_path):
+    from lfsim.dataset import load_run
+    from lfsim.settings import ConfigError
+
+    out = tmp_path / "out"
+    assert render(out, "--renderer", "analytic", count=2, k=2) == 0
+    cfg, run = load_run(out)
+    assert run == RunSettings(
+        count=2, renderer="analytic", rays_per_particle=0, sampling="independent",
+        samples_per_shard=2,
+    )
+    assert cfg.name == "tiny"
+    path = out / "run.toml"
+    path.write_text(path.read_text().replace("count = 2", "count = -2"))
+    with pytest.raises(ConfigError, match="count"):
+        load_run(out)

@@ -9,6 +9,20 @@ from pathlib import Path
 
 from lfsim.cli.common import DEFAULT_CONFIG, BadInput, read_config
 
+#: RunSettings field -> the option that sets it: the one map from a settings error to an option
+OPTION_OF_FIELD = {
+    "count": "--count",
+    "seed": "--seed",
+    "renderer": "--renderer",
+    "rays_per_particle": "--rays",
+    "sampling": "--sampling",
+    "concentration_ppm": "--concentration",
+    "samples_per_shard": "--samples-per-shard",
+    "format": "--format",
+    "noise": "--noise",
+    "diffraction_nm": "--diffraction-nm",
+}
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
@@ -84,17 +98,50 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
+def run_settings(args: argparse.Namespace):
+    """The :class:`lfsim.dataset.RunSettings` of the command line, validated; a bad value is a
+    :class:`BadInput` naming its option."""
+    from lfsim.dataset import RunSettings
+    from lfsim.render import DEFAULT_RAYS, DEFAULT_SAMPLING
+    from lfsim.settings import ConfigError
+
+    # options given where they do nothing (the settings hold a value either way)
+    if args.renderer == "analytic" and (args.rays is not None or args.sampling is not None):
+        raise BadInput("--rays and --sampling do not apply to --renderer analytic (it is exact)")
+    if args.renderer == "ptracer" and args.sampling is not None:
+        raise BadInput(
+            "--sampling applies to --renderer mitsuba only (ptracer uses its own sampler)"
+        )
+    # 0 is how the settings say "cycle over the config's list": a given concentration is > 0
+    if args.concentration is not None and not args.concentration > 0:
+        raise BadInput(f"--concentration must be > 0 ppm (got {args.concentration})")
+    default_rays = 0 if args.renderer == "analytic" else DEFAULT_RAYS
+    settings = RunSettings(
+        count=args.count,
+        seed=args.seed,
+        renderer=args.renderer,
+        rays_per_particle=default_rays if args.rays is None else args.rays,
+        sampling=args.sampling
+        or (DEFAULT_SAMPLING if args.renderer == "mitsuba" else "independent"),
+        concentration_ppm=args.concentration or 0.0,
+        samples_per_shard=args.samples_per_shard,
+        format=args.format,
+        noise=args.noise,
+        diffraction_nm=args.diffraction_nm,
+    )
+    try:
+        settings.validate("<command line>")
+    except ConfigError as exc:
+        raise BadInput(f"{OPTION_OF_FIELD[exc.field]} {exc.message}") from None
+    return settings.resolved()
+
+
 def run(args: argparse.Namespace) -> int:
     import signal
 
-    from lfsim.dataset import RunError, RunSettings, render_dataset
-    from lfsim.noise import NoiseSpec
-    from lfsim.render import DEFAULT_RAYS, DEFAULT_SAMPLING
+    from lfsim.dataset import RunError, render_dataset
 
-    if args.count is None or args.count <= 0:
-        raise BadInput(f"--count must be a positive number of samples (got {args.count})")
-    if args.samples_per_shard <= 0:
-        raise BadInput(f"--samples-per-shard must be > 0 (got {args.samples_per_shard})")
+    settings = run_settings(args)
     if args.workers < 1:
         raise BadInput(f"--workers must be >= 1 (got {args.workers})")
     if (args.shard_index is None) != (args.num_shards is None):
@@ -105,40 +152,9 @@ def run(args: argparse.Namespace) -> int:
         raise BadInput(
             f"--shard-index must lie in [0, --num-shards) (got {shard_index} of {num_shards})"
         )
-    if args.concentration is not None and not args.concentration > 0:
-        raise BadInput(f"--concentration must be > 0 ppm (got {args.concentration})")
-    if args.renderer == "analytic" and (args.rays is not None or args.sampling is not None):
-        raise BadInput("--rays and --sampling do not apply to --renderer analytic (it is exact)")
-    if args.renderer == "ptracer" and args.sampling is not None:
-        raise BadInput(
-            "--sampling applies to --renderer mitsuba only (ptracer uses its own sampler)"
-        )
-    if args.rays is not None and args.rays < 1:
-        raise BadInput(f"--rays must be >= 1 (got {args.rays})")
-    if args.seed < 0:
-        raise BadInput(f"--seed must be >= 0 (got {args.seed})")
-    try:
-        noise = NoiseSpec.parse(args.noise)
-    except ValueError as exc:
-        raise BadInput(f"--noise: {exc}") from None
-    if not 0 <= args.diffraction_nm <= 2000:
-        raise BadInput(f"--diffraction-nm must lie in [0, 2000] nm (got {args.diffraction_nm})")
     if args.variant is not None and args.renderer == "analytic":
         raise BadInput("--variant applies to the Mitsuba renderers only")
     cfg = read_config(args.config)
-    run = RunSettings(
-        count=args.count,
-        seed=args.seed,
-        renderer=args.renderer,
-        rays_per_particle=0 if args.renderer == "analytic" else (args.rays or DEFAULT_RAYS),
-        sampling=args.sampling
-        or (DEFAULT_SAMPLING if args.renderer == "mitsuba" else "independent"),
-        concentration_ppm=args.concentration or 0.0,
-        samples_per_shard=args.samples_per_shard,
-        format=args.format,
-        noise=noise.to_text(),
-        diffraction_nm=args.diffraction_nm,
-    )
     out = Path(args.out) if args.out else Path("data") / (cfg.name or Path(cfg.source).stem)
 
     def on_term(signum, frame):  # SIGTERM (a scheduler's kill) cleans up like Ctrl-C
@@ -155,7 +171,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         rep = render_dataset(
             cfg,
-            run,
+            settings,
             out,
             workers=args.workers,
             shard_index=shard_index,
