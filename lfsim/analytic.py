@@ -31,6 +31,7 @@ import numpy as np
 
 from lfsim.geometry import disc_rect_area, disc_rect_bilinear, particle_square_side
 from lfsim.optics import Camera
+from lfsim.particles import DIAMETER, INTENSITY, X, Y, Z
 from lfsim.sysinfo import default_threads
 
 __all__ = [
@@ -42,8 +43,6 @@ __all__ = [
     "render_psf",
 ]
 
-#: columns of the particle table (see lfsim.particles)
-X, Y, Z, DIAMETER, INTENSITY = range(5)
 
 
 # --------------------------------------------------------------------------------------------

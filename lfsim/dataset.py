@@ -31,7 +31,7 @@ import numpy as np
 from lfsim import shards
 from lfsim.config import Config, parse_config, to_toml
 from lfsim.io import atomic_output
-from lfsim.noise import NoiseSpec
+from lfsim.noise import NoiseSpec, seed_sequence
 from lfsim.particles import generate_particles
 from lfsim.render import (
     DEFAULT_RAYS,
@@ -138,8 +138,9 @@ class RunSettings:
 
 
 def seed_for(master_seed: int, sample_id: int, stream: int) -> np.random.SeedSequence:
-    """The seed sequence of one sample's stream (0 particles, 1 rays, 2 noise)."""
-    return np.random.SeedSequence(int(master_seed), spawn_key=(int(sample_id), int(stream)))
+    """The seed sequence of one sample's stream (0 particles, 1 rays, 2 noise): the one seeding
+    rule (:func:`lfsim.noise.seed_sequence`) with key (sample, stream)."""
+    return seed_sequence(master_seed, sample_id, stream)
 
 
 def seed_int(master_seed: int, sample_id: int, stream: int) -> int:

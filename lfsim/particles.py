@@ -29,10 +29,24 @@ import numpy as np
 
 from lfsim.config import Config
 from lfsim.optics import Camera, particles_per_ppm
+from lfsim.units import um_to_mm
 
-__all__ = ["COLUMNS", "particle_count", "illumination", "generate_particles"]
+__all__ = [
+    "COLUMNS",
+    "X",
+    "Y",
+    "Z",
+    "DIAMETER",
+    "INTENSITY",
+    "particle_count",
+    "illumination",
+    "generate_particles",
+]
 
+#: the columns of the particle table (the one definition: shards and the tracers import it)
 COLUMNS = ("x_mm", "y_mm", "z_mm", "diameter_mm", "intensity")
+#: their indices
+X, Y, Z, DIAMETER, INTENSITY = range(len(COLUMNS))
 
 
 def particle_count(cfg: Config, concentration_ppm: float) -> int:
@@ -69,7 +83,7 @@ def generate_particles(
     sx, sy, sz = cfg.volume.size_mm
     pos = (rng.random((n, 3)) - 0.5) * np.array([sx, sy, sz])
     pc = cfg.particles
-    d_ref = pc.diameter_um * 1e-3
+    d_ref = um_to_mm(pc.diameter_um)
     if pc.diameter_distribution == "lognormal" and pc.diameter_sigma > 0:
         d = d_ref * np.exp(pc.diameter_sigma * rng.standard_normal(n))
         # a particle's image must stay smaller than a lens (the tracer's particle model)

@@ -41,6 +41,7 @@ import h5py
 import numpy as np
 
 from lfsim.io import atomic_output
+from lfsim.particles import COLUMNS as PARTICLE_COLUMNS  # the particle table's columns
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -58,8 +59,6 @@ __all__ = [
 
 SCHEMA_VERSION = 1
 RENDERERS = ("mitsuba", "analytic", "ptracer")
-#: columns of the particle table (the same as :data:`lfsim.particles.COLUMNS`)
-PARTICLE_COLUMNS = ("x_mm", "y_mm", "z_mm", "diameter_mm", "intensity")
 
 #: the per-sample fields stored as attributes (extra attrs must not use these names)
 _SAMPLE_FIELDS = ("seed", "concentration_ppm", "renderer", "rays_per_particle")
