@@ -111,8 +111,9 @@ def main(argv: list[str] | None = None) -> int:
     print("the ground truth's own reprojection residual through W (how far from the image the "
           "best point-basis volume can be):")  # fmt: skip
     out["truth_residual"] = {}
+    from lfsim.grids import VoxelGrid
     from lftrain.mart import reprojection_residual
-    from lftrain.targets import VoxelGrid, voxelize
+    from lftrain.targets import voxelize
 
     grid = VoxelGrid.from_config(cfg)
     for c in (0.1, 0.5, 1.0):
@@ -133,8 +134,9 @@ def main(argv: list[str] | None = None) -> int:
 def truth_residual_fine(cfg, cam) -> dict:
     """The truth's residual through W built on the grid refined twice per axis (the target on
     that grid too): how much of the mismatch the 0.1 mm grid causes."""
+    from lfsim.grids import VoxelGrid
     from lftrain.mart import reprojection_residual
-    from lftrain.targets import VoxelGrid, voxelize
+    from lftrain.targets import voxelize
 
     W2 = build_weights(cfg, supersample=2)
     g = VoxelGrid.from_config(cfg)
@@ -170,8 +172,9 @@ SWEEP = [
 
 def sweep(cfg, W, op) -> list[dict]:
     """Mean Q / recall / ghost rate of each setting of :data:`SWEEP` (item 4)."""
+    from lfsim.grids import VoxelGrid
     from lftrain.metrics import score
-    from lftrain.targets import VoxelGrid, voxelize
+    from lftrain.targets import voxelize
 
     cam = Camera.from_config(cfg)
     grid = VoxelGrid.from_config(cfg)

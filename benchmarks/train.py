@@ -78,12 +78,15 @@ def inference(repeats: int) -> dict:
 @torch.no_grad()
 def trained_q(run: str, data: str, limit: int = 100) -> dict:
     """Q of a trained run on the test split, in fp32 and bf16 autocast (speed against error)."""
+    from lftrain.checkpoint import load_checkpoint, model_from_checkpoint
     from lftrain.dataset import ShardDataset
-    from lftrain.fit import load_checkpoint, model_from_checkpoint
 
     ck = load_checkpoint(f"{run}/best.pt")
     model = model_from_checkpoint(ck)
-    test = ShardDataset(data, split="test", noise_mu=None)
+    rec, d = ck["run"], ck["run"].decoder  # decoded and split as the run was trained
+    test = ShardDataset(data, split="test", split_seed=rec.split.seed, noise_mu=None, views=d.views,
+                        orientation=d.orientation, interpolation=d.interpolation,
+                        spread=rec.target.spread)  # fmt: skip
     out: dict = {}
     for name, bf16 in (("fp32", False), ("bf16", True)):
         qs, ts = [], []

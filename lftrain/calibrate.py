@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from lfsim.grids import sensor_shape
 from lftrain.decode import SubimageGrid
 
 __all__ = ["Calibration", "CalibrationError", "calibrate_white", "load_calibration", "FORMAT"]
@@ -271,7 +272,7 @@ def calibrate_white(
         nominal grid or too few lenses are usable.
     """
     white = np.asarray(white, dtype=np.float64)
-    rows, cols = nominal.pixels[1], nominal.pixels[0]
+    rows, cols = sensor_shape(nominal.pixels)
     if white.shape != (rows, cols):
         raise CalibrationError(
             source or None,

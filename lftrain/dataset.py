@@ -18,7 +18,8 @@ its particle table (:mod:`lftrain.targets`), with metadata.
 * **Noise** (paper: Gaussian noise of mean level mu from 0.002 to 0.02): per item, mu is drawn
   with :func:`lfsim.noise.sample_mu` (log-uniform in the range) and the noise added with
   :func:`lfsim.noise.gaussian_noise` (N(mu, mu^2) per pixel, clipped to [0, 1]), both from the
-  generator ``default_rng(SeedSequence(seed, spawn_key=(epoch, id)))``: the same (seed, epoch,
+  generator ``lfsim.noise.rng_for(seed, epoch, id)`` (= ``default_rng(SeedSequence(seed,
+  spawn_key=(epoch, id)))``, the one seeding rule): the same (seed, epoch,
   id) always gives the same noise, in any worker, and every epoch gives new noise. Noise is
   added to the part of the raw image the decoder reads (:attr:`lftrain.decode.Decoder.footprint`)
   before decoding, as on a real sensor. A sample with noise baked in by ``lfsim render --noise``
@@ -40,15 +41,17 @@ import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import torch
 import torch.utils.data
 
-from lfsim.noise import PAPER_MU_RANGE, NoiseSpec, gaussian_noise, sample_mu
+from lfsim.grids import VoxelGrid, sensor_shape
+from lfsim.noise import PAPER_MU_RANGE, NoiseSpec, gaussian_noise, rng_for, sample_mu
 from lfsim.shards import CorruptShardError, ShardReader, open_shard
 from lftrain.decode import (
+    DecoderSettings,
     Interpolation,
     Orientation,
     SubimageGrid,
@@ -57,7 +60,11 @@ from lftrain.decode import (
     volume_crop,
 )
 from lftrain.shards import InputError, config_from_toml, shard_files
-from lftrain.targets import Spread, VoxelGrid, voxelize
+from lftrain.targets import Spread, TargetSettings, voxelize
+
+if TYPE_CHECKING:  # pragma: no cover
+    from lftrain.run import RunRecord
+    from lftrain.settings import FitConfig
 
 __all__ = [
     "ShardDataset",
@@ -254,8 +261,11 @@ class ShardDataset(torch.utils.data.Dataset):
             )
         self.crop = volume_crop(self.config, self.grid.lenses)
         self.voxels = VoxelGrid.from_config(self.config)
+        self.decoder_settings = DecoderSettings(views, orientation, interpolation)
         self._decoder_args = (self.grid, self.crop, views, orientation, interpolation)
         self.spread = spread
+        self.target_settings = TargetSettings(spread)
+        self.source = sources[0] if len(sources) == 1 else sources
         decoder = self.decoder()  # validates the options here rather than in a worker
         self.views_shape = decoder.shape
         self.uv = decoder.uv
@@ -290,6 +300,21 @@ class ShardDataset(torch.utils.data.Dataset):
         """The split of every sample in the shards (all subsets), for :func:`save_split`."""
         return split_record((sid for r in self._readers for sid in r.ids()), seed=self.split_seed)
 
+    def run_record(self, fit: FitConfig, model_config: dict[str, int]) -> RunRecord:
+        """The record of a run trained on this dataset (:class:`lftrain.run.RunRecord`): its
+        camera, decoder, target model and split, with the network and training settings."""
+        from lftrain.run import ModelRecord, RunRecord, SplitInfo
+
+        return RunRecord.create(
+            self.config,
+            decoder=self.decoder_settings,
+            target=self.target_settings,
+            split=SplitInfo(SPLIT_RULE, self.split_seed, SPLIT_FRACTIONS),
+            model=ModelRecord(**model_config),
+            fit=fit,
+            data=str(self.source),
+        )
+
     def set_epoch(self, epoch: int) -> None:
         """The epoch the next items belong to (it seeds the augmentation noise)."""
         self.epoch = int(epoch)
@@ -315,7 +340,7 @@ class ShardDataset(torch.utils.data.Dataset):
         try:
             sample = reader.read(sid)
             raw = sample.raw
-            want = (self.grid.pixels[1], self.grid.pixels[0])
+            want = sensor_shape(self.grid.pixels)
             if raw.shape != want:
                 raise CorruptShardError(reader.path, sid, f"raw is {raw.shape}, the camera {want}")
             if not np.all(np.isfinite(raw)):
@@ -335,7 +360,7 @@ class ShardDataset(torch.utils.data.Dataset):
         decoder = self.decoder()
         mu = 0.0
         if self.noise_mu is not None and not baked:
-            rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(epoch, sid)))
+            rng = rng_for(self.seed, epoch, sid)  # the one seeding rule
             mu = sample_mu(rng, *self.noise_mu)
             rows, cols = decoder.footprint
             raw = raw.copy()

@@ -41,10 +41,13 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
+
+from lfsim.grids import sensor_shape
 
 if TYPE_CHECKING:  # pragma: no cover
     import torch
@@ -53,6 +56,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from lfsim.optics import Camera
 
 __all__ = [
+    "DecoderSettings",
     "SubimageGrid",
     "Decoder",
     "decoder_for",
@@ -62,6 +66,8 @@ __all__ = [
     "disparity_slope",
     "refocus",
     "encode_views",
+    "save_views",
+    "VIEWS_LAYOUT",
     "Views",
     "Orientation",
     "Interpolation",
@@ -80,6 +86,21 @@ Crop = tuple[tuple[int, int], tuple[int, int]]
 #: rows per block of the column pass (32 rows x 2538 samples = 325 kB: stays in L2; 2.6x faster
 #: than one pass over the whole 26 MB block on the 2-core development machine)
 _ROW_BLOCK = 32
+
+
+@dataclass(frozen=True)
+class DecoderSettings:
+    """How a raw image is decoded (:func:`decoder_for`): part of a run's record
+    (:class:`lftrain.run.RunRecord`), so that a run is decoded the way it was trained."""
+
+    views: Views
+    orientation: Orientation
+    interpolation: Interpolation
+
+    def __post_init__(self) -> None:
+        _choice(self.views, _VIEWS, "views")
+        _choice(self.orientation, _ORIENTATIONS, "orientation")
+        _choice(self.interpolation, _INTERPOLATIONS, "interpolation")
 
 
 def _choice(value: str, allowed: tuple[str, ...], name: str) -> str:
@@ -177,7 +198,9 @@ def volume_crop(cfg: Config, lenses: tuple[int, int] | None = None) -> Crop:
     (2.2 lenses at z = +-3.55 mm on the paper camera) beyond the crop in the outermost views; the
     crop drops it, as the paper's 141 x 141 sub-aperture images do.
     """
-    pitch = cfg.mla.pitch_um * 1e-3
+    from lfsim.units import um_to_mm
+
+    pitch = um_to_mm(cfg.mla.pitch_um)
     m = abs(cfg.main_lens.magnification)
     lenses = lenses or cfg.mla.lenses
     out = []
@@ -359,7 +382,7 @@ class Decoder:
     # -- numpy ------------------------------------------------------------------------------
 
     def _check_shape(self, shape: tuple[int, ...]) -> None:
-        want = (self.grid.pixels[1], self.grid.pixels[0])
+        want = sensor_shape(self.grid.pixels)
         if tuple(shape[-2:]) != want:
             raise ValueError(
                 f"raw image is {shape[-2]} x {shape[-1]} (rows x cols) but the grid's sensor is "
@@ -485,6 +508,53 @@ def decoder_for(
 
 
 # --------------------------------------------------------------------------------------------
+# the views file (``lftrain decode --out VIEWS.h5``)
+
+#: the layout of a views file, stored in its ``layout`` attribute
+VIEWS_LAYOUT = (
+    "views[v, row, col]; v = jy * n_p + jx; uv[v] = (jx, jy) - (n_p - 1) / 2 "
+    "px (x, y) from the sub-image centre; aperture_mm = -uv * p_x * s_i / s_mu; "
+    "lens_x[col], lens_y[row] = MLA lens indices (docs/decode.md)"
+)
+
+
+def save_views(
+    path: str | os.PathLike[str], views: np.ndarray, decoder: Decoder, cam: Camera, **attrs: Any
+) -> None:
+    """Write a views file (HDF5, atomically): datasets ``views`` (float32, V x rows x cols),
+    ``uv`` (V x 2, px), ``aperture_mm`` (:func:`view_aperture_points`), ``lens_x``, ``lens_y``;
+    attributes: the decoder's grid (``pitch_px``, ``centre_px``, ``views_per_axis``), its
+    settings (``views_selection``, ``orientation``, ``interpolation``), ``layout`` and ``attrs``
+    (e.g. ``input``, ``config_toml``, ``grid``, ``calibration``)."""
+    import h5py
+
+    from lfsim.io import atomic_output
+
+    g = decoder.grid
+    with atomic_output(path) as tmp, h5py.File(tmp, "w") as f:
+        f.create_dataset(
+            "views", data=views, chunks=(1, *views.shape[1:]), compression="gzip",
+            compression_opts=4,
+        )  # fmt: skip
+        f.create_dataset("uv", data=decoder.uv.astype(np.float32))
+        f.create_dataset("aperture_mm", data=view_aperture_points(cam, decoder.uv))
+        f.create_dataset("lens_x", data=decoder.lens_x)
+        f.create_dataset("lens_y", data=decoder.lens_y)
+        f.attrs.update(
+            {
+                **attrs,
+                "pitch_px": list(g.pitch_px),
+                "centre_px": list(g.centre_px),
+                "views_per_axis": g.views_per_axis,
+                "views_selection": decoder.views,
+                "orientation": decoder.orientation,
+                "interpolation": decoder.interpolation,
+                "layout": VIEWS_LAYOUT,
+            }
+        )
+
+
+# --------------------------------------------------------------------------------------------
 # shift-and-add refocusing
 
 
@@ -578,7 +648,7 @@ def encode_views(views: np.ndarray, decoder: Decoder) -> np.ndarray:
         t = f - j0 if n_p > 1 else np.zeros_like(f)
         per_axis.append((out_idx, j0, t))
     (cx, jx0, tx), (cy, jy0, ty) = per_axis
-    raw = np.zeros((g.pixels[1], g.pixels[0]))
+    raw = np.zeros(sensor_shape(g.pixels))
     rows = np.nonzero(cy >= 0)[0]
     cols = np.nonzero(cx >= 0)[0]
     R, C = np.meshgrid(rows, cols, indexing="ij")

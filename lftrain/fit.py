@@ -1,11 +1,10 @@
 """Training the LF-DNN (paper §3.4): Adam at 1e-4, cosine annealing, batch 32, hybrid loss,
 validation every epoch, best and last checkpoints, exact resume.
 
-A checkpoint is a plain dict saved with ``torch.save`` and loaded with ``weights_only=True``:
-tensors, numbers, strings, lists and dicts only (never pickled objects): ``model`` (state dict),
-``optimizer``, ``scheduler``, ``epoch`` (finished epochs), ``step``, ``best_val``, ``rng``
-(torch, numpy and Python states), ``model_config``, ``fit_config`` (the resolved training
-settings) and ``camera_toml`` (the shards' resolved camera config), so a run describes itself.
+Checkpoints (:mod:`lftrain.checkpoint`) hold the model, optimiser, scheduler, step, RNG states
+and the run record (:class:`lftrain.run.RunRecord`: camera, decoder, target model, split,
+network, these settings), which the training dataset fills (``train_ds.run_record``), so a run
+describes itself. DDP helpers: :mod:`lftrain.distributed`; the curve: :mod:`lftrain.plots`.
 
 Determinism. The order of training samples in epoch e comes from ``torch.Generator`` seeded with
 (seed, e) and the augmentation noise from (seed, epoch, sample) in the dataset, so an epoch does
@@ -16,107 +15,27 @@ and, on the CPU, ends with the same weights as an uninterrupted run (tested).
 from __future__ import annotations
 
 import csv
-import dataclasses
 import json
 import math
-import os
-import random
 import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
+from lftrain.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from lftrain.distributed import close_dist, init_dist, rank_batches
 from lftrain.loss import hybrid_loss, quality
 from lftrain.model import LFDNN, model_size_mb, parameter_count
+from lftrain.plots import save_training_curve
 from lftrain.settings import FitConfig
-
-CHECKPOINT_VERSION = 1
 
 
 class FitError(Exception):
     """Bad training input; the message names the file or option."""
-
-
-# --------------------------------------------------------------------------------------------
-# distributed (torchrun) helpers
-
-
-@dataclass
-class Dist:
-    rank: int = 0
-    world: int = 1
-    local_rank: int = 0
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def init_dist() -> Dist:
-    """DDP when launched by torchrun (WORLD_SIZE > 1): NCCL on CUDA, gloo on CPU."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return Dist()
-    import torch.distributed as tdist
-
-    backend = "nccl" if torch.cuda.is_available() else "gloo"
-    tdist.init_process_group(backend)
-    local = int(os.environ.get("LOCAL_RANK", "0"))
-    if torch.cuda.is_available():
-        torch.cuda.set_device(local)
-    return Dist(tdist.get_rank(), world, local)
-
-
-# --------------------------------------------------------------------------------------------
-# checkpoints
-
-
-def _rng_state() -> dict:
-    return {
-        "torch": torch.get_rng_state(),
-        # the legacy global generator: saved because libraries may draw from it
-        "numpy": np.random.get_state()[1].tolist(),  # noqa: NPY002
-        "numpy_pos": int(np.random.get_state()[2]),  # noqa: NPY002
-        "python": list(random.getstate()[1]),
-    }
-
-
-def _set_rng_state(s: dict) -> None:
-    torch.set_rng_state(s["torch"])
-    np.random.set_state(("MT19937", np.array(s["numpy"], dtype=np.uint32), s["numpy_pos"], 0, 0.0))  # noqa: NPY002
-    random.setstate((3, tuple(s["python"]), None))
-
-
-def save_checkpoint(path: Path, state: dict) -> None:
-    from lfsim.io import atomic_output
-
-    with atomic_output(path) as tmp:
-        torch.save(state, tmp)
-
-
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
-    """Load a checkpoint with ``weights_only=True`` (no arbitrary unpickling)."""
-    path = Path(path)
-    if not path.exists():
-        raise FitError(f"{path}: no such checkpoint")
-    try:
-        ck = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - a corrupt file is reported, never half-loaded
-        raise FitError(f"{path}: not a readable lftrain checkpoint ({exc})") from None
-    if not isinstance(ck, dict) or ck.get("version") != CHECKPOINT_VERSION:
-        raise FitError(f"{path}: not an lftrain checkpoint of version {CHECKPOINT_VERSION}")
-    return ck
-
-
-def model_from_checkpoint(ck: dict, device: str | torch.device = "cpu") -> LFDNN:
-    m = LFDNN.from_config(ck["model_config"])
-    m.load_state_dict(ck["model"])
-    return m.to(device).eval()
 
 
 # --------------------------------------------------------------------------------------------
@@ -130,14 +49,6 @@ def _autocast(device: torch.device, amp: str):
     if device.type == "cuda" and amp == "auto" and not torch.cuda.is_bf16_supported():
         dtype = torch.float16
     return torch.autocast(device.type, dtype=dtype)
-
-
-def _batches(n: int, batch: int, generator: torch.Generator, dist: Dist) -> list[list[int]]:
-    order = torch.randperm(n, generator=generator).tolist()
-    # DDP: each rank a disjoint share of the same order, all of the same length (a rank with one
-    # batch more than the others would wait for them forever)
-    order = order[: len(order) - len(order) % dist.world][dist.rank :: dist.world]
-    return [order[i : i + batch] for i in range(0, len(order), batch)]
 
 
 def _collate(items: list) -> dict | None:
@@ -204,17 +115,17 @@ def fit(
     val_ds,
     out: str | Path,
     *,
-    camera_toml: str = "",
     resume: bool = False,
     device: str | None = None,
     progress: bool = True,
     log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
-    dataset_info: dict | None = None,
     stop_after: int | None = None,
 ) -> FitResult:
     """Train on ``train_ds`` (indexed by (epoch, i); items: dict with ``views`` (V, H, W),
     ``target`` (K, fH, fW), ``concentration_ppm``; None for a skipped sample),
     validate on ``val_ds`` every epoch, write ``out/{last,best}.pt``, ``log.csv``, ``curve.png``.
+    ``train_ds.run_record(cfg, model_config)`` gives the run record
+    (:meth:`lftrain.dataset.ShardDataset.run_record`) written into every checkpoint.
     ``stop_after``: stop after that many epochs of this call (an interruption, for tests)."""
     out = Path(out)
     dist = init_dist()
@@ -232,6 +143,9 @@ def fit(
             f"voxel grid {vrows}x{vcols} is not a whole multiple of the lens grid {rows}x{cols}"
         )
     model = LFDNN(views, slices, cfg.spec(), upsample=vrows // rows).to(dev)
+    if not callable(getattr(train_ds, "run_record", None)):
+        raise FitError("the training dataset gives no run record (a run_record(cfg, model) method)")
+    record = train_ds.run_record(cfg, model.config())
     if dev.type == "cuda":
         model = model.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -241,16 +155,17 @@ def fit(
     if resume:
         path = out / "last.pt"
         ck = load_checkpoint(path, dev)
-        if ck["model_config"] != model.config():
+        if ck["run"].model.config() != model.config():
             raise FitError(
-                f"{path}: the checkpoint's model {ck['model_config']} differs from {model.config()}"
+                f"{path}: the checkpoint's model {ck['run'].model.config()} differs from "
+                f"{model.config()}"
             )
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
         start_epoch, step, best_val = int(ck["epoch"]), int(ck["step"]), float(ck["best_val"])
         history = list(ck.get("history", []))
-        _set_rng_state(ck["rng"])
+        set_rng_state(ck["rng"])
         log(f"lftrain fit: resuming {path} after epoch {start_epoch}")
     elif (out / "last.pt").exists():
         raise FitError(
@@ -266,10 +181,9 @@ def fit(
         (out / "fit.json").write_text(
             json.dumps(
                 {
-                    "fit_config": dataclasses.asdict(cfg),
-                    "model_config": model.config(),
+                    "run": record.to_dict(),
                     "parameters": n_par,
-                    "dataset": dataset_info or {},
+                    "samples": {"train": len(train_ds), "val": len(val_ds)},
                 },
                 indent=1,
             )
@@ -303,7 +217,7 @@ def fit(
             train_ds.set_epoch(epoch)
         gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
         run_loss, seen = 0.0, 0
-        batches = _batches(n_train, cfg.batch_size, gen, dist)
+        batches = rank_batches(n_train, cfg.batch_size, gen, dist)
         # micro-batches in order, each tagged with the size of its batch and whether it ends it
         parts, tags = [], []
         for batch in batches:
@@ -346,23 +260,18 @@ def fit(
             is_best = val["loss"] < best_val
             best_val = min(best_val, val["loss"]) if math.isfinite(val["loss"]) else best_val
             state = {
-                "version": CHECKPOINT_VERSION,
                 "model": model.state_dict(),
                 "optimizer": opt.state_dict(),
                 "scheduler": sched.state_dict(),
                 "epoch": epoch + 1,
                 "step": step,
                 "best_val": best_val,
-                "rng": _rng_state(),
-                "model_config": model.config(),
-                "fit_config": dataclasses.asdict(cfg),
-                "camera_toml": camera_toml,
-                "data": dataset_info or {},
+                "rng": rng_state(),
                 "history": history,
             }
-            save_checkpoint(out / "last.pt", state)
+            save_checkpoint(out / "last.pt", state, record)
             if is_best:
-                save_checkpoint(out / "best.pt", state)
+                save_checkpoint(out / "best.pt", state, record)
             _write_log(out, history)
             if bar:
                 bar.set_postfix(loss=f"{row['train_loss']:.4f}", val_q=f"{row['val_q']:.3f}")
@@ -374,11 +283,8 @@ def fit(
         bar.close()
     if dist.main:
         _tensorboard(out, history)
-        _curve(out, history)
-    if dist.world > 1:
-        import torch.distributed as tdist
-
-        tdist.destroy_process_group()
+        save_training_curve(out / "curve.png", history)
+    close_dist(dist)
     return FitResult(cfg.epochs, best_val, history)
 
 
@@ -400,28 +306,3 @@ def _tensorboard(out: Path, history: list[dict]) -> None:
         for r in history:
             for k in ("train_loss", "val_loss", "val_q", "lr"):
                 w.add_scalar(k, r[k], r["epoch"])
-
-
-def _curve(out: Path, history: list[dict]) -> None:
-    from lfsim.io import atomic_output
-    from lfsim.plots import pyplot as _pyplot
-
-    plt = _pyplot()
-    ep = [r["epoch"] for r in history]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5), dpi=100)
-    a.plot(ep, [r["train_loss"] for r in history], "o-", label="train")
-    a.plot(ep, [r["val_loss"] for r in history], "s-", label="validation")
-    a.set_xlabel("epoch")
-    a.set_ylabel("hybrid loss (Eq. 6)")
-    a.set_yscale("log")
-    a.legend()
-    b.plot(ep, [r["val_q"] for r in history], "s-", color="C2")
-    b.set_xlabel("epoch")
-    b.set_ylabel("validation Q (Eq. 5)")
-    b.set_ylim(0, 1)
-    for ax in (a, b):
-        ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    with atomic_output(out / "curve.png") as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)

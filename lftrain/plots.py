@@ -1,4 +1,4 @@
-"""Figures (matplotlib, headless): a montage of decoded views."""
+"""Figures (matplotlib, headless): a montage of decoded views, the training curve."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 
 from lfsim.io import atomic_output
 
-__all__ = ["save_montage"]
+__all__ = ["save_montage", "save_training_curve"]
 
 
 def save_montage(
@@ -29,7 +29,7 @@ def save_montage(
         title: a caption above the montage.
         gap: pixels between tiles.
     """
-    from lfsim.plots import pyplot as _pyplot
+    from lfsim.plots import pyplot
 
     views = np.asarray(views, dtype=np.float32)
     n_v, ny, nx = views.shape
@@ -41,7 +41,7 @@ def save_montage(
     finite = mont[np.isfinite(mont)]
     top = float(np.percentile(finite, 99.9)) if finite.size else 1.0
     top = top if top > 0 else (float(finite.max()) if finite.size and finite.max() > 0 else 1.0)
-    plt = _pyplot()
+    plt = pyplot()
     inches = max(4.0, min(16.0, mont.shape[1] / 150))
     fig, ax = plt.subplots(figsize=(inches, inches * mont.shape[0] / mont.shape[1] + 0.4), dpi=150)
     cmap = plt.get_cmap("gray").with_extremes(bad="#202040")  # tiles without a view
@@ -51,6 +51,32 @@ def save_montage(
         f"{title}\n{n_v} views (tile column jx = u, row jy = v), {ny} x {nx} lenses each",
         fontsize=8,
     )
+    fig.tight_layout()
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+
+
+def save_training_curve(path: str | os.PathLike[str], history: list[dict]) -> None:
+    """The hybrid loss (train, validation) and the validation Q against the epoch
+    (:func:`lftrain.fit.fit`'s ``curve.png``); ``history``: log.csv's rows."""
+    from lfsim.plots import pyplot
+
+    plt = pyplot()
+    ep = [r["epoch"] for r in history]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5), dpi=100)
+    a.plot(ep, [r["train_loss"] for r in history], "o-", label="train")
+    a.plot(ep, [r["val_loss"] for r in history], "s-", label="validation")
+    a.set_xlabel("epoch")
+    a.set_ylabel("hybrid loss (Eq. 6)")
+    a.set_yscale("log")
+    a.legend()
+    b.plot(ep, [r["val_q"] for r in history], "s-", color="C2")
+    b.set_xlabel("epoch")
+    b.set_ylabel("validation Q (Eq. 5)")
+    b.set_ylim(0, 1)
+    for ax in (a, b):
+        ax.grid(True, alpha=0.3)
     fig.tight_layout()
     with atomic_output(path) as tmp:
         fig.savefig(tmp, format="png")

@@ -1,6 +1,7 @@
 """Reconstructing a particle volume from a raw light-field image with a trained LF-DNN.
 
-raw (rows, cols) -> decode (the run's camera and decoder settings, or a calibration) -> views
+raw (rows, cols) -> decode (the run record's camera and decoder settings,
+:class:`lftrain.run.RunRecord`; the grid from the optics or a calibration) -> views
 (V, ny, nx) -> LF-DNN -> volume [iz, iy, ix] on the config's voxel grid (lftrain.targets:
 object-space axes, voxel centres at -size/2 + (i + 1/2) h), written to HDF5 (and VTK .vti).
 """
@@ -14,7 +15,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lftrain.fit import load_checkpoint, model_from_checkpoint
+from lftrain.checkpoint import load_run_checkpoint, model_from_checkpoint
+from lftrain.run import RECORD_KEY
+
+__all__ = ["Reconstruction", "LFDNNReconstructor", "reconstruct", "write_volume", "load_run_checkpoint"]
 
 
 @dataclass
@@ -25,39 +29,33 @@ class Reconstruction:
     seconds: float  # decode + network
 
 
-def decoder_settings(ck: dict) -> dict:
-    return dict(
-        ck.get("data", {}).get(
-            "decoder", {"views": "all", "orientation": "object", "interpolation": "bilinear"}
-        )
-    )
-
-
 class LFDNNReconstructor:
-    """A checkpoint's decoder and network, set up once and applied to many raw images."""
+    """A checkpoint's decoder and network, set up once and applied to many raw images.
+
+    Everything comes from the checkpoint's run record (``ck["run"]``): the camera, the decoder
+    settings (views, orientation, interpolation); a ``calibration`` replaces only the grid."""
 
     def __init__(self, ck: dict, calibration=None, device: str | None = None, amp: str = "off"):
-        from lfsim.optics import Camera, voxel_grid
+        from lfsim.grids import VoxelGrid, sensor_shape
+        from lfsim.optics import Camera
         from lftrain.decode import SubimageGrid, decoder_for, volume_crop
-        from lftrain.shards import config_from_toml
 
-        self.cfg = cfg = config_from_toml(ck["camera_toml"], "checkpoint:camera_toml")
+        self.record = rec = ck[RECORD_KEY]
+        self.cfg = cfg = rec.config
         cam = Camera.from_config(cfg)
         grid = calibration or SubimageGrid.from_camera(cam)
-        self.sensor = (grid.pixels[1], grid.pixels[0])
-        d = decoder_settings(ck)
+        self.sensor = sensor_shape(grid.pixels)
+        d = rec.decoder
         self.decoder = decoder_for(
-            grid, volume_crop(cfg, grid.lenses), d["views"], d["orientation"], d["interpolation"]
+            grid, volume_crop(cfg, grid.lenses), d.views, d.orientation, d.interpolation
         )
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.model = model_from_checkpoint(ck, self.device)
         self.amp = amp
-        h = cfg.volume.voxel_um * 1e-3
-        sx, sy, sz = cfg.volume.size_mm
-        nx, ny, nz = voxel_grid(cfg)
-        self.shape = (nz, ny, nx)
-        self.origin = (-sx / 2 + h / 2, -sy / 2 + h / 2, -sz / 2 + h / 2)
-        self.spacing = (h, h, h)
+        vox = VoxelGrid.from_config(cfg)
+        self.shape = vox.shape
+        self.origin = vox.origin
+        self.spacing = (vox.voxel,) * 3
 
     def __call__(self, raw: np.ndarray) -> Reconstruction:
         if raw.shape != self.sensor:
@@ -86,7 +84,7 @@ class LFDNNReconstructor:
 def reconstruct(
     ck: dict, raw: np.ndarray, calibration=None, device: str | None = None, amp: str = "off"
 ) -> Reconstruction:
-    """Reconstruct one raw image with the checkpoint ``ck`` (:func:`lftrain.fit.load_checkpoint`)."""
+    """Reconstruct one raw image with the checkpoint ``ck`` (:func:`lftrain.checkpoint.load_checkpoint`)."""
     return LFDNNReconstructor(ck, calibration, device, amp)(raw)
 
 
@@ -107,9 +105,3 @@ def write_volume(path: str | Path, rec: Reconstruction, meta: dict) -> None:
                 **meta,
             }
         )
-
-
-def load_run_checkpoint(run: str | Path, which: str = "best") -> dict:
-    run = Path(run)
-    path = run / f"{which}.pt" if run.is_dir() else run
-    return load_checkpoint(path)

@@ -1,6 +1,6 @@
 """Voxel targets: particle table -> particle volume on the config's voxel grid (DESIGN.md §4).
 
-The grid (``docs/conventions.md``, "Volume, voxels"): voxels of ``volume.voxel_um`` tile the
+The grid (:class:`lfsim.grids.VoxelGrid`; ``docs/conventions.md``, "Volume, voxels"): voxels of ``volume.voxel_um`` tile the
 volume ``x in +-size_x/2, y in +-size_y/2, z in +-size_z/2`` exactly; voxel (ix, iy, iz) spans
 ``[-size/2 + i h, -size/2 + (i + 1) h)`` per axis, its centre at ``-size/2 + (i + 1/2) h``. The
 target is an array ``[iz, iy, ix]`` (depth slices as channels, the LF-DNN's output layout; 71 x
@@ -41,14 +41,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 import numpy as np
 
-if TYPE_CHECKING:  # pragma: no cover
-    from lfsim.config import Config
+from lfsim.grids import VoxelGrid
 
-__all__ = ["Target", "VoxelGrid", "voxelize", "Spread"]
+__all__ = ["Target", "TargetSettings", "voxelize", "Spread"]
 
 Spread = Literal["trilinear", "box"]
 _SPREADS = ("trilinear", "box")
@@ -57,31 +56,14 @@ _FACE_TOL_MM = 1e-6
 
 
 @dataclass(frozen=True)
-class VoxelGrid:
-    """The voxel grid: ``shape`` (nz, ny, nx) voxels of side ``voxel`` mm over ``size`` (x, y, z) mm."""
+class TargetSettings:
+    """The target model of a run (:class:`lftrain.run.RunRecord`): the intensity model."""
 
-    size: tuple[float, float, float]
-    voxel: float
+    spread: Spread
 
-    @classmethod
-    def from_config(cls, cfg: Config) -> VoxelGrid:
-        return cls(tuple(cfg.volume.size_mm), cfg.volume.voxel_um * 1e-3)  # type: ignore[arg-type]
-
-    @property
-    def counts(self) -> tuple[int, int, int]:
-        """Voxels along (x, y, z), like :func:`lfsim.optics.voxel_grid`."""
-        return tuple(int(round(s / self.voxel)) for s in self.size)  # type: ignore[return-value]
-
-    @property
-    def shape(self) -> tuple[int, int, int]:
-        """Array shape (nz, ny, nx)."""
-        nx, ny, nz = self.counts
-        return (nz, ny, nx)
-
-    def centres(self, axis: int) -> np.ndarray:
-        """Voxel centres along axis 0 = x, 1 = y, 2 = z (mm)."""
-        n = self.counts[axis]
-        return -0.5 * self.size[axis] + (np.arange(n) + 0.5) * self.voxel
+    def __post_init__(self) -> None:
+        if self.spread not in _SPREADS:
+            raise ValueError(f"spread must be one of {', '.join(_SPREADS)} (got {self.spread!r})")
 
 
 @dataclass(frozen=True)

@@ -38,7 +38,8 @@ from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
-from lftrain.targets import VoxelGrid
+from lfsim.grids import VoxelGrid
+from lfsim.units import um_to_mm
 
 if TYPE_CHECKING:  # pragma: no cover
     import scipy.sparse
@@ -248,7 +249,7 @@ def _sources(cfg: Config, grid: VoxelGrid, voxels: np.ndarray, basis: str, s: in
     h = grid.voxel
     if basis == "point":
         offs = np.zeros((1, 3))
-        d = cfg.particles.diameter_um * 1e-3
+        d = um_to_mm(cfg.particles.diameter_um)
     else:
         o = ((np.arange(s) + 0.5) / s - 0.5) * h
         offs = np.stack(np.meshgrid(o, o, o, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -290,7 +291,7 @@ def build_weights(
     """
     from lfsim.analytic import contributions
     from lfsim.optics import Camera
-    from lfsim.sysinfo import default_threads as _default_threads
+    from lfsim.sysinfo import default_threads
 
     if basis not in BASES:
         raise ValueError(f"basis must be one of {', '.join(BASES)} (got {basis!r})")
@@ -306,7 +307,7 @@ def build_weights(
     n_vox = int(np.prod(grid.shape))
     view = pixel_views(cam).reshape(-1)
     n_blocks = int(view.max()) + 1
-    threads = threads or _default_threads()
+    threads = threads or default_threads()
 
     def work(start: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         vox = np.arange(start, min(n_vox, start + chunk))

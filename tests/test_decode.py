@@ -11,7 +11,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from lfsim.analytic import render_image
-from lfsim.optics import Camera, lens_grid, trace_rays
+from lfsim.grids import lens_grid
+from lfsim.optics import Camera, trace_rays
 from lfsim.white import white_image
 from lftrain.decode import (
     Decoder,

@@ -4,9 +4,16 @@ import numpy as np
 import pytest
 import torch
 
+from lfsim.config import load_config
 from lfsim.settings import ConfigError
-from lftrain.fit import FitError, fit, load_checkpoint, model_from_checkpoint
+from lftrain.checkpoint import CheckpointError, load_checkpoint, model_from_checkpoint
+from lftrain.decode import DecoderSettings
+from lftrain.fit import FitError, fit
+from lftrain.run import ModelRecord, RunRecord, SplitInfo
 from lftrain.settings import FitConfig, load_fit_config
+from lftrain.targets import TargetSettings
+
+from .conftest import CONFIGS
 
 
 class ToyData:
@@ -18,6 +25,17 @@ class ToyData:
 
     def set_epoch(self, e):
         self.epoch = e
+
+    def run_record(self, fit_cfg, model_config):
+        return RunRecord.create(
+            load_config(CONFIGS / "tiny.toml"),
+            decoder=DecoderSettings("all", "object", "bilinear"),
+            target=TargetSettings("trilinear"),
+            split=SplitInfo("toy", self.seed, (0.7, 0.15, 0.15)),
+            model=ModelRecord(**model_config),
+            fit=fit_cfg,
+            data="toy",
+        )
 
     def __len__(self):
         return self.n
@@ -47,14 +65,15 @@ def test_fit_writes_checkpoints_log_and_curve(tmp_path):
         ToyData(12),
         ToyData(4, seed=9),
         tmp_path / "run",
-        camera_toml="[mla]\n",
         progress=False,
     )
     assert len(res.history) == 3 and res.history[-1]["train_loss"] < res.history[0]["train_loss"]
     for name in ("last.pt", "best.pt", "log.csv", "curve.png", "fit.json"):
         assert (tmp_path / "run" / name).exists()
     ck = load_checkpoint(tmp_path / "run" / "last.pt")  # weights_only=True inside
-    assert ck["epoch"] == 3 and ck["camera_toml"] == "[mla]\n" and ck["fit_config"]["seed"] == 1
+    rec = ck["run"]
+    assert ck["epoch"] == 3 and ck["version"] == 2 and rec.fit == CFG and rec.fit.seed == 1
+    assert "[mla]" in rec.camera_toml and rec.config.name == "tiny" and rec.split.seed == 0
     m = model_from_checkpoint(ck)
     assert m(torch.zeros(1, 4, 6, 6)).shape == (1, 3, 6, 6)
     lines = (tmp_path / "run" / "log.csv").read_text().splitlines()
@@ -96,7 +115,7 @@ def test_checkpoint_refuses_pickled_objects(tmp_path):
             return (print, ("pwned",))
 
     torch.save({"version": 1, "x": Evil()}, tmp_path / "evil.pt")
-    with pytest.raises(FitError, match="not a readable"):
+    with pytest.raises(CheckpointError, match="not a readable"):
         load_checkpoint(tmp_path / "evil.pt")
 
 
@@ -119,3 +138,51 @@ def test_fit_config_validation(tmp_path):
         bad.write_text(text)
         with pytest.raises(ConfigError, match=words):
             load_fit_config(bad)
+
+
+def test_run_record_round_trips_and_is_strict(tmp_path):
+    fit(CFG, ToyData(8), ToyData(2), tmp_path / "r", progress=False)
+    path = tmp_path / "r" / "last.pt"
+    rec = load_checkpoint(path)["run"]
+    assert RunRecord.from_dict(rec.to_dict(), "x") == rec
+    raw = torch.load(path, weights_only=True)
+    for change, words in (
+        (lambda r: r["decoder"].pop("orientation"), "run.decoder.orientation: missing"),
+        (lambda r: r.update(extra=1), "run.extra: unknown key"),
+        (lambda r: r["target"].update(spread="gauss"), "run.target.spread: must be one of"),
+        (lambda r: r.pop("split"), "run.split: missing"),
+    ):
+        bad = {**raw, "run": __import__("copy").deepcopy(raw["run"])}
+        change(bad["run"])
+        torch.save(bad, tmp_path / "bad.pt")
+        with pytest.raises(ConfigError, match=f"bad.pt: {words}"):
+            load_checkpoint(tmp_path / "bad.pt")
+
+
+def test_version_1_checkpoints_are_upgraded_by_the_documented_mapping_or_refused(tmp_path):
+    fit(CFG, ToyData(8), ToyData(2), tmp_path / "r", progress=False)
+    v2 = torch.load(tmp_path / "r" / "last.pt", weights_only=True)
+    run = v2.pop("run")
+    v1 = {**v2, "version": 1, "model_config": run["model"], "fit_config": run["fit"],
+          "camera_toml": run["camera_toml"], "data": {"data": "d", "decoder": run["decoder"]}}  # fmt: skip
+    torch.save(v1, tmp_path / "v1.pt")
+    ck = load_checkpoint(tmp_path / "v1.pt")
+    rec = ck["run"]
+    assert ck["version"] == 2 and rec.decoder == DecoderSettings("all", "object", "bilinear")
+    assert rec.target.spread == "trilinear" and rec.split.seed == 0 and rec.fit == CFG
+    assert rec.model.config() == run["model"] and rec.data == "d"
+    del v1["data"]["decoder"]
+    torch.save(v1, tmp_path / "v1.pt")
+    with pytest.raises(CheckpointError, match="version 1 without a decoder record"):
+        load_checkpoint(tmp_path / "v1.pt")
+    torch.save({**v1, "version": 7}, tmp_path / "v7.pt")
+    with pytest.raises(CheckpointError, match="version 7"):
+        load_checkpoint(tmp_path / "v7.pt")
+
+
+def test_fit_needs_a_dataset_with_a_run_record(tmp_path):
+    class NoRecord(ToyData):
+        run_record = None
+
+    with pytest.raises(FitError, match="run record"):
+        fit(CFG, NoRecord(4), ToyData(2), tmp_path / "n", progress=False)

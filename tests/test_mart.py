@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from lfsim.analytic import render_image
+from lfsim.grids import VoxelGrid
 from lftrain.mart import MartOperator, MartSettings, reprojection_residual
-from lftrain.targets import VoxelGrid
 from lftrain.weights import build_weights, load_weights, pixel_views
 
 

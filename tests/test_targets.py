@@ -7,9 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from lfsim.optics import voxel_grid
+from lfsim.grids import VoxelGrid, voxel_grid
 from lfsim.particles import generate_particles
-from lftrain.targets import VoxelGrid, voxelize
+from lftrain.targets import voxelize
 
 H = 0.1  # voxel side (mm) of every config here
 

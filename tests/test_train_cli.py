@@ -6,8 +6,8 @@ import h5py
 import numpy as np
 import pytest
 
+from lftrain.checkpoint import load_checkpoint
 from lftrain.cli import main
-from lftrain.fit import load_checkpoint
 from lftrain.vtk import read_vti
 
 from .conftest import ROOT
@@ -27,7 +27,10 @@ def test_fit_resume_and_reconstruct(shards_dir, tmp_path, capsys):
     assert "--resume" in capsys.readouterr().err
     assert main([*base, "--epochs", "2", "--resume"]) == 0
     ck = load_checkpoint(run / "last.pt")
-    assert ck["epoch"] == 2 and "[mla]" in ck["camera_toml"] and ck["data"]["decoder"]["views"] == "all"
+    rec = ck["run"]
+    assert ck["epoch"] == 2 and "[mla]" in rec.camera_toml and rec.decoder.views == "all"
+    assert rec.decoder.orientation == "object" and rec.target.spread == "trilinear"
+    assert rec.data == str(shards_dir) and rec.split.seed == 0 and rec.fit.preset == "tiny"
     split = json.loads((run / "split.json").read_text())
     assert sum(len(split["ids"][k]) for k in ("train", "val", "test")) == 24
     assert (run / "curve.png").stat().st_size > 5000
@@ -59,6 +62,37 @@ def test_fit_bad_input(shards_dir, tmp_path, capsys):
     assert "train.epochs" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
     assert main(["reconstruct", "--run", str(tmp_path / "nothing"), "--input", "x.h5", "--out", str(tmp_path / "v.h5")]) == 2
+
+
+def test_fit_from_python_with_another_orientation_reconstructs_with_it(shards_dir, tmp_path):
+    """The run record carries the decoder: a run trained on sensor-oriented views is decoded the
+    same way by reconstruct (it used to fall back to "object" and flip the views silently)."""
+    import torch
+
+    from lftrain.checkpoint import model_from_checkpoint
+    from lftrain.dataset import ShardDataset
+    from lftrain.fit import fit
+    from lftrain.reconstruct import reconstruct
+    from lftrain.settings import FitConfig
+    from lftrain.shards import read_raw
+
+    kw = dict(orientation="sensor", interpolation="nearest", views="aperture", spread="box")
+    train = ShardDataset(shards_dir, split="train", noise_mu=None, **kw)
+    val = ShardDataset(shards_dir, split="val", noise_mu=None, **kw)
+    cfg = FitConfig(preset="tiny", epochs=1, batch_size=4, augment=False)
+    fit(cfg, train, val, tmp_path / "run", progress=False)
+    ck = load_checkpoint(tmp_path / "run" / "last.pt")
+    d = ck["run"].decoder
+    assert (d.orientation, d.interpolation, d.views) == ("sensor", "nearest", "aperture")
+    assert ck["run"].target.spread == "box"
+    raw = np.asarray(read_raw(shards_dir / "shard-00001.h5", 13).raw, dtype=np.float32)
+    got = reconstruct(ck, raw).volume
+    views = train.decoder()(np.clip(raw / raw.max(), 0, 1))
+    with torch.no_grad():
+        want = model_from_checkpoint(ck)(torch.from_numpy(views)[None])[0].numpy()
+    np.testing.assert_array_equal(got, want)
+    flipped = ShardDataset(shards_dir, split="val", noise_mu=None).decoder()(raw / raw.max())
+    assert not np.array_equal(flipped, views)  # the old fallback would have decoded these
 
 
 @pytest.mark.slow

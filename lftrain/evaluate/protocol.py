@@ -1,29 +1,26 @@
-"""``lftrain evaluate``: LF-DNN against MART and PR-MART on a run's test split (paper §3.5,
-Fig. 10-11, Table 3).
+"""``lftrain evaluate``'s protocol: what is reconstructed and scored (paper §3.5, Fig. 10-11).
 
-data shards (test split) -> per sample: raw image, particle table -> target volume
+The run record (:class:`lftrain.run.RunRecord`) gives the split, the camera and the target
+model. data shards (test split) -> per sample: raw image, particle table -> target volume
 (:func:`lftrain.targets.voxelize`, the run's spread) -> three reconstructions (LF-DNN,
 :mod:`lftrain.mart` MART and PR-MART on W from :mod:`lftrain.weights`) -> metrics
 (:mod:`lftrain.metrics`) and the reprojection residual (:func:`lftrain.mart.reprojection_residual`,
-no ground truth needed) -> ``report.json``, ``report.md`` and figures.
+no ground truth needed) -> rows (:class:`ProtocolResult`) -> :mod:`lftrain.evaluate.report`
+(report.json, report.md) and :mod:`lftrain.evaluate.figures`.
 
 Conditions: every concentration in the test split, noise-free (as stored); Gaussian noise
 (:func:`lfsim.noise.gaussian_noise`, N(mu, mu^2) added to the normalised image, then clipped;
-seeded by sample id and mu) at each mu on the samples nearest C = ``noise_c``; and, for the
+seeded by :func:`noisy_image`) at each mu on the samples nearest C = ``noise_c``; and, for the
 LF-DNN only, the same noise-free samples re-rendered by the other renderer (analytic <->
 Mitsuba). Every number is a mean over the samples of its condition (their count is reported).
 """
 
 from __future__ import annotations
 
-import csv
-import json
-import math
-import time
 import typing
 from collections import defaultdict
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -114,58 +111,25 @@ def _test_samples(
     return config_toml, out
 
 
-def _mean(rows: list[dict], key: str) -> float:
-    vals = [r[key] for r in rows if r.get(key) is not None and math.isfinite(r[key])]
-    return float(np.mean(vals)) if vals else float("nan")
+class WeightCache:
+    """The weight matrices of one camera and voxel grid (paper Eq. 2, :mod:`lftrain.weights`):
+    loaded from a file when it holds the matrix asked for (checked: camera, grid, supersampling,
+    basis), else built (and saved to the file when one is given)."""
 
+    def __init__(self, cfg, grid, basis: Basis, log: Callable[[str], None] = print):
+        from lfsim.grids import sensor_shape
 
-def evaluate(
-    run: str | Path,
-    data: str | Path,
-    out: str | Path,
-    settings: EvalSettings | None = None,
-    *,
-    log: Callable[[str], None] = print,
-) -> dict:
-    """Evaluate a trained run on a data folder; writes ``out/report.json``, ``report.md`` and
-    figures, and returns the report (a dict)."""
-    from tqdm import tqdm
+        self.cfg, self.grid, self.basis, self.log = cfg, grid, basis, log
+        self.sensor = sensor_shape(cfg)
 
-    from lfsim.noise import gaussian_noise
-    from lfsim.optics import Camera
-    from lfsim.shards import open_shard
-    from lftrain.metrics import score
-    from lftrain.reconstruct import LFDNNReconstructor, load_run_checkpoint
-    from lftrain.shards import config_from_toml
-    from lftrain.targets import VoxelGrid, voxelize
-    from lftrain.weights import build_weights, load_weights
+    def get(self, supersample: int, path: Path | None = None):
+        from lftrain.weights import build_weights, load_weights
 
-    s = settings or EvalSettings()
-    out = Path(out)
-    t_start = time.perf_counter()
-    ck = load_run_checkpoint(run)
-    config_toml, samples = _test_samples(
-        data, s.split, int(ck.get("data", {}).get("split_seed", 0))
-    )
-    if not samples:
-        raise ValueError(f"{data}: no {s.split} samples")
-    cfg = config_from_toml(config_toml, f"{data}:config_toml")
-    cam = Camera.from_config(cfg)
-    grid = VoxelGrid.from_config(cfg)
-    ck_cfg = config_from_toml(ck["camera_toml"], "checkpoint") if ck.get("camera_toml") else cfg
-    if Camera.from_config(ck_cfg) != cam or VoxelGrid.from_config(ck_cfg) != grid:
-        raise ValueError(f"{run}: the run was trained on another camera or volume than {data}")
-    spread = ck.get("data", {}).get("spread", "trilinear")
-
-    # ---- the weight matrices: MART's (maybe supersampled), and the config grid's for the
-    # reprojection residual of every method (the same matrix unless supersampled) ----------
-    sensor = (cam.pixels[1], cam.pixels[0])
-
-    def get_weights(k: int, path: Path | None):
+        k, log = supersample, self.log
         if path and path.exists():
             w = load_weights(path)
-            want = tuple(n * k for n in grid.shape)
-            if (w.sensor, w.grid_shape, w.supersample, w.basis) != (sensor, want, k, s.basis):
+            want = tuple(n * k for n in self.grid.shape)
+            if (w.sensor, w.grid_shape, w.supersample, w.basis) != (self.sensor, want, k, self.basis):
                 raise ValueError(
                     f"{path}: the weight matrix is for another camera, grid, supersampling or "
                     f"basis (it has {w.grid_shape} voxels, supersample {w.supersample}, "
@@ -173,16 +137,77 @@ def evaluate(
                 )
             log(f"weight matrix: loaded {path} ({w.nnz:,} non-zeros)")
             return w
-        log(f"weight matrix ({s.basis} basis, supersample {k}): building ...")
-        w = build_weights(cfg, basis=s.basis, supersample=k)  # type: ignore[arg-type]
+        log(f"weight matrix ({self.basis} basis, supersample {k}): building ...")
+        w = build_weights(self.cfg, basis=self.basis, supersample=k)
         log(f"weight matrix: {w.nnz:,} non-zeros, {w.nbytes / 1e9:.2f} GB, {w.build_seconds:.1f} s")
         if path:
             w.save(path)
         return w
 
+
+@dataclass
+class ProtocolResult:
+    """What :func:`run_protocol` measured: ``rows`` (one per image, condition and method),
+    ``cross`` (the LF-DNN on the other renderer's images), ``curve`` (quality against time),
+    ``example`` ((C, id, target, {method: volume}) of the first noise-free sample), and what the
+    report describes: the camera ``cfg``, voxel ``grid``, MART's ``weights`` and ``operator``."""
+
+    rows: list[dict]
+    cross: list[dict]
+    curve: dict
+    example: tuple | None
+    cfg: Any
+    grid: Any
+    weights: Any
+    operator: MartOperator
+
+
+def noisy_image(raw: np.ndarray, mu: float, seed: int, sample_id: int) -> np.ndarray:
+    """The evaluation's noisy image of sample ``sample_id`` at level ``mu``: Gaussian noise
+    (:func:`lfsim.noise.gaussian_noise`) from the stream ``(seed, (id, round(mu * 1e6)))`` of the
+    one seeding rule (:func:`lfsim.noise.rng_for`)."""
+    from lfsim.noise import gaussian_noise, rng_for
+
+    return gaussian_noise(raw, mu, rng_for(seed, sample_id, int(round(mu * 1e6))))
+
+
+def run_protocol(
+    run: str | Path,
+    data: str | Path,
+    s: EvalSettings,
+    *,
+    log: Callable[[str], None] = print,
+) -> ProtocolResult:
+    """Reconstruct and score the samples of every condition (module docstring)."""
+    from tqdm import tqdm
+
+    from lfsim.grids import VoxelGrid
+    from lfsim.optics import Camera
+    from lfsim.shards import open_shard
+    from lftrain.checkpoint import load_run_checkpoint
+    from lftrain.metrics import score
+    from lftrain.reconstruct import LFDNNReconstructor
+    from lftrain.shards import config_from_toml
+    from lftrain.targets import voxelize
+
+    ck = load_run_checkpoint(run)
+    record = ck["run"]  # the camera, split and target model the run was trained with
+    config_toml, samples = _test_samples(data, s.split, record.split.seed)
+    if not samples:
+        raise ValueError(f"{data}: no {s.split} samples")
+    cfg = config_from_toml(config_toml, f"{data}:config_toml")
+    cam = Camera.from_config(cfg)
+    grid = VoxelGrid.from_config(cfg)
+    if Camera.from_config(record.config) != cam or VoxelGrid.from_config(record.config) != grid:
+        raise ValueError(f"{run}: the run was trained on another camera or volume than {data}")
+    spread = record.target.spread
+
+    # ---- the weight matrices: MART's (maybe supersampled), and the config grid's for the
+    # reprojection residual of every method (the same matrix unless supersampled) ----------
+    weights = WeightCache(cfg, grid, s.basis, log)
     wpath = Path(s.weights) if s.weights else None
-    W = get_weights(s.supersample, wpath)
-    W_res = W if s.supersample == 1 else get_weights(1, None)
+    W = weights.get(s.supersample, wpath)
+    W_res = W if s.supersample == 1 else weights.get(1)
     op = MartOperator(W, s.device)
     net = LFDNNReconstructor(ck, device=s.device) if "lfdnn" in s.methods else None
 
@@ -212,8 +237,7 @@ def evaluate(
         smp = read(f, i)
         raw = smp.raw.astype(np.float32)
         if kind == "mu":
-            rng = np.random.default_rng([s.seed, i, int(round(value * 1e6))])
-            raw = gaussian_noise(raw, value, rng)
+            raw = noisy_image(raw, value, s.seed, i)
         parts = smp.particles.astype(np.float64)
         tgt = voxelize(parts, grid, spread=spread).volume
         vols = {}
@@ -252,18 +276,7 @@ def evaluate(
     for r in readers.values():
         r.close()
 
-    report = _report(
-        s, cfg, W, op, ck, run, data, rows, cross, curve, time.perf_counter() - t_start
-    )
-    from lfsim.io import atomic_output
-
-    for name, text in (("report.json", json.dumps(report, indent=1, default=float)),
-                       ("report.md", _markdown(report))):  # fmt: skip
-        with atomic_output(out / name) as tmp:
-            Path(tmp).write_text(text)
-    _figures(out, report, examples.get("slices"), grid)
-    log(f"wrote {out / 'report.json'}, {out / 'report.md'} and figures")
-    return report
+    return ProtocolResult(rows, cross, curve, examples.get("slices"), cfg, grid, W, op)
 
 
 def _cross_renderer(cfg, cam, grid, spread, chosen, read, net, W, stored) -> list[dict]:
@@ -327,230 +340,3 @@ def _quality_curve(op, s, smps, read, grid, spread, stored) -> dict:
         vol, sec = stored[i]
         curve["lfdnn"] = {"seconds": sec, "q": quality(np.maximum(vol, 0), tgt)}
     return curve
-
-
-def _report(s, cfg, W, op, ck, run, data, rows, cross, curve, wall) -> dict:
-    from lfsim.sysinfo import machine_name
-
-    groups: dict[tuple, list] = defaultdict(list)
-    for r in rows:
-        groups[(r["condition"], r["value"], r["method"])].append(r)
-    table = []
-    for (kind, value, m), rs in sorted(groups.items()):
-        entry = {"condition": kind, "value": value, "method": m, "samples": len(rs)}
-        for k in (*METRICS, "elongation_ratio", "residual", "seconds"):
-            entry[k] = _mean(rs, k)
-        table.append(entry)
-    cross_table = []
-    cg: dict[tuple, list] = defaultdict(list)
-    for r in cross:
-        cg[(r["renderer"],)].append(r)
-    for (name,), rs in sorted(cg.items()):
-        cross_table.append(
-            {
-                "renderer": name,
-                "samples": len(rs),
-                **{
-                    k: _mean(rs, k)
-                    for k in (*METRICS, "residual", "image_l1_vs_stored", "volume_q_vs_stored")
-                },
-            }
-        )
-    per_image = {m: _mean([r for r in rows if r["method"] == m], "seconds") for m in s.methods}
-    pr = _mean([r for r in rows if r["method"] == "pr-mart"], "seconds_pre_recognition")
-    iters = {
-        m: _mean([r for r in rows if r["method"] == m], "seconds_iterations")
-        for m in ("mart", "pr-mart")
-    }
-    # training time: the run's log.csv has each epoch's seconds
-    train_s = 0.0
-    log_csv = Path(run) / "log.csv" if Path(run).is_dir() else None
-    if log_csv and log_csv.exists():
-        with open(log_csv, newline="") as f:
-            train_s = float(sum(float(row.get("seconds") or 0) for row in csv.DictReader(f)))
-    w_s = W.build_seconds
-    timing = {
-        "weight_matrix_s": w_s,
-        "operator_setup_s": op.setup_seconds,
-        "pre_recognition_s": pr,
-        "mart_iterations_s": iters,
-        "training_s": train_s,
-        "seconds_per_image": per_image,
-        "total_100_pairs_s": {
-            m: (train_s if m == "lfdnn" else w_s + op.setup_seconds) + 200 * per_image[m]
-            for m in s.methods
-        },
-        "training_note": "sum of the epochs' seconds in the run's log.csv (0 without one)",
-    }
-    return {
-        "machine": machine_name(),
-        "run": str(run),
-        "data": str(data),
-        "config": cfg.name,
-        "settings": {
-            **{k: v for k, v in asdict(s).items() if k not in ("mart", "pr_mart")},
-            "mart": s.mart.to_dict(),
-            "pr_mart": s.pr_mart.to_dict(),
-        },
-        "weights": W.stats(),
-        "results": table,
-        "cross_renderer": cross_table,
-        "timing": timing,
-        "quality_vs_time": curve,
-        "samples": rows,
-        "wall_seconds": wall,
-    }
-
-
-def _fmt(v: float, nd: int = 3) -> str:
-    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{nd}f}"
-
-
-def _markdown(rep: dict) -> str:
-    L = [f"# lftrain evaluate: {rep['config']} ({rep['machine']})", ""]
-    L += [f"Run `{rep['run']}`, data `{rep['data']}`; means over the samples of each row.", ""]
-    for kind, title in (
-        ("C", "Against concentration C (ppm), noise-free"),
-        ("mu", "Against noise mu"),
-    ):
-        L += [f"## {title}", "", "| " + ("C" if kind == "C" else "mu") + " | method | n | Q | recall "
-              "| ghost rate | precision | ghosts/true | z extent (mm) | residual | s/image |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
-        for r in rep["results"]:
-            if r["condition"] != kind:
-                continue
-            L.append(
-                f"| {r['value']:g} | {LABELS[r['method']]} | {r['samples']} | {_fmt(r['q'])} | "
-                f"{_fmt(r['recall'], 2)} | {_fmt(r['ghost_rate'], 2)} | {_fmt(r['precision'], 2)} | "
-                f"{_fmt(r['ghosts_per_true'], 2)} | {_fmt(r['elongation_z_mm'], 2)} | "
-                f"{_fmt(r['residual'], 3)} | {_fmt(r['seconds'], 2)} |"
-            )
-        L.append("")
-    if rep["cross_renderer"]:
-        L += ["## LF-DNN across renderers (noise-free test samples)", "",
-              "| renderer | n | Q | recall | ghost rate | precision | residual |",
-              "|---|---|---|---|---|---|---|"]  # fmt: skip
-        for r in rep["cross_renderer"]:
-            L.append(
-                f"| {r['renderer']} | {r['samples']} | {_fmt(r['q'])} | {_fmt(r['recall'], 2)} | "
-                f"{_fmt(r['ghost_rate'], 2)} | {_fmt(r['precision'], 2)} | {_fmt(r['residual'])} |"
-            )
-        other = [
-            r for r in rep["cross_renderer"] if math.isfinite(r.get("volume_q_vs_stored", math.nan))
-        ]
-        if other:
-            o = other[0]
-            L += ["", f"The {o['renderer']} images differ from the stored ones by "
-                  f"{100 * o['image_l1_vs_stored']:.1f} % L1 (mean), and the network's volumes "
-                  f"from its volumes of the stored images by Q {o['volume_q_vs_stored']:.5f}."]  # fmt: skip
-        L.append("")
-    t = rep["timing"]
-    ms = [m for m in METHODS if m in t["seconds_per_image"]]
-    L += ["## Computational cost (Table 3)", "", "| | " + " | ".join(LABELS[m] for m in ms) + " |",
-          "|---|" + "---|" * len(ms)]  # fmt: skip
-
-    def row(name: str, vals: list[str]) -> None:
-        L.append(f"| {name} | " + " | ".join(vals) + " |")
-
-    row(
-        "Weight matrix", [_fmt(t["weight_matrix_s"], 1) + " s" if m != "lfdnn" else "-" for m in ms]
-    )
-    row(
-        "Pre-recognition",
-        [_fmt(t["pre_recognition_s"], 2) + " s" if m == "pr-mart" else "-" for m in ms],
-    )
-    row(
-        "MART iterations",
-        [_fmt(t["mart_iterations_s"][m], 2) + " s" if m != "lfdnn" else "-" for m in ms],
-    )
-    row(
-        "Model training",
-        [_fmt(t["training_s"] / 3600, 2) + " h" if m == "lfdnn" else "-" for m in ms],
-    )
-    row("Reconstruction / image", [_fmt(t["seconds_per_image"][m], 2) + " s" for m in ms])
-    row("Total for 100 image pairs", [_fmt(t["total_100_pairs_s"][m] / 3600, 3) + " h" for m in ms])
-    w = rep["weights"]
-    L += ["", f"Weight matrix: {w['basis']} basis, supersample {w['supersample']}, "
-          f"{w['voxels']:,} voxels, {w['nnz']:,} non-zeros "
-          f"({w['nnz_per_voxel']:.0f} per voxel), {w['bytes'] / 1e9:.2f} GB as MART holds it"
-          + (f"; loaded from `{w['loaded_from']}` (its build time is the one recorded in the file)."
-             if w.get("loaded_from") else "."), ""]  # fmt: skip
-    L += ["Figures: `fig11.png` (the panels of paper Fig. 11), `slices.png` (x-z maximum "
-          "projections, Fig. 3/10), `quality_time.png`.", ""]  # fmt: skip
-    return "\n".join(L)
-
-
-def _figures(out: Path, rep: dict, example, grid) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import NullFormatter
-
-    res = rep["results"]
-    methods = [m for m in METHODS if any(r["method"] == m for r in res)]
-    fig, axes = plt.subplots(3, 2, figsize=(9, 10))
-    for col, kind in enumerate(("C", "mu")):
-        for row_, (key, name) in enumerate(
-            (("q", "Q"), ("recall", "Recall"), ("ghost_rate", "Ghost rate"))
-        ):
-            ax = axes[row_, col]
-            for m in methods:
-                pts = sorted(
-                    (r["value"], r[key]) for r in res if r["condition"] == kind and r["method"] == m
-                )
-                if pts:
-                    ax.plot(*zip(*pts, strict=True), "o-", label=LABELS[m])
-            ax.set_xlabel("C (ppm), noise-free" if kind == "C" else "noise mu (C = 0.5 ppm)")
-            if kind == "mu":
-                ax.set_xscale("log")
-            ax.set_ylabel(name)
-            ax.set_title(f"({'abcdef'[row_ * 2 + col]})")
-            ax.grid(alpha=0.3)
-    axes[0, 0].legend()
-    fig.tight_layout()
-    fig.savefig(out / "fig11.png", dpi=110)
-    plt.close(fig)
-
-    if example is not None:
-        c, i, tgt, vols = example
-        panels = [("ground truth", tgt)] + [(LABELS[m], v) for m, v in vols.items()]
-        fig, axes = plt.subplots(1, len(panels), figsize=(2.2 * len(panels), 6), squeeze=False)
-        sx, sy, sz = grid.size
-        for ax, (name, v) in zip(axes[0], panels, strict=True):
-            mip = np.max(np.maximum(v, 0), axis=1)  # (nz, nx): max over y
-            ax.imshow(mip / max(float(mip.max()), 1e-30), cmap="magma", origin="lower",
-                      extent=(-sx / 2, sx / 2, -sz / 2, sz / 2), aspect="auto")  # fmt: skip
-            ax.set_title(name)
-            ax.set_xlabel("x (mm)")
-        axes[0, 0].set_ylabel("z (mm)")
-        fig.suptitle(f"x-z maximum projection over y, sample {i}, C = {c:g} ppm")
-        fig.tight_layout()
-        fig.savefig(out / "slices.png", dpi=110)
-        plt.close(fig)
-
-    curve = rep["quality_vs_time"]
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for m in ("mart", "pr-mart"):
-        pts = curve.get(m) or []
-        if pts:
-            ax.plot(
-                [p["seconds"] for p in pts],
-                [p["q"] for p in pts],
-                "o-",
-                label=f"{LABELS[m]} (1..{len(pts)} it.)",
-            )
-    if curve.get("lfdnn"):
-        ax.plot([curve["lfdnn"]["seconds"]], [curve["lfdnn"]["q"]], "*", ms=14, label="LF-DNN")
-    ax.set_xscale("log")
-    ax.xaxis.set_minor_formatter(NullFormatter())
-    ax.set_xlabel("seconds per image")
-    ax.set_ylabel("Q")
-    ax.set_title(
-        f"quality against time, sample {curve['id']}, C = {curve['concentration_ppm']:g} ppm"
-    )
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(out / "quality_time.png", dpi=110)
-    plt.close(fig)

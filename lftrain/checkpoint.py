@@ -1,0 +1,147 @@
+"""Checkpoints: save, load (``weights_only=True``), version, RNG state, the network.
+
+A checkpoint is a plain dict saved with ``torch.save`` and loaded with ``weights_only=True``:
+tensors, numbers, strings, lists and dicts only (never pickled objects). Version 2:
+
+* ``version`` (2), ``model`` (state dict), ``optimizer``, ``scheduler``, ``epoch`` (finished
+  epochs), ``step``, ``best_val``, ``history`` (log.csv's rows), ``rng`` (torch, numpy and
+  Python states: :func:`rng_state`);
+* ``run``: the run record (:class:`lftrain.run.RunRecord`: camera, decoder, target model, split,
+  network shape, training settings), read back by :func:`load_checkpoint` as a ``RunRecord``.
+
+**Version 1** (before the run record) held ``model_config``, ``fit_config``, ``camera_toml`` and
+``data`` (the CLI's dataset info) instead of ``run``. It is upgraded on load by this documented
+mapping (:func:`upgrade_v1`), exact for every checkpoint ``lftrain fit`` wrote:
+
+* ``run.camera_toml`` <- ``camera_toml``; ``run.model`` <- ``model_config``; ``run.fit`` <-
+  ``fit_config``; ``run.data`` <- ``data.data``;
+* ``run.decoder`` <- ``data.decoder`` (views, orientation, interpolation);
+* ``run.target.spread`` <- ``"trilinear"`` and ``run.split.seed`` <- 0: the only values the
+  version-1 command line could train with.
+
+A version-1 checkpoint without ``data.decoder`` (``fit()`` called from Python) is refused: its
+view orientation is unknown, and guessing it is the silent fallback the record exists to end.
+
+This module never imports the training loop (:mod:`lftrain.fit`): ``lftrain reconstruct`` and
+``lftrain evaluate`` load checkpoints through it alone.
+"""
+
+from __future__ import annotations
+
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from lftrain.model import LFDNN
+from lftrain.run import RECORD_KEY, RunRecord
+
+__all__ = [
+    "CHECKPOINT_VERSION",
+    "CheckpointError",
+    "save_checkpoint",
+    "load_checkpoint",
+    "load_run_checkpoint",
+    "model_from_checkpoint",
+    "rng_state",
+    "set_rng_state",
+    "upgrade_v1",
+]
+
+CHECKPOINT_VERSION = 2
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used; the message names the file (and the key)."""
+
+
+def rng_state() -> dict:
+    """The torch, numpy (legacy global) and Python generators' states, as plain data."""
+    return {
+        "torch": torch.get_rng_state(),
+        # the legacy global generator: saved because libraries may draw from it
+        "numpy": np.random.get_state()[1].tolist(),  # noqa: NPY002
+        "numpy_pos": int(np.random.get_state()[2]),  # noqa: NPY002
+        "python": list(random.getstate()[1]),
+    }
+
+
+def set_rng_state(s: dict) -> None:
+    """Restore the states :func:`rng_state` saved."""
+    torch.set_rng_state(s["torch"])
+    np.random.set_state(("MT19937", np.array(s["numpy"], dtype=np.uint32), s["numpy_pos"], 0, 0.0))  # noqa: NPY002
+    random.setstate((3, tuple(s["python"]), None))
+
+
+def save_checkpoint(path: str | Path, state: dict[str, Any], record: RunRecord) -> None:
+    """Write ``state`` (the keys of the module docstring but ``version`` and ``run``) with the
+    run record, atomically."""
+    from lfsim.io import atomic_output
+
+    full = {"version": CHECKPOINT_VERSION, **state, RECORD_KEY: record.to_dict()}
+    with atomic_output(Path(path)) as tmp:
+        torch.save(full, tmp)
+
+
+def upgrade_v1(ck: dict, path: str | Path) -> dict:
+    """A version-1 checkpoint in version-2 form (module docstring: the mapping)."""
+    data = ck.get("data") or {}
+    if "decoder" not in data:
+        raise CheckpointError(
+            f"{path}: an lftrain checkpoint of version 1 without a decoder record (fitted from "
+            "Python): its view orientation is unknown, so it cannot be upgraded to version "
+            f"{CHECKPOINT_VERSION}; fit the run again"
+        )
+    from lftrain.dataset import SPLIT_FRACTIONS, SPLIT_RULE
+
+    run = {
+        "camera_toml": ck["camera_toml"],
+        "decoder": dict(data["decoder"]),
+        "target": {"spread": "trilinear"},
+        "split": {"rule": SPLIT_RULE, "seed": 0, "fractions": list(SPLIT_FRACTIONS)},
+        "model": dict(ck["model_config"]),
+        "fit": dict(ck["fit_config"]),
+        "data": str(data.get("data", "")),
+    }
+    old = ("model_config", "fit_config", "camera_toml", "data")
+    return {**{k: v for k, v in ck.items() if k not in old}, "version": 2, RECORD_KEY: run}
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
+    """Load a checkpoint with ``weights_only=True`` (no arbitrary unpickling); ``ck["run"]`` is
+    its :class:`~lftrain.run.RunRecord`. Raises :class:`CheckpointError` (or a
+    :class:`lfsim.settings.ConfigError` naming the record's key)."""
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"{path}: no such checkpoint")
+    try:
+        ck = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - a corrupt file is reported, never half-loaded
+        raise CheckpointError(f"{path}: not a readable lftrain checkpoint ({exc})") from None
+    version = ck.get("version") if isinstance(ck, dict) else None
+    if version == 1:
+        ck = upgrade_v1(ck, path)
+    elif version != CHECKPOINT_VERSION:
+        raise CheckpointError(
+            f"{path}: not an lftrain checkpoint of version {CHECKPOINT_VERSION} (or 1, upgraded "
+            f"on load); it has version {version!r}"
+        )
+    if RECORD_KEY not in ck:
+        raise CheckpointError(f"{path}: {RECORD_KEY}: missing (the run record)")
+    ck[RECORD_KEY] = RunRecord.from_dict(ck[RECORD_KEY], path)
+    return ck
+
+
+def load_run_checkpoint(run: str | Path, which: str = "best") -> dict:
+    """The checkpoint ``which`` (best, last) of a run folder, or the checkpoint file ``run``."""
+    run = Path(run)
+    return load_checkpoint(run / f"{which}.pt" if run.is_dir() else run)
+
+
+def model_from_checkpoint(ck: dict, device: str | torch.device = "cpu") -> LFDNN:
+    """The checkpoint's network, in eval mode on ``device``."""
+    m = LFDNN.from_config(ck[RECORD_KEY].model.config())
+    m.load_state_dict(ck["model"])
+    return m.to(device).eval()

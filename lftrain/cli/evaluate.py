@@ -1,0 +1,122 @@
+"""``python -m lftrain evaluate``: LF-DNN against MART and PR-MART (:mod:`lftrain.evaluate`)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from lftrain.cli.common import BadInput
+
+
+def add_parser(sub) -> None:
+    from lfsim.noise import PAPER_MU_LEVELS
+
+    p = sub.add_parser(
+        "evaluate",
+        help="compare the LF-DNN with MART and PR-MART on a run's test split",
+        description="Reconstruct test-split samples of --data with the run's LF-DNN and with MART "
+        "and PR-MART (weight matrix of paper Eq. 2 from the analytic tracer, docs/mart.md); score "
+        "Q, recall, ghost rate, precision, ghosts per particle and z extent against C (noise-free) "
+        "and against Gaussian noise mu at C = --noise-c; the reprojection residual of every "
+        "reconstruction; the LF-DNN on the other renderer's images of the same particles; MART's "
+        "quality as its iterations grow. Writes REPORT/report.json, report.md (with a Table 3 "
+        "of costs), fig11.png, slices.png and quality_time.png.",
+    )
+    p.add_argument("--run", required=True, metavar="RUN", help="a run folder from lftrain fit")
+    p.add_argument("--data", required=True, metavar="DIR", help="the shards the run was trained on")
+    p.add_argument("--out", required=True, metavar="REPORT", help="report folder")
+    p.add_argument("--split", default="test", choices=["train", "val", "test"])
+    p.add_argument("--per-c", type=int, default=2, help="samples per concentration (default 2)")
+    p.add_argument(
+        "--noise",
+        default=",".join(f"{mu:g}" for mu in PAPER_MU_LEVELS),
+        metavar="MU,...",
+        help="noise levels mu (the paper's, default); '' for none",
+    )
+    p.add_argument("--noise-c", type=float, default=0.5, help="C of the noise study (default 0.5)")
+    p.add_argument(
+        "--noise-samples", type=int, default=2, help="samples per noise level (default 2)"
+    )
+    p.add_argument("--methods", default="lfdnn,mart,pr-mart", help="any of lfdnn,mart,pr-mart")
+    p.add_argument(
+        "--iterations", type=int, default=5, help="MART iterations (default 5, as the paper)"
+    )
+    p.add_argument("--relax", type=float, default=0.1, help="MART relaxation mu (default 0.1)")
+    p.add_argument(
+        "--floor",
+        type=float,
+        default=0.03,
+        help="dark-pixel floor, fraction of the image maximum (default 0.03)",
+    )
+    p.add_argument("--init", default="uniform", choices=["uniform", "mlos"])
+    p.add_argument(
+        "--pr-threshold",
+        type=float,
+        default=None,
+        help="PR: pixels at or below this fraction of the maximum are dark (default: estimated "
+        "per image as the median + 3 robust sigma, which is 0 for a noise-free image)",
+    )
+    p.add_argument(
+        "--pr-dilate", type=int, default=6, help="PR: dilate the lit pixels by N px (default 6)"
+    )
+    p.add_argument(
+        "--curve-iterations",
+        type=int,
+        default=10,
+        help="MART iterations of the quality-against-time curve (default 10)",
+    )
+    p.add_argument(
+        "--no-cross-renderer", action="store_true", help="skip the other renderer's images"
+    )
+    p.add_argument("--basis", default="point", choices=["point", "box"], help="voxel basis of W")
+    p.add_argument(
+        "--supersample",
+        type=int,
+        default=1,
+        help="build MART's W on the voxel grid refined K times per axis and sum the result "
+        "back (K^3 the memory; default 1, the paper's grid; docs/mart.md)",
+    )
+    p.add_argument(
+        "--weights", metavar="W.npz", help="load W from this file, or build and save it there"
+    )
+    p.add_argument("--device", default="cpu", help="cpu, cuda ... (default cpu)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from lftrain.evaluate import EvalSettings, evaluate
+    from lftrain.mart import MartSettings
+
+    if Path(args.out).is_file():
+        raise BadInput(f"--out {args.out} is a file, not a folder")
+    import torch
+
+    try:
+        dev = torch.device(args.device)
+    except RuntimeError:
+        raise BadInput(f"--device {args.device}: not a torch device (cpu, cuda, cuda:1 ...)") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise BadInput(f"--device {args.device}: no CUDA device is available here")
+    try:
+        noise = tuple(float(v) for v in args.noise.split(",") if v.strip())
+        common = dict(
+            iterations=args.iterations, relax=args.relax, floor=args.floor, init=args.init
+        )
+        s = EvalSettings(
+            split=args.split, per_c=args.per_c, noise_levels=noise, noise_c=args.noise_c,
+            noise_samples=args.noise_samples if noise else 0,
+            curve_iterations=args.curve_iterations, cross_renderer=not args.no_cross_renderer,
+            methods=tuple(m.strip() for m in args.methods.split(",") if m.strip()),
+            mart=MartSettings(**common),
+            pr_mart=MartSettings(**common, pre_recognition=True, pr_threshold=args.pr_threshold,
+                                 pr_dilate_px=args.pr_dilate),
+            weights=args.weights or "", basis=args.basis, supersample=args.supersample,
+            device=args.device,
+        )  # fmt: skip
+    except ValueError as exc:  # a number that does not parse, or a ConfigError naming the field
+        raise BadInput(str(exc)) from None
+    try:
+        evaluate(args.run, args.data, args.out, s)
+    except (ValueError, OSError) as exc:
+        raise BadInput(str(exc)) from None
+    return 0

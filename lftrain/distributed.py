@@ -1,0 +1,55 @@
+"""Distributed data parallel (torchrun) helpers for :func:`lftrain.fit.fit`."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import torch
+
+__all__ = ["Dist", "init_dist", "close_dist", "rank_batches"]
+
+
+@dataclass
+class Dist:
+    """This process's place: ``rank`` of ``world`` processes, ``local_rank`` on its machine."""
+
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_dist() -> Dist:
+    """DDP when launched by torchrun (WORLD_SIZE > 1): NCCL on CUDA, gloo on CPU."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Dist()
+    import torch.distributed as tdist
+
+    backend = "nccl" if torch.cuda.is_available() else "gloo"
+    tdist.init_process_group(backend)
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if torch.cuda.is_available():
+        torch.cuda.set_device(local)
+    return Dist(tdist.get_rank(), world, local)
+
+
+def close_dist(dist: Dist) -> None:
+    """End the process group :func:`init_dist` started (nothing for one process)."""
+    if dist.world > 1:
+        import torch.distributed as tdist
+
+        tdist.destroy_process_group()
+
+
+def rank_batches(n: int, batch: int, generator: torch.Generator, dist: Dist) -> list[list[int]]:
+    """This rank's batches of an epoch: a permutation of ``range(n)`` from ``generator``, each
+    rank a disjoint share of the same order, all of the same length (a rank with one batch more
+    than the others would wait for them forever)."""
+    order = torch.randperm(n, generator=generator).tolist()
+    order = order[: len(order) - len(order) % dist.world][dist.rank :: dist.world]
+    return [order[i : i + batch] for i in range(0, len(order), batch)]

@@ -1,0 +1,45 @@
+"""``lftrain evaluate``: LF-DNN against MART and PR-MART on a run's test split (paper §3.5,
+Fig. 10-11, Table 3).
+
+run + data -> :func:`lftrain.evaluate.protocol.run_protocol` (what is reconstructed and scored:
+rows) -> :func:`lftrain.evaluate.report.build_report` (report.json, report.md) and
+:func:`lftrain.evaluate.figures.save_figures` (fig11.png, slices.png, quality_time.png).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from lftrain.evaluate.protocol import LABELS, METHODS, METRICS, EvalSettings
+
+__all__ = ["evaluate", "EvalSettings", "METHODS", "LABELS", "METRICS"]
+
+
+def evaluate(
+    run: str | Path,
+    data: str | Path,
+    out: str | Path,
+    settings: EvalSettings | None = None,
+    *,
+    log: Callable[[str], None] = print,
+) -> dict:
+    """Evaluate a trained run on a data folder; writes ``out/report.json``, ``report.md`` and
+    figures, and returns the report (a dict)."""
+    from lftrain.evaluate.figures import save_figures
+    from lftrain.evaluate.protocol import run_protocol
+    from lftrain.evaluate.report import build_report, write_reports
+
+    s = settings or EvalSettings()
+    out = Path(out)
+    t_start = time.perf_counter()
+    res = run_protocol(run, data, s, log=log)
+    report = build_report(
+        s, res.cfg, res.weights, res.operator, run, data, res.rows, res.cross, res.curve,
+        time.perf_counter() - t_start,
+    )  # fmt: skip
+    write_reports(out, report)
+    save_figures(out, report, res.example, res.grid)
+    log(f"wrote {out / 'report.json'}, {out / 'report.md'} and figures")
+    return report

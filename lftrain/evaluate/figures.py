@@ -1,0 +1,91 @@
+"""``lftrain evaluate``'s figures from the report (:mod:`lftrain.evaluate.report`):
+``fig11.png``, ``slices.png``, ``quality_time.png``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from lftrain.evaluate.protocol import LABELS, METHODS
+
+__all__ = ["save_figures"]
+
+
+def save_figures(out: Path, rep: dict, example, grid) -> None:
+    """fig11.png (the panels of paper Fig. 11 from the report's rows), slices.png (x-z maximum
+    projections of ``example`` = (C, id, target, {method: volume}), on ``grid``) and
+    quality_time.png (the report's quality-against-time curve)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
+
+    res = rep["results"]
+    methods = [m for m in METHODS if any(r["method"] == m for r in res)]
+    fig, axes = plt.subplots(3, 2, figsize=(9, 10))
+    for col, kind in enumerate(("C", "mu")):
+        for row_, (key, name) in enumerate(
+            (("q", "Q"), ("recall", "Recall"), ("ghost_rate", "Ghost rate"))
+        ):
+            ax = axes[row_, col]
+            for m in methods:
+                pts = sorted(
+                    (r["value"], r[key]) for r in res if r["condition"] == kind and r["method"] == m
+                )
+                if pts:
+                    ax.plot(*zip(*pts, strict=True), "o-", label=LABELS[m])
+            ax.set_xlabel("C (ppm), noise-free" if kind == "C" else "noise mu (C = 0.5 ppm)")
+            if kind == "mu":
+                ax.set_xscale("log")
+            ax.set_ylabel(name)
+            ax.set_title(f"({'abcdef'[row_ * 2 + col]})")
+            ax.grid(alpha=0.3)
+    axes[0, 0].legend()
+    fig.tight_layout()
+    fig.savefig(out / "fig11.png", dpi=110)
+    plt.close(fig)
+
+    if example is not None:
+        c, i, tgt, vols = example
+        panels = [("ground truth", tgt)] + [(LABELS[m], v) for m, v in vols.items()]
+        fig, axes = plt.subplots(1, len(panels), figsize=(2.2 * len(panels), 6), squeeze=False)
+        sx, sy, sz = grid.size
+        for ax, (name, v) in zip(axes[0], panels, strict=True):
+            mip = np.max(np.maximum(v, 0), axis=1)  # (nz, nx): max over y
+            ax.imshow(mip / max(float(mip.max()), 1e-30), cmap="magma", origin="lower",
+                      extent=(-sx / 2, sx / 2, -sz / 2, sz / 2), aspect="auto")  # fmt: skip
+            ax.set_title(name)
+            ax.set_xlabel("x (mm)")
+        axes[0, 0].set_ylabel("z (mm)")
+        fig.suptitle(f"x-z maximum projection over y, sample {i}, C = {c:g} ppm")
+        fig.tight_layout()
+        fig.savefig(out / "slices.png", dpi=110)
+        plt.close(fig)
+
+    curve = rep["quality_vs_time"]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for m in ("mart", "pr-mart"):
+        pts = curve.get(m) or []
+        if pts:
+            ax.plot(
+                [p["seconds"] for p in pts],
+                [p["q"] for p in pts],
+                "o-",
+                label=f"{LABELS[m]} (1..{len(pts)} it.)",
+            )
+    if curve.get("lfdnn"):
+        ax.plot([curve["lfdnn"]["seconds"]], [curve["lfdnn"]["q"]], "*", ms=14, label="LF-DNN")
+    ax.set_xscale("log")
+    ax.xaxis.set_minor_formatter(NullFormatter())
+    ax.set_xlabel("seconds per image")
+    ax.set_ylabel("Q")
+    ax.set_title(
+        f"quality against time, sample {curve['id']}, C = {curve['concentration_ppm']:g} ppm"
+    )
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "quality_time.png", dpi=110)
+    plt.close(fig)

@@ -1,0 +1,187 @@
+"""``lftrain evaluate``'s report: the rows of :mod:`lftrain.evaluate.protocol` -> means per
+condition and method, the renderer comparison and Table 3's costs (``report.json``), and the
+same as Markdown (``report.md``)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections import defaultdict
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from lftrain.evaluate.protocol import LABELS, METHODS, METRICS
+
+__all__ = ["build_report", "markdown", "write_reports", "mean"]
+
+
+def mean(rows: list[dict], key: str) -> float:
+    vals = [r[key] for r in rows if r.get(key) is not None and math.isfinite(r[key])]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def build_report(s, cfg, W, op, run, data, rows, cross, curve, wall) -> dict:
+    """The report (report.json's content) of :func:`lftrain.evaluate.protocol.run_protocol`'s
+    rows: means per condition and method, the renderer comparison, Table 3's costs."""
+    from lfsim.sysinfo import machine_name
+
+    groups: dict[tuple, list] = defaultdict(list)
+    for r in rows:
+        groups[(r["condition"], r["value"], r["method"])].append(r)
+    table = []
+    for (kind, value, m), rs in sorted(groups.items()):
+        entry = {"condition": kind, "value": value, "method": m, "samples": len(rs)}
+        for k in (*METRICS, "elongation_ratio", "residual", "seconds"):
+            entry[k] = mean(rs, k)
+        table.append(entry)
+    cross_table = []
+    cg: dict[tuple, list] = defaultdict(list)
+    for r in cross:
+        cg[(r["renderer"],)].append(r)
+    for (name,), rs in sorted(cg.items()):
+        cross_table.append(
+            {
+                "renderer": name,
+                "samples": len(rs),
+                **{
+                    k: mean(rs, k)
+                    for k in (*METRICS, "residual", "image_l1_vs_stored", "volume_q_vs_stored")
+                },
+            }
+        )
+    per_image = {m: mean([r for r in rows if r["method"] == m], "seconds") for m in s.methods}
+    pr = mean([r for r in rows if r["method"] == "pr-mart"], "seconds_pre_recognition")
+    iters = {
+        m: mean([r for r in rows if r["method"] == m], "seconds_iterations")
+        for m in ("mart", "pr-mart")
+    }
+    # training time: the run's log.csv has each epoch's seconds
+    train_s = 0.0
+    log_csv = Path(run) / "log.csv" if Path(run).is_dir() else None
+    if log_csv and log_csv.exists():
+        with open(log_csv, newline="") as f:
+            train_s = float(sum(float(row.get("seconds") or 0) for row in csv.DictReader(f)))
+    w_s = W.build_seconds
+    timing = {
+        "weight_matrix_s": w_s,
+        "operator_setup_s": op.setup_seconds,
+        "pre_recognition_s": pr,
+        "mart_iterations_s": iters,
+        "training_s": train_s,
+        "seconds_per_image": per_image,
+        "total_100_pairs_s": {
+            m: (train_s if m == "lfdnn" else w_s + op.setup_seconds) + 200 * per_image[m]
+            for m in s.methods
+        },
+        "training_note": "sum of the epochs' seconds in the run's log.csv (0 without one)",
+    }
+    return {
+        "machine": machine_name(),
+        "run": str(run),
+        "data": str(data),
+        "config": cfg.name,
+        "settings": {
+            **{k: v for k, v in asdict(s).items() if k not in ("mart", "pr_mart")},
+            "mart": s.mart.to_dict(),
+            "pr_mart": s.pr_mart.to_dict(),
+        },
+        "weights": W.stats(),
+        "results": table,
+        "cross_renderer": cross_table,
+        "timing": timing,
+        "quality_vs_time": curve,
+        "samples": rows,
+        "wall_seconds": wall,
+    }
+
+
+def _fmt(v: float, nd: int = 3) -> str:
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{nd}f}"
+
+
+def markdown(rep: dict) -> str:
+    """report.md: the report's tables as Markdown."""
+    L = [f"# lftrain evaluate: {rep['config']} ({rep['machine']})", ""]
+    L += [f"Run `{rep['run']}`, data `{rep['data']}`; means over the samples of each row.", ""]
+    for kind, title in (
+        ("C", "Against concentration C (ppm), noise-free"),
+        ("mu", "Against noise mu"),
+    ):
+        L += [f"## {title}", "", "| " + ("C" if kind == "C" else "mu") + " | method | n | Q | recall "
+              "| ghost rate | precision | ghosts/true | z extent (mm) | residual | s/image |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        for r in rep["results"]:
+            if r["condition"] != kind:
+                continue
+            L.append(
+                f"| {r['value']:g} | {LABELS[r['method']]} | {r['samples']} | {_fmt(r['q'])} | "
+                f"{_fmt(r['recall'], 2)} | {_fmt(r['ghost_rate'], 2)} | {_fmt(r['precision'], 2)} | "
+                f"{_fmt(r['ghosts_per_true'], 2)} | {_fmt(r['elongation_z_mm'], 2)} | "
+                f"{_fmt(r['residual'], 3)} | {_fmt(r['seconds'], 2)} |"
+            )
+        L.append("")
+    if rep["cross_renderer"]:
+        L += ["## LF-DNN across renderers (noise-free test samples)", "",
+              "| renderer | n | Q | recall | ghost rate | precision | residual |",
+              "|---|---|---|---|---|---|---|"]  # fmt: skip
+        for r in rep["cross_renderer"]:
+            L.append(
+                f"| {r['renderer']} | {r['samples']} | {_fmt(r['q'])} | {_fmt(r['recall'], 2)} | "
+                f"{_fmt(r['ghost_rate'], 2)} | {_fmt(r['precision'], 2)} | {_fmt(r['residual'])} |"
+            )
+        other = [
+            r for r in rep["cross_renderer"] if math.isfinite(r.get("volume_q_vs_stored", math.nan))
+        ]
+        if other:
+            o = other[0]
+            L += ["", f"The {o['renderer']} images differ from the stored ones by "
+                  f"{100 * o['image_l1_vs_stored']:.1f} % L1 (mean), and the network's volumes "
+                  f"from its volumes of the stored images by Q {o['volume_q_vs_stored']:.5f}."]  # fmt: skip
+        L.append("")
+    t = rep["timing"]
+    ms = [m for m in METHODS if m in t["seconds_per_image"]]
+    L += ["## Computational cost (Table 3)", "", "| | " + " | ".join(LABELS[m] for m in ms) + " |",
+          "|---|" + "---|" * len(ms)]  # fmt: skip
+
+    def row(name: str, vals: list[str]) -> None:
+        L.append(f"| {name} | " + " | ".join(vals) + " |")
+
+    row(
+        "Weight matrix", [_fmt(t["weight_matrix_s"], 1) + " s" if m != "lfdnn" else "-" for m in ms]
+    )
+    row(
+        "Pre-recognition",
+        [_fmt(t["pre_recognition_s"], 2) + " s" if m == "pr-mart" else "-" for m in ms],
+    )
+    row(
+        "MART iterations",
+        [_fmt(t["mart_iterations_s"][m], 2) + " s" if m != "lfdnn" else "-" for m in ms],
+    )
+    row(
+        "Model training",
+        [_fmt(t["training_s"] / 3600, 2) + " h" if m == "lfdnn" else "-" for m in ms],
+    )
+    row("Reconstruction / image", [_fmt(t["seconds_per_image"][m], 2) + " s" for m in ms])
+    row("Total for 100 image pairs", [_fmt(t["total_100_pairs_s"][m] / 3600, 3) + " h" for m in ms])
+    w = rep["weights"]
+    L += ["", f"Weight matrix: {w['basis']} basis, supersample {w['supersample']}, "
+          f"{w['voxels']:,} voxels, {w['nnz']:,} non-zeros "
+          f"({w['nnz_per_voxel']:.0f} per voxel), {w['bytes'] / 1e9:.2f} GB as MART holds it"
+          + (f"; loaded from `{w['loaded_from']}` (its build time is the one recorded in the file)."
+             if w.get("loaded_from") else "."), ""]  # fmt: skip
+    L += ["Figures: `fig11.png` (the panels of paper Fig. 11), `slices.png` (x-z maximum "
+          "projections, Fig. 3/10), `quality_time.png`.", ""]  # fmt: skip
+    return "\n".join(L)
+
+
+def write_reports(out: Path, report: dict) -> None:
+    """Write ``out/report.json`` and ``out/report.md``, each atomically."""
+    from lfsim.io import atomic_output
+
+    for name, text in (("report.json", json.dumps(report, indent=1, default=float)),
+                       ("report.md", markdown(report))):  # fmt: skip
+        with atomic_output(out / name) as tmp:
+            Path(tmp).write_text(text)
