@@ -160,10 +160,17 @@ def concentration_of(cfg: Config, run: RunSettings, sample_id: int) -> float:
 # one shard
 
 
-class _Renderer:
-    """Holds what a worker needs across samples: the camera, and the Mitsuba scene if any."""
+class SampleRenderer:
+    """Renders samples of one run alone (``SampleRenderer(cfg, run).sample(i)``); holds what a
+    worker needs across samples: the camera, and the Mitsuba scene if any."""
 
-    def __init__(self, cfg: Config, run: RunSettings, variant: str | None, threads: int | None):
+    def __init__(
+        self,
+        cfg: Config,
+        run: RunSettings,
+        variant: str | None = None,
+        threads: int | None = None,
+    ):
         from lfsim.optics import Camera
 
         self.cfg, self.run = cfg, run
@@ -230,13 +237,13 @@ _worker_state: dict = {}
 def _worker_init(cfg_toml: str, cfg_source: str, run: RunSettings, variant, threads) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
     cfg = parse_config(tomllib.loads(cfg_toml), cfg_source)
-    _worker_state["r"] = _Renderer(cfg, run, variant, threads)
+    _worker_state["r"] = SampleRenderer(cfg, run, variant, threads)
 
 
 def _render_shard(
     shard: int, out: str, on_sample: Callable[[int], None] | None = None
 ) -> tuple[int, int]:
-    r: _Renderer = _worker_state["r"]
+    r: SampleRenderer = _worker_state["r"]
     run = r.run
     samples = []
     for i in run.shard_ids(shard):
