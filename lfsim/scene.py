@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from lfsim.geometry import particle_square_side
 from lfsim.config import Config
+from lfsim.geometry import particle_square_side
 from lfsim.mitsuba_env import use_variant
 from lfsim.optics import Camera
 
