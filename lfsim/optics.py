@@ -36,6 +36,7 @@ import numpy as np
 from lfsim.geometry import disc_square_fraction
 from lfsim.grids import lens_grid, voxel_grid  # their home; re-exported for the callers here
 from lfsim.settings import ConfigError, ConfigWarning
+from lfsim.units import mm_to_um, um_to_mm
 
 if TYPE_CHECKING:  # lfsim.config imports this module (check_consistency); never the reverse
     from lfsim.config import Config
@@ -78,11 +79,11 @@ class Camera:
             focal_length=cfg.main_lens.focal_length_mm,
             f_number=cfg.main_lens.f_number,
             magnification=cfg.main_lens.magnification,
-            mla_pitch=cfg.mla.pitch_um * 1e-3,
-            mla_focal_length=cfg.mla.focal_length_um * 1e-3,
-            mla_distance=cfg.mla.focal_length_um * 1e-3,
+            mla_pitch=um_to_mm(cfg.mla.pitch_um),
+            mla_focal_length=um_to_mm(cfg.mla.focal_length_um),
+            mla_distance=um_to_mm(cfg.mla.focal_length_um),
             lenses=cfg.mla.lenses,
-            pixel=cfg.sensor.pixel_um * 1e-3,
+            pixel=um_to_mm(cfg.sensor.pixel_um),
             pixels=cfg.sensor.pixels,
         )
 
@@ -293,7 +294,7 @@ def check_consistency(cfg: Config) -> None:
                 f"at most {int(cam.sensor_size[axis] / cam.mla_pitch * (1 + _REL_TOL))} lenses fit",
             )
 
-    nvox = [s / (vol.voxel_um * 1e-3) for s in vol.size_mm]
+    nvox = [s / um_to_mm(vol.voxel_um) for s in vol.size_mm]
     for i, n in enumerate(nvox):
         if abs(n - round(n)) > 1e-6 * max(1.0, n):
             raise ConfigError(
@@ -328,12 +329,12 @@ def check_consistency(cfg: Config) -> None:
                 f"but the MLA ends at {limit:.4f} mm: shrink the volume or add lenses",
             )
 
-    d_img = cfg.particles.diameter_um * 1e-3 * abs(cam.magnification)
+    d_img = um_to_mm(cfg.particles.diameter_um) * abs(cam.magnification)
     if d_img > cam.mla_pitch:
         raise ConfigError(
             src,
             "particles.diameter_um",
-            f"a particle's image ({d_img * 1e3:.1f} um) must not exceed the lens pitch "
+            f"a particle's image ({mm_to_um(d_img):.1f} um) must not exceed the lens pitch "
             f"({cfg.mla.pitch_um} um)",
         )
 
@@ -368,7 +369,7 @@ def f_number_mismatch(cam: Camera) -> str:
 
 def particles_per_ppm(cfg: Config) -> float:
     """Particles at C = 1 ppm: the lens area the volume images onto, (s_x |M| / p)(s_y |M| / p)."""
-    pitch = cfg.mla.pitch_um * 1e-3
+    pitch = um_to_mm(cfg.mla.pitch_um)
     sx, sy, _ = cfg.volume.size_mm
     return sx * sy * cfg.main_lens.magnification**2 / pitch**2
 
@@ -384,9 +385,9 @@ def derived_quantities(cfg: Config) -> dict[str, Any]:
         "aperture_diameter_mm (D)": cam.aperture_diameter,
         "image_side_f_number (s_i/D)": cam.image_f_number,
         "microlens_f_number (f_m/p_m)": cam.mla_f_number,
-        "subimage_pitch_um": cam.subimage_pitch * 1e3,
+        "subimage_pitch_um": mm_to_um(cam.subimage_pitch),
         "subimage_pitch_px": cam.subimage_pitch / cam.pixel,
-        "subimage_diameter_um": cam.subimage_diameter * 1e3,
+        "subimage_diameter_um": mm_to_um(cam.subimage_diameter),
         "subimage_diameter_px": cam.subimage_diameter / cam.pixel,
         "views_per_axis (n_p)": cam.views_per_axis,
         "views (n_p^2)": cam.views_per_axis**2,
