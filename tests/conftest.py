@@ -1,14 +1,11 @@
 """Shared fixtures: the three configs and their cameras."""
 
-from pathlib import Path
-
 import pytest
 
 from lfsim.config import load_config
 from lfsim.optics import Camera
 
-ROOT = Path(__file__).resolve().parents[1]
-CONFIGS = ROOT / "configs"
+from .helpers import CONFIGS
 
 
 @pytest.fixture(scope="session")

@@ -1,6 +1,16 @@
-"""Helpers shared by the tests (kept out of conftest so that they are imported by name)."""
+"""Helpers shared by the tests (kept out of conftest so that they are imported by name:
+``from tests.helpers import CONFIGS, run_cli``)."""
+
+from pathlib import Path
 
 import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+"""The repository root."""
+CONFIGS = ROOT / "configs"
+"""The shipped camera configs (``paper.toml``, ``tiny.toml``, ...)."""
+DATA = ROOT / "tests" / "data"
+"""Checked-in test data (the golden shard)."""
 
 
 def chi2_score(mc, exact, rays_per_unit_flux):

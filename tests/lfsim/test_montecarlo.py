@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -49,8 +48,7 @@ import pytest
 from lfsim.analytic import render_image, render_psf
 from lfsim.config import load_config
 from lfsim.optics import Camera
-
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+from tests.helpers import CONFIGS
 
 #: rays per PSF comparison: 0.5 s of Monte Carlo on 2 cores; a full pixel gets ~1e4 rays
 N_RAYS = 4_000_000

@@ -7,9 +7,7 @@ from lfsim.analytic import render_image
 from lfsim.particles import generate_particles
 from lfsim.render import WEIGHT_ONE, render_mitsuba, render_ptracer
 from lfsim.scene import load_scene, sensor_of
-
-from .conftest import CONFIGS
-from .helpers import chi2_score
+from tests.helpers import CONFIGS, chi2_score
 
 D10 = 0.010
 

@@ -15,8 +15,7 @@ from lfsim.shards import open_shard
 from lftrain.calibrate import load_calibration
 from lftrain.cli import main
 from lftrain.decode import SubimageGrid, decoder_for, volume_crop
-
-from .conftest import CONFIGS, ROOT
+from tests.helpers import CONFIGS, ROOT
 
 TINY = str(CONFIGS / "tiny.toml")
 PAPER = str(CONFIGS / "paper.toml")

@@ -9,8 +9,7 @@ import pytest
 from lftrain.checkpoint import load_checkpoint
 from lftrain.cli import main
 from lftrain.vtk import read_vti
-
-from .conftest import ROOT
+from tests.helpers import ROOT
 
 
 @pytest.fixture(scope="module")

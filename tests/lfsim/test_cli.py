@@ -10,9 +10,8 @@ import pytest
 
 from lfsim.analytic import render_psf
 from lfsim.cli import main
-
-from .conftest import CONFIGS, ROOT
-from .helpers import run_cli as _run_cli
+from tests.helpers import CONFIGS, ROOT
+from tests.helpers import run_cli as _run_cli
 
 
 def test_help_lists_every_subcommand():

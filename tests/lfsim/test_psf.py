@@ -12,9 +12,7 @@ from lfsim.particles import generate_particles
 from lfsim.psf import compare, comparison_window, parse_range, ssim
 from lfsim.render import render_mitsuba, render_ptracer
 from lfsim.scene import load_scene, sensor_of
-
-from .conftest import CONFIGS
-from .helpers import chi2_score
+from tests.helpers import CONFIGS, chi2_score
 
 D10 = 0.010
 

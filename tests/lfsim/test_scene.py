@@ -17,9 +17,7 @@ from lfsim.particles import generate_particles
 from lfsim.render import render_mitsuba
 from lfsim.resources import config_path, scene_path, shipped_configs
 from lfsim.scene import load_scene, scene_dict, scene_xml, sensor_of
-
-from .conftest import CONFIGS, ROOT
-from .helpers import chi2_score
+from tests.helpers import CONFIGS, ROOT, chi2_score
 
 CAMERAS = ("paper", "small", "tiny")
 

@@ -5,8 +5,7 @@ import json
 import pytest
 
 from lftrain.cli import main
-
-from .conftest import ROOT
+from tests.helpers import ROOT
 
 
 @pytest.fixture(scope="module")

@@ -12,8 +12,7 @@ from lftrain.fit import FitError, fit
 from lftrain.run import ModelRecord, RunRecord, SplitInfo
 from lftrain.settings import FitConfig, load_fit_config
 from lftrain.targets import TargetSettings
-
-from .conftest import CONFIGS
+from tests.helpers import CONFIGS
 
 
 class ToyData:

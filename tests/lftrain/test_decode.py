@@ -26,8 +26,7 @@ from lftrain.decode import (
     volume_crop,
 )
 from lftrain.reference import exact_views
-
-from .conftest import ROOT
+from tests.helpers import ROOT
 
 
 def paper_decoder(cam, cfg, **kw):

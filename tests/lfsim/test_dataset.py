@@ -15,9 +15,8 @@ from lfsim.analytic import render_image
 from lfsim.cli import main
 from lfsim.dataset import RunSettings, render_dataset
 from lfsim.particles import generate_particles
-
-from .conftest import CONFIGS, ROOT
-from .helpers import run_cli as _run_cli
+from tests.helpers import CONFIGS, ROOT
+from tests.helpers import run_cli as _run_cli
 
 TINY = str(CONFIGS / "tiny.toml")
 

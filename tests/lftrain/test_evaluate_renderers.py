@@ -6,8 +6,7 @@ import json
 
 from lfsim.cli import main as lfsim_main
 from lftrain.cli import main
-
-from .conftest import ROOT
+from tests.helpers import ROOT
 
 
 def test_evaluate_on_analytic_shards_renders_mitsuba_from_the_stored_config(tmp_path):

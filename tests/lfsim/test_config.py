@@ -9,8 +9,7 @@ import pytest
 
 from lfsim.config import ConfigError, ConfigWarning, load_config, parse_config, to_toml
 from lfsim.optics import lens_grid, particles_per_ppm, voxel_grid
-
-from .conftest import CONFIGS
+from tests.helpers import CONFIGS
 
 
 def paper_data():

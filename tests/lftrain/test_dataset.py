@@ -25,8 +25,7 @@ from lftrain.dataset import (
 )
 from lftrain.shards import InputError
 from lftrain.targets import voxelize
-
-from .conftest import CONFIGS
+from tests.helpers import CONFIGS
 
 SMALL = CONFIGS / "small.toml"
 

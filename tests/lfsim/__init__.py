@@ -1,0 +1,1 @@
+"""Tests of the lfsim package, one module per lfsim module."""

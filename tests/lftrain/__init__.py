@@ -1,0 +1,1 @@
+"""Tests of the lftrain package, one module per lftrain module."""
