@@ -24,6 +24,12 @@ given to voxels is a choice:
   the fraction of the cube inside it: the voxel's integrated emission, i.e. the E_j of paper Eq. 2
   that MART reconstructs. A 10 um particle splits only within 4 um of a border (d = 0: the
   containing voxel).
+* ``"gaussian"`` (the tomographic-PIV convention, issue 11): the particle as an
+  intensity-weighted 3-D Gaussian of standard deviation ``sigma_vox`` voxels at its exact
+  sub-voxel position, integrated over each voxel (per axis, erf differences over the voxel's
+  faces, not the value at its centre; the taps cover +-5 sigma and are renormalised, a 6e-7
+  change), so the volume sums to the intensity. sigma = 0.75 voxel gives particles about 3
+  voxels across, the headline truth of ``lftrain evaluate`` (:data:`TRUTHS`).
 
 **Edges.** A particle on the volume's lateral or depth face belongs to the volume (the faces are
 closed); weight that would fall in a voxel outside the grid (a particle within half a voxel of a
@@ -47,23 +53,61 @@ import numpy as np
 
 from lfsim.grids import VoxelGrid
 
-__all__ = ["Target", "TargetSettings", "voxelize", "Spread"]
+__all__ = ["Target", "TargetSettings", "voxelize", "Spread", "DEFAULT_SIGMA_VOX", "TRUTHS"]
 
-Spread = Literal["trilinear", "box"]
-_SPREADS = ("trilinear", "box")
+Spread = Literal["trilinear", "box", "gaussian"]
+_SPREADS = ("trilinear", "box", "gaussian")
+#: the Gaussian truth's sigma (voxels) when none is given: particles ~3 voxels across (tomo-PIV)
+DEFAULT_SIGMA_VOX = 0.75
+#: the fixed set of truths ``lftrain evaluate`` scores every method against; the first is the
+#: headline (issue 11: Gaussian sigma = 0.75 voxel)
+TRUTHS: tuple[tuple[str, float], ...] = (
+    ("gaussian", 0.75),
+    ("trilinear", 0.0),
+    ("gaussian", 0.5),
+    ("gaussian", 1.0),
+)
 #: a particle this far outside a face (mm) is on it: float32 particle tables round by < 1 nm
 _FACE_TOL_MM = 1e-6
 
 
 @dataclass(frozen=True)
 class TargetSettings:
-    """The target model of a run (:class:`lftrain.run.RunRecord`): the intensity model."""
+    """The target model of a run (:class:`lftrain.run.RunRecord`, the fit config's [target]
+    table): the intensity model and, for ``"gaussian"``, its sigma in voxels (0 otherwise)."""
 
-    spread: Spread
+    spread: Spread = "trilinear"
+    sigma_vox: float = 0.0
 
     def __post_init__(self) -> None:
         if self.spread not in _SPREADS:
             raise ValueError(f"spread must be one of {', '.join(_SPREADS)} (got {self.spread!r})")
+
+    def validate(self, source=None) -> None:
+        """``FILE: target.sigma_vox: ...`` for a sigma that does not fit the spread."""
+        from lfsim.settings import ConfigError
+
+        if self.spread == "gaussian":
+            if not (math.isfinite(self.sigma_vox) and self.sigma_vox > 0):
+                raise ConfigError(
+                    source, "target.sigma_vox", f"must be > 0 and finite (got {self.sigma_vox})"
+                )
+        elif self.sigma_vox != 0:
+            raise ConfigError(
+                source,
+                "target.sigma_vox",
+                f"applies to spread = \"gaussian\" only (spread is {self.spread!r})",
+            )
+
+    @property
+    def name(self) -> str:
+        """``trilinear``, ``box`` or ``gaussian-0.75`` (report and table labels)."""
+        return f"gaussian-{self.sigma_vox:g}" if self.spread == "gaussian" else self.spread
+
+    def voxelize(self, particles: np.ndarray, grid: VoxelGrid) -> Target:
+        """:func:`voxelize` with these settings."""
+        kw = {"sigma_vox": self.sigma_vox} if self.spread == "gaussian" else {}
+        return voxelize(particles, grid, spread=self.spread, **kw)
 
 
 @dataclass(frozen=True)
@@ -75,10 +119,22 @@ class Target:
     outside: int  # particles dropped because they lie outside the volume
 
 
-def _axis_weights(x: np.ndarray, lo: float, n: int, h: float, spread: str, half_side: np.ndarray):
+def _axis_weights(
+    x: np.ndarray, lo: float, n: int, h: float, spread: str, half_side: np.ndarray, sigma: float
+):
     """Per particle, the voxels along one axis and their weights: (idx (P, T), w (P, T))."""
     f = (x - lo) / h  # position in voxel units from the face
-    if spread == "trilinear":
+    if spread == "gaussian":
+        from scipy.special import erf
+
+        k = int(math.ceil(5.0 * sigma))  # +-5 sigma: all but 6e-7 of the light
+        i0 = np.floor(f)
+        idx = (i0[:, None] + np.arange(-k, k + 1)[None, :]).astype(np.int64)
+        s2 = sigma * math.sqrt(2.0)
+        # voxel i spans [i, i + 1) in these units: the Gaussian integrated over it
+        w = 0.5 * (erf((idx + 1 - f[:, None]) / s2) - erf((idx - f[:, None]) / s2))
+        w /= w.sum(axis=1, keepdims=True)  # the tails beyond +-5 sigma: the total stays exact
+    elif spread == "trilinear":
         g = f - 0.5  # in units of voxel centres
         i0 = np.floor(g)
         w1 = g - i0
@@ -102,19 +158,28 @@ def _axis_weights(x: np.ndarray, lo: float, n: int, h: float, spread: str, half_
     return np.clip(idx, 0, n - 1), w
 
 
-def voxelize(particles: np.ndarray, grid: VoxelGrid, *, spread: Spread = "trilinear") -> Target:
+def voxelize(
+    particles: np.ndarray,
+    grid: VoxelGrid,
+    *,
+    spread: Spread = "trilinear",
+    sigma_vox: float = DEFAULT_SIGMA_VOX,
+) -> Target:
     """The voxel target of a particle table (module docstring).
 
     Args:
         particles: (P, 5) table ``x_mm, y_mm, z_mm, diameter_mm, intensity`` (P may be 0).
         grid: the voxel grid (:meth:`VoxelGrid.from_config`).
-        spread: ``"trilinear"`` (default) or ``"box"``.
+        spread: ``"trilinear"`` (default), ``"box"`` or ``"gaussian"``.
+        sigma_vox: the Gaussian's standard deviation in voxels (``"gaussian"`` only), > 0.
 
     Returns:
         :class:`Target` with a (nz, ny, nx) float32 volume in [0, 1].
     """
     if spread not in _SPREADS:
         raise ValueError(f"spread must be one of {', '.join(_SPREADS)} (got {spread!r})")
+    if spread == "gaussian" and not (math.isfinite(sigma_vox) and sigma_vox > 0):
+        raise ValueError(f"sigma_vox must be > 0 and finite (got {sigma_vox})")
     P = (
         np.asarray(particles, dtype=np.float64).reshape(-1, 5)
         if np.size(particles)
@@ -132,9 +197,9 @@ def voxelize(particles: np.ndarray, grid: VoxelGrid, *, spread: Spread = "trilin
     if P.shape[0]:
         pos = np.clip(P[:, :3], -half, half)
         half_side = 0.5 * P[:, 3] * (math.pi / 6) ** (1 / 3)
-        ix, wx = _axis_weights(pos[:, 0], -half[0], nx, grid.voxel, spread, half_side)
-        iy, wy = _axis_weights(pos[:, 1], -half[1], ny, grid.voxel, spread, half_side)
-        iz, wz = _axis_weights(pos[:, 2], -half[2], nz, grid.voxel, spread, half_side)
+        ix, wx = _axis_weights(pos[:, 0], -half[0], nx, grid.voxel, spread, half_side, sigma_vox)
+        iy, wy = _axis_weights(pos[:, 1], -half[1], ny, grid.voxel, spread, half_side, sigma_vox)
+        iz, wz = _axis_weights(pos[:, 2], -half[2], nz, grid.voxel, spread, half_side, sigma_vox)
         flat = (iz[:, :, None, None] * ny + iy[:, None, :, None]) * nx + ix[:, None, None, :]
         w = (
             wz[:, :, None, None]
