@@ -1,5 +1,7 @@
 """Shared fixtures: the three configs and their cameras."""
 
+import os
+
 import pytest
 
 from lfsim.config import load_config
@@ -38,3 +40,21 @@ def tiny_shards(tmp_path_factory):
                      "--samples-per-shard", "12", "--rays", "1024", "--out", str(out), "--quiet"])
     assert rc == 0
     return out
+
+
+def pytest_addoption(parser):
+    parser.addoption(
+        "--regenerate-golden",
+        action="store_true",
+        default=False,
+        help="re-render tests/data/golden/ and rewrite its expected.json (tests/test_golden.py); "
+        "LFSIM_REGENERATE_GOLDEN=1 does the same",
+    )
+
+
+@pytest.fixture(scope="session")
+def regenerate_golden(request):
+    """Whether this run rewrites the golden data (``--regenerate-golden`` or
+    ``LFSIM_REGENERATE_GOLDEN=1``); without it no test writes into tests/data."""
+    flag = request.config.getoption("--regenerate-golden")
+    return bool(flag) or os.environ.get("LFSIM_REGENERATE_GOLDEN", "") not in ("", "0")
