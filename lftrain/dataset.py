@@ -60,7 +60,7 @@ from lftrain.decode import (
     volume_crop,
 )
 from lftrain.shards import InputError, config_from_toml, shard_files
-from lftrain.targets import Spread, TargetSettings, voxelize
+from lftrain.targets import Spread, TargetSettings
 
 if TYPE_CHECKING:  # pragma: no cover
     from lftrain.run import RunRecord
@@ -187,6 +187,7 @@ class ShardDataset(torch.utils.data.Dataset):
         calibration: a :class:`~lftrain.decode.SubimageGrid` (e.g. from
             :func:`lftrain.calibrate.load_calibration`) instead of the grid from the optics.
         spread: the target's intensity model (:func:`lftrain.targets.voxelize`).
+        target: the whole target model (spread and sigma); overrides ``spread`` when given.
         on_corrupt: ``"raise"`` or ``"skip"`` (module docstring).
 
     An item is a dict: ``views`` (V, ny, nx) float32 tensor, ``target`` (nz, ny, nx) float32
@@ -209,6 +210,7 @@ class ShardDataset(torch.utils.data.Dataset):
         calibration: SubimageGrid | None = None,
         spread: Spread = "trilinear",
         on_corrupt: Literal["raise", "skip"] = "raise",
+        target: TargetSettings | None = None,
     ):
         if split not in (*SPLITS, "all"):
             raise ValueError(f"split must be one of train, val, test, all (got {split!r})")
@@ -263,8 +265,8 @@ class ShardDataset(torch.utils.data.Dataset):
         self.voxels = VoxelGrid.from_config(self.config)
         self.decoder_settings = DecoderSettings(views, orientation, interpolation)
         self._decoder_args = (self.grid, self.crop, views, orientation, interpolation)
-        self.spread = spread
-        self.target_settings = TargetSettings(spread)
+        self.target_settings = target or TargetSettings(spread)
+        self.spread = self.target_settings.spread
         self.source = sources[0] if len(sources) == 1 else sources
         decoder = self.decoder()  # validates the options here rather than in a worker
         self.views_shape = decoder.shape
@@ -366,7 +368,7 @@ class ShardDataset(torch.utils.data.Dataset):
             raw = raw.copy()
             raw[rows, cols] = gaussian_noise(raw[rows, cols], mu, rng)
         views = decoder(raw)
-        target = voxelize(sample.particles, self.voxels, spread=self.spread)
+        target = self.target_settings.voxelize(sample.particles, self.voxels)
         return {
             "views": torch.from_numpy(views),
             "target": torch.from_numpy(target.volume),

@@ -46,10 +46,18 @@ def close_dist(dist: Dist) -> None:
         tdist.destroy_process_group()
 
 
-def rank_batches(n: int, batch: int, generator: torch.Generator, dist: Dist) -> list[list[int]]:
+def rank_batches(
+    n: int, batch: int, generator: torch.Generator, dist: Dist, shuffle: bool = True
+) -> list[list[int]]:
     """This rank's batches of an epoch: a permutation of ``range(n)`` from ``generator``, each
     rank a disjoint share of the same order, all of the same length (a rank with one batch more
-    than the others would wait for them forever)."""
+    than the others would wait for them forever). ``shuffle=False`` (data that is fresh every
+    epoch, :class:`lftrain.synthetic.FieldStream`): ``range(n)`` in order, each rank a
+    contiguous block, so that consecutive items that share a render stay together."""
+    if not shuffle:
+        share = n // dist.world
+        order = list(range(dist.rank * share, (dist.rank + 1) * share))
+        return [order[i : i + batch] for i in range(0, len(order), batch)]
     order = torch.randperm(n, generator=generator).tolist()
     order = order[: len(order) - len(order) % dist.world][dist.rank :: dist.world]
     return [order[i : i + batch] for i in range(0, len(order), batch)]

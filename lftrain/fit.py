@@ -82,9 +82,21 @@ def _loader(ds, index_batches: list[list], workers: int):
     )
 
 
+def loss_of(cfg: FitConfig):
+    """The hybrid loss with the run's settings (alpha, the loss weight rule)."""
+
+    def loss(out: torch.Tensor, y: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        return hybrid_loss(out, y, c, cfg.alpha, cfg.nonzero_threshold, cfg.nonzero_weight)
+
+    return loss
+
+
 @torch.no_grad()
-def evaluate(model, ds, device, batch: int, amp: str = "off", workers: int = 0) -> dict[str, float]:
-    """Mean hybrid loss and Q over a dataset (no augmentation: the dataset decides)."""
+def evaluate(
+    model, ds, device, batch: int, amp: str = "off", workers: int = 0, loss_fn=hybrid_loss
+) -> dict[str, float]:
+    """Mean loss (default: the paper's hybrid loss) and Q over a dataset (no augmentation: the
+    dataset decides)."""
     model.eval()
     losses, qs = [], []
     batches = [
@@ -96,7 +108,7 @@ def evaluate(model, ds, device, batch: int, amp: str = "off", workers: int = 0) 
         x, y, c = _to(b, device)
         with _autocast(device, amp):
             out = model(x)
-        losses.append(float(hybrid_loss(out, y, c)) * len(c))
+        losses.append(float(loss_fn(out, y, c)) * len(c))
         qs.extend(quality(out, y).tolist())
     n = max(1, len(qs))
     return {"loss": sum(losses) / n, "q": float(np.mean(qs)) if qs else float("nan")}
@@ -195,6 +207,7 @@ def fit(
         ddp_model = DDP(model, device_ids=[dist.local_rank] if dev.type == "cuda" else None)
 
     micro = cfg.micro_batch or cfg.batch_size
+    loss_fn = loss_of(cfg)
     n_train = (
         len(train_ds) if not cfg.max_train_samples else min(len(train_ds), cfg.max_train_samples)
     )
@@ -217,7 +230,9 @@ def fit(
             train_ds.set_epoch(epoch)
         gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
         run_loss, seen = 0.0, 0
-        batches = rank_batches(n_train, cfg.batch_size, gen, dist)
+        # fresh data every epoch (lftrain.synthetic) needs no shuffling, and keeps its order
+        shuffle = getattr(train_ds, "shuffle", True)
+        batches = rank_batches(n_train, cfg.batch_size, gen, dist, shuffle)
         # micro-batches in order, each tagged with the size of its batch and whether it ends it
         parts, tags = [], []
         for batch in batches:
@@ -230,7 +245,7 @@ def fit(
                 x, y, c = _to(b, dev)
                 with _autocast(dev, cfg.amp):
                     out_ = ddp_model(x)
-                loss = hybrid_loss(out_, y, c, cfg.alpha) * (len(c) / size)
+                loss = loss_fn(out_, y, c) * (len(c) / size)
                 loss.backward()
                 run_loss += float(loss.detach()) * size
                 seen += len(c)
@@ -242,7 +257,7 @@ def fit(
                 step += 1
         sched.step()
         val = (
-            evaluate(model, val_ds, dev, micro, cfg.amp)
+            evaluate(model, val_ds, dev, micro, cfg.amp, loss_fn=loss_fn)
             if len(val_ds)
             else {"loss": float("nan"), "q": float("nan")}
         )

@@ -42,12 +42,18 @@ def quality(pred: torch.Tensor, target: torch.Tensor, eps: float = Q_EPS) -> tor
     return num / den
 
 
-def weighted_mae(pred: torch.Tensor, target: torch.Tensor, w_nonzero: torch.Tensor) -> torch.Tensor:
-    """MAE_w per sample (Eq. 4): (B, ...) with w_nonzero (B,) -> (B,), in float32."""
+def weighted_mae(
+    pred: torch.Tensor, target: torch.Tensor, w_nonzero: torch.Tensor, threshold: float = 0.0
+) -> torch.Tensor:
+    """MAE_w per sample (Eq. 4): (B, ...) with w_nonzero (B,) -> (B,), in float32.
+
+    ``threshold``: target voxels above it count as "non-zero" (0: the paper's t != 0; a Gaussian
+    target, non-zero almost everywhere, needs a threshold such as 0.01 of its peak)."""
     p = pred.float().flatten(1)
     t = target.float().flatten(1)
     err = (t - p).abs()
-    w = torch.where(t != 0, w_nonzero.float()[:, None].to(err.device), torch.ones_like(err))
+    heavy = (t != 0) if threshold == 0 else (t > threshold)
+    w = torch.where(heavy, w_nonzero.float()[:, None].to(err.device), torch.ones_like(err))
     return (w * err).sum(1) / err.shape[1]
 
 
@@ -56,10 +62,15 @@ def hybrid_loss(
     target: torch.Tensor,
     concentration_ppm: torch.Tensor | float,
     alpha: float = ALPHA,
+    nonzero_threshold: float = 0.0,
+    fixed_weight: float = 0.0,
 ) -> torch.Tensor:
-    """Eq. 6, averaged over the batch. ``concentration_ppm`` per sample (B,) or one number."""
+    """Eq. 6, averaged over the batch. ``concentration_ppm`` per sample (B,) or one number;
+    ``nonzero_threshold`` as in :func:`weighted_mae`; ``fixed_weight`` > 0 replaces the adaptive
+    w_n(C) by that constant (the loss weight rule of ``train.nonzero_weight``)."""
     c = torch.as_tensor(concentration_ppm, dtype=torch.float32, device=pred.device)
     if c.ndim == 0:
         c = c.expand(pred.shape[0])
-    loss = weighted_mae(pred, target, nonzero_weight(c)) + alpha * (1.0 - quality(pred, target))
+    w = nonzero_weight(c) if fixed_weight == 0 else torch.full_like(c, float(fixed_weight))
+    loss = weighted_mae(pred, target, w, nonzero_threshold) + alpha * (1.0 - quality(pred, target))
     return loss.mean()

@@ -1,4 +1,5 @@
-"""The training settings: the [model] and [train] tables of ``configs/fit-*.toml``.
+"""The training settings: the [model], [train], [target] and [data] tables of
+``configs/fit-*.toml``.
 
 Read with the one settings loader (:mod:`lfsim.settings`): unknown tables and keys are refused,
 types come from the annotations (options are ``Literal``), and each table checks itself
@@ -17,13 +18,26 @@ from typing import Any, Literal
 
 from lfsim.settings import ConfigError, build, load_toml, positive
 from lftrain.model import ModelSpec, Preset
+from lftrain.targets import TargetSettings
 
-__all__ = ["ModelSettings", "TrainSettings", "FitConfig", "Amp", "load_fit_config"]
+__all__ = [
+    "ModelSettings",
+    "TrainSettings",
+    "DataSettings",
+    "FitConfig",
+    "Amp",
+    "DataSource",
+    "load_fit_config",
+]
 
 #: autocast: ``auto`` = bf16/fp16 autocast + channels-last on CUDA, fp32 on CPU; ``off``; ``bf16``
 Amp = Literal["auto", "off", "bf16"]
 
-TABLES = ("model", "train")
+#: where training samples come from: shards on disk, or fields rendered on the fly by the exact
+#: analytic tracer (:class:`lftrain.synthetic.FieldStream`)
+DataSource = Literal["shards", "analytic"]
+
+TABLES = ("model", "train", "target", "data")
 
 
 @dataclass(frozen=True)
@@ -68,8 +82,21 @@ class TrainSettings:
     augment: bool = True  # the paper's Gaussian noise, lfsim.noise.PAPER_MU_RANGE
     amp: Amp = "auto"
     max_train_samples: int = 0  # 0: all of the training split
+    #: the loss weight rule (paper Eq. 4): target voxels above this value get the weight w_n;
+    #: 0 is the paper's "non-zero voxels" (a Gaussian target is non-zero almost everywhere)
+    nonzero_threshold: float = 0.0
+    #: w_n: 0 = the paper's adaptive rule (100 at 0.1 ppm, 5 at 1 ppm, lftrain.loss), else fixed
+    nonzero_weight: float = 0.0
 
     def validate(self, source: str | Path | None) -> None:
+        for name in ("nonzero_threshold", "nonzero_weight"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(source, f"train.{name}", f"must be >= 0 (got {v})")
+        if self.nonzero_threshold >= 1:
+            raise ConfigError(
+                source, "train.nonzero_threshold", f"must be < 1 (got {self.nonzero_threshold})"
+            )
         for name in ("epochs", "batch_size"):
             if getattr(self, name) < 1:
                 raise ConfigError(
@@ -87,26 +114,71 @@ class TrainSettings:
 
 
 @dataclass(frozen=True)
-class FitConfig(TrainSettings, ModelSettings):
-    """All the training settings, flat: the [model] table's and the [train] table's fields."""
+class DataSettings:
+    """The [data] table: shards (``--data DIR``) or fields rendered on the fly (issue 11)."""
+
+    source: DataSource = "shards"
+    #: on the fly: the camera config (a file, or a shipped name: small, paper, tiny)
+    camera: str = ""
+    #: on the fly: fresh training fields per epoch, and the fixed validation set's size
+    samples_per_epoch: int = 10_000
+    val_samples: int = 256
+    #: on the fly: mirrored copies per render, 1 (every sample a fresh field), 2, 4 or 8
+    symmetries: int = 1
+
+    def validate(self, source: str | Path | None) -> None:
+        for name in ("samples_per_epoch", "val_samples"):
+            if getattr(self, name) < 1:
+                raise ConfigError(source, f"data.{name}", f"must be >= 1 (got {getattr(self, name)})")
+        if self.symmetries not in (1, 2, 4, 8):
+            raise ConfigError(
+                source, "data.symmetries", f"must be 1, 2, 4 or 8 (got {self.symmetries})"
+            )
+
+
+@dataclass(frozen=True)
+class FitConfig(DataSettings, TargetSettings, TrainSettings, ModelSettings):
+    """All the training settings, flat: the fields of the [model], [train], [target]
+    (:class:`lftrain.targets.TargetSettings`) and [data] tables."""
 
     def validate(self, source: str | Path | None) -> None:
         ModelSettings.validate(self, source)
         TrainSettings.validate(self, source)
+        TargetSettings.validate(self, source)
+        DataSettings.validate(self, source)
+
+    @property
+    def target(self) -> TargetSettings:
+        """The [target] table as its own object (what the dataset and the record hold)."""
+        return TargetSettings(self.spread, self.sigma_vox)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str | Path | None) -> FitConfig:
         """A FitConfig from its flat :func:`dataclasses.asdict` form (a checkpoint's record)."""
-        model = {f.name for f in dataclasses.fields(ModelSettings)}
+        unknown = sorted(set(data) - {f.name for t in _TABLE_CLASSES.values() for f in dataclasses.fields(t)})
+        if unknown:
+            raise ConfigError(source, f"fit.{unknown[0]}", "unknown key")
         return _combine(
-            build(ModelSettings, {k: v for k, v in data.items() if k in model}, source, "model"),
-            build(TrainSettings, {k: v for k, v in data.items() if k not in model}, source, "train"),
+            {
+                name: {f.name: data[f.name] for f in dataclasses.fields(t) if f.name in data}
+                for name, t in _TABLE_CLASSES.items()
+            },
             source,
         )
 
 
-def _combine(m: ModelSettings, t: TrainSettings, source) -> FitConfig:
-    cfg = FitConfig(**dataclasses.asdict(m), **dataclasses.asdict(t))
+#: the tables of a fit settings file and their settings classes
+_TABLE_CLASSES: dict[str, type] = {
+    "model": ModelSettings,
+    "train": TrainSettings,
+    "target": TargetSettings,
+    "data": DataSettings,
+}
+
+
+def _combine(tables: dict[str, dict[str, Any]], source) -> FitConfig:
+    parts = {name: build(t, tables.get(name, {}), source, name) for name, t in _TABLE_CLASSES.items()}
+    cfg = FitConfig(**{k: v for p in parts.values() for k, v in dataclasses.asdict(p).items()})
     cfg.validate(source)
     return cfg
 
@@ -117,12 +189,10 @@ def load_fit_config(path: str | Path, overrides: dict[str, Any] | None = None) -
     data = load_toml(path)
     for table in data:
         if table not in TABLES or not isinstance(data[table], dict):
-            raise ConfigError(path, table, "unknown table (expected [model] and [train])")
-    cfg = _combine(
-        build(ModelSettings, data.get("model", {}), path, "model"),
-        build(TrainSettings, data.get("train", {}), path, "train"),
-        path,
-    )
+            raise ConfigError(
+                path, table, f"unknown table (expected {', '.join(f'[{t}]' for t in TABLES)})"
+            )
+    cfg = _combine(data, path)
     cfg = dataclasses.replace(cfg, **{k: v for k, v in (overrides or {}).items() if v is not None})
     cfg.validate(path)
     return cfg

@@ -1,9 +1,14 @@
-"""``python -m lftrain fit``: train the LF-DNN on shards (:func:`lftrain.fit.fit`)."""
+"""``python -m lftrain fit``: train the LF-DNN (:func:`lftrain.fit.fit`) on shards, or on fields
+rendered on the fly by the exact analytic tracer (:class:`lftrain.synthetic.FieldStream`).
+
+With no arguments it mirrors ``lfsim render``'s defaults: ``--data data/paper``, the fit settings
+of the shards' camera (``configs/fit-NAME.toml``), ``--out runs/NAME``; it prints what it chose."""
 
 from __future__ import annotations
 
 import argparse
 import os
+import sys
 from pathlib import Path
 
 from lftrain.cli.common import BadInput
@@ -12,18 +17,35 @@ from lftrain.cli.common import BadInput
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "fit",
-        help="train the LF-DNN on shards",
+        help="train the LF-DNN on shards, or on fields rendered on the fly",
         description="Train the LF-DNN (paper 3.4: Adam, cosine annealing, batch 32, hybrid loss) on "
-        "the training split of --data, validating every epoch on the validation split; writes "
+        "the training split of --data, validating every epoch on the validation split, or (--camera) "
+        "on fresh random fields rendered by the exact analytic tracer every step, validating on a "
+        "fixed set of fields of its own. Without arguments: --data data/paper, the fit settings "
+        "of the shards' camera, --out runs/NAME (printed). Writes "
         "RUN/last.pt and best.pt (model, optimiser, scheduler, step, RNG states, configs; loaded "
         "with weights_only), log.csv, curve.png, fit.json and split.json. --resume continues a "
         "run from its last epoch. Multi-GPU: torchrun --nproc_per_node N -m lftrain fit ...",
     )
     p.add_argument(
-        "--config", required=True, metavar="FIT.toml", help="training settings (configs/fit-*.toml)"
+        "--config",
+        metavar="FIT.toml",
+        help="training settings (default: configs/fit-NAME.toml of the camera NAME of the shards "
+        "or of --camera)",
     )
-    p.add_argument("--data", required=True, metavar="DIR", help="shards from lfsim render")
-    p.add_argument("--out", required=True, metavar="RUN", help="run folder")
+    p.add_argument(
+        "--data",
+        metavar="DIR",
+        help=f"shards from lfsim render (default: {DEFAULT_DATA}, like lfsim render's --out)",
+    )
+    p.add_argument(
+        "--camera",
+        metavar="CONFIG",
+        help="train on fresh fields rendered on the fly by the exact analytic tracer with this "
+        "camera (a config file or a shipped name: small, paper, tiny) instead of shards; the fit "
+        "settings' [data] table sets samples per epoch, validation size and symmetries",
+    )
+    p.add_argument("--out", metavar="RUN", help="run folder (default: runs/NAME, the camera's name)")
     p.add_argument("--epochs", type=int, help="override the config's epochs")
     p.add_argument("--resume", action="store_true", help="continue RUN from RUN/last.pt")
     p.add_argument("--device", help="cpu, cuda, cuda:1 ... (default: cuda when available)")
@@ -44,15 +66,86 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
+DEFAULT_DATA = "data/paper"
+
+
+def _shards_camera_name(data: str) -> str:
+    """The camera name recorded in the first shard under ``data`` (BadInput when none)."""
+    from lfsim.shards import CorruptShardError, open_shard
+    from lftrain.cli.common import config_from_text
+    from lftrain.shards import InputError, shard_files
+
+    try:
+        first = shard_files(data)[0]
+        reader = open_shard(first)
+        return config_from_text(reader.config_toml, f"{first}:config_toml").name or "run"
+    except InputError as exc:
+        if data == DEFAULT_DATA and not Path(data).exists():
+            raise BadInput(
+                f"--data {data}: no shards there (the default). Render them first, e.g.\n"
+                "  python -m lfsim render --count 20000            (the paper camera into data/paper)\n"
+                "  python -m lfsim render --config small --count 2000 --out data/small\n"
+                "or train on fields rendered on the fly by the exact analytic tracer:\n"
+                "  python -m lftrain fit --camera small"
+            ) from None
+        raise BadInput(f"--data {data}: {exc}") from None
+    except (CorruptShardError, OSError, ValueError) as exc:
+        raise BadInput(f"--data {data}: {exc}") from None
+
+
+def _fit_config_for(name: str) -> str:
+    from lfsim.resources import shipped_configs
+
+    shipped = shipped_configs()
+    if f"fit-{name}" not in shipped:
+        raise BadInput(
+            f"--config: no shipped fit settings for the camera {name!r} (have "
+            f"{', '.join(k for k in shipped if k.startswith('fit-'))}): give --config FIT.toml"
+        )
+    return str(shipped[f"fit-{name}"])
+
+
 def run(args: argparse.Namespace) -> int:
+    from lfsim.config import ConfigError
     from lfsim.noise import PAPER_MU_RANGE
+    from lfsim.resources import config_path
+    from lftrain.cli.common import load_config
     from lftrain.dataset import ShardDataset, save_split
     from lftrain.fit import FitError, fit
     from lftrain.settings import load_fit_config
+    from lftrain.synthetic import TRAIN, VALIDATION, FieldStream
 
     if args.epochs is not None and args.epochs < 1:
         raise BadInput(f"--epochs must be >= 1 (got {args.epochs})")
+    if args.camera and args.data:
+        raise BadInput("--camera (fields rendered on the fly) and --data (shards) exclude each other")
+    chosen = []
+    camera = None
+    if args.camera:
+        camera = load_config(config_path(args.camera))
+        name = camera.name or Path(args.camera).stem
+    else:
+        if args.data is None:
+            args.data = DEFAULT_DATA
+            chosen.append(f"--data {args.data}")
+        name = None
+    if args.config is None:
+        name = name or _shards_camera_name(args.data)
+        args.config = _fit_config_for(name)
+        chosen.append(f"--config {args.config}")
     cfg = load_fit_config(args.config, {"epochs": args.epochs, "workers": args.workers})
+    if camera is None and cfg.source == "analytic":
+        if not cfg.camera:
+            raise ConfigError(args.config, "data.camera", "is required when data.source = \"analytic\"")
+        if args.data:
+            raise BadInput(f"--data {args.data}: {args.config} trains on fields rendered on the fly (data.source = \"analytic\")")
+        camera = load_config(config_path(cfg.camera))
+    if args.out is None:
+        name = name or (camera.name if camera is not None else _shards_camera_name(args.data))
+        args.out = f"runs/{name or 'run'}"
+        chosen.append(f"--out {args.out}")
+    if chosen:
+        print(f"lftrain fit: defaults {' '.join(chosen)}", file=sys.stderr)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise BadInput(f"--out {out}: exists and is not a folder")
@@ -60,24 +153,41 @@ def run(args: argparse.Namespace) -> int:
         raise BadInput(f"--out {out}: holds a run already (last.pt); add --resume to continue it")
     if args.resume and not (out / "last.pt").exists():
         raise BadInput(f"--resume: {out / 'last.pt'} does not exist")
-    try:
-        train = ShardDataset(
-            args.data,
-            split="train",
-            noise_mu=PAPER_MU_RANGE if cfg.augment else None,
-            seed=cfg.seed,
-            views=args.views,
-            on_corrupt=args.on_corrupt,
+    noise = PAPER_MU_RANGE if cfg.augment else None
+    if camera is not None:
+        common = {"seed": cfg.seed, "views": args.views, "target": cfg.target}
+        train = FieldStream(
+            camera, cfg.samples_per_epoch, stream=TRAIN, noise_mu=noise,
+            symmetries=cfg.symmetries, **common,
+        )  # fmt: skip
+        val = FieldStream(
+            camera, cfg.val_samples, stream=VALIDATION, noise_mu=None, fixed=True, **common
         )
-        val = ShardDataset(
-            args.data, split="val", noise_mu=None, views=args.views, on_corrupt=args.on_corrupt
-        )
-    except (OSError, ValueError) as exc:
-        raise BadInput(f"--data {args.data}: {exc}") from None
-    if len(train) == 0:
-        raise BadInput(f"--data {args.data}: the training split is empty")
+    else:
+        try:
+            train = ShardDataset(
+                args.data,
+                split="train",
+                noise_mu=noise,
+                seed=cfg.seed,
+                views=args.views,
+                on_corrupt=args.on_corrupt,
+                target=cfg.target,
+            )
+            val = ShardDataset(
+                args.data,
+                split="val",
+                noise_mu=None,
+                views=args.views,
+                on_corrupt=args.on_corrupt,
+                target=cfg.target,
+            )
+        except (OSError, ValueError) as exc:
+            raise BadInput(f"--data {args.data}: {exc}") from None
+        if len(train) == 0:
+            raise BadInput(f"--data {args.data}: the training split is empty")
     out.mkdir(parents=True, exist_ok=True)
-    if int(os.environ.get("RANK", "0")) == 0:
+    if int(os.environ.get("RANK", "0")) == 0 and camera is None:
         save_split(out / "split.json", train.split_record())
     try:
         res = fit(
