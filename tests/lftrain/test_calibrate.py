@@ -191,7 +191,6 @@ def test_calibration_file_round_trip_and_errors(tmp_path, tiny_cam):
 @pytest.fixture(scope="module")
 def small_cam():
     from lfsim.config import load_config
-
-    from .conftest import CONFIGS
+    from tests.helpers import CONFIGS
 
     return Camera.from_config(load_config(CONFIGS / "small.toml"))

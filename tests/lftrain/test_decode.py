@@ -380,8 +380,7 @@ def test_views_of_a_white_image_are_flat_inside_the_aperture(small):
 @pytest.fixture(scope="module")
 def small():
     from lfsim.config import load_config
-
-    from .conftest import CONFIGS
+    from tests.helpers import CONFIGS
 
     cfg = load_config(CONFIGS / "small.toml")
     return cfg, Camera.from_config(cfg)
