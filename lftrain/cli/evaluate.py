@@ -19,11 +19,22 @@ def add_parser(sub) -> None:
         "Q, recall, ghost rate, precision, ghosts per particle and z extent against C (noise-free) "
         "and against Gaussian noise mu at C = --noise-c; the reprojection residual of every "
         "reconstruction; the LF-DNN on the other renderer's images of the same particles; MART's "
-        "quality as its iterations grow. Writes REPORT/report.json, report.md (with a Table 3 "
-        "of costs), fig11.png, slices.png and quality_time.png.",
+        "quality as its iterations grow. Every method is scored against the same fixed truths "
+        "(Gaussian sigma 0.75 voxel, the headline Q; trilinear; Gaussian 0.5 and 1.0), and its "
+        "particles are localised and matched to the true ones (recall, precision within 1 and 2 "
+        "voxels, lateral and axial bias and RMS, against depth). A run trained on fields "
+        "rendered on the fly is evaluated on every sample of --data. Writes REPORT/report.json, "
+        "report.md (with a Table 3 of costs), fig11.png, slices.png, quality_time.png and "
+        "positions_depth.png.",
     )
     p.add_argument("--run", required=True, metavar="RUN", help="a run folder from lftrain fit")
-    p.add_argument("--data", required=True, metavar="DIR", help="the shards the run was trained on")
+    p.add_argument(
+        "--data",
+        required=True,
+        metavar="DIR",
+        help="shards of the run's camera: its own data (the test split is used) or any other "
+        "(a run trained on the fly: every sample)",
+    )
     p.add_argument("--out", required=True, metavar="REPORT", help="report folder")
     p.add_argument("--split", default="test", choices=["train", "val", "test"])
     p.add_argument("--per-c", type=int, default=2, help="samples per concentration (default 2)")
@@ -80,6 +91,12 @@ def add_parser(sub) -> None:
         "--weights", metavar="W.npz", help="load W from this file, or build and save it there"
     )
     p.add_argument("--device", default="cpu", help="cpu, cuda ... (default cpu)")
+    p.add_argument(
+        "--expect-target",
+        default="",
+        metavar="MODEL",
+        help="refuse a run not trained against this target model (trilinear, box, gaussian-0.75 ...)",
+    )
     p.set_defaults(func=run)
 
 
@@ -111,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
             pr_mart=MartSettings(**common, pre_recognition=True, pr_threshold=args.pr_threshold,
                                  pr_dilate_px=args.pr_dilate),
             weights=args.weights or "", basis=args.basis, supersample=args.supersample,
-            device=args.device,
+            device=args.device, expect_target=args.expect_target,
         )  # fmt: skip
     except ValueError as exc:  # a number that does not parse, or a ConfigError naming the field
         raise BadInput(str(exc)) from None

@@ -37,7 +37,7 @@ def evaluate(
     res = run_protocol(run, data, s, log=log)
     report = build_report(
         s, res.cfg, res.weights, res.operator, run, data, res.rows, res.cross, res.curve,
-        time.perf_counter() - t_start,
+        time.perf_counter() - t_start, res.matches, res.grid, res.record,
     )  # fmt: skip
     write_reports(out, report)
     save_figures(out, report, res.example, res.grid)

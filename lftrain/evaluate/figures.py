@@ -1,5 +1,5 @@
 """``lftrain evaluate``'s figures from the report (:mod:`lftrain.evaluate.report`):
-``fig11.png``, ``slices.png``, ``quality_time.png``."""
+``fig11.png``, ``slices.png``, ``quality_time.png``, ``positions_depth.png``."""
 
 from __future__ import annotations
 
@@ -89,3 +89,25 @@ def save_figures(out: Path, rep: dict, example, grid) -> None:
     fig.tight_layout()
     fig.savefig(out / "quality_time.png", dpi=110)
     plt.close(fig)
+
+    pos = rep.get("positions")
+    if pos and pos.get("by_depth"):
+        fig, axes = plt.subplots(1, 3, figsize=(13, 4))
+        for m, rows in pos["by_depth"].items():
+            z = [r["z_mm"] for r in rows]
+            axes[0].plot(z, [r["recall"]["1"] for r in rows], "o-", label=LABELS[m])
+            axes[1].plot(z, [r["axial_rms_vox"] for r in rows], "o-", label=LABELS[m])
+            axes[2].plot(z, [r["lateral_rms_vox"] for r in rows], "o-", label=LABELS[m])
+        for ax, name in zip(
+            axes, ("recall within 1 voxel", "axial RMS (voxels)", "lateral RMS (voxels)"),
+            strict=True,
+        ):
+            ax.axvline(0.0, color="0.6", lw=0.8, ls="--")  # the focal plane
+            ax.set_xlabel("z (mm), 0 = focal plane")
+            ax.set_ylabel(name)
+            ax.grid(alpha=0.3)
+        axes[0].legend()
+        fig.suptitle("particle positions against depth (noise-free samples pooled)")
+        fig.tight_layout()
+        fig.savefig(out / "positions_depth.png", dpi=110)
+        plt.close(fig)

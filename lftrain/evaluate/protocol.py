@@ -8,7 +8,20 @@ model. data shards (test split) -> per sample: raw image, particle table -> targ
 no ground truth needed) -> rows (:class:`ProtocolResult`) -> :mod:`lftrain.evaluate.report`
 (report.json, report.md) and :mod:`lftrain.evaluate.figures`.
 
-Conditions: every concentration in the test split, noise-free (as stored); Gaussian noise
+Truths (issue 11): every method is scored against the same fixed set of truth volumes,
+:data:`lftrain.targets.TRUTHS` (Gaussian sigma = 0.75 voxel, the headline ``q``; trilinear;
+Gaussian 0.5 and 1.0: ``q_g075``, ``q_trilinear``, ``q_g050``, ``q_g100``), whatever target the
+run was trained on. Positions: every detection (:func:`lftrain.metrics.detect`) is localised to
+sub-voxel precision (:func:`lftrain.positions.localize`, ``gauss3`` and ``centroid``) and matched
+one to one to the true particles within 2 and 1 voxels (:func:`lftrain.positions.match_sample`;
+the errors are those of the pairs within 2 voxels);
+the rows carry each image's rates and errors, :attr:`ProtocolResult.matches` the matches for
+pooling (:func:`lftrain.positions.position_errors`).
+
+Samples: the run's test split of the data; for a run trained on fields rendered on the fly
+(split rule ``stream``), every sample of the data (none of them was seen in training).
+
+Conditions: every concentration in the samples, noise-free (as stored); Gaussian noise
 (:func:`lfsim.noise.gaussian_noise`, N(mu, mu^2) added to the normalised image, then clipped;
 seeded by :func:`noisy_image`) at each mu on the samples nearest C = ``noise_c``; and, for the
 LF-DNN only, the same noise-free samples re-rendered by the other renderer (analytic <->
@@ -33,6 +46,25 @@ from lftrain.weights import Basis
 METHODS: tuple[str, ...] = ("lfdnn", "mart", "pr-mart")
 LABELS = {"lfdnn": "LF-DNN", "mart": "MART", "pr-mart": "PR-MART"}
 METRICS = ("q", "recall", "ghost_rate", "precision", "ghosts_per_true", "elongation_z_mm")
+#: the localisers compared (lftrain.positions.METHODS); the first gives the rows' errors
+LOCALIZERS: tuple[str, ...] = ("gauss3", "centroid")
+#: matching radii in voxels (Euclidean): recall and precision at each; the position errors are
+#: those of the pairs at the first, 2 voxels (within 1 voxel the RMS could not exceed 1 voxel)
+RADII: tuple[float, ...] = (2.0, 1.0)
+#: the columns of position metrics per image (the first localiser, lftrain.positions)
+POSITION_METRICS = (
+    "recall_1vox", "recall_2vox", "precision_1vox", "precision_2vox",
+    "lateral_bias_vox", "lateral_rms_vox", "axial_bias_vox", "axial_rms_vox",
+)  # fmt: skip
+
+
+def truth_key(spread: str, sigma: float) -> str:
+    """The column of Q against one truth: ``q_trilinear``, ``q_g075`` (Gaussian sigma 0.75) ..."""
+    return f"q_g{int(round(sigma * 100)):03d}" if spread == "gaussian" else f"q_{spread}"
+
+
+def truth_label(spread: str, sigma: float) -> str:
+    return f"Gaussian sigma {sigma:g}" if spread == "gaussian" else spread
 
 
 Method = Literal["lfdnn", "mart", "pr-mart"]
@@ -45,6 +77,8 @@ class EvalSettings:
     (:meth:`validate`: a :class:`lfsim.settings.ConfigError` naming the field)."""
 
     split: Split = "test"
+    #: the target model the run must have been trained with ("" = any), e.g. "gaussian-0.75"
+    expect_target: str = ""
     per_c: int = 2
     noise_levels: tuple[float, ...] = PAPER_MU_LEVELS
     noise_c: float = 0.5
@@ -93,7 +127,8 @@ class EvalSettings:
 def _test_samples(
     data: str | Path, split: str, seed: int
 ) -> tuple[str, list[tuple[Path, int, float]]]:
-    """(config TOML, [(shard, id, C)]) of the split's samples, in id order."""
+    """(config TOML, [(shard, id, C)]) of the split's samples (``"all"``: every sample), in id
+    order."""
     from lfsim.shards import open_shard
     from lftrain.dataset import split_of
     from lftrain.shards import shard_files
@@ -105,7 +140,7 @@ def _test_samples(
             ids = np.array(r.ids(), dtype=np.int64)
             if ids.size == 0:
                 continue
-            for i in ids[split_of(ids, seed) == split]:
+            for i in ids if split == "all" else ids[split_of(ids, seed) == split]:
                 out.append((f, int(i), float(r.read(int(i)).concentration_ppm)))
     out.sort(key=lambda t: t[1])
     return config_toml, out
@@ -153,6 +188,7 @@ class ProtocolResult:
     report describes: the camera ``cfg``, voxel ``grid``, MART's ``weights`` and ``operator``."""
 
     rows: list[dict]
+    matches: dict  # (condition, value, method, localiser) -> [lftrain.positions.SampleMatch]
     cross: list[dict]
     curve: dict
     example: tuple | None
@@ -160,6 +196,7 @@ class ProtocolResult:
     grid: Any
     weights: Any
     operator: MartOperator
+    record: Any = None  # the run's lftrain.run.RunRecord
 
 
 def noisy_image(raw: np.ndarray, mu: float, seed: int, sample_id: int) -> np.ndarray:
@@ -185,22 +222,41 @@ def run_protocol(
     from lfsim.optics import Camera
     from lfsim.shards import open_shard
     from lftrain.checkpoint import load_run_checkpoint
-    from lftrain.metrics import score
+    from lftrain.metrics import detect, quality, score
+    from lftrain.positions import localize, match_sample, true_positions
     from lftrain.reconstruct import LFDNNReconstructor
     from lftrain.shards import config_from_toml
-    from lftrain.targets import voxelize
+    from lftrain.targets import TRUTHS, voxelize
 
     ck = load_run_checkpoint(run)
     record = ck["run"]  # the camera, split and target model the run was trained with
-    config_toml, samples = _test_samples(data, s.split, record.split.seed)
-    if not samples:
-        raise ValueError(f"{data}: no {s.split} samples")
+    if s.expect_target and record.target.name != s.expect_target:
+        raise ValueError(
+            f"{run}: the run was trained against the target {record.target.name!r}, "
+            f"not {s.expect_target!r} as asked"
+        )
+    split = "all" if record.split.rule == "stream" else s.split
+    config_toml, samples = _test_samples(data, split, record.split.seed)
     cfg = config_from_toml(config_toml, f"{data}:config_toml")
     cam = Camera.from_config(cfg)
     grid = VoxelGrid.from_config(cfg)
     if Camera.from_config(record.config) != cam or VoxelGrid.from_config(record.config) != grid:
-        raise ValueError(f"{run}: the run was trained on another camera or volume than {data}")
-    spread = record.target.spread
+        raise ValueError(
+            f"{run}: the run was trained on the camera {record.config.name or '?'!r} "
+            f"({record.config.sensor.pixels[0]}^2 pixels, volume {record.config.volume.size_mm} mm); "
+            f"{data} holds the camera {cfg.name or '?'!r} ({cfg.sensor.pixels[0]}^2 pixels, "
+            f"volume {cfg.volume.size_mm} mm)"
+        )
+    if not samples:
+        raise ValueError(f"{data}: no {split} samples")
+    spread = TRUTHS[0][0]
+
+    def truths(parts: np.ndarray) -> dict[str, np.ndarray]:
+        """The fixed truths of one particle table (the first is the headline)."""
+        return {
+            truth_key(sp, sg): voxelize(parts, grid, spread=sp, sigma_vox=sg or 0.75).volume
+            for sp, sg in TRUTHS
+        }
 
     # ---- the weight matrices: MART's (maybe supersampled), and the config grid's for the
     # reprojection residual of every method (the same matrix unless supersampled) ----------
@@ -229,6 +285,7 @@ def run_protocol(
         return readers[f].read(i)
 
     rows: list[dict] = []
+    matches: dict[tuple, list] = defaultdict(list)
     examples: dict[str, Any] = {}
     # the LF-DNN on the stored images (id -> (volume, seconds)), reused by the renderer
     # comparison and the quality-time point instead of running the network again
@@ -239,7 +296,9 @@ def run_protocol(
         if kind == "mu":
             raw = noisy_image(raw, value, s.seed, i)
         parts = smp.particles.astype(np.float64)
-        tgt = voxelize(parts, grid, spread=spread).volume
+        tvols = truths(parts)
+        tgt = next(iter(tvols.values()))  # the headline truth
+        true_pos = true_positions(parts, grid.size, grid.voxel)
         vols = {}
         for m in s.methods:
             if m == "lfdnn":
@@ -253,11 +312,18 @@ def run_protocol(
                 vol, sec = r.volume, MartOperator.total(r.seconds)
                 extra = {f"seconds_{k}": v for k, v in r.seconds.items()}
                 extra["kept_voxels"] = r.kept_voxels
-            sc = score(np.maximum(vol, 0), tgt, parts, grid.size, grid.voxel)
+            pos_vol = np.maximum(vol, 0)
+            sc = score(pos_vol, tgt, parts, grid.size, grid.voxel)
+            peaks, labels, _ = detect(pos_vol)
+            for loc in LOCALIZERS:
+                found = localize(pos_vol, peaks, loc, labels)
+                matches[(kind, value, m, loc)].append(match_sample(found, true_pos, RADII))
             row = {
                 "condition": kind, "value": value, "id": i, "concentration_ppm": c,
                 "method": m, "seconds": sec, **sc.to_dict(), **extra,
-                "residual": reprojection_residual(W_res, np.maximum(vol, 0), raw),
+                **{k: quality(pos_vol, t) for k, t in tvols.items()},
+                **_image_positions(matches[(kind, value, m, LOCALIZERS[0])][-1], grid),
+                "residual": reprojection_residual(W_res, pos_vol, raw),
             }  # fmt: skip
             rows.append(row)
             vols[m] = vol
@@ -276,7 +342,22 @@ def run_protocol(
     for r in readers.values():
         r.close()
 
-    return ProtocolResult(rows, cross, curve, examples.get("slices"), cfg, grid, W, op)
+    return ProtocolResult(
+        rows, dict(matches), cross, curve, examples.get("slices"), cfg, grid, W, op, record
+    )
+
+
+def _image_positions(m, grid) -> dict[str, float]:
+    """One image's position metrics (:data:`POSITION_METRICS`)."""
+    from lftrain.positions import position_errors
+
+    e = position_errors([m], grid.voxel, grid.counts[2])
+    return {
+        "recall_1vox": e.recall["1"], "recall_2vox": e.recall["2"],
+        "precision_1vox": e.precision["1"], "precision_2vox": e.precision["2"],
+        "lateral_bias_vox": e.lateral_bias_vox, "lateral_rms_vox": e.lateral_rms_vox,
+        "axial_bias_vox": e.axial_bias_vox, "axial_rms_vox": e.axial_rms_vox,
+    }  # fmt: skip
 
 
 def _cross_renderer(cfg, cam, grid, spread, chosen, read, net, W, stored) -> list[dict]:

@@ -13,7 +13,18 @@ from pathlib import Path
 
 import numpy as np
 
-from lftrain.evaluate.protocol import LABELS, METHODS, METRICS
+from lftrain.evaluate.protocol import (
+    LABELS,
+    LOCALIZERS,
+    METHODS,
+    METRICS,
+    POSITION_METRICS,
+    truth_key,
+    truth_label,
+)
+
+#: depth bins of the position curves (71 voxels at the paper's depth: ~7 voxels a bin)
+DEPTH_BINS = 10
 
 __all__ = ["build_report", "markdown", "write_reports", "mean"]
 
@@ -23,10 +34,43 @@ def mean(rows: list[dict], key: str) -> float:
     return float(np.mean(vals)) if vals else float("nan")
 
 
-def build_report(s, cfg, W, op, run, data, rows, cross, curve, wall) -> dict:
+def _positions(matches: dict, grid) -> dict:
+    """Pooled position errors (:func:`lftrain.positions.position_errors`): per condition,
+    method and localiser; and, for the noise-free images pooled, against depth per method."""
+    from lftrain.positions import position_errors
+
+    nz = grid.counts[2]
+    table = []
+    for (kind, value, m, loc), ms in sorted(matches.items(), key=lambda kv: str(kv[0])):
+        e = position_errors(ms, grid.voxel, nz).to_dict()
+        e.pop("by_depth")
+        table.append({"condition": kind, "value": value, "method": m, "localizer": loc, **e})
+    pooled, depth = [], {}
+    methods = sorted({k[2] for k in matches}, key=METHODS.index)
+    for m in methods:
+        for loc in LOCALIZERS:
+            ms = [x for (kind, _, mm, ll), v in matches.items() if kind == "C" and mm == m
+                  and ll == loc for x in v]  # fmt: skip
+            if not ms:
+                continue
+            e = position_errors(ms, grid.voxel, nz, DEPTH_BINS).to_dict()
+            if loc == LOCALIZERS[0]:
+                depth[m] = e["by_depth"]
+            e.pop("by_depth")
+            pooled.append({"method": m, "localizer": loc, **e})
+    return {"table": table, "noise_free": pooled, "by_depth": depth}
+
+
+def build_report(s, cfg, W, op, run, data, rows, cross, curve, wall, matches=None, grid=None,
+                 record=None) -> dict:  # fmt: skip
     """The report (report.json's content) of :func:`lftrain.evaluate.protocol.run_protocol`'s
-    rows: means per condition and method, the renderer comparison, Table 3's costs."""
+    rows: means per condition and method (Q against every truth of
+    :data:`lftrain.targets.TRUTHS`, the paper's detection metrics, position errors), the
+    renderer comparison, Table 3's costs."""
     from lfsim.sysinfo import machine_name
+    from lftrain.targets import TRUTHS
+
+    qkeys = [truth_key(sp, sg) for sp, sg in TRUTHS]
 
     groups: dict[tuple, list] = defaultdict(list)
     for r in rows:
@@ -34,7 +78,7 @@ def build_report(s, cfg, W, op, run, data, rows, cross, curve, wall) -> dict:
     table = []
     for (kind, value, m), rs in sorted(groups.items()):
         entry = {"condition": kind, "value": value, "method": m, "samples": len(rs)}
-        for k in (*METRICS, "elongation_ratio", "residual", "seconds"):
+        for k in (*METRICS, *qkeys, *POSITION_METRICS, "elongation_ratio", "residual", "seconds"):
             entry[k] = mean(rs, k)
         table.append(entry)
     cross_table = []
@@ -89,7 +133,13 @@ def build_report(s, cfg, W, op, run, data, rows, cross, curve, wall) -> dict:
             "pr_mart": s.pr_mart.to_dict(),
         },
         "weights": W.stats(),
+        "run_target": record.target.name if record is not None else None,
+        "truths": [
+            {"key": truth_key(sp, sg), "label": truth_label(sp, sg), "headline": i == 0}
+            for i, (sp, sg) in enumerate(TRUTHS)
+        ],
         "results": table,
+        "positions": _positions(matches, grid) if matches else None,
         "cross_renderer": cross_table,
         "timing": timing,
         "quality_vs_time": curve,
@@ -106,6 +156,11 @@ def markdown(rep: dict) -> str:
     """report.md: the report's tables as Markdown."""
     L = [f"# lftrain evaluate: {rep['config']} ({rep['machine']})", ""]
     L += [f"Run `{rep['run']}`, data `{rep['data']}`; means over the samples of each row.", ""]
+    truths = rep.get("truths") or []
+    if truths:
+        L += ["Q is against the same truth for every method: " + truths[0]["label"] + " (the "
+              "headline; the run was trained against `" + str(rep.get("run_target")) + "`). "
+              "Q against the other truths of the fixed set follows in its own table.", ""]  # fmt: skip
     for kind, title in (
         ("C", "Against concentration C (ppm), noise-free"),
         ("mu", "Against noise mu"),
@@ -123,6 +178,47 @@ def markdown(rep: dict) -> str:
                 f"{_fmt(r['residual'], 3)} | {_fmt(r['seconds'], 2)} |"
             )
         L.append("")
+    if len(truths) > 1:
+        L += ["## Q against each truth", "",
+              "| condition | method | " + " | ".join(t["label"] for t in truths) + " |",
+              "|---|---|" + "---|" * len(truths)]  # fmt: skip
+        for r in rep["results"]:
+            cond = ("C " if r["condition"] == "C" else "mu ") + f"{r['value']:g}"
+            L.append(f"| {cond} | {LABELS[r['method']]} | "
+                     + " | ".join(_fmt(r.get(t["key"])) for t in truths) + " |")  # fmt: skip
+        L.append("")
+    pos = rep.get("positions")
+    if pos:
+        L += ["## Particle positions", "",
+              "Detections (regional maxima) localised to sub-voxel precision and matched one to "
+              "one to the true particles by optimal assignment within a radius (Euclidean, "
+              "voxels; lftrain.positions). Errors are detection - truth of the pairs within 2 "
+              "voxels; lateral pools x and y. Noise-free images pooled:", "",
+              "| method | localiser | recall 1 vox | recall 2 vox | precision 1 | precision 2 | "
+              "lateral bias / RMS (vox) | axial bias / RMS (vox) | lateral RMS (um) | axial RMS (um) |",
+              "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        for e in pos["noise_free"]:
+            L.append(
+                f"| {LABELS[e['method']]} | {e['localizer']} | {_fmt(e['recall']['1'], 2)} | "
+                f"{_fmt(e['recall']['2'], 2)} | {_fmt(e['precision']['1'], 2)} | "
+                f"{_fmt(e['precision']['2'], 2)} | {_fmt(e['lateral_bias_vox'], 3)} / "
+                f"{_fmt(e['lateral_rms_vox'], 3)} | {_fmt(e['axial_bias_vox'], 3)} / "
+                f"{_fmt(e['axial_rms_vox'], 3)} | {_fmt(e['lateral_rms_um'], 1)} | "
+                f"{_fmt(e['axial_rms_um'], 1)} |"
+            )
+        L += ["", "Under noise (first localiser):", "",
+              "| mu | method | recall 1 vox | recall 2 vox | precision 1 | axial RMS (vox) | lateral RMS (vox) |",
+              "|---|---|---|---|---|---|---|"]  # fmt: skip
+        for e in pos["table"]:
+            if e["condition"] != "mu" or e["localizer"] != LOCALIZERS[0]:
+                continue
+            L.append(
+                f"| {e['value']:g} | {LABELS[e['method']]} | {_fmt(e['recall']['1'], 2)} | "
+                f"{_fmt(e['recall']['2'], 2)} | {_fmt(e['precision']['1'], 2)} | "
+                f"{_fmt(e['axial_rms_vox'], 3)} | {_fmt(e['lateral_rms_vox'], 3)} |"
+            )
+        L += ["", "Against depth: `positions_depth.png` (recall within 1 voxel and axial RMS of "
+              "the noise-free images per depth bin; z = 0 is the focal plane).", ""]  # fmt: skip
     if rep["cross_renderer"]:
         L += ["## LF-DNN across renderers (noise-free test samples)", "",
               "| renderer | n | Q | recall | ghost rate | precision | residual |",

@@ -44,9 +44,28 @@ def test_evaluate_writes_report_tables_and_figures(tiny_run, tiny_shards, tmp_pa
     assert t["total_100_pairs_s"]["mart"] > 200 * t["seconds_per_image"]["mart"]
     md = (out / "report.md").read_text()
     assert "Table 3" in md and "PR-MART" in md and "| 0.2 |" in md
-    for name in ("fig11.png", "slices.png", "quality_time.png"):
+    for name in ("fig11.png", "slices.png", "quality_time.png", "positions_depth.png"):
         assert (out / name).stat().st_size > 10_000, name
     assert (tmp_path / "w.npz").exists()
+    # one fixed set of truths for every method; the headline Q is the Gaussian 0.75's
+    assert [t["key"] for t in rep["truths"]] == ["q_g075", "q_trilinear", "q_g050", "q_g100"]
+    assert rep["run_target"] == "trilinear"
+    for r in rep["samples"]:
+        assert r["q"] == r["q_g075"]
+        assert all(0 <= r[k] <= 1 for k in ("q_trilinear", "q_g050", "q_g100"))
+        assert 0 <= r["recall_1vox"] <= r["recall_2vox"] <= 1
+    # positions: pooled per method and localiser, and against depth
+    pos = rep["positions"]
+    assert {(e["method"], e["localizer"]) for e in pos["noise_free"]} == {
+        (m, loc) for m in ("lfdnn", "mart", "pr-mart") for loc in ("gauss3", "centroid")
+    }
+    e = pos["noise_free"][0]
+    assert e["true"] == sum(
+        r["true"] for r in rep["samples"] if r["condition"] == "C" and r["method"] == e["method"]
+    )
+    assert e["recall"]["1"] <= e["recall"]["2"] and e["radius_vox"] == 2.0
+    assert len(pos["by_depth"]["lfdnn"]) == 10
+    assert "Particle positions" in md and "Gaussian sigma 0.75" in md
     # the saved matrix is reused
     rc = main(["evaluate", "--run", str(tiny_run), "--data", str(tiny_shards), "--out", str(out),
                "--per-c", "1", "--noise", "", "--no-cross-renderer", "--methods", "mart",
@@ -65,6 +84,29 @@ def test_evaluate_writes_report_tables_and_figures(tiny_run, tiny_shards, tmp_pa
     rep3 = json.loads((out / "report.json").read_text())
     assert rep3["weights"]["supersample"] == 2 and rep3["weights"]["voxels"] == 8 * 71 * 25
     assert all(0 <= r["q"] <= 1 for r in rep3["results"])
+
+
+def test_evaluate_refuses_another_target_model_naming_both(tiny_run, tiny_shards, tmp_path, capsys):
+    rc = main(["evaluate", "--run", str(tiny_run), "--data", str(tiny_shards),
+               "--out", str(tmp_path / "r"), "--expect-target", "gaussian-0.75"])  # fmt: skip
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "'trilinear'" in err and "'gaussian-0.75'" in err
+    assert not (tmp_path / "r").exists()
+
+
+def test_evaluate_refuses_shards_of_another_camera_naming_both(tiny_run, tmp_path, capsys):
+    from lfsim.cli import main as lfsim_main
+
+    data = tmp_path / "small"
+    assert lfsim_main(["render", "--config", "small", "--count", "1", "--renderer", "analytic",
+                       "--out", str(data), "--quiet"]) == 0  # fmt: skip
+    rc = main(["evaluate", "--run", str(tiny_run), "--data", str(data), "--split", "train",
+               "--out", str(tmp_path / "r")])  # fmt: skip
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "'tiny'" in err and "'small'" in err
+    assert not (tmp_path / "r").exists()
 
 
 @pytest.mark.parametrize(
