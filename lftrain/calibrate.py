@@ -25,7 +25,7 @@ lens k is centred at ``centre_px + pitch_px (k - (n - 1)/2)`` in pixel-index coo
    sub-image's area: ``d = 2 sqrt(mean / pi)``; ``n_p = floor(d)``.
 
 On the paper camera's exact white image the centres come out within ~1e-3 px of the geometry
-(``tests/test_calibrate.py`` requires 0.05 px; ``docs/decode.md``).
+(``tests/lftrain/test_calibrate.py`` requires 0.05 px; ``docs/decode.md``).
 
 A calibration is saved as JSON (:meth:`Calibration.save`) and read back by :func:`load_calibration`.
 """

@@ -3,7 +3,7 @@
      Lengths in mm (the fields of lfsim.optics.Camera); the particle field is set per
      image through traverse(). Load with lfsim.scene.load_scene(PATH), or with
      mi.load_file once lfsim.mitsuba_env.use_variant() has registered the plugins.
-     tests/test_scene.py checks it against the config. -->
+     tests/lfsim/test_scene.py checks it against the config. -->
 <scene version="3.0.0">
     <sensor type="lfsim_plenoptic">
         <float name="focal_length_mm" value="100.0"/>
