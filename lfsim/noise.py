@@ -39,9 +39,18 @@ __all__ = [
     "DEFAULT_FULL_WELL_E",
     "DEFAULT_READ_NOISE_E",
     "DEFAULT_BITS",
+    "PAPER_MU_RANGE",
+    "PAPER_MU_LEVELS",
+    "seed_sequence",
+    "rng_for",
 ]
 
 NOISE_KINDS = ("none", "gaussian", "camera")
+
+#: the paper's range of the augmentation noise level mu (section 3.3: 0.002 to 0.02)
+PAPER_MU_RANGE = (0.002, 0.02)
+#: the noise levels of the paper's noise study (Fig. 11 d-f: 0.002 ... 0.02, and 0.2)
+PAPER_MU_LEVELS = (0.002, 0.005, 0.01, 0.02, 0.2)
 
 #: full-well capacity of a typical scientific CMOS pixel of ~5.5 µm (electrons)
 DEFAULT_FULL_WELL_E = 20000.0
@@ -110,7 +119,9 @@ def gaussian_noise(
     return noisy.astype(image.dtype, copy=False)
 
 
-def sample_mu(rng: np.random.Generator, low: float = 0.002, high: float = 0.02) -> float:
+def sample_mu(
+    rng: np.random.Generator, low: float = PAPER_MU_RANGE[0], high: float = PAPER_MU_RANGE[1]
+) -> float:
     """Draw a Gaussian noise level for augmentation, log-uniform in [low, high].
 
     Log-uniform rather than uniform because the paper's levels span a decade (0.002 to 0.02):
@@ -383,12 +394,6 @@ class NoiseSpec:
 
 # --------------------------------------------------------------------------------------------
 # the paper's noise levels and the one seeding rule (owned by lftrain's refactor, issue 14)
-
-#: the paper's range of the augmentation noise level mu (section 3.3: 0.002 to 0.02)
-PAPER_MU_RANGE = (0.002, 0.02)
-#: the noise levels of the paper's noise study (Fig. 11 d-f: 0.002 ... 0.02, and 0.2)
-PAPER_MU_LEVELS = (0.002, 0.005, 0.01, 0.02, 0.2)
-
 
 def seed_sequence(seed: int, *key: int) -> np.random.SeedSequence:
     """The one seeding rule: ``SeedSequence(seed, spawn_key=key)``.
