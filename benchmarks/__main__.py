@@ -1,11 +1,11 @@
 """``python -m benchmarks``: every benchmark, one after the other (each also runs alone:
 ``python -m benchmarks.analytic``, ``.render``, ``.particle_model``, ``.left_out``, ``.decode``,
-``.train``, ``.mart``)."""
+``.train``, ``.data``, ``.mart``)."""
 
 import importlib
 import sys
 
-NAMES = ("analytic", "render", "particle_model", "left_out", "decode", "train", "mart")
+NAMES = ("analytic", "render", "particle_model", "left_out", "decode", "train", "data", "mart")
 
 for name in NAMES:
     try:

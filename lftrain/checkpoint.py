@@ -22,6 +22,14 @@ mapping (:func:`upgrade_v1`), exact for every checkpoint ``lftrain fit`` wrote:
 A version-1 checkpoint without ``data.decoder`` (``fit()`` called from Python) is refused: its
 view orientation is unknown, and guessing it is the silent fallback the record exists to end.
 
+**A model folder** (``models/NAME/``, what ships with the code; :func:`export_model` writes
+one from a run): ``best.pt``, a version-2 checkpoint holding only ``model``, ``run`` and the
+training history (no optimiser or RNG state: it is for use, not for resuming), beside
+``card.json`` (the model card: the checkpoint's sha256, camera, target model, network, the
+command that trained it, data seeds, training time and machine, metrics) and ``README.md`` (the
+card for people). :func:`load_run_checkpoint` checks a folder's card against its checkpoint and
+refuses a card that does not match (another file, camera, target model or network).
+
 This module never imports the training loop (:mod:`lftrain.fit`): ``lftrain reconstruct`` and
 ``lftrain evaluate`` load checkpoints through it alone.
 """
@@ -48,7 +56,13 @@ __all__ = [
     "rng_state",
     "set_rng_state",
     "upgrade_v1",
+    "CARD",
+    "export_model",
+    "check_card",
 ]
+
+#: the model card's file name in a run or model folder
+CARD = "card.json"
 
 CHECKPOINT_VERSION = 2
 
@@ -135,9 +149,132 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 
 
 def load_run_checkpoint(run: str | Path, which: str = "best") -> dict:
-    """The checkpoint ``which`` (best, last) of a run folder, or the checkpoint file ``run``."""
+    """The checkpoint ``which`` (best, last) of a run folder, or the checkpoint file ``run``.
+    A folder with a model card (``card.json``) must match it (:func:`check_card`)."""
     run = Path(run)
-    return load_checkpoint(run / f"{which}.pt" if run.is_dir() else run)
+    path = run / f"{which}.pt" if run.is_dir() else run
+    ck = load_checkpoint(path)
+    card = path.parent / CARD
+    if card.exists():
+        check_card(card, path, ck)
+    return ck
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _card_summary(record: RunRecord) -> dict[str, Any]:
+    """What a card states about its checkpoint's record (compared on load)."""
+    return {
+        "camera": record.config.name,
+        "target": record.target.name,
+        "model": record.model.config(),
+        "decoder": {
+            "views": record.decoder.views,
+            "orientation": record.decoder.orientation,
+            "interpolation": record.decoder.interpolation,
+        },
+    }
+
+
+def check_card(card_path: str | Path, ck_path: str | Path, ck: dict) -> dict:
+    """The model card of ``card_path`` if it describes the checkpoint ``ck_path`` (loaded as
+    ``ck``), else :class:`CheckpointError` naming what differs."""
+    import json
+
+    card_path, ck_path = Path(card_path), Path(ck_path)
+    try:
+        card = json.loads(card_path.read_text())
+    except (OSError, ValueError) as exc:
+        raise CheckpointError(f"{card_path}: not a readable model card ({exc})") from None
+    if not isinstance(card, dict):
+        raise CheckpointError(f"{card_path}: not a model card (a JSON object)")
+    if card.get("checkpoint") not in (None, ck_path.name):
+        return card  # the card describes another checkpoint of the folder (e.g. best, not last)
+    want = card.get("checkpoint_sha256")
+    got = _sha256(ck_path)
+    if want != got:
+        raise CheckpointError(
+            f"{card_path}: the model card does not match {ck_path} (checkpoint_sha256 {want!r}, "
+            f"the file's is {got!r})"
+        )
+    summary = _card_summary(ck[RECORD_KEY])
+    for key, value in summary.items():
+        if card.get(key) != value:
+            raise CheckpointError(
+                f"{card_path}: the model card does not match {ck_path}: {key} is "
+                f"{card.get(key)!r} in the card, {value!r} in the checkpoint"
+            )
+    return card
+
+
+def export_model(run: str | Path, out: str | Path, card: dict[str, Any] | None = None) -> Path:
+    """Write a model folder (module docstring) from a run's best checkpoint: ``out/best.pt``
+    (weights, record, history), ``out/card.json`` (``card``'s fields plus what the checkpoint
+    says) and ``out/README.md``. Returns the checkpoint's path."""
+    import json
+
+    from lfsim.io import atomic_output
+
+    run, out = Path(run), Path(out)
+    ck = load_run_checkpoint(run)
+    record: RunRecord = ck[RECORD_KEY]
+    out.mkdir(parents=True, exist_ok=True)
+    state = {k: ck[k] for k in ("model", "epoch", "step", "best_val", "history") if k in ck}
+    path = out / "best.pt"
+    save_checkpoint(path, state, record)
+    n_par = sum(int(v.numel()) for v in ck["model"].values())
+    full = {
+        **(card or {}),
+        "checkpoint": path.name,
+        "checkpoint_sha256": _sha256(path),
+        "checkpoint_bytes": path.stat().st_size,
+        "parameters": n_par,
+        **_card_summary(record),
+        "fit": record.to_dict()["fit"],
+        "epochs": ck.get("epoch"),
+        "best_val_loss": ck.get("best_val"),
+    }
+    with atomic_output(out / CARD) as tmp:
+        Path(tmp).write_text(json.dumps(full, indent=1, default=float) + "\n")
+    with atomic_output(out / "README.md") as tmp:
+        Path(tmp).write_text(_card_markdown(full))
+    return path
+
+
+def _card_markdown(card: dict[str, Any]) -> str:
+    """README.md of a model folder: the card for people (card.json is the one checked)."""
+    import json
+
+    L = [f"# Model card: {card.get('name', 'LF-DNN')}", ""]
+    if card.get("summary"):
+        L += [card["summary"], ""]
+    L += [
+        f"* camera: `{card['camera']}`; target model: `{card['target']}`; network: "
+        f"{card['model']} ({card['parameters']:,} parameters); decoder: {card['decoder']}",
+        f"* checkpoint: `{card['checkpoint']}` ({card['checkpoint_bytes'] / 1e6:.1f} MB, sha256 "
+        f"`{card['checkpoint_sha256']}`; loaded with `torch.load(weights_only=True)`)",
+    ]
+    for key, title in (("command", "trained by"), ("data", "data"), ("training", "training"),
+                       ("evaluation", "evaluated by")):  # fmt: skip
+        if key in card:
+            v = card[key]
+            L.append(f"* {title}: " + (f"`{v}`" if isinstance(v, str) else json.dumps(v)))
+    if card.get("metrics_markdown"):
+        L += ["", "## Metrics", "", card["metrics_markdown"]]
+    if card.get("limits"):
+        L += ["", "## Limits", "", card["limits"]]
+    L += ["", "Use: `python -m lftrain reconstruct --run models/NAME --input RAW --out VOLUME.h5`; "
+          "`python -m lftrain evaluate --run models/NAME --data DIR --out REPORT`. The card is "
+          "checked against the checkpoint on load (`lftrain.checkpoint.check_card`).", ""]  # fmt: skip
+    return "\n".join(L)
 
 
 def model_from_checkpoint(ck: dict, device: str | torch.device = "cpu") -> LFDNN:

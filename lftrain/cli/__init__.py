@@ -1,7 +1,7 @@
-"""Command line: ``python -m lftrain {decode,calibrate,split,fit,reconstruct,evaluate} ...``.
+"""Command line: ``python -m lftrain {decode,calibrate,split,fit,reconstruct,evaluate,export} ...``.
 
 One module per subcommand (:mod:`lftrain.cli.decode`, ``calibrate``, ``split``, ``fit``,
-``reconstruct``, ``evaluate``), each an ``add_parser(sub)`` and a ``run(args)``. Subcommands are
+``reconstruct``, ``evaluate``, ``export``), each an ``add_parser(sub)`` and a ``run(args)``. Subcommands are
 thin: parse, call the library, report. Bad input (a config, a file, an argument) exits with
 status 2 and a message naming the file and the field; nothing is written then.
 """
@@ -12,20 +12,21 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from lftrain.cli import calibrate, decode, evaluate, fit, reconstruct, split
+from lftrain.cli import calibrate, decode, evaluate, export, fit, reconstruct, split
 from lftrain.cli.common import EXIT_BAD_INPUT, BadInput
 
 __all__ = ["main", "build_parser", "BadInput", "EXIT_BAD_INPUT"]
 
-SUBCOMMANDS = (decode, calibrate, split, fit, reconstruct, evaluate)
+SUBCOMMANDS = (decode, calibrate, split, fit, reconstruct, evaluate, export)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m lftrain",
         description="Decode raw light-field images, calibrate sub-image centres, prepare "
-        "datasets, train the LF-DNN, reconstruct particle volumes and evaluate them against "
-        "MART / PR-MART (docs/decode.md, docs/model.md, docs/mart.md).",
+        "datasets, train the LF-DNN, reconstruct particle volumes, evaluate them against "
+        "MART / PR-MART and export a trained model with its model card (docs/decode.md, "
+        "docs/model.md, docs/mart.md).",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module in SUBCOMMANDS:

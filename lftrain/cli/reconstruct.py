@@ -54,6 +54,17 @@ def run(args: argparse.Namespace) -> int:
     if args.vti and Path(args.vti).is_dir():
         raise BadInput(f"--vti {args.vti} is a folder, not a file")
     inp = read_raw(args.input, args.sample)
+    if inp.config_toml is not None and args.calibration is None:
+        from lfsim.optics import Camera
+        from lftrain.cli.common import config_from_text
+
+        theirs = config_from_text(inp.config_toml, f"{inp.description}: config_toml")
+        ours = ck["run"].config
+        if Camera.from_config(theirs) != Camera.from_config(ours):
+            raise BadInput(
+                f"{inp.description}: made with the camera {theirs.name or '?'!r}, the run "
+                f"{args.run} was trained on the camera {ours.name or '?'!r}: use a run of that camera"
+            )
     cal = load_calibration(args.calibration) if args.calibration else None
     try:
         rec = reconstruct(
