@@ -92,6 +92,13 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--device", default="cpu", help="cpu, cuda ... (default cpu)")
     p.add_argument(
+        "--radii",
+        default="2,1",
+        metavar="R,...",
+        help="matching radii in voxels (Euclidean) of the position metrics; errors of the pairs "
+        "within the first (default 2,1)",
+    )
+    p.add_argument(
         "--expect-target",
         default="",
         metavar="MODEL",
@@ -116,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
         raise BadInput(f"--device {args.device}: no CUDA device is available here")
     try:
         noise = tuple(float(v) for v in args.noise.split(",") if v.strip())
+        radii = tuple(float(v) for v in args.radii.split(",") if v.strip())
         common = dict(
             iterations=args.iterations, relax=args.relax, floor=args.floor, init=args.init
         )
@@ -128,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
             pr_mart=MartSettings(**common, pre_recognition=True, pr_threshold=args.pr_threshold,
                                  pr_dilate_px=args.pr_dilate),
             weights=args.weights or "", basis=args.basis, supersample=args.supersample,
-            device=args.device, expect_target=args.expect_target,
+            device=args.device, expect_target=args.expect_target, radii=radii,
         )  # fmt: skip
     except ValueError as exc:  # a number that does not parse, or a ConfigError naming the field
         raise BadInput(str(exc)) from None

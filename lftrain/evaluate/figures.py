@@ -95,7 +95,7 @@ def save_figures(out: Path, rep: dict, example, grid) -> None:
         fig, axes = plt.subplots(1, 3, figsize=(13, 4))
         for m, rows in pos["by_depth"].items():
             z = [r["z_mm"] for r in rows]
-            axes[0].plot(z, [r["recall"]["1"] for r in rows], "o-", label=LABELS[m])
+            axes[0].plot(z, [r["recall"].get("1", np.nan) for r in rows], "o-", label=LABELS[m])
             axes[1].plot(z, [r["axial_rms_vox"] for r in rows], "o-", label=LABELS[m])
             axes[2].plot(z, [r["lateral_rms_vox"] for r in rows], "o-", label=LABELS[m])
         for ax, name in zip(

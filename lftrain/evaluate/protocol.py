@@ -79,6 +79,8 @@ class EvalSettings:
     split: Split = "test"
     #: the target model the run must have been trained with ("" = any), e.g. "gaussian-0.75"
     expect_target: str = ""
+    #: matching radii (voxels, Euclidean) of the position metrics; errors at the first
+    radii: tuple[float, ...] = RADII
     per_c: int = 2
     noise_levels: tuple[float, ...] = PAPER_MU_LEVELS
     noise_c: float = 0.5
@@ -120,6 +122,8 @@ class EvalSettings:
         for mu in self.noise_levels:
             if not 0 < mu <= 1:
                 raise bad("noise_levels", f"must lie in (0, 1] (got {mu})")
+        if not self.radii or not all(np.isfinite(r) and r > 0 for r in self.radii):
+            raise bad("radii", f"every matching radius must be > 0 voxels (got {self.radii})")
         self.mart.validate(source, "mart.")
         self.pr_mart.validate(source, "pr_mart.")
 
@@ -317,7 +321,7 @@ def run_protocol(
             peaks, labels, _ = detect(pos_vol)
             for loc in LOCALIZERS:
                 found = localize(pos_vol, peaks, loc, labels)
-                matches[(kind, value, m, loc)].append(match_sample(found, true_pos, RADII))
+                matches[(kind, value, m, loc)].append(match_sample(found, true_pos, s.radii))
             row = {
                 "condition": kind, "value": value, "id": i, "concentration_ppm": c,
                 "method": m, "seconds": sec, **sc.to_dict(), **extra,
@@ -348,16 +352,17 @@ def run_protocol(
 
 
 def _image_positions(m, grid) -> dict[str, float]:
-    """One image's position metrics (:data:`POSITION_METRICS`)."""
+    """One image's position metrics (:data:`POSITION_METRICS` for the default radii)."""
     from lftrain.positions import position_errors
 
     e = position_errors([m], grid.voxel, grid.counts[2])
-    return {
-        "recall_1vox": e.recall["1"], "recall_2vox": e.recall["2"],
-        "precision_1vox": e.precision["1"], "precision_2vox": e.precision["2"],
-        "lateral_bias_vox": e.lateral_bias_vox, "lateral_rms_vox": e.lateral_rms_vox,
-        "axial_bias_vox": e.axial_bias_vox, "axial_rms_vox": e.axial_rms_vox,
-    }  # fmt: skip
+    out = {}
+    for r in m.radii:
+        out[f"recall_{r:g}vox"] = e.recall[f"{r:g}"]
+        out[f"precision_{r:g}vox"] = e.precision[f"{r:g}"]
+    for k in ("lateral_bias_vox", "lateral_rms_vox", "axial_bias_vox", "axial_rms_vox"):
+        out[k] = getattr(e, k)
+    return out
 
 
 def _cross_renderer(cfg, cam, grid, spread, chosen, read, net, W, stored) -> list[dict]:

@@ -199,9 +199,9 @@ def markdown(rep: dict) -> str:
               "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for e in pos["noise_free"]:
             L.append(
-                f"| {LABELS[e['method']]} | {e['localizer']} | {_fmt(e['recall']['1'], 2)} | "
-                f"{_fmt(e['recall']['2'], 2)} | {_fmt(e['precision']['1'], 2)} | "
-                f"{_fmt(e['precision']['2'], 2)} | {_fmt(e['lateral_bias_vox'], 3)} / "
+                f"| {LABELS[e['method']]} | {e['localizer']} | {_fmt(e['recall'].get('1'), 2)} | "
+                f"{_fmt(e['recall'].get('2'), 2)} | {_fmt(e['precision'].get('1'), 2)} | "
+                f"{_fmt(e['precision'].get('2'), 2)} | {_fmt(e['lateral_bias_vox'], 3)} / "
                 f"{_fmt(e['lateral_rms_vox'], 3)} | {_fmt(e['axial_bias_vox'], 3)} / "
                 f"{_fmt(e['axial_rms_vox'], 3)} | {_fmt(e['lateral_rms_um'], 1)} | "
                 f"{_fmt(e['axial_rms_um'], 1)} |"
@@ -213,8 +213,8 @@ def markdown(rep: dict) -> str:
             if e["condition"] != "mu" or e["localizer"] != LOCALIZERS[0]:
                 continue
             L.append(
-                f"| {e['value']:g} | {LABELS[e['method']]} | {_fmt(e['recall']['1'], 2)} | "
-                f"{_fmt(e['recall']['2'], 2)} | {_fmt(e['precision']['1'], 2)} | "
+                f"| {e['value']:g} | {LABELS[e['method']]} | {_fmt(e['recall'].get('1'), 2)} | "
+                f"{_fmt(e['recall'].get('2'), 2)} | {_fmt(e['precision'].get('1'), 2)} | "
                 f"{_fmt(e['axial_rms_vox'], 3)} | {_fmt(e['lateral_rms_vox'], 3)} |"
             )
         L += ["", "Against depth: `positions_depth.png` (recall within 1 voxel and axial RMS of "
