@@ -164,24 +164,10 @@ def run(args: argparse.Namespace) -> int:
             camera, cfg.val_samples, stream=VALIDATION, noise_mu=None, fixed=True, **common
         )
     else:
+        common = {"views": args.views, "on_corrupt": args.on_corrupt, "target": cfg.target}
         try:
-            train = ShardDataset(
-                args.data,
-                split="train",
-                noise_mu=noise,
-                seed=cfg.seed,
-                views=args.views,
-                on_corrupt=args.on_corrupt,
-                target=cfg.target,
-            )
-            val = ShardDataset(
-                args.data,
-                split="val",
-                noise_mu=None,
-                views=args.views,
-                on_corrupt=args.on_corrupt,
-                target=cfg.target,
-            )
+            train = ShardDataset(args.data, split="train", noise_mu=noise, seed=cfg.seed, **common)
+            val = ShardDataset(args.data, split="val", noise_mu=None, **common)
         except (OSError, ValueError) as exc:
             raise BadInput(f"--data {args.data}: {exc}") from None
         if len(train) == 0:
