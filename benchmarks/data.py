@@ -26,13 +26,18 @@ from lftrain.targets import TargetSettings
 
 
 def _rate(loader, seconds: float, warm: int = 2) -> float:
+    import gc
+
     it = iter(loader)
     for _ in range(warm):
         next(it)
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         n += len(next(it)["views"])
-    return n / (time.perf_counter() - t0)
+    rate = n / (time.perf_counter() - t0)
+    del it  # shut the workers down here, not at interpreter exit
+    gc.collect()
+    return rate
 
 
 def generation(cfg, workers: int, symmetries: int, batch: int, seconds: float) -> float:
@@ -72,6 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--preset", default="small")
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--workers", default="0,1,2", help="DataLoader worker counts to measure")
+    ap.add_argument("--symmetries", default="1,4", help="symmetries to measure")
     a = ap.parse_args(argv)
     cfg = load_config(config_path(a.camera))
     print(f"machine: {machine_name()}; torch threads {torch.get_num_threads()}; camera {a.camera}, "
@@ -80,8 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"training step alone (data in memory): {train:.1f} samples/s")
     print("| workers | symmetries | generated samples/s | / training rate |")
     print("|---:|---:|---:|---:|")
-    for workers in (0, 1, 2):
-        for sym in (1, 4):
+    for workers in (int(v) for v in a.workers.split(",")):
+        for sym in (int(v) for v in a.symmetries.split(",")):
             g = generation(cfg, workers, sym, a.batch, a.seconds)
             print(f"| {workers} | {sym} | {g:.1f} | {g / train:.2f} |", flush=True)
     return 0
