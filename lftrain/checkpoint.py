@@ -59,6 +59,7 @@ __all__ = [
     "CARD",
     "export_model",
     "check_card",
+    "training_seconds",
 ]
 
 #: the model card's file name in a run or model folder
@@ -158,6 +159,18 @@ def load_run_checkpoint(run: str | Path, which: str = "best") -> dict:
     if card.exists():
         check_card(card, path, ck)
     return ck
+
+
+def training_seconds(run: str | Path) -> float:
+    """The sum of the epochs' seconds in a run folder's ``log.csv`` (0 without one, or for a
+    checkpoint file)."""
+    import csv
+
+    log = Path(run) / "log.csv"
+    if not log.is_file():
+        return 0.0
+    with open(log, newline="") as f:
+        return float(sum(float(row.get("seconds") or 0) for row in csv.DictReader(f)))
 
 
 def _sha256(path: Path) -> str:

@@ -132,11 +132,13 @@ def score(
     size_mm,
     voxel_mm: float,
     threshold: float | None = None,
+    detection: tuple[np.ndarray, np.ndarray, int] | None = None,
 ) -> Scores:
-    """All metrics of a reconstruction against its ground truth (volume and particle table)."""
+    """All metrics of a reconstruction against its ground truth (volume and particle table).
+    ``detection``: :func:`detect`'s result for ``rec`` when the caller has it already."""
     from scipy import ndimage
 
-    det, labels, n = detect(rec, threshold)
+    det, labels, n = detection if detection is not None else detect(rec, threshold)
     tv = true_voxels(particles, size_mm, voxel_mm)
     vd = match(det, tv)
     tp, td = len(tv), len(det)

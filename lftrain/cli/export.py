@@ -4,7 +4,6 @@ code (``models/NAME/``: weights, run record and model card; :func:`lftrain.check
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 from pathlib import Path
 
@@ -33,13 +32,9 @@ def add_parser(sub) -> None:
 
 def _training(run: Path) -> dict:
     from lfsim.sysinfo import machine_name
+    from lftrain.checkpoint import training_seconds
 
-    seconds = 0.0
-    log = run / "log.csv"
-    if log.exists():
-        with open(log, newline="") as f:
-            seconds = sum(float(r.get("seconds") or 0) for r in csv.DictReader(f))
-    return {"seconds": round(seconds, 1), "machine": machine_name()}
+    return {"seconds": round(training_seconds(run), 1), "machine": machine_name()}
 
 
 def run(args: argparse.Namespace) -> int:

@@ -2,7 +2,7 @@
 
 The run record (:class:`lftrain.run.RunRecord`) gives the split, the camera and the target
 model. data shards (test split) -> per sample: raw image, particle table -> target volume
-(:func:`lftrain.targets.voxelize`, the run's spread) -> three reconstructions (LF-DNN,
+(the fixed truths of :data:`lftrain.targets.TRUTHS`) -> three reconstructions (LF-DNN,
 :mod:`lftrain.mart` MART and PR-MART on W from :mod:`lftrain.weights`) -> metrics
 (:mod:`lftrain.metrics`) and the reprojection residual (:func:`lftrain.mart.reprojection_residual`,
 no ground truth needed) -> rows (:class:`ProtocolResult`) -> :mod:`lftrain.evaluate.report`
@@ -230,7 +230,7 @@ def run_protocol(
     from lftrain.positions import localize, match_sample, true_positions
     from lftrain.reconstruct import LFDNNReconstructor
     from lftrain.shards import config_from_toml
-    from lftrain.targets import TRUTHS, voxelize
+    from lftrain.targets import TRUTHS, TargetSettings
 
     ck = load_run_checkpoint(run)
     record = ck["run"]  # the camera, split and target model the run was trained with
@@ -253,14 +253,12 @@ def run_protocol(
         )
     if not samples:
         raise ValueError(f"{data}: no {split} samples")
-    spread = TRUTHS[0][0]
+    truth_models = {truth_key(sp, sg): TargetSettings(sp, sg) for sp, sg in TRUTHS}
+    headline = next(iter(truth_models.values()))
 
     def truths(parts: np.ndarray) -> dict[str, np.ndarray]:
         """The fixed truths of one particle table (the first is the headline)."""
-        return {
-            truth_key(sp, sg): voxelize(parts, grid, spread=sp, sigma_vox=sg or 0.75).volume
-            for sp, sg in TRUTHS
-        }
+        return {k: t.voxelize(parts, grid).volume for k, t in truth_models.items()}
 
     # ---- the weight matrices: MART's (maybe supersampled), and the config grid's for the
     # reprojection residual of every method (the same matrix unless supersampled) ----------
@@ -317,8 +315,9 @@ def run_protocol(
                 extra = {f"seconds_{k}": v for k, v in r.seconds.items()}
                 extra["kept_voxels"] = r.kept_voxels
             pos_vol = np.maximum(vol, 0)
-            sc = score(pos_vol, tgt, parts, grid.size, grid.voxel)
-            peaks, labels, _ = detect(pos_vol)
+            detection = detect(pos_vol)
+            peaks, labels, _ = detection
+            sc = score(pos_vol, tgt, parts, grid.size, grid.voxel, detection=detection)
             for loc in LOCALIZERS:
                 found = localize(pos_vol, peaks, loc, labels)
                 matches[(kind, value, m, loc)].append(match_sample(found, true_pos, s.radii))
@@ -337,11 +336,11 @@ def run_protocol(
     # ---- LF-DNN across renderers -----------------------------------------------------------
     cross: list[dict] = []
     if s.cross_renderer and "lfdnn" in s.methods:
-        cross = _cross_renderer(cfg, cam, grid, spread, chosen, read, net, W_res, stored)
+        cross = _cross_renderer(cfg, cam, grid, headline, chosen, read, net, W_res, stored)
 
     # ---- quality against time: MART as its iterations grow, the LF-DNN's point -------------
     curve = _quality_curve(
-        op, s, noise_set or next(iter(chosen.values())), read, grid, spread, stored
+        op, s, noise_set or next(iter(chosen.values())), read, grid, headline, stored
     )
     for r in readers.values():
         r.close()
@@ -365,11 +364,11 @@ def _image_positions(m, grid) -> dict[str, float]:
     return out
 
 
-def _cross_renderer(cfg, cam, grid, spread, chosen, read, net, W, stored) -> list[dict]:
+def _cross_renderer(cfg, cam, grid, truth, chosen, read, net, W, stored) -> list[dict]:
+    """``truth``: the headline truth model (:class:`lftrain.targets.TargetSettings`)."""
     from lfsim.render import normalise, render_analytic, render_mitsuba
     from lfsim.scene import load_scene
     from lftrain.metrics import quality, score
-    from lftrain.targets import voxelize
 
     scene = None
     rows = []
@@ -377,7 +376,7 @@ def _cross_renderer(cfg, cam, grid, spread, chosen, read, net, W, stored) -> lis
         for f, i, _ in smps:
             smp = read(f, i)
             parts = smp.particles.astype(np.float64)
-            tgt = voxelize(parts, grid, spread=spread).volume
+            tgt = truth.voxelize(parts, grid).volume
             if smp.renderer == "analytic":
                 if scene is None:
                     scene = load_scene(cfg)
@@ -405,13 +404,12 @@ def _cross_renderer(cfg, cam, grid, spread, chosen, read, net, W, stored) -> lis
     return rows
 
 
-def _quality_curve(op, s, smps, read, grid, spread, stored) -> dict:
+def _quality_curve(op, s, smps, read, grid, truth, stored) -> dict:
     from lftrain.metrics import quality
-    from lftrain.targets import voxelize
 
     f, i, c = smps[0]
     smp = read(f, i)
-    tgt = voxelize(smp.particles.astype(np.float64), grid, spread=spread).volume
+    tgt = truth.voxelize(smp.particles.astype(np.float64), grid).volume
     curve: dict[str, Any] = {"id": i, "concentration_ppm": c}
     for name, st in (("mart", s.mart), ("pr-mart", s.pr_mart)):
         pts: list[tuple[int, float, float]] = []

@@ -4,7 +4,6 @@ same as Markdown (``report.md``)."""
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 from collections import defaultdict
@@ -102,12 +101,9 @@ def build_report(s, cfg, W, op, run, data, rows, cross, curve, wall, matches=Non
         m: mean([r for r in rows if r["method"] == m], "seconds_iterations")
         for m in ("mart", "pr-mart")
     }
-    # training time: the run's log.csv has each epoch's seconds
-    train_s = 0.0
-    log_csv = Path(run) / "log.csv" if Path(run).is_dir() else None
-    if log_csv and log_csv.exists():
-        with open(log_csv, newline="") as f:
-            train_s = float(sum(float(row.get("seconds") or 0) for row in csv.DictReader(f)))
+    from lftrain.checkpoint import training_seconds
+
+    train_s = training_seconds(run)  # the run's log.csv has each epoch's seconds
     w_s = W.build_seconds
     timing = {
         "weight_matrix_s": w_s,
