@@ -121,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
         raise BadInput("--camera (fields rendered on the fly) and --data (shards) exclude each other")
     chosen = []
     camera = None
+    data_given = args.data is not None
     if args.camera:
         camera = load_config(config_path(args.camera))
         name = camera.name or Path(args.camera).stem
@@ -137,8 +138,10 @@ def run(args: argparse.Namespace) -> int:
     if camera is None and cfg.source == "analytic":
         if not cfg.camera:
             raise ConfigError(args.config, "data.camera", "is required when data.source = \"analytic\"")
-        if args.data:
+        if data_given:
             raise BadInput(f"--data {args.data}: {args.config} trains on fields rendered on the fly (data.source = \"analytic\")")
+        args.data = None  # not the shards default: this config renders its own data
+        chosen = [c for c in chosen if not c.startswith("--data")]
         camera = load_config(config_path(cfg.camera))
     if args.out is None:
         name = name or (camera.name if camera is not None else _shards_camera_name(args.data))

@@ -158,3 +158,13 @@ def test_bad_target_settings_name_the_file_and_field(tmp_path, capsys):
         assert rc == 2
         assert f"{f}: {field}" in capsys.readouterr().err
     assert dataclasses.is_dataclass(FitConfig)
+
+
+def test_a_fit_config_with_analytic_source_needs_no_camera_option(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # no data/paper: the shards default must not get in the way
+    fitcfg = tmp_path / "fit.toml"
+    fitcfg.write_text((CONFIGS / "fit-tiny.toml").read_text().replace(
+        "[data]", '[data]\nsource = "analytic"\ncamera = "tiny"'))  # fmt: skip
+    assert main(["fit", "--config", str(fitcfg), "--out", "run", "--epochs", "1", "--quiet"]) == 0
+    assert json.loads((tmp_path / "run" / "fit.json").read_text())["run"]["data"] == "analytic:tiny"
+    assert main(["fit", "--config", str(fitcfg), "--data", "x", "--out", "run2"]) == 2
