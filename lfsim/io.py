@@ -1,14 +1,20 @@
-"""Output helpers shared by every writer: atomic files, so nothing half-written is left behind."""
+"""Output helpers shared by every writer: atomic files, so nothing half-written is left behind,
+and :func:`output_file`, the one way the CLIs write a file (checks, atomic write, errors that
+name the file; docs/reliability.md)."""
 
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
-__all__ = ["atomic_output"]
+from lfsim.errors import BadInput, EnvironmentFailure, environment_failure, is_environment_error
+
+__all__ = ["atomic_output", "check_output", "output_file", "write_bytes", "hdf5_bytes"]
 
 
 @contextlib.contextmanager
@@ -23,12 +29,105 @@ def atomic_output(path: str | Path) -> Iterator[Path]:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp_path, 0o666 & ~umask)  # mkstemp makes 0600; finished files get the usual mode
     try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp_path, 0o666 & ~umask)  # mkstemp makes 0600; finished files get the usual mode
         yield tmp_path
         os.replace(tmp_path, path)
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.abspath(a) == os.path.abspath(b)
+
+
+def check_output(
+    path: str | os.PathLike[str],
+    *,
+    inputs: Sequence[str | os.PathLike[str]] = (),
+    what: str = "--out",
+) -> Path:
+    """Refuse (:class:`BadInput`, naming ``what`` and the path) an output file that cannot be
+    one: an existing folder, the command's own input (one of ``inputs``, also through a link),
+    or a path below a file. Writes nothing; call it for every output before the work starts,
+    so that a bad one is refused before the first is written. Returns ``path`` as a Path."""
+    path = Path(path)
+    if path.is_dir():
+        raise BadInput(f"{what} {path} is a folder, not a file")
+    for inp in inputs:
+        if inp is not None and Path(inp).exists() and _same_file(path, Path(inp)):
+            raise BadInput(f"{what} {path} is the command's own input {inp}: write elsewhere")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise BadInput(f"{what} {path}: {parent} is a file, not a folder")
+            break
+    return path
+
+
+@contextlib.contextmanager
+def output_file(
+    path: str | os.PathLike[str],
+    *,
+    inputs: Sequence[str | os.PathLike[str]] = (),
+    what: str = "--out",
+) -> Iterator[Path]:
+    """Write one output file: ``with output_file(path) as tmp: <write tmp>``.
+
+    :func:`check_output` first (a folder, the command's own input: :class:`BadInput`); then the
+    parent folder is created and the block writes a temporary file beside ``path``, renamed onto
+    it only when the block succeeds (:func:`atomic_output`). An ``OSError`` (disk full,
+    permission denied, read-only folder) or an HDF5 error about a full disk, from creating the
+    folder or inside the block, becomes :class:`EnvironmentFailure` naming ``path``; the
+    temporary file is removed and ``path`` is left as it was. Nothing half-written stays.
+
+    h5py writing straight into a file on a full disk can crash the process later (the HDF5
+    library keeps a half-closed file): build HDF5 in memory (:func:`hdf5_bytes`) and write the
+    bytes (:func:`write_bytes`).
+    """
+    path = check_output(path, inputs=inputs, what=what)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise environment_failure(exc, exc.filename or path.parent) from None
+    try:
+        with atomic_output(path) as tmp:
+            yield tmp
+    except EnvironmentFailure:
+        raise
+    except (OSError, RuntimeError, ValueError) as exc:
+        if isinstance(exc, OSError) or is_environment_error(exc):
+            raise environment_failure(exc, path) from None
+        raise
+
+
+def write_bytes(
+    path: str | os.PathLike[str],
+    data: bytes,
+    *,
+    inputs: Sequence[str | os.PathLike[str]] = (),
+    what: str = "--out",
+) -> None:
+    """``data`` into ``path`` through :func:`output_file`, flushed to disk (fsync) before the
+    rename, so that a full disk is an error here and not a truncated file later."""
+    with output_file(path, inputs=inputs, what=what) as tmp, open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def hdf5_bytes(fill: Callable[[Any], None]) -> bytes:
+    """An HDF5 file built in memory: ``fill(f)`` gets an open, writable ``h5py.File``; returns
+    the file's bytes (for :func:`write_bytes`). Nothing touches the disk."""
+    import h5py
+
+    buf = io.BytesIO()
+    with h5py.File(buf, "w") as f:
+        fill(f)
+    return buf.getvalue()
