@@ -89,12 +89,17 @@ def evaluate_checkpoint(ck: dict, stream: FieldStream, items: list[dict]) -> dic
 
 
 def metrics(vols: list[np.ndarray], stream: FieldStream, items: list[dict]) -> dict[str, float]:
-    """The metrics of volumes (nz, ny, nx) reconstructed from the fields ``items``."""
-    grid = stream.voxels
+    """The metrics of volumes (nz, ny, nx) reconstructed from the fields ``items`` (their
+    ``table`` and their ``target``, the headline truth)."""
+    return scores(vols, stream.voxels, [it["table"].numpy() for it in items],
+                  [it["target"].numpy() for it in items])  # fmt: skip
+
+
+def scores(vols, grid, tables, truths) -> dict[str, float]:
+    """The metrics (module docstring) of volumes against particle tables (rows x, y, z mm, ...)
+    and truth volumes, on the voxel grid ``grid`` (:class:`lfsim.grids.VoxelGrid`)."""
     rows, matches = [], []
-    for vol, it in zip(vols, items, strict=True):
-        parts = it["table"].numpy()
-        tgt = it["target"].numpy()
+    for vol, parts, tgt in zip(vols, tables, truths, strict=True):
         det = detect(vol)
         sc = score(vol, tgt, parts, grid.size, grid.voxel, detection=det)
         rows.append({"q": quality(vol, tgt), "recall_eq10": sc.recall, "ghost_rate": sc.ghost_rate})

@@ -1,7 +1,8 @@
 """What limits the LF-DNN's quality (issue 11): short trainings on fields rendered on the fly
 (:class:`lftrain.synthetic.FieldStream`), each for a fixed wall time, printing the validation Q
 against the Gaussian sigma = 0.75 voxel truth (the headline truth of ``lftrain evaluate``) and
-against the trilinear truth as samples are seen, for a list of variants: the target model
+against the trilinear truth, recall within 1 and 2 voxels, ghost rate and the axial and lateral
+RMS (:func:`benchmarks.curve.scores`) as samples are seen, for a list of variants: the target model
 (trilinear or Gaussian), the symmetries that reuse a render, the model width and depth, the loss
 weight rule. Validation: the same 48 fixed fields (their own stream) for every variant.
 
@@ -33,6 +34,11 @@ from lftrain.model import LFDNN, ModelSpec
 from lftrain.synthetic import VALIDATION, FieldStream
 from lftrain.targets import TargetSettings, voxelize
 
+from benchmarks.curve import scores
+
+#: the position metrics of benchmarks.curve logged beside Q
+POSITION_KEYS = ("recall_1vox", "recall_2vox_pooled", "ghost_rate", "axial_rms_vox", "lateral_rms_vox")
+
 #: name -> (target, symmetries, width, enc, dec, nonzero_threshold, nonzero_weight)
 VARIANTS = {
     "tri": (TargetSettings("trilinear"), 1, 64, 2, 2, 0.0, 0.0),
@@ -41,7 +47,9 @@ VARIANTS = {
     "g075-w1": (TargetSettings("gaussian", 0.75), 4, 64, 2, 2, 0.01, 1.0),
     "g075-wide": (TargetSettings("gaussian", 0.75), 4, 128, 2, 2, 0.01, 0.0),
     "g075-deep": (TargetSettings("gaussian", 0.75), 4, 64, 4, 4, 0.01, 0.0),
+    "g075-tiny": (TargetSettings("gaussian", 0.75), 4, 16, 1, 1, 0.01, 0.0),
     "g100": (TargetSettings("gaussian", 1.0), 4, 64, 2, 2, 0.01, 0.0),
+    "g050": (TargetSettings("gaussian", 0.5), 4, 64, 2, 2, 0.01, 0.0),
 }
 
 
@@ -52,6 +60,7 @@ def run_variant(name: str, cfg, minutes: float, val_n: int, seed: int) -> list[d
     val = FieldStream(cfg, val_n, seed=seed, stream=VALIDATION, noise_mu=None, fixed=True,
                       with_table=True, target=target)  # fmt: skip
     items = [val[i] for i in range(val_n)]
+    tables = [it["table"].numpy() for it in items]
     vx = torch.stack([it["views"] for it in items])
     truths = {
         "g075": [voxelize(it["table"].numpy(), val.voxels, spread="gaussian", sigma_vox=0.75).volume
@@ -68,9 +77,10 @@ def run_variant(name: str, cfg, minutes: float, val_n: int, seed: int) -> list[d
         with torch.no_grad():
             out = torch.cat([model(vx[i : i + 16]) for i in range(0, len(vx), 16)])
         model.train()
-        out = out.clamp(min=0).numpy()
-        return {k: float(np.mean([quality(o, t) for o, t in zip(out, v, strict=True)]))
-                for k, v in truths.items()}  # fmt: skip
+        out = list(out.clamp(min=0).numpy())
+        m = scores(out, val.voxels, tables, truths["g075"])
+        m["tri"] = float(np.mean([quality(o, t) for o, t in zip(out, truths["tri"], strict=True)]))
+        return {"g075": m["q_g075"], **m}
 
     rows, seen, t0, last = [], 0, time.perf_counter(), time.perf_counter()
     for batch in loader:
@@ -86,7 +96,8 @@ def run_variant(name: str, cfg, minutes: float, val_n: int, seed: int) -> list[d
             last = now
             row = {"variant": name, "seen": seen, "minutes": round((now - t0) / 60, 2),
                    "loss": round(float(loss.detach()), 4), "val_q_g075": round(q["g075"], 4),
-                   "val_q_tri": round(q["tri"], 4), "samples_per_s": round(seen / (now - t0), 1)}  # fmt: skip
+                   "val_q_tri": round(q["tri"], 4), "samples_per_s": round(seen / (now - t0), 1),
+                   **{k: round(q[k], 4) for k in POSITION_KEYS}}  # fmt: skip
             print(json.dumps(row), flush=True)
             rows.append(row)
             if now - t0 >= minutes * 60:
