@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import sys
+import unicodedata
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -22,7 +23,15 @@ from pathlib import Path
 from typing import Any, Literal
 
 from lfsim.optics import check_consistency
-from lfsim.settings import ConfigError, ConfigWarning, build, internal, load_toml, positive
+from lfsim.settings import (
+    ConfigError,
+    ConfigWarning,
+    build,
+    internal,
+    load_toml,
+    positive,
+    toml_value,
+)
 
 __all__ = [
     "ConfigError",
@@ -111,8 +120,21 @@ class Config:
     source: str = internal(default="")
 
 
+#: the longest camera name (it names folders, shards and plots)
+MAX_NAME_LENGTH = 200
+
+
 def _check_fields(cfg: Config, src: str) -> None:
     """Per-field rules the schema cannot express."""
+    bad = [c for c in cfg.name if unicodedata.category(c) in ("Cc", "Cf", "Zl", "Zp")]
+    if bad:
+        raise ConfigError(
+            src, "name", f"must not contain control characters (got {cfg.name!r})"
+        )
+    if len(cfg.name) > MAX_NAME_LENGTH:
+        raise ConfigError(
+            src, "name", f"must be at most {MAX_NAME_LENGTH} characters (got {len(cfg.name)})"
+        )
     if cfg.main_lens.magnification >= 0:
         raise ConfigError(
             src,
@@ -173,28 +195,16 @@ def load_config(path: str | Path) -> Config:
 # writing back (resolved configs are saved beside every output, as TOML)
 
 
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int | float):
-        return repr(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, tuple | list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {v!r} as TOML")  # pragma: no cover
-
-
 def to_toml(cfg: Config) -> str:
     """The resolved config (every default filled in) as TOML that :func:`parse_config` reads back."""
     lines: list[str] = []
     if cfg.name:
-        lines.append(f"name = {_toml_value(cfg.name)}")
+        lines.append(f"name = {toml_value(cfg.name)}")
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
         if not dataclasses.is_dataclass(value):
             continue
         lines.append(f"\n[{f.name}]")
         for sub in dataclasses.fields(value):
-            lines.append(f"{sub.name} = {_toml_value(getattr(value, sub.name))}")
+            lines.append(f"{sub.name} = {toml_value(getattr(value, sub.name))}")
     return "\n".join(lines).lstrip("\n") + "\n"

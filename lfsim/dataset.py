@@ -15,11 +15,16 @@ already present is verified and kept, or reported and re-rendered.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import errno
+import hashlib
 import math
 import os
+import re
 import signal
 import sys
+import tempfile
 import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -30,7 +35,8 @@ import numpy as np
 
 from lfsim import shards
 from lfsim.config import Config, parse_config, to_toml
-from lfsim.io import atomic_output
+from lfsim.errors import EnvironmentFailure, environment_failure
+from lfsim.io import LockHeld, hold_lock, lock_holder, write_bytes
 from lfsim.noise import NoiseSpec, seed_sequence
 from lfsim.particles import generate_particles
 from lfsim.render import (
@@ -42,12 +48,17 @@ from lfsim.render import (
     Sampling,
     normalise,
 )
-from lfsim.settings import ConfigError, build, load_toml
+from lfsim.settings import ConfigError, build, load_toml, toml_value
 
 #: the microlens diffraction wavelengths a run may ask for (nm): 0 (none) up to the near infrared
 DIFFRACTION_RANGE_NM = (0.0, 2000.0)
 
 RUN_FILE = "run.toml"
+#: the largest seed and count (seeds and sample ids are stored as int64 attributes)
+MAX_INT64 = 2**63 - 1
+#: the most rays per particle: the ray index is a 32-bit integer, and one particle's rays form
+#: one kernel launch at most
+MAX_RAYS = 2**30
 
 
 class RunError(Exception):
@@ -97,8 +108,17 @@ class RunSettings:
                 )
         elif not self.rays_per_particle >= 1:
             raise bad("rays_per_particle", f"must be >= 1 (got {self.rays_per_particle})")
+        if not self.count <= MAX_INT64:
+            raise bad("count", f"must be at most 2^63 - 1 (sample ids are int64; got {self.count})")
+        if not self.rays_per_particle <= MAX_RAYS:
+            raise bad(
+                "rays_per_particle",
+                f"must be at most 2^30 = {MAX_RAYS} (got {self.rays_per_particle})",
+            )
         if not self.seed >= 0:
             raise bad("seed", f"must be >= 0 (got {self.seed})")
+        if not self.seed <= MAX_INT64:
+            raise bad("seed", f"must be at most 2^63 - 1 (it is stored as int64; got {self.seed})")
         if not (math.isfinite(self.concentration_ppm) and self.concentration_ppm >= 0):
             raise bad(
                 "concentration_ppm",
@@ -121,8 +141,7 @@ class RunSettings:
     def to_toml(self) -> str:
         lines = ["[run]"]
         for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            lines.append(f"{f.name} = {v!r}" if not isinstance(v, str) else f'{f.name} = "{v}"')
+            lines.append(f"{f.name} = {toml_value(getattr(self, f.name))}")
         return "\n".join(lines) + "\n"
 
     @property
@@ -234,10 +253,17 @@ class SampleRenderer:
 _worker_state: dict = {}
 
 
-def _worker_init(cfg_toml: str, cfg_source: str, run: RunSettings, variant, threads) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+def _init_renderer(cfg_toml: str, cfg_source: str, run: RunSettings, variant, threads) -> None:
     cfg = parse_config(tomllib.loads(cfg_toml), cfg_source)
     _worker_state["r"] = SampleRenderer(cfg, run, variant, threads)
+
+
+def _init_worker_process(cfg_toml: str, cfg_source: str, run: RunSettings, variant, threads) -> None:
+    """The initialiser of a pool worker (a spawned process, never the main one): Ctrl-C reaches
+    the whole process group, and the parent decides when to stop (it terminates the pool)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    _init_renderer(cfg_toml, cfg_source, run, variant, threads)
 
 
 def _render_shard(
@@ -257,13 +283,13 @@ def _render_shard(
         "sampling": run.sampling,
         "noise": run.noise,
     }
-    shards.write_shard(
-        run.shard_path(Path(out), shard),
-        samples,
-        config_toml=to_toml(r.cfg),
-        fmt=run.format,
-        root_attrs=root,
-    )
+    path = run.shard_path(Path(out), shard)
+    try:
+        shards.write_shard(
+            path, samples, config_toml=to_toml(r.cfg), fmt=run.format, root_attrs=root
+        )
+    except OSError as exc:  # a full disk, a folder gone read-only: name the shard
+        raise environment_failure(exc, path) from None
     return shard, len(samples)
 
 
@@ -272,54 +298,425 @@ def _render_shard_in_worker(args: tuple[int, str]) -> tuple[int, int]:
 
 
 # --------------------------------------------------------------------------------------------
-# a whole run
+# a whole run: identity, the folder's lock, what is kept, estimates
 
 
 @dataclass
 class RunReport:
     rendered: list[int]
     kept: list[int]
-    replaced: list[int]  # corrupt shards found on resume and rendered again
+    replaced: list[int]  # corrupt or incomplete shards of this run found on resume, rendered again
     samples: int
 
 
-def check_run_file(out: Path, cfg: Config, run: RunSettings) -> None:
-    """Write ``OUT/run.toml``, or check that an existing one matches (resume; only ``count`` may
-    differ, and the file then records the new count)."""
+def run_identity(cfg: Config, run: RunSettings) -> dict:
+    """What makes a shard this run's (recorded in ``run.toml``'s ``[identity]`` table and checked
+    against every kept shard's own attributes): the shard schema, the config (its SHA-256 of the
+    resolved TOML), the master seed, renderer, rays, sampling, noise, diffraction, fixed
+    concentration, samples per shard and format. ``count`` is not in it: a run may be extended
+    or cut (sample i depends only on i)."""
+    return {
+        "schema_version": shards.SCHEMA_VERSION,
+        "config_sha256": hashlib.sha256(to_toml(cfg).encode()).hexdigest(),
+        "seed": run.seed,
+        "renderer": run.renderer,
+        "rays_per_particle": run.rays_per_particle,
+        "sampling": run.sampling,
+        "noise": run.noise,
+        "diffraction_nm": float(run.diffraction_nm),
+        "concentration_ppm": float(run.concentration_ppm),
+        "samples_per_shard": run.samples_per_shard,
+        "format": run.format,
+    }
+
+
+def run_toml_text(cfg: Config, run: RunSettings) -> str:
+    """``OUT/run.toml``: the run's settings, the resolved config, the run identity."""
+    ident = run_identity(cfg, run)
+    lines = ["", "[identity]", "# what every shard of this run shares (checked on resume)"]
+    lines += [f"{k} = {toml_value(v)}" for k, v in ident.items()]
+    return (
+        f"# lfsim render: resolved config and run settings\n{run.to_toml()}\n{to_toml(cfg)}"
+        + "\n".join(lines)
+        + "\n"
+    )
+
+
+def _run_tables(data: dict) -> dict:
+    """run.toml's parsed tables as {"run": ..., "config": ...} (the identity is derived)."""
+    data = {k: (dict(v) if isinstance(v, dict) else v) for k, v in data.items()}
+    data.pop("identity", None)
+    table = data.pop("run", {})
+    if isinstance(table, dict) and "name" in table:  # see load_run
+        data["name"] = table.pop("name")
+    return {"run": table, "config": data}
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def check_run_file(out: Path, cfg: Config, run: RunSettings) -> bool:
+    """Check an existing ``OUT/run.toml`` against this run (only ``count`` may differ); raise
+    :class:`RunError` naming what differs. Returns whether run.toml must be (re)written: it is
+    missing, or records another count. Writes nothing."""
     path = out / RUN_FILE
-    text = f"# lfsim render: resolved config and run settings\n{run.to_toml()}\n{to_toml(cfg)}"
-    if path.exists():
-        old = tomllib.loads(path.read_text())
-        new = tomllib.loads(text)
-        # --count may change: sample i depends only on i, so a run can be extended or cut
-        old_count = old.get("run", {}).pop("count", None)
-        new["run"].pop("count")
-        if old != new:
-            diffs = [
-                f"{sec}.{k}: {old.get(sec, {}).get(k)!r} -> {new.get(sec, {}).get(k)!r}"
-                for sec in sorted(set(old) | set(new))
-                if isinstance(new.get(sec, old.get(sec)), dict)
-                for k in sorted(set(old.get(sec, {})) | set(new.get(sec, {})))
-                if old.get(sec, {}).get(k) != new.get(sec, {}).get(k)
-            ]
-            raise RunError(
-                f"{path}: this folder was rendered with other settings ({'; '.join(diffs[:4])}); "
-                "use another --out or the same options"
-            )
-        if old_count == run.count:
-            return
-    with atomic_output(path) as tmp:
-        tmp.write_text(text)
+    if not path.exists():
+        return True
+    old = _run_tables(load_toml(path))
+    new = _run_tables(tomllib.loads(run_toml_text(cfg, run)))
+    # --count may change: sample i depends only on i, so a run can be extended or cut
+    old_count = old["run"].pop("count", None)
+    new["run"].pop("count")
+    if old != new:
+        a, b = _flat(old), _flat(new)
+        diffs = [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+        raise RunError(
+            f"{path}: this folder was rendered with other settings ({'; '.join(diffs[:4])}); "
+            "use another --out or the same options"
+        )
+    return old_count != run.count
 
 
-def _check_writable(out: Path) -> None:
+def _write_run_file(out: Path, cfg: Config, run: RunSettings, *, replace: bool) -> None:
+    """Write run.toml (flushed, atomically): replace it (a new count), or create it only when
+    absent (a hard link of the finished temporary file: when a split part racing this one
+    created it first, the two are compared instead)."""
+    path = out / RUN_FILE
+    data = run_toml_text(cfg, run).encode()
+    if replace:
+        write_bytes(path, data, what=RUN_FILE)
+        return
+    fd, tmp = tempfile.mkstemp(prefix=f".{RUN_FILE}.", suffix=".part", dir=out)
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / f".lfsim-write-test-{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
+        try:
+            os.fchmod(fd, 0o644)
+            os.write(fd, data)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        try:
+            os.link(tmp, path)  # atomic create-if-absent
+        except FileExistsError:
+            check_run_file(out, cfg, run)  # another part was first: it must agree
+        except OSError as exc:
+            if exc.errno not in (errno.EPERM, errno.ENOTSUP, errno.EXDEV, errno.EMLINK):
+                raise
+            os.replace(tmp, path)  # no hard links here (some FUSE file systems)
     except OSError as exc:
-        raise RunError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
+        raise environment_failure(exc, path) from None
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+
+
+class _NotThisRun(Exception):
+    def __init__(self, field: str, have, want, sample: int | None = None):
+        self.field, self.have, self.want, self.sample = field, have, want, sample
+        super().__init__(field)
+
+
+def _config_difference(shard_toml: str, cfg: Config) -> str | None:
+    """The first config field in which a shard's config differs from ``cfg`` (None: same)."""
+    try:
+        have = _flat(tomllib.loads(shard_toml))
+    except tomllib.TOMLDecodeError:
+        return "config_toml (not TOML)"
+    want = _flat(tomllib.loads(to_toml(cfg)))
+    for k in sorted(set(have) | set(want)):
+        if have.get(k) != want.get(k):
+            return f"config {k}: {have.get(k)!r} there, {want.get(k)!r} here"
+    return None
+
+
+def _check_root_identity(reader, cfg: Config, run: RunSettings, shard: int) -> None:
+    """Raise :class:`_NotThisRun` when a shard's file-level attributes are not this run's."""
+    root = reader.root_attrs
+    fmt = "exr" if run.format == "exr" else "hdf5"
+    if reader.format != fmt:
+        raise _NotThisRun("format", reader.format, fmt)
+    diff = _config_difference(reader.config_toml, cfg)
+    if diff:
+        raise _NotThisRun(diff, None, None)
+    for key, want in (
+        ("master_seed", run.seed),
+        ("shard_index", shard),
+        ("samples_per_shard", run.samples_per_shard),
+        ("sampling", run.sampling),
+        ("noise", run.noise),
+    ):
+        have = root.get(key, "<missing>")
+        if have != want:
+            raise _NotThisRun(key, have, want)
+
+
+def _sample_checker(cfg: Config, run: RunSettings) -> Callable[[shards.Sample], None]:
+    """The per-sample part of the identity: what sample i of this run must say about itself."""
+    noise_attrs = NoiseSpec.parse(run.noise).to_attrs()
+    rays = 0 if run.renderer == "analytic" else run.rays_per_particle
+
+    def check(s: shards.Sample) -> None:
+        for key, have, want in (
+            ("renderer", s.renderer, run.renderer),
+            ("rays_per_particle", s.rays_per_particle, rays),
+            ("seed", s.seed, seed_int(run.seed, s.id, 1)),
+            ("concentration_ppm", s.concentration_ppm, float(concentration_of(cfg, run, s.id))),
+            ("diffraction_nm", s.attrs.get("diffraction_nm", "<missing>"), float(run.diffraction_nm)),
+            *((f"{k}", s.attrs.get(k, "<missing>"), v) for k, v in noise_attrs.items()),
+        ):
+            if have != want:
+                raise _NotThisRun(key, have, want, s.id)
+
+    return check
+
+
+_SHARD_NAME = re.compile(r"shard-(\d+)\.(h5|exr)\Z")
+
+
+def _refuse_foreign(path: Path, why: str) -> RunError:
+    return RunError(
+        f"{path}: not a shard of this run, or cannot be told to be one ({why}); lfsim render leaves files it did not write "
+        "alone: move it away (or delete it), or use another --out"
+    )
+
+
+@dataclass
+class _Plan:
+    kept: list[int]
+    redo: list[int]  # this run's shards found corrupt or incomplete: rendered again
+    present: set[int]  # my shards with a file (kept or redo)
+
+
+def _plan(
+    out: Path,
+    cfg: Config,
+    run: RunSettings,
+    shard_index: int,
+    num_shards: int,
+    log: Callable[[str], None],
+) -> _Plan:
+    """Look at what ``out`` holds, reading only: every file named like a shard must be one of
+    this run's, within its count; this process's shards are verified (kept, or found corrupt
+    and marked to render again). Raises :class:`RunError` naming the first file that does not
+    belong (nothing is deleted)."""
+    mine_files: dict[int, Path] = {}
+    beyond: list[Path] = []
+    for p in sorted(out.iterdir()) if out.is_dir() else []:
+        if not (p.name.startswith("shard-") and p.suffix in (".h5", ".exr")):
+            continue  # lftrain reads shard-*.h5 / shard-*.exr: those must all be this run's
+        m = _SHARD_NAME.match(p.name)
+        if p.is_dir():
+            raise _refuse_foreign(p, "a folder")
+        if not m or p != run.shard_path(out, int(m.group(1))):
+            why = (
+                f"a {p.suffix} file in a {run.format} run"
+                if m and m.group(2) != ("exr" if run.format == "exr" else "h5")
+                else "not a name lfsim render writes"
+            )
+            raise _refuse_foreign(p, why)
+        s = int(m.group(1))
+        if s >= run.num_shards:
+            beyond.append(p)
+        elif s % num_shards == shard_index:
+            mine_files[s] = p
+    if beyond:
+        names = ", ".join(p.name for p in beyond[:3]) + (" ..." if len(beyond) > 3 else "")
+        raise RunError(
+            f"{out}: {len(beyond)} shard(s) beyond --count {run.count} ({names}, samples from "
+            f"{run.num_shards * run.samples_per_shard} on); lftrain reads every shard of a folder: "
+            "move them away, or give the --count that rendered them"
+        )
+    check = _sample_checker(cfg, run)
+    kept, redo = [], []
+    for s, path in sorted(mine_files.items()):
+        want = run.shard_ids(s)
+        try:
+            with shards.open_shard(path) as reader:
+                ids = reader.ids()
+                _check_root_identity(reader, cfg, run, s)
+        except shards.CorruptShardError as exc:
+            raise _refuse_foreign(path, f"cannot be read as one: {exc.reason}") from None
+        except shards.MissingFilterError as exc:
+            raise RunError(str(exc)) from None
+        except _NotThisRun as exc:
+            raise _belongs_elsewhere(path, exc) from None
+        except OSError as exc:
+            raise environment_failure(exc, path) from None
+        extra = sorted(set(ids) - set(want))
+        if extra:
+            if extra[-1] >= run.count:
+                raise RunError(
+                    f"{path}: holds samples {ids[0]}..{ids[-1]}, but --count {run.count} ends at "
+                    f"sample {run.count - 1}; lftrain reads every sample of a shard: move it away, "
+                    "or give the --count that rendered it"
+                )
+            raise _refuse_foreign(path, f"holds sample {extra[0]}, not one of shard {s}'s")
+        try:
+            shards.verify_shard(path, check_sample=check)
+        except shards.CorruptShardError as exc:
+            log(f"lfsim render: {exc}: this run's shard, rendering it again")
+            redo.append(s)
+            continue
+        except _NotThisRun as exc:
+            raise _belongs_elsewhere(path, exc) from None
+        if len(ids) < len(want):  # the last shard of a shorter run: complete it
+            log(
+                f"lfsim render: {path}: holds samples {ids[0]}..{ids[-1]} of {want[0]}..{want[-1]} "
+                "(a shorter --count): rendering it again with all of them"
+            )
+            redo.append(s)
+            continue
+        kept.append(s)
+    return _Plan(kept, redo, set(mine_files))
+
+
+def _belongs_elsewhere(path: Path, exc: _NotThisRun) -> RunError:
+    where = f"sample {exc.sample}: " if exc.sample is not None else ""
+    what = exc.field if exc.have is None else f"{exc.field} is {exc.have!r} there, {exc.want!r} in this run"
+    return RunError(
+        f"{path}: {where}belongs to another run ({what}); it is left as it is: move it away, "
+        "use another --out, or render with that shard's settings"
+    )
+
+
+# -- estimates --------------------------------------------------------------------------------
+
+#: bytes a worker needs besides its images: the Python, numpy and (Mitsuba) LLVM runtime, and
+#: one batch of rays (BATCH_RAYS = 2^23 rays of ~40 bytes of Dr.Jit temporaries)
+_BASE_BYTES = {"mitsuba": 700e6, "ptracer": 700e6, "analytic": 300e6}
+#: the shard's bytes on disk per byte of float32 image, at least: noise-free images are mostly
+#: dark and compress well (the tiny golden shards: 0.08); baked noise fills every pixel
+_DISK_RATIO = {"none": 0.05, "noisy": 0.5}
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The up-front figures of a run (bytes): ``memory_per_worker``, ``disk`` for the shards
+    still to render (``disk_per_sample`` each, measured from kept shards when there are some)."""
+
+    memory_per_worker: float
+    disk: float
+    disk_per_sample: float
+    measured: bool  # disk_per_sample measured on kept shards (else the lower bound above)
+
+
+def estimate(cfg: Config, run: RunSettings, samples_todo: int, kept_files: list[Path]) -> Estimate:
+    """Memory per worker and disk for ``samples_todo`` samples of this run.
+
+    Memory: a worker holds a whole shard before writing it (K float32 images of rows x cols and
+    their particle tables), builds the file in memory (compressed; as large again when noise is
+    baked in), works on ~6 float64/uint64 copies of the image, plus the runtime
+    (:data:`_BASE_BYTES`). Disk: the mean size per sample of the shards kept, else a lower
+    bound (:data:`_DISK_RATIO` of the float32 image + the particle table).
+    """
+    from lfsim.optics import particles_per_ppm
+
+    cols, rows = cfg.sensor.pixels
+    image = 4.0 * rows * cols
+    c_max = run.concentration_ppm or max(cfg.particles.concentration_ppm)
+    particles = c_max * particles_per_ppm(cfg)
+    table = particles * 5 * 4
+    k = run.samples_per_shard
+    noisy = NoiseSpec.parse(run.noise).kind != "none"
+    memory = (
+        k * (image + table) * (2.0 if noisy else 1.5)
+        + 6 * 2 * image
+        + particles * 200  # particle tables in float64 and the per-particle Dr.Jit arrays
+        + _BASE_BYTES[run.renderer]
+    )
+    measured = [p.stat().st_size for p in kept_files if p.exists()]
+    if measured:
+        per_sample = sum(measured) / (len(measured) * k)
+    else:
+        per_sample = _DISK_RATIO["noisy" if noisy else "none"] * image + table + 2e3
+    return Estimate(memory, per_sample * samples_todo, per_sample, bool(measured))
+
+
+def _check_estimates(
+    est: Estimate,
+    out: Path,
+    workers: int,
+    samples_todo: int,
+    *,
+    check_space: bool,
+    check_memory: bool,
+) -> None:
+    from lfsim.sysinfo import available_memory_bytes, format_bytes, free_disk_bytes
+
+    if check_memory:
+        avail = available_memory_bytes()
+        need = workers * est.memory_per_worker
+        if avail is not None and need > avail:
+            raise RunError(
+                f"this run needs about {format_bytes(need)} of memory ({workers} worker(s) x "
+                f"{format_bytes(est.memory_per_worker)}: a worker holds a whole shard of "
+                f"--samples-per-shard images), {format_bytes(avail)} are available: lower "
+                "--workers or --samples-per-shard (or add --no-memory-check)"
+            )
+    if check_space and samples_todo:
+        free = free_disk_bytes(out)
+        if est.disk > free:
+            how = "measured on the shards kept" if est.measured else "at least"
+            raise RunError(
+                f"--out {out}: {samples_todo} samples to render need about "
+                f"{format_bytes(est.disk)} ({format_bytes(est.disk_per_sample)} per sample, {how}), "
+                f"{format_bytes(free)} are free there: lower --count, free space or use another "
+                "--out (or add --no-space-check)"
+            )
+
+
+# -- the run ------------------------------------------------------------------------------------
+
+#: the folder's lock: held exclusively by an unsplit run, shared by the parts of a split one
+LOCK_FILE = ".lfsim-render.lock"
+
+
+def _part_lock(out: Path, shard_index: int, num_shards: int) -> Path:
+    return out / f".lfsim-render.part-{shard_index}-of-{num_shards}.lock"
+
+
+def _holders(out: Path) -> str:
+    found = []
+    for lock in sorted(out.glob(".lfsim-render*.lock")):
+        holder = lock_holder(lock)
+        if holder and not holder.startswith("a process that did not"):
+            found.append(holder)
+    return "; ".join(found) or "another lfsim render"
+
+
+@contextlib.contextmanager
+def _locked(out: Path, shard_index: int, num_shards: int):
+    """Hold ``out``'s lock for the run: exclusive when unsplit; shared by the parts of a split
+    run, each part holding its own part lock exclusively. Refuses at once (:class:`RunError`)."""
+    try:
+        with contextlib.ExitStack() as stack:
+            if num_shards == 1:
+                stack.enter_context(hold_lock(out / LOCK_FILE))
+            else:
+                stack.enter_context(hold_lock(out / LOCK_FILE, shared=True))
+                stack.enter_context(hold_lock(_part_lock(out, shard_index, num_shards)))
+            yield
+    except LockHeld as exc:
+        part = "" if num_shards == 1 else f" (part {shard_index} of {num_shards})"
+        raise RunError(
+            f"--out {out}: another lfsim render is writing into this folder{part}: "
+            f"{_holders(out) if num_shards == 1 else exc.holder}; wait for it to finish, or use "
+            "another --out"
+        ) from None
+
+
+def _stale_parts(out: Path, mine: Callable[[int], bool]):
+    """Temporary files of this process's shards left by a killed run (never counted as done)."""
+    for p in out.glob(".shard-*.part"):
+        m = re.match(r"\.shard-(\d+)\.", p.name)
+        if m and mine(int(m.group(1))):
+            yield p
 
 
 def render_dataset(
@@ -333,40 +730,113 @@ def render_dataset(
     variant: str | None = None,
     progress: bool = True,
     log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
+    check_space: bool = True,
+    check_memory: bool = True,
 ) -> RunReport:
     """Render this process's part of a run into ``out`` (see the module docstring).
 
-    Raises :class:`ConfigError` (naming the field) for run settings that cannot be used."""
+    Before anything is written: the settings are validated (:class:`ConfigError` naming the
+    field); ``out``'s lock is taken (another render into it: :class:`RunError` naming its pid);
+    run.toml and every file named like a shard are checked against this run (one that belongs
+    to another run, is no shard, or lies beyond ``count``: :class:`RunError` naming it; nothing
+    is deleted); memory and disk are estimated (:func:`estimate`; too much: :class:`RunError`
+    with the figures, unless ``check_memory`` / ``check_space`` is False). A full disk while
+    rendering raises :class:`lfsim.errors.EnvironmentFailure` naming the shard; finished shards
+    stay whole. ``KeyboardInterrupt`` / :class:`lfsim.errors.Terminated` stop it at once."""
     run.validate()
+    if not (isinstance(workers, int) and workers >= 1):
+        raise RunError(f"workers must be >= 1 (got {workers!r})")
+    if not (isinstance(num_shards, int) and num_shards >= 1 and 0 <= shard_index < num_shards):
+        raise RunError(
+            f"shard_index must lie in [0, num_shards) with num_shards >= 1 (got {shard_index} of "
+            f"{num_shards})"
+        )
     out = Path(out)
-    _check_writable(out)
-    check_run_file(out, cfg, run)
-    for stale in out.glob(".shard-*.part"):
-        stale.unlink(missing_ok=True)  # left by a killed run: never counted as done
+    if out.exists() and not out.is_dir():
+        raise RunError(f"--out {out}: exists and is not a folder")
 
-    mine = [s for s in range(run.num_shards) if s % num_shards == shard_index]
-    todo, kept, replaced = [], [], []
-    for s in mine:
-        path = run.shard_path(out, s)
-        if not path.exists():
-            todo.append(s)
-            continue
-        try:
-            shards.verify_shard(path, expected_ids=run.shard_ids(s))
-            kept.append(s)
-        except shards.CorruptShardError as exc:
-            log(f"lfsim render: {exc}: rendering it again")
-            path.unlink()
-            replaced.append(s)
-            todo.append(s)
-    n_samples = sum(len(run.shard_ids(s)) for s in todo)
-    if kept:
-        log(f"lfsim render: {len(kept)} finished shard(s) verified and kept")
-    bar = _progress(n_samples, progress)
-    rendered: list[int] = []
+    def mine(s: int) -> bool:
+        return s % num_shards == shard_index
+
+    n_mine = _count_mine(run.num_shards, shard_index, num_shards)
+    mine_samples = n_mine * run.samples_per_shard - (
+        run.num_shards * run.samples_per_shard - run.count if mine(run.num_shards - 1) else 0
+    )
+    # a first figure before touching the folder (a huge --count is refused without a scan)
+    _check_estimates(
+        estimate(cfg, run, mine_samples, []),
+        out,
+        max(1, min(workers, n_mine)),
+        0 if out.exists() else mine_samples,  # an existing folder: after the scan, below
+        check_space=check_space,
+        check_memory=check_memory,
+    )
+    created = not out.exists()
     try:
-        if workers <= 1 or len(todo) <= 1:
-            _worker_init(to_toml(cfg), cfg.source, run, variant, None)
+        out.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise RunError(f"--out {out}: cannot write there: part of the path is a file") from None
+    except OSError as exc:  # permission denied, a read-only file system: the environment's
+        raise environment_failure(exc, out) from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise EnvironmentFailure(out, "cannot write there (permission denied or read-only)")
+    wrote = False
+    try:
+        with _locked(out, shard_index, num_shards):
+            rewrite = check_run_file(out, cfg, run)
+            plan = _plan(out, cfg, run, shard_index, num_shards, log)
+            todo_samples = mine_samples - sum(len(run.shard_ids(s)) for s in plan.kept)
+            _check_estimates(
+                estimate(cfg, run, todo_samples, [run.shard_path(out, s) for s in plan.kept]),
+                out,
+                workers,
+                todo_samples,
+                check_space=check_space,
+                check_memory=False,
+            )
+            if rewrite:
+                wrote = True
+                _write_run_file(out, cfg, run, replace=(out / RUN_FILE).exists())
+            wrote = True
+            return _render(
+                out, cfg, run, plan, todo_samples, mine, shard_index, num_shards,
+                workers=workers, variant=variant, progress=progress, log=log,
+            )  # fmt: skip
+    except BaseException:
+        if created and not wrote:  # refused in a folder this call made: leave nothing behind
+            for p in out.glob(".lfsim-render*.lock"):
+                p.unlink(missing_ok=True)
+            with contextlib.suppress(OSError):
+                out.rmdir()
+        raise
+
+
+def _count_mine(total: int, shard_index: int, num_shards: int) -> int:
+    return len(range(shard_index, total, num_shards))
+
+
+def _render(
+    out, cfg, run, plan, todo_samples, mine, shard_index, num_shards, *, workers, variant,
+    progress, log,
+) -> RunReport:  # fmt: skip
+    for stale in _stale_parts(out, mine):
+        stale.unlink(missing_ok=True)
+    kept = set(plan.kept)
+    redo = set(plan.redo)
+    todo = (
+        s for s in range(shard_index, run.num_shards, num_shards) if s not in kept
+    )  # lazy: a huge --count (with --no-space-check) never builds a list of every shard
+    if plan.kept:
+        log(f"lfsim render: {len(plan.kept)} finished shard(s) verified and kept")
+    bar = _progress(todo_samples, progress)
+    rendered: list[int] = []
+    n_todo = _count_mine(run.num_shards, shard_index, num_shards) - len(kept)
+    try:
+        if n_todo == 0:
+            pass
+        elif workers <= 1 or n_todo <= 1:
+            # in this process: Ctrl-C and SIGTERM interrupt it between two kernel launches
+            _init_renderer(to_toml(cfg), cfg.source, run, variant, None)
             for s in todo:
                 _render_shard(s, str(out), bar.update)
                 rendered.append(s)
@@ -374,12 +844,12 @@ def render_dataset(
             threads = max(1, (os.cpu_count() or 1) // workers)
             pool = _mp_context().Pool(
                 processes=workers,
-                initializer=_worker_init,
+                initializer=_init_worker_process,
                 initargs=(to_toml(cfg), cfg.source, run, variant, threads),
             )
             try:
                 for s, n in pool.imap_unordered(
-                    _render_shard_in_worker, [(s, str(out)) for s in todo]
+                    _render_shard_in_worker, ((s, str(out)) for s in todo)
                 ):
                     rendered.append(s)
                     bar.update(n)
@@ -391,9 +861,9 @@ def render_dataset(
                 pool.join()
     finally:
         bar.close()
-        for stale in out.glob(".shard-*.part"):
+        for stale in _stale_parts(out, mine):
             stale.unlink(missing_ok=True)
-    return RunReport(sorted(rendered), kept, replaced, n_samples)
+    return RunReport(sorted(rendered), sorted(kept), sorted(redo), todo_samples)
 
 
 def _mp_context():
@@ -423,6 +893,7 @@ def load_run(out: str | Path) -> tuple[Config, RunSettings]:
     (``run.count``)."""
     path = Path(out) / RUN_FILE
     data = load_toml(path)
+    data.pop("identity", None)  # derived from the rest (run_identity)
     table = data.pop("run", {})
     # the config's top-level ``name = ...`` follows the [run] table in the file (see
     # check_run_file), so TOML reads it as a key of [run]: it belongs to the config

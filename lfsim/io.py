@@ -14,7 +14,16 @@ from typing import Any
 
 from lfsim.errors import BadInput, EnvironmentFailure, environment_failure, is_environment_error
 
-__all__ = ["atomic_output", "check_output", "output_file", "write_bytes", "hdf5_bytes"]
+__all__ = [
+    "atomic_output",
+    "check_output",
+    "output_file",
+    "write_bytes",
+    "hdf5_bytes",
+    "LockHeld",
+    "hold_lock",
+    "lock_holder",
+]
 
 
 @contextlib.contextmanager
@@ -131,3 +140,79 @@ def hdf5_bytes(fill: Callable[[Any], None]) -> bytes:
     with h5py.File(buf, "w") as f:
         fill(f)
     return buf.getvalue()
+
+
+# --------------------------------------------------------------------------------------------
+# locks: one writer per output folder
+
+
+class LockHeld(BadInput):
+    """The lock file is held by another process: ``holder`` says which (``pid 123 on host``)."""
+
+    def __init__(self, lock: Path, holder: str, message: str):
+        self.lock = lock
+        self.holder = holder
+        super().__init__(message)
+
+
+def lock_holder(lock: str | os.PathLike[str]) -> str | None:
+    """Who holds the lock file ``lock`` right now (its text, ``pid N on HOST since ...``), or
+    None when nobody does (also when it does not exist)."""
+    import fcntl
+
+    try:
+        fd = os.open(lock, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            text = os.pread(fd, 4096, 0).decode("utf-8", "replace").strip()
+            return text or "a process that did not say its pid (a split part of a run)"
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def hold_lock(lock: str | os.PathLike[str], *, shared: bool = False, what: str = "") -> Iterator[Path]:
+    """Hold the advisory lock (``flock``) on the file ``lock`` for the block; create the file
+    when missing. Exclusive by default: the holder writes ``pid N on HOST since TIME`` into it
+    (and clears that on release). ``shared=True`` lets other shared holders in and keeps
+    exclusive ones out.
+
+    Refuses at once, never waits: :class:`LockHeld` (a :class:`BadInput`, exit status 2) saying
+    who holds it, prefixed by ``what``. The kernel releases a lock when its process dies, so a
+    killed run never leaves its folder locked; the file itself stays (removing a lock file
+    races with the next holder).
+    """
+    import fcntl
+    import socket
+    import time
+
+    lock = Path(lock)
+    try:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError as exc:
+        raise environment_failure(exc, lock) from None
+    try:
+        try:
+            fcntl.flock(fd, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 4096, 0).decode("utf-8", "replace").strip()
+            holder = holder or "another process (a split part of a run: see its own lock file)"
+            raise LockHeld(lock, holder, f"{what}held by {holder} (lock file {lock})") from None
+        if not shared:
+            stamp = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime())
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()} since {stamp}\n".encode(), 0)
+        try:
+            yield lock
+        finally:
+            if not shared:
+                with contextlib.suppress(OSError):
+                    os.ftruncate(fd, 0)
+    finally:
+        os.close(fd)

@@ -35,6 +35,7 @@ __all__ = [
     "build",
     "load_toml",
     "load_settings",
+    "toml_value",
 ]
 
 T = TypeVar("T")
@@ -195,3 +196,26 @@ def load_settings(cls: type[T], path: str | Path, table: str | None = None) -> T
             raise ConfigError(path, unknown[0], f"unknown table (expected [{table}])")
         data = data.get(table, {})
     return build(cls, data, path, table or "")
+
+
+def toml_value(v: Any) -> str:
+    """A Python value (bool, int, finite float, str, list/tuple of those) as a TOML value that
+    :func:`tomllib.loads` reads back equal: strings escaped (quotes, backslashes and every
+    control character), so no value can break the file."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return repr(v)
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            raise ValueError(f"cannot write the non-finite number {v!r} as a settings value")
+        return repr(v)
+    if isinstance(v, str):
+        import json
+
+        # JSON's escapes (\\ \" \n \t \uXXXX ...) are TOML's; DEL is the one control
+        # character JSON leaves raw
+        return json.dumps(v, ensure_ascii=False).replace("\x7f", "\\u007f")
+    if isinstance(v, tuple | list):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")

@@ -32,7 +32,7 @@ import numbers
 import os
 import re
 import struct
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -911,13 +911,22 @@ def open_shard(path: str | os.PathLike[str]) -> ShardReader:
     )
 
 
-def verify_shard(path: str | os.PathLike[str], expected_ids: Sequence[int] | None = None) -> None:
+def verify_shard(
+    path: str | os.PathLike[str],
+    expected_ids: Sequence[int] | None = None,
+    *,
+    check_sample: Callable[[Sample], None] | None = None,
+) -> None:
     """Check a whole shard; raise :class:`CorruptShardError` on the first problem.
 
     Checks: the file opens and has schema version :data:`SCHEMA_VERSION`; it holds at least one
     sample, exactly ``expected_ids`` when given, and nothing the schema does not have; every
     sample reads completely (catches truncation) with the right dtypes and shapes; raw images all
     have one shape, are finite and lie in [0, 1]; particle tables are finite.
+
+    ``check_sample(sample)``, when given, is called on every sample once it has passed these
+    checks (in the same pass, so each sample is read once); what it raises propagates unchanged
+    (``lfsim render`` checks there that a kept shard belongs to its run).
     """
     if expected_ids is not None:
         expected = [int(i) for i in expected_ids]
@@ -953,3 +962,5 @@ def verify_shard(path: str | os.PathLike[str], expected_ids: Sequence[int] | Non
             problem = _check_values(s)
             if problem:
                 raise CorruptShardError(path, sid, problem)
+            if check_sample is not None:
+                check_sample(s)

@@ -32,7 +32,14 @@ def add_parser(sub) -> None:
         "config's list) into OUT/shard-NNNNN.h5 (or .exr), K samples per shard. Resumable: run "
         "the same command again and finished shards are verified and kept, corrupt ones "
         "re-rendered. The same --seed gives the same bytes whatever --workers, batching or "
-        "restarts. Split a run over a cluster with --shard-index/--num-shards (docs/render.md).",
+        "restarts. Split a run over a cluster with --shard-index/--num-shards (docs/render.md). "
+        "One render at a time writes into an --out (a lock), and every file named like a shard "
+        "there must belong to this run (its seed, config, renderer, ...) and lie within --count, "
+        "or the render refuses, naming it, and deletes nothing. Exit status: 0 done, 1 the "
+        "environment failed (disk full, permission; the message names the file), 2 refused "
+        "before writing anything (a bad option or config, too little memory or disk: see "
+        "--no-memory-check, --no-space-check), 130/143 stopped by Ctrl-C/SIGTERM: finished "
+        "shards stay whole, run the same command to resume (docs/reliability.md).",
     )
     p.add_argument(
         "--config",
@@ -94,6 +101,19 @@ def add_parser(sub) -> None:
         choices=["llvm_ad_mono", "cuda_ad_mono"],
         help="Mitsuba variant (default: cuda_ad_mono when CUDA works, else llvm_ad_mono)",
     )
+    p.add_argument(
+        "--no-space-check",
+        action="store_true",
+        help="render even when the shards still to render look larger than the free space of "
+        "--out (the estimate: the size per sample of the shards kept, else a lower bound; a "
+        "full disk then stops the run with exit status 1, finished shards whole)",
+    )
+    p.add_argument(
+        "--no-memory-check",
+        action="store_true",
+        help="render even when --workers x the memory a worker needs (a whole shard of "
+        "--samples-per-shard images, in memory before it is written) exceeds the available memory",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -137,18 +157,19 @@ def run_settings(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    import signal
-
     from lfsim.dataset import RunError, render_dataset
+    from lfsim.errors import Terminated
 
     settings = run_settings(args)
     if args.workers < 1:
         raise BadInput(f"--workers must be >= 1 (got {args.workers})")
     if (args.shard_index is None) != (args.num_shards is None):
         raise BadInput("--shard-index and --num-shards go together")
-    num_shards = args.num_shards or 1
-    shard_index = args.shard_index or 0
-    if num_shards < 1 or not 0 <= shard_index < num_shards:
+    num_shards = 1 if args.num_shards is None else args.num_shards
+    shard_index = 0 if args.shard_index is None else args.shard_index
+    if num_shards < 1:
+        raise BadInput(f"--num-shards must be >= 1 (got {num_shards})")
+    if not 0 <= shard_index < num_shards:
         raise BadInput(
             f"--shard-index must lie in [0, --num-shards) (got {shard_index} of {num_shards})"
         )
@@ -156,11 +177,6 @@ def run(args: argparse.Namespace) -> int:
         raise BadInput("--variant applies to the Mitsuba renderers only")
     cfg = read_config(args.config)
     out = Path(args.out) if args.out else Path("data") / (cfg.name or Path(cfg.source).stem)
-
-    def on_term(signum, frame):  # SIGTERM (a scheduler's kill) cleans up like Ctrl-C
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, on_term)
     if args.variant:
         from lfsim.mitsuba_env import use_variant
 
@@ -178,21 +194,19 @@ def run(args: argparse.Namespace) -> int:
             num_shards=num_shards,
             variant=args.variant,
             progress=not args.quiet,
+            check_space=not args.no_space_check,
+            check_memory=not args.no_memory_check,
         )
     except RunError as exc:
         raise BadInput(str(exc)) from None
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Terminated):
         print(
-            "lfsim render: interrupted; finished shards are kept, run the same command to resume",
+            "lfsim render: stopped; finished shards are kept whole, run the same command to resume",
             file=sys.stderr,
         )
-        return 130
-    except OSError as exc:
-        print(f"lfsim render: error: {exc.filename or out}: {exc.strerror or exc}", file=sys.stderr)
-        return 1
+        raise  # lfsim.errors.run_command: exit status 130 (SIGINT) or 143 (SIGTERM)
     print(
         f"lfsim render: {len(rep.rendered)} shard(s) rendered ({rep.samples} samples), "
         f"{len(rep.kept)} kept, {len(rep.replaced)} corrupt re-rendered -> {out}"
     )
     return 0
-

@@ -93,14 +93,25 @@ def test_any_sample_can_be_rendered_alone(tmp_path):
     assert shard_bytes(alone)["shard-00003.h5"] == shard_bytes(full)["shard-00003.h5"]
 
 
+def _flip_a_bit_in_raw(path, sample_id):
+    """Flip one bit inside the first stored chunk of a sample's raw image (its Fletcher-32
+    checksum then fails on reading, the metadata stay readable)."""
+    with h5py.File(path, "r") as f:
+        offset = f[f"samples/{sample_id}/raw"].id.get_chunk_info(0).byte_offset
+    with open(path, "r+b") as fh:
+        fh.seek(offset + 3)
+        b = fh.read(1)
+        fh.seek(offset + 3)
+        fh.write(bytes([b[0] ^ 0x10]))
+
+
 def test_resume_keeps_finished_shards_and_rerenders_missing_or_corrupt(tmp_path, capsys):
     out = tmp_path / "run"
     assert render(out, count=6, k=2) == 0
     before = shard_bytes(out)
     mtimes = {p.name: p.stat().st_mtime_ns for p in out.glob("shard-*")}
     (out / "shard-00001.h5").unlink()
-    with open(out / "shard-00002.h5", "r+b") as f:  # truncated, as by a crash of another tool
-        f.truncate(os.path.getsize(out / "shard-00002.h5") // 2)
+    _flip_a_bit_in_raw(out / "shard-00002.h5", 5)  # this run's shard, one sample damaged
     (out / ".shard-00000.h5.x.part").write_bytes(b"half")  # a killed run's temporary file
     capsys.readouterr()
     assert render(out, count=6, k=2) == 0
@@ -109,6 +120,25 @@ def test_resume_keeps_finished_shards_and_rerenders_missing_or_corrupt(tmp_path,
     assert shard_bytes(out) == before
     assert (out / "shard-00000.h5").stat().st_mtime_ns == mtimes["shard-00000.h5"]  # untouched
     assert not list(out.glob("*.part"))
+
+
+def test_a_truncated_shard_is_refused_and_left_alone(tmp_path, capsys):
+    """A file that cannot even be opened cannot be told from a user's own: never deleted."""
+    out = tmp_path / "run"
+    assert render(out, count=4, k=2) == 0
+    before = shard_bytes(out)
+    path = out / "shard-00001.h5"
+    with open(path, "r+b") as f:  # truncated, as by a crash of another tool
+        f.truncate(os.path.getsize(path) // 2)
+    cut = path.read_bytes()
+    capsys.readouterr()
+    assert render(out, count=4, k=2) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and "move it away" in err
+    assert path.read_bytes() == cut
+    path.rename(tmp_path / "aside.h5")
+    assert render(out, count=4, k=2) == 0
+    assert shard_bytes(out) == before
 
 
 def test_resume_with_other_settings_is_refused(tmp_path, capsys):
@@ -239,20 +269,22 @@ def test_sigterm_mid_run_leaves_only_whole_shards_and_resumes(tmp_path):
     assert list(out.glob("shard-*.h5")), "no shard was finished in time"
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
+    assert proc.returncode == 143, err
     assert "resume" in err
     assert not list(out.glob("*.part"))
     done = sorted(out.glob("shard-*.h5"))
     for f in done:
         shards.verify_shard(f)
     assert len(done) < 40
-    # running again resumes (here cut to the first 3 shards: only --count may change)
+    # running again resumes (here cut to the shards finished: only --count may change, and
+    # shards beyond a cut count are refused, see test_reliability)
     first = done[0].read_bytes()
-    proc = subprocess.run([*cmd[:7], "30", *cmd[8:]], cwd=ROOT, capture_output=True, text=True)
+    n = 10 * len(done)
+    proc = subprocess.run([*cmd[:7], str(n), *cmd[8:]], cwd=ROOT, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     assert "kept" in proc.stderr
     assert done[0].read_bytes() == first
-    for i in range(3):
+    for i in range(len(done)):
         shards.verify_shard(out / f"shard-{i:05d}.h5", expected_ids=range(10 * i, 10 * i + 10))
 
 
