@@ -129,8 +129,13 @@ def _axis_segments(cam: Camera, axis: int, u0, z, half_size) -> _Segments:
     par, loc = _ragged(q_hi - q_lo + 1)
     pix = q_lo[par] + loc
     edge = (pix - cam.pixels[axis] / 2) * cam.pixel
-    ta = (edge - sigma[par]) / beta[par]
-    tb = (edge + cam.pixel - sigma[par]) / beta[par]
+    # beta = 0: the piece lands at one sensor position whatever the aperture point (a point on
+    # the main lens's front focal plane, z = f - s_o: its light leaves the lens collimated and
+    # each microlens focuses it onto the sensor): the whole piece falls into its one pixel
+    flat = beta[par] == 0.0
+    b = np.where(flat, 1.0, beta[par])
+    ta = np.where(flat, -np.inf, (edge - sigma[par]) / b)
+    tb = np.where(flat, np.inf, (edge + cam.pixel - sigma[par]) / b)
     plo, phi_ = lo[par], hi[par]
     new_lo = np.maximum(np.minimum(ta, tb), plo)
     new_hi = np.minimum(np.maximum(ta, tb), phi_)

@@ -622,7 +622,7 @@ def estimate(cfg: Config, run: RunSettings, samples_todo: int, kept_files: list[
     c_max = run.concentration_ppm or max(cfg.particles.concentration_ppm)
     particles = c_max * particles_per_ppm(cfg)
     table = particles * 5 * 4
-    k = run.samples_per_shard
+    k = min(run.samples_per_shard, run.count)  # the samples a worker holds at once
     noisy = NoiseSpec.parse(run.noise).kind != "none"
     memory = (
         k * (image + table) * (2.0 if noisy else 1.5)
@@ -632,7 +632,7 @@ def estimate(cfg: Config, run: RunSettings, samples_todo: int, kept_files: list[
     )
     measured = [p.stat().st_size for p in kept_files if p.exists()]
     if measured:
-        per_sample = sum(measured) / (len(measured) * k)
+        per_sample = sum(measured) / (len(measured) * run.samples_per_shard)
     else:
         per_sample = _DISK_RATIO["noisy" if noisy else "none"] * image + table + 2e3
     return Estimate(memory, per_sample * samples_todo, per_sample, bool(measured))

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from lfsim import shards
+from lfsim.io import check_output, output_file
 
 
 def _files(path: Path) -> list[Path]:
@@ -21,7 +22,9 @@ def _files(path: Path) -> list[Path]:
 
 def inspect_path(path: str | Path, png: str | Path | None = None, sample: int | None = None) -> int:
     """Print a summary of each shard under ``path``; 0 if all verify, 1 if any is corrupt, 2 if
-    there is nothing to inspect."""
+    there is nothing to inspect. A ``png`` that cannot be written (a folder, one of the shards)
+    is a :class:`lfsim.errors.BadInput` before anything is read; a full disk while writing it an
+    :class:`lfsim.errors.EnvironmentFailure` naming it."""
     path = Path(path)
     if not path.exists():
         print(f"lfsim inspect: error: {path}: no such file or folder", file=sys.stderr)
@@ -30,6 +33,8 @@ def inspect_path(path: str | Path, png: str | Path | None = None, sample: int | 
     if not files:
         print(f"lfsim inspect: error: {path}: no shard-*.h5 / shard-*.exr files", file=sys.stderr)
         return 2
+    if png:
+        check_output(png, inputs=files, what="--png")  # a folder, a shard: refused up front
     bad = 0
     pictured = False
     for f in files:
@@ -80,7 +85,6 @@ def inspect_path(path: str | Path, png: str | Path | None = None, sample: int | 
 
 def save_sample_png(path: str | Path, s: shards.Sample, cfg: dict) -> None:
     """The whole raw image beside a zoom on 5 x 5 lenses around its brightest lens."""
-    from lfsim.io import atomic_output
     from lfsim.plots import pyplot
 
     plt = pyplot()
@@ -109,6 +113,8 @@ def save_sample_png(path: str | Path, s: shards.Sample, cfg: dict) -> None:
     axes[1].set_xlabel("column (px)")
     fig.colorbar(im2, ax=axes[1], fraction=0.046, label="raw")
     fig.tight_layout()
-    with atomic_output(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    try:
+        with output_file(path, what="--png") as tmp:
+            fig.savefig(tmp, format="png")
+    finally:
+        plt.close(fig)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from lfsim.io import atomic_output
+from lfsim.io import output_file
 
 
 def pyplot():
@@ -35,9 +35,11 @@ def save_psf_png(path: str | Path, psf, title: str = "") -> None:
     ax.set_ylabel("row (px)")
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
-    with atomic_output(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    try:
+        with output_file(path, what="--png") as tmp:
+            fig.savefig(tmp, format="png")
+    finally:
+        plt.close(fig)
 
 
 def save_white_png(path: str | Path, raw) -> None:
@@ -62,6 +64,8 @@ def save_white_png(path: str | Path, raw) -> None:
         ax.set_xlabel("column (px)")
         ax.set_ylabel("row (px)")
     fig.tight_layout()
-    with atomic_output(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    try:
+        with output_file(path, what="--png") as tmp:
+            fig.savefig(tmp, format="png")
+    finally:
+        plt.close(fig)

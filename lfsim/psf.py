@@ -28,7 +28,7 @@ import numpy as np
 
 from lfsim.analytic import Psf, render_image, render_psf
 from lfsim.config import Config, to_toml
-from lfsim.io import atomic_output
+from lfsim.io import hdf5_bytes, output_file, write_bytes
 from lfsim.optics import Camera
 from lfsim.render import DEFAULT_RAYS, DEFAULT_SAMPLING, SAMPLINGS
 from lfsim.settings import ConfigError
@@ -126,6 +126,23 @@ class SweepSettings:
             values = list(getattr(self, name))
             if any(v < 1 for v in values):
                 raise ConfigError(source, name, f"every value must be >= 1 (got {values})")
+        for name in ("rays", "image_rays"):
+            values = list(getattr(self, name))
+            if any(v > MAX_RAYS for v in values):
+                raise ConfigError(source, name, f"every value must be <= 2^30 (got {values})")
+        depths = list(self.depths_mm)
+        if not depths or not all(math.isfinite(z) for z in depths):
+            raise ConfigError(source, "depths_mm", f"must be finite numbers (got {depths})")
+        if not all(math.isfinite(v) for xy in self.positions.values() for v in xy):
+            raise ConfigError(source, "positions", f"must be finite (got {self.positions})")
+        if not (math.isfinite(self.image_concentration) and self.image_concentration > 0):
+            raise ConfigError(
+                source, "image_concentration", f"must be finite and > 0 (got {self.image_concentration})"
+            )
+        if not (math.isfinite(self.diameter_mm) and self.diameter_mm >= 0):
+            raise ConfigError(source, "diameter_mm", f"must be finite and >= 0 (got {self.diameter_mm})")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise ConfigError(source, "seed", f"must lie in [0, 2^63 - 1] (got {self.seed})")
         bad = [v for v in self.samplers if v not in SAMPLINGS]
         if bad or not self.samplers:
             raise ConfigError(
@@ -133,6 +150,52 @@ class SweepSettings:
                 "samplers",
                 f"choose from {', '.join(SAMPLINGS)} (got {','.join(self.samplers)!r})",
             )
+
+
+#: the largest seed (stored as an int64 attribute; the renderers use 64 bits of it)
+MAX_SEED = 2**63 - 1
+#: the most rays per particle (the ray index is a 32-bit integer; lfsim.dataset.MAX_RAYS)
+MAX_RAYS = 2**30
+
+
+def check_point(
+    cfg: Config,
+    x: float,
+    y: float,
+    z: float,
+    diameter_mm: float,
+    *,
+    flux: float = 1.0,
+    rays: int = DEFAULT_RAYS,
+    seed: int = 0,
+    source: str | None = None,
+) -> None:
+    """Raise :class:`ConfigError` naming the field (``point``, ``diameter_um``, ``flux``,
+    ``rays``, ``seed``) of a value :func:`render_point` cannot use: a coordinate that is not
+    finite, a point on or behind the main lens (z <= -s_o), a diameter outside [0, lens pitch],
+    a flux that is not finite and > 0, rays outside [1, 2^30], a seed outside [0, 2^63 - 1]."""
+    src = source or "<psf point>"
+    if not all(math.isfinite(v) for v in (x, y, z)):
+        raise ConfigError(src, "point", f"must be three finite numbers (got {x}, {y}, {z})")
+    so = Camera.from_config(cfg).object_distance
+    if not z > -so:
+        raise ConfigError(
+            src,
+            "point",
+            f"z must be > -s_o = {-so:g} mm: the particle must lie in front of the main lens "
+            f"(got {z:g})",
+        )
+    pitch_mm = cfg.mla.pitch_um / 1000.0
+    if not (math.isfinite(diameter_mm) and 0 <= diameter_mm <= pitch_mm):
+        raise ConfigError(
+            src, "diameter_um", f"must lie in [0, {cfg.mla.pitch_um:g}] (got {diameter_mm * 1000:g})"
+        )
+    if not (math.isfinite(flux) and flux > 0):
+        raise ConfigError(src, "flux", f"must be a finite number > 0 (got {flux})")
+    if not (isinstance(rays, int) and 1 <= rays <= MAX_RAYS):
+        raise ConfigError(src, "rays", f"must lie in [1, 2^30] (got {rays})")
+    if not (isinstance(seed, int) and 0 <= seed <= MAX_SEED):
+        raise ConfigError(src, "seed", f"must lie in [0, 2^63 - 1] (got {seed})")
 
 
 def render_point(
@@ -149,28 +212,63 @@ def render_point(
     seed: int = 0,
 ) -> tuple[Psf, int]:
     """One particle's PSF at (x, y, z) mm: the exact one (``renderer="analytic"``), or Mitsuba's
-    with ``rays`` rays on the exact PSF's :func:`comparison_window`.
+    with ``rays`` rays.
 
-    Returns (psf, rays per particle traced: 0 when exact or when no light reaches the sensor);
-    ``psf.stats`` are the exact tracer's (where the light goes).
+    The Mitsuba PSF is rendered on the whole sensor and cropped to its own lit pixels (not to
+    the exact PSF's window: an ideal point on a lens edge or corner lights the neighbouring
+    sub-images in one renderer and not in the other, as rounding decides). Its ``stats`` are
+    then the rendered ones: ``flux_on_sensor`` the rendered sum, ``flux_off_mla`` the exact
+    tracer's (geometry, no noise), ``flux_off_sensor`` the rest. :func:`exact_outside` says how
+    much of it lies where the exact PSF is dark.
+
+    Values are checked first (:func:`check_point`: :class:`ConfigError` naming the field).
+    Returns (psf, rays per particle traced: 0 when exact or when no light reaches the sensor).
     """
+    check_point(cfg, x, y, z, diameter_mm, flux=flux, rays=rays, seed=seed)
     cam = Camera.from_config(cfg)
     psf = render_psf(cam, x, y, z, diameter_mm, flux=flux)
     if renderer == "analytic" or not psf.image.size:
         return psf, 0
+    from lfsim.analytic import RenderStats
     from lfsim.render import render_mitsuba
     from lfsim.scene import load_scene
 
-    r0, c0, h, w = comparison_window(psf, cam)
     res = render_mitsuba(
         load_scene(cfg),
         np.array([[x, y, z, diameter_mm, flux]]),
         rays,
         seed=seed,
         sampling=sampling,
-        crop=(r0, c0, h, w),
     )
-    return Psf(res.image, r0, c0, psf.stats), rays
+    lit_rows = np.flatnonzero(res.image.any(axis=1))
+    lit_cols = np.flatnonzero(res.image.any(axis=0))
+    if lit_rows.size:
+        r0, r1, c0, c1 = lit_rows[0], lit_rows[-1] + 1, lit_cols[0], lit_cols[-1] + 1
+        image = res.image[r0:r1, c0:c1]
+    else:
+        r0 = c0 = 0
+        image = np.zeros((0, 0))
+    on = float(image.sum())
+    ex = psf.stats
+    stats = RenderStats(
+        particles=1,
+        flux_total=float(flux),
+        flux_on_sensor=on,
+        flux_off_sensor=max(0.0, float(flux) - on - ex.flux_off_mla),
+        flux_off_mla=ex.flux_off_mla,
+        evaluations=0,
+    )
+    return Psf(image, int(r0), int(c0), stats), rays
+
+
+def exact_outside(psf: Psf, exact: Psf, cam: Camera) -> float:
+    """The flux of ``psf`` that lies outside ``exact``'s lit pixels grown by ``MARGIN_PX``
+    (where the exact PSF is dark: light another renderer put into other sub-images)."""
+    if not psf.image.size:
+        return 0.0
+    img = psf.full(cam)
+    r0, c0, h, w = comparison_window(exact, cam) if exact.image.size else (0, 0, 0, 0)
+    return float(img.sum() - img[r0 : r0 + h, c0 : c0 + w].sum())
 
 
 # --------------------------------------------------------------------------------------------
@@ -199,32 +297,38 @@ def write_psf(
     flux: float,
     renderer: str,
     rays_per_particle: int,
+    what: str = "--out",
 ) -> None:
     """Write ``psf.h5`` atomically: dataset ``psf`` (float32 crop of the sensor) and attributes
-    row0, col0 (the crop's top-left pixel), the particle, where the light went (``psf.stats``)
-    and the resolved config."""
-    import h5py
-
+    row0, col0 (the crop's top-left pixel), the particle, where the light went (``psf.stats``:
+    the rendered PSF's, see :func:`render_point`) and the resolved config. Through
+    :func:`lfsim.io.write_bytes` (a folder: BadInput; a full disk: EnvironmentFailure naming
+    ``path``)."""
     x, y, z = point
     st = psf.stats
-    with atomic_output(path) as tmp, h5py.File(tmp, "w") as f:
+
+    def fill(f) -> None:
         f.create_dataset("psf", data=psf.image.astype(np.float32))
-        attrs = {
-            "row0": psf.row0,
-            "col0": psf.col0,
-            "x_mm": x,
-            "y_mm": y,
-            "depth_mm": z,
-            "diameter_um": diameter_um,
-            "flux": flux,
-            "flux_on_sensor": st.flux_on_sensor,
-            "flux_off_sensor": st.flux_off_sensor,
-            "flux_off_mla": st.flux_off_mla,
-            "renderer": renderer,
-            "rays_per_particle": rays_per_particle,
-            "config_toml": to_toml(cfg),
-        }
-        f.attrs.update(attrs)
+        f.attrs.update(
+            {
+                "row0": psf.row0,
+                "col0": psf.col0,
+                "x_mm": x,
+                "y_mm": y,
+                "depth_mm": z,
+                "diameter_um": diameter_um,
+                "flux": flux,
+                "flux_on_sensor": st.flux_on_sensor,
+                "flux_off_sensor": st.flux_off_sensor,
+                "flux_off_mla": st.flux_off_mla,
+                "renderer": renderer,
+                "rays_per_particle": rays_per_particle,
+                "config_toml": to_toml(cfg),
+            }
+        )
+
+    # in memory, then written by Python: a full disk is an EnvironmentFailure naming the file
+    write_bytes(path, hdf5_bytes(fill), what=what)
 
 
 def read_psf(path: str | Path) -> PsfFile:
@@ -411,11 +515,11 @@ COLUMNS = [
 
 def write_report(out: Path, rows: list[dict], meta: dict) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    with atomic_output(out / "report.json") as tmp:
+    with output_file(out / "report.json") as tmp:
         tmp.write_text(json.dumps(rows, indent=1, allow_nan=True))
-    with atomic_output(out / "meta.json") as tmp:
+    with output_file(out / "meta.json") as tmp:
         tmp.write_text(json.dumps(meta, indent=1))
-    with atomic_output(out / "report.csv") as tmp, open(tmp, "w", newline="") as f:
+    with output_file(out / "report.csv") as tmp, open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
         w.writeheader()
         for r in rows:
@@ -586,7 +690,9 @@ def figures(out: Path, rows: list[dict], cfg: Config, st: SweepSettings) -> list
 
 
 def _save(fig, path: Path, plt) -> Path:
-    with atomic_output(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    try:
+        with output_file(path) as tmp:
+            fig.savefig(tmp, format="png")
+    finally:
+        plt.close(fig)
     return path

@@ -42,10 +42,10 @@ import numpy as np
 
 from lfsim.config import Config, to_toml
 from lfsim.geometry import disc_rect_bilinear
-from lfsim.io import atomic_output
+from lfsim.io import hdf5_bytes, write_bytes
 from lfsim.optics import Camera
 
-__all__ = ["white_image", "write_white", "read_white", "WhiteFile"]
+__all__ = ["white_image", "white_memory_bytes", "write_white", "read_white", "WhiteFile"]
 
 
 def _axis_windows(cam: Camera, axis: int, reach_px: float):
@@ -150,6 +150,13 @@ def white_image(cam: Camera, *, lens_cell: bool = True) -> tuple[np.ndarray, flo
     return np.clip(image / scale, 0.0, 1.0).astype(np.float32), scale
 
 
+def white_memory_bytes(cam: Camera) -> float:
+    """About the memory :func:`white_image` needs (bytes): the float64 image, its clipped and
+    float32 copies, and the per-row work arrays."""
+    cols, rows = cam.pixels
+    return 4 * 8.0 * rows * cols + 64e6
+
+
 def _linear_rect_integral(a0, a1, wa0, wa1, b0, b1, wb0, wb1, R):
     """∫ over disc(R) ∩ [a0, a1] x [b0, b1] of wx(a) wy(b), each weight linear between its ends."""
     out = np.zeros(np.shape(a0))
@@ -189,16 +196,24 @@ class WhiteFile:
 
 
 def write_white(
-    path: str | Path, cfg: Config, raw: np.ndarray, scale: float, *, lens_cell: bool
+    path: str | Path,
+    cfg: Config,
+    raw: np.ndarray,
+    scale: float,
+    *,
+    lens_cell: bool,
+    what: str = "--out",
 ) -> None:
     """Write a white image of ``cfg``'s camera (:func:`white_image`'s ``raw, scale``) atomically:
     dataset ``raw`` (float32, rows x cols, gzip) at the root of an HDF5 file, with the resolved
-    config and the sub-image geometry as attributes (what ``lftrain calibrate`` reads)."""
-    import h5py
+    config and the sub-image geometry as attributes (what ``lftrain calibrate`` reads).
 
+    Through :func:`lfsim.io.write_bytes`: a folder at ``path`` is a
+    :class:`lfsim.errors.BadInput`, a full disk an :class:`lfsim.errors.EnvironmentFailure`
+    naming ``path`` (``what`` names the option in messages); nothing half-written stays."""
     cam = Camera.from_config(cfg)
 
-    with atomic_output(path) as tmp, h5py.File(tmp, "w") as f:
+    def fill(f) -> None:
         f.create_dataset(
             "raw",
             data=raw,
@@ -216,6 +231,10 @@ def write_white(
                 "subimage_diameter_px": cam.subimage_diameter / cam.pixel,
             }
         )
+
+    # built in memory, then written by Python: a full disk is an EnvironmentFailure naming the
+    # file, never an HDF5 library left with a half-written file (which crashed the process)
+    write_bytes(path, hdf5_bytes(fill), what=what)
 
 
 def read_white(path: str | Path) -> WhiteFile:

@@ -4,15 +4,33 @@ cross-check sweep (``--sweep``); the work is :mod:`lfsim.psf`'s."""
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
 from lfsim.cli.common import BadInput, read_config
+from lfsim.io import check_output
 from lfsim.settings import ConfigError
 from lfsim.units import um_to_mm
 
-#: SweepSettings field -> the option that sets it (for error messages)
-OPTION_OF_FIELD = {"rays": "--rays", "image_rays": "--image-rays", "samplers": "--sampling"}
+#: SweepSettings / check_point field -> the option that sets it (for error messages)
+OPTION_OF_FIELD = {
+    "rays": "--rays",
+    "image_rays": "--image-rays",
+    "samplers": "--sampling",
+    "depths_mm": "--depths",
+    "positions": "--positions",
+    "image_concentration": "--image-concentration",
+    "diameter_mm": "--diameter-um",
+    "seed": "--seed",
+    "point": "--point",
+    "diameter_um": "--diameter-um",
+    "flux": "--flux",
+}
+
+
+def _option_error(exc: ConfigError) -> BadInput:
+    return BadInput(f"{OPTION_OF_FIELD.get(exc.field, exc.field)}: {exc.message}")
 
 
 def point(text: str) -> tuple[float, float, float]:
@@ -107,7 +125,7 @@ def add_parser(sub) -> None:
 def _int_list(text: str, option: str) -> list[int]:
     try:
         return [int(float(v)) for v in text.split(",") if v.strip()]
-    except ValueError:
+    except (ValueError, OverflowError):  # "x", "nan", "inf"
         raise BadInput(f"{option}: expected comma-separated integers (got {text!r})") from None
 
 
@@ -123,8 +141,8 @@ def run(args: argparse.Namespace) -> int:
         raise BadInput(
             f"--diameter-um must lie in [0, {cfg.mla.pitch_um}] (got {args.diameter_um})"
         )
-    if not args.flux > 0:
-        raise BadInput(f"--flux must be > 0 (got {args.flux})")
+    if not (math.isfinite(args.flux) and args.flux > 0):
+        raise BadInput(f"--flux must be a finite number > 0 (got {args.flux})")
     if (args.point is None) == (not args.sweep):
         raise BadInput("give either --point X,Y,Z or --sweep")
     diameter_um = cfg.particles.diameter_um if args.diameter_um is None else args.diameter_um
@@ -147,6 +165,18 @@ def _point(args, cfg, diameter_um: float) -> int:
     if not sampling or sampling[0] not in SAMPLINGS:
         raise BadInput(f"--sampling: choose from {', '.join(SAMPLINGS)} (got {args.sampling!r})")
     x, y, z = args.point
+    try:
+        psfmod.check_point(
+            cfg, x, y, z, um_to_mm(diameter_um), flux=args.flux, rays=rays, seed=args.seed
+        )
+    except ConfigError as exc:
+        raise _option_error(exc) from None
+    # every output refused before anything is rendered or written
+    out = check_output(args.out, what="--out")
+    if args.png:
+        check_output(args.png, inputs=[out], what="--png")
+        if Path(args.png).resolve() == out.resolve():
+            raise BadInput(f"--png {args.png} is the --out file")
     psf, rays_used = psfmod.render_point(
         cfg,
         x,
@@ -159,8 +189,23 @@ def _point(args, cfg, diameter_um: float) -> int:
         sampling=sampling[0],
         seed=args.seed,
     )
+    if args.renderer != "analytic" and psf.image.size:
+        from lfsim.analytic import render_psf
+        from lfsim.optics import Camera
+
+        cam = Camera.from_config(cfg)
+        exact = render_psf(cam, x, y, z, um_to_mm(diameter_um), flux=args.flux)
+        outside = psfmod.exact_outside(psf, exact, cam)
+        if outside > 1e-6 * args.flux:
+            print(
+                f"lfsim: warning: {outside / args.flux:.3g} of the flux lands where the exact PSF "
+                "is dark (a point on a lens edge or corner: which sub-images take its light is "
+                "decided by rounding, differently in the two renderers); the crop and "
+                "flux_on_sensor are the rendered image's",
+                file=sys.stderr,
+            )
     psfmod.write_psf(
-        args.out,
+        out,
         psf,
         cfg,
         point=(x, y, z),
@@ -233,7 +278,7 @@ def _sweep(args, cfg, diameter_um: float) -> int:
     try:
         st.validate("<command line>")
     except ConfigError as exc:
-        raise BadInput(f"{OPTION_OF_FIELD.get(exc.field, exc.field)}: {exc.message}") from None
+        raise _option_error(exc) from None
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise BadInput(f"--out {out}: exists and is not a folder (the sweep writes a folder)")

@@ -30,14 +30,24 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from lfsim.io import check_output
     from lfsim.optics import Camera
-    from lfsim.white import white_image, write_white
+    from lfsim.sysinfo import available_memory_bytes, format_bytes
+    from lfsim.white import white_image, white_memory_bytes, write_white
 
     cfg = read_config(args.config)
-    out = Path(args.out)
-    if out.is_dir():
-        raise BadInput(f"--out {out} is a folder, not a file")
+    out = check_output(args.out, what="--out")
+    if args.png:  # both refused before anything is rendered or written
+        check_output(args.png, inputs=[out], what="--png")
+        if Path(args.png).resolve() == out.resolve():
+            raise BadInput(f"--png {args.png} is the --out file")
     cam = Camera.from_config(cfg)
+    need, avail = white_memory_bytes(cam), available_memory_bytes()
+    if avail is not None and need > avail:
+        raise BadInput(
+            f"{cfg.source}: a white image of {cam.pixels[1]} x {cam.pixels[0]} px needs about "
+            f"{format_bytes(need)} of memory, {format_bytes(avail)} are available"
+        )
     raw, scale = white_image(cam, lens_cell=not args.sharp)
     write_white(out, cfg, raw, scale, lens_cell=not args.sharp)
     if args.png:
