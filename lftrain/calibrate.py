@@ -5,6 +5,9 @@ The model is the decoder's (:class:`lftrain.decode.SubimageGrid`): per axis, the
 lens k is centred at ``centre_px + pitch_px (k - (n - 1)/2)`` in pixel-index coordinates
 (pixel (row, col) centred at (col, row)). Estimation, from a white (uniformly lit) image:
 
+0. **Is it white?** The share of lit pixels (above 10 % of the 99.9th percentile) must be at
+   least half the share the sub-image discs cover (:func:`check_white`): a particle image,
+   which lights a few per cent of the sensor, is refused with both figures.
 1. **Coarse grid, per axis.** The column (row) sums of the image are periodic with the
    sub-image pitch. The pitch is the period whose Fourier coefficient has the largest modulus,
    searched within +-5 % of the nominal pitch (a scan fine enough that the phase drifts by less
@@ -101,10 +104,9 @@ class Calibration:
 
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the calibration as JSON, atomically."""
-        from lfsim.io import atomic_output
+        from lfsim.io import write_bytes
 
-        with atomic_output(path) as tmp:
-            tmp.write_text(json.dumps(self.to_json(), indent=2) + "\n", encoding="utf-8")
+        write_bytes(path, (json.dumps(self.to_json(), indent=2) + "\n").encode("utf-8"))
 
 
 def load_calibration(path: str | os.PathLike[str]) -> SubimageGrid:
@@ -114,6 +116,10 @@ def load_calibration(path: str | os.PathLike[str]) -> SubimageGrid:
         data = json.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
         raise CalibrationError(path, "<file>", f"cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise CalibrationError(
+            path, "<file>", f"not UTF-8 text ({exc.reason} at byte {exc.start}): not a calibration"
+        ) from None
     except json.JSONDecodeError as exc:
         raise CalibrationError(path, "<json>", f"invalid JSON: {exc}") from None
     if not isinstance(data, dict):
@@ -144,7 +150,7 @@ def load_calibration(path: str | os.PathLike[str]) -> SubimageGrid:
     if isinstance(n_p, bool) or not isinstance(n_p, int):
         raise CalibrationError(path, "views_per_axis", f"must be an integer (got {n_p!r})")
     try:
-        return SubimageGrid(
+        grid = SubimageGrid(
             pitch_px=pitch,
             centre_px=centre,
             lenses=lenses,
@@ -154,6 +160,49 @@ def load_calibration(path: str | os.PathLike[str]) -> SubimageGrid:
         )
     except ValueError as exc:
         raise CalibrationError(path, "<grid>", str(exc)) from None
+    off = grid.off_sensor()
+    if off:
+        raise CalibrationError(path, "centre_px", off)
+    return grid
+
+
+#: a pixel is lit above this fraction of the image's 99.9th percentile (robust to hot pixels)
+LIT_LEVEL = 0.1
+#: a white image must light at least this share of the pixels its sub-image discs cover
+MIN_LIT_SHARE = 0.5
+
+
+def lit_fraction(image: np.ndarray) -> float:
+    """The fraction of pixels above :data:`LIT_LEVEL` of the image's 99.9th percentile."""
+    top = float(np.percentile(image, 99.9))
+    if top <= 0:
+        top = float(image.max())
+    return float(np.mean(image > LIT_LEVEL * top)) if top > 0 else 0.0
+
+
+def check_white(image: np.ndarray, nominal: SubimageGrid, source: str = "") -> float:
+    """Step 0: refuse an image that is not a white image. A white image lights the sub-image
+    disc of every lens: ``lenses * pi (d / 2)^2 / pixels`` of the sensor (78 % on the shipped
+    cameras; 83 % measured, the discs' rims included). A particle image lights a few per cent
+    (4-12 % on the tiny camera at 0.2-1 ppm), so an image lighting less than
+    :data:`MIN_LIT_SHARE` of the expected share is refused, naming both figures. Returns the
+    lit fraction."""
+    rows, cols = image.shape
+    nx, ny = nominal.lenses
+    expected = min(1.0, nx * ny * math.pi * nominal.radius_px**2 / (rows * cols))
+    lit = lit_fraction(image)
+    if lit < MIN_LIT_SHARE * expected:
+        raise CalibrationError(
+            source or None,
+            "raw",
+            f"not a white image: {100 * lit:.1f} % of the pixels are lit (above "
+            f"{100 * LIT_LEVEL:g} % of the 99.9th percentile), where a white image of this camera "
+            f"lights about {100 * expected:.0f} % (the sub-image discs of {nx} x {ny} lenses, "
+            f"{nominal.diameter_px:.1f} px across); under {100 * MIN_LIT_SHARE * expected:.0f} % "
+            "is refused. Calibrate from a uniformly lit image (python -m lfsim white, or a photo "
+            "of a diffuse white target)",
+        )
+    return lit
 
 
 # --------------------------------------------------------------------------------------------
@@ -281,6 +330,7 @@ def calibrate_white(
         )
     if not np.all(np.isfinite(white)) or float(white.max()) <= 0:
         raise CalibrationError(source or None, "raw", "white image must be finite with some light")
+    check_white(white, nominal, source)
     # 1. coarse grid from the profiles (x from column sums, y from row sums)
     pitch_x, centre_x = _coarse_axis(white.sum(axis=0), nominal.pitch_px[0], nominal.centre_px[0])
     pitch_y, centre_y = _coarse_axis(white.sum(axis=1), nominal.pitch_px[1], nominal.centre_px[1])

@@ -22,6 +22,19 @@ mapping (:func:`upgrade_v1`), exact for every checkpoint ``lftrain fit`` wrote:
 A version-1 checkpoint without ``data.decoder`` (``fit()`` called from Python) is refused: its
 view orientation is unknown, and guessing it is the silent fallback the record exists to end.
 
+**Integrity** (:func:`load_checkpoint`). Before ``torch.load`` every member of the zip
+archive is checked against the CRC-32 stored with it (:func:`verify_archive`): a flipped bit in
+a weight, which ``torch.load`` would read silently, is a :class:`CheckpointError` naming the file
+and the member. CRCs rather than a SHA-256 in the run record: they are in every checkpoint
+``torch.save`` ever wrote (version 1, version 2, the shipped models: nothing to migrate), cover
+every member (weights, optimiser state, the pickled record itself), and a hash of the state
+could not be stored inside the state it hashes. They guard against damage, not against a
+deliberate edit (the model card's ``checkpoint_sha256`` pins a shipped file). After loading,
+every floating tensor of ``model`` must be finite (:func:`check_finite`): NaN weights are
+refused, naming the tensor. A checkpoint is written in memory and then to disk
+(:func:`save_checkpoint`): a full disk fails cleanly, naming the file, and leaves the previous
+checkpoint whole.
+
 **A model folder** (``models/NAME/``, what ships with the code; :func:`export_model` writes
 one from a run): ``best.pt``, a version-2 checkpoint holding only ``model``, ``run`` and the
 training history (no optimiser or RNG state: it is for use, not for resuming), beside
@@ -60,6 +73,8 @@ __all__ = [
     "export_model",
     "check_card",
     "training_seconds",
+    "verify_archive",
+    "check_finite",
 ]
 
 #: the model card's file name in a run or model folder
@@ -92,12 +107,60 @@ def set_rng_state(s: dict) -> None:
 
 def save_checkpoint(path: str | Path, state: dict[str, Any], record: RunRecord) -> None:
     """Write ``state`` (the keys of the module docstring but ``version`` and ``run``) with the
-    run record, atomically."""
-    from lfsim.io import atomic_output
+    run record, atomically: serialised in memory, then written and flushed
+    (:func:`lfsim.io.write_bytes`), so that a full disk is an
+    :class:`lfsim.errors.EnvironmentFailure` naming ``path`` and the previous file stays whole."""
+    import io
+
+    from lfsim.io import write_bytes
 
     full = {"version": CHECKPOINT_VERSION, **state, RECORD_KEY: record.to_dict()}
-    with atomic_output(Path(path)) as tmp:
-        torch.save(full, tmp)
+    buf = io.BytesIO()
+    torch.save(full, buf)
+    write_bytes(Path(path), buf.getvalue(), what="checkpoint")
+
+
+def verify_archive(path: str | Path) -> None:
+    """Check every member of a checkpoint's zip archive (``torch.save``'s format) against the
+    CRC-32 stored beside it (:meth:`zipfile.ZipFile.testzip`): ``torch.load`` does not, so a
+    flipped bit in a weight would load silently. :class:`CheckpointError` names the file and the
+    damaged member. Costs one read of the file (~1 ms per MB)."""
+    import zipfile
+
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, ValueError, NotImplementedError) as exc:
+        raise CheckpointError(
+            f"{path}: not a readable lftrain checkpoint (not an intact zip archive, the format "
+            f"torch.save writes: {exc})"
+        ) from None
+    except OSError as exc:
+        if exc.errno is None:  # zlib/zipfile errors on damaged headers, not the machine's
+            raise CheckpointError(f"{path}: not a readable lftrain checkpoint ({exc})") from None
+        raise
+    if bad is not None:
+        raise CheckpointError(
+            f"{path}: damaged: the bytes of {bad!r} do not match the CRC-32 stored with them "
+            "(the file changed after it was written): restore it from a copy or train again"
+        )
+
+
+def check_finite(path: str | Path, state: Any, key: str = "model") -> None:
+    """Every floating tensor of a state dict finite, else :class:`CheckpointError` naming the
+    file and the tensor (a diverged run, or weights damaged before they were saved)."""
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: {key}: not a state dict (got {type(state).__name__})")
+    for name, v in state.items():
+        if not isinstance(v, torch.Tensor):
+            raise CheckpointError(f"{path}: {key}.{name}: not a tensor (got {type(v).__name__})")
+        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            n = int((~torch.isfinite(v)).sum())
+            raise CheckpointError(
+                f"{path}: {key}.{name}: {n} of {v.numel()} values are NaN or infinite (a diverged "
+                "run, or damaged weights): the network cannot be used"
+            )
 
 
 def upgrade_v1(ck: dict, path: str | Path) -> dict:
@@ -131,6 +194,9 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"{path}: no such checkpoint")
+    if path.is_dir():
+        raise CheckpointError(f"{path}: a folder, not a checkpoint file")
+    verify_archive(path)
     try:
         ck = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # noqa: BLE001 - a corrupt file is reported, never half-loaded
@@ -145,6 +211,9 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         )
     if RECORD_KEY not in ck:
         raise CheckpointError(f"{path}: {RECORD_KEY}: missing (the run record)")
+    if "model" not in ck:
+        raise CheckpointError(f"{path}: model: missing (the network's weights)")
+    check_finite(path, ck["model"])
     ck[RECORD_KEY] = RunRecord.from_dict(ck[RECORD_KEY], path)
     return ck
 
@@ -234,7 +303,7 @@ def export_model(run: str | Path, out: str | Path, card: dict[str, Any] | None =
     says) and ``out/README.md``. Returns the checkpoint's path."""
     import json
 
-    from lfsim.io import atomic_output
+    from lfsim.io import write_bytes
 
     run, out = Path(run), Path(out)
     ck = load_run_checkpoint(run)
@@ -255,10 +324,8 @@ def export_model(run: str | Path, out: str | Path, card: dict[str, Any] | None =
         "epochs": ck.get("epoch"),
         "best_val_loss": ck.get("best_val"),
     }
-    with atomic_output(out / CARD) as tmp:
-        Path(tmp).write_text(json.dumps(full, indent=1, default=float) + "\n")
-    with atomic_output(out / "README.md") as tmp:
-        Path(tmp).write_text(_card_markdown(full))
+    write_bytes(out / CARD, (json.dumps(full, indent=1, default=float) + "\n").encode("utf-8"))
+    write_bytes(out / "README.md", _card_markdown(full).encode("utf-8"))
     return path
 
 

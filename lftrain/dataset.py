@@ -72,6 +72,7 @@ __all__ = [
     "split_of",
     "split_record",
     "save_split",
+    "split_json",
     "check_split",
     "SPLITS",
     "SPLIT_FRACTIONS",
@@ -129,12 +130,17 @@ def split_record(ids: Iterable[int], seed: int = 0) -> dict[str, Any]:
     }
 
 
-def save_split(path: str | os.PathLike[str], record: dict[str, Any]) -> None:
-    """Write a split record as JSON, atomically."""
-    from lfsim.io import atomic_output
+def split_json(record: dict[str, Any]) -> str:
+    """A split record as the text :func:`save_split` writes."""
+    return json.dumps(record) + "\n"
 
-    with atomic_output(path) as tmp:
-        tmp.write_text(json.dumps(record) + "\n", encoding="utf-8")
+
+def save_split(path: str | os.PathLike[str], record: dict[str, Any]) -> None:
+    """Write a split record as JSON, atomically (:func:`lfsim.io.write_bytes`: a full disk is
+    an :class:`lfsim.errors.EnvironmentFailure` naming the file)."""
+    from lfsim.io import write_bytes
+
+    write_bytes(path, split_json(record).encode("utf-8"))
 
 
 def check_split(path: str | os.PathLike[str], seed: int) -> dict[str, Any]:
@@ -142,7 +148,7 @@ def check_split(path: str | os.PathLike[str], seed: int) -> dict[str, Any]:
     path = Path(path)
     try:
         rec = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, ValueError) as exc:  # ValueError: invalid JSON, or not UTF-8 text
         raise InputError(path, "<file>", f"cannot read the split: {exc}") from None
     if not isinstance(rec, dict) or rec.get("rule") != SPLIT_RULE:
         raise InputError(path, "rule", f"not a split of this rule ({SPLIT_RULE!r})")

@@ -155,6 +155,27 @@ class SubimageGrid:
             )
         set_(self, "views_per_axis", int(n_p))
 
+    def off_sensor(self, crop: Crop | None = None) -> str | None:
+        """Why the sub-image centres of the lenses of ``crop`` (default: every lens) are not
+        all on the sensor (-0.5 ... pixels - 0.5 px per axis), or None when they are. A grid
+        used to decode must pass (its views would read zeros); a nominal grid that only starts
+        a calibration need not."""
+        for axis in (0, 1):
+            c = self.centres_px(axis)
+            if crop is not None:
+                start, count = crop[axis]
+                c = c[start : start + count]
+            lo, hi = float(c[0]), float(c[-1])
+            n = self.pixels[axis]
+            if lo < -0.5 or hi > n - 0.5:
+                return (
+                    f"the sub-image centres along {'xy'[axis]} run from {lo:.2f} to {hi:.2f} px, "
+                    f"off the sensor's {n} pixels (-0.5 ... {n - 0.5}): centre_px "
+                    f"{self.centre_px[axis]:g}, pitch_px {self.pitch_px[axis]:g} and "
+                    f"{self.lenses[axis]} lenses do not describe this sensor"
+                )
+        return None
+
     @classmethod
     def from_camera(cls, cam: Camera) -> SubimageGrid:
         """The grid the optics predict (``docs/conventions.md``, "Grids and pixel centres")."""
@@ -344,6 +365,9 @@ class Decoder:
                     f"crop along {'xy'[axis]} ({start}, {count}) does not fit {grid.lenses[axis]} lenses"
                 )
         self.crop: Crop = crop  # type: ignore[assignment]
+        off = grid.off_sensor(self.crop)
+        if off:
+            raise ValueError(f"the decoded lenses' {off[4:]}")
         n_p = grid.views_per_axis
         offsets = np.arange(n_p) - (n_p - 1) / 2
         uv_all = view_offsets(n_p)
@@ -398,6 +422,10 @@ class Decoder:
         Returns:
             (V, ny, nx) float32 sub-aperture images: ``out[v, r, c]`` is view ``uv[v]`` of lens
             (``lens_x[c]``, ``lens_y[r]``).
+
+        Raises:
+            ValueError: a raw image of another shape, or with NaN/Inf where the decoder reads
+            (:meth:`torch` does not check: a device sync per batch).
         """
         raw = np.asarray(raw)
         if raw.ndim != 2:
@@ -407,6 +435,9 @@ class Decoder:
         n_p = self.grid.views_per_axis
         ny, nx = len(self.lens_y), len(self.lens_x)
         block = raw[ay.lo : ay.hi + 1, ax.lo : ax.hi + 1].astype(np.float32, copy=False)
+        if not np.isfinite(block).all():  # ~2.5 ms at paper scale: NaN views would pass silently
+            n = int((~np.isfinite(block)).sum())
+            raise ValueError(f"the raw image has {n} NaN or infinite pixels where the decoder reads")
         bilinear = self.interpolation == "bilinear"
         # columns first, (rows used, n_p * nx) view-major (jx, kx), in blocks of rows that stay
         # in cache (np.take with out= and mode="clip" writes in place; the indices are in range)
@@ -525,13 +556,14 @@ def save_views(
     ``uv`` (V x 2, px), ``aperture_mm`` (:func:`view_aperture_points`), ``lens_x``, ``lens_y``;
     attributes: the decoder's grid (``pitch_px``, ``centre_px``, ``views_per_axis``), its
     settings (``views_selection``, ``orientation``, ``interpolation``), ``layout`` and ``attrs``
-    (e.g. ``input``, ``config_toml``, ``grid``, ``calibration``)."""
-    import h5py
-
-    from lfsim.io import atomic_output
+    (e.g. ``input``, ``config_toml``, ``grid``, ``calibration``). Built in memory, then
+    written atomically (:func:`lfsim.io.write_bytes`): a full disk is an
+    :class:`lfsim.errors.EnvironmentFailure` naming ``path``, nothing half-written."""
+    from lfsim.io import hdf5_bytes, write_bytes
 
     g = decoder.grid
-    with atomic_output(path) as tmp, h5py.File(tmp, "w") as f:
+
+    def fill(f) -> None:
         f.create_dataset(
             "views", data=views, chunks=(1, *views.shape[1:]), compression="gzip",
             compression_opts=4,
@@ -552,6 +584,8 @@ def save_views(
                 "layout": VIEWS_LAYOUT,
             }
         )
+
+    write_bytes(path, hdf5_bytes(fill))
 
 
 # --------------------------------------------------------------------------------------------

@@ -6,6 +6,26 @@ and the run record (:class:`lftrain.run.RunRecord`: camera, decoder, target mode
 network, these settings), which the training dataset fills (``train_ds.run_record``), so a run
 describes itself. DDP helpers: :mod:`lftrain.distributed`; the curve: :mod:`lftrain.plots`.
 
+Learning rate. Epoch e (0-based) of a run of E epochs trains at the cosine
+``lr_min + (lr - lr_min) (1 + cos(pi e / E)) / 2`` (:func:`cosine_lr`, paper 3.4: cosine
+annealing), a function of (e, E) only, set at the start of every epoch.
+
+Resume (``resume=True``) continues ``out/last.pt`` after its last finished epoch. The settings
+of the call must be the ones the checkpoint records (``ck["run"].fit``), except those that change
+how the work is done but not what is computed, which are applied and recorded:
+
+* ``epochs``: the schedule is re-planned for the new total: the remaining epochs train at
+  :func:`cosine_lr` over the new E, continuing from the current epoch (the lr an uninterrupted
+  run of E epochs would use there); every plan is kept in the checkpoint (``schedule``:
+  ``[{"from_epoch": 0, "epochs": 1}, {"from_epoch": 1, "epochs": 2}]``) and said in the log;
+* ``workers`` (DataLoader processes) and ``micro_batch`` (gradient accumulation: the same
+  gradient up to rounding);
+* the data folder's path (a moved folder; the camera, decoder, target and split must match).
+
+Any other change (lr, lr_min, batch_size, alpha, seed, augment, amp, the target, the network,
+the camera, the decoder, ...) is refused before anything is trained, naming every changed field
+with both values (:class:`FitError`): a checkpoint never records a setting it did not train with.
+
 Determinism. The order of training samples in epoch e comes from ``torch.Generator`` seeded with
 (seed, e) and the augmentation noise from (seed, epoch, sample) in the dataset, so an epoch does
 not depend on what ran before it; a resumed run restarts at the epoch after its last checkpoint
@@ -14,6 +34,7 @@ and, on the CPU, ends with the same weights as an uninterrupted run (tested).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -36,6 +57,56 @@ from lftrain.settings import FitConfig
 
 class FitError(Exception):
     """Bad training input; the message names the file or option."""
+
+
+#: the fit settings a resumed run may change (module docstring): they change how the work is
+#: done, not what is computed; ``epochs`` re-plans the schedule
+RESUMABLE_CHANGES = ("epochs", "workers", "micro_batch")
+
+
+def cosine_lr(cfg: FitConfig, epoch: int, epochs: int | None = None) -> float:
+    """The learning rate of epoch ``epoch`` (0-based) of a run of ``epochs`` (default
+    ``cfg.epochs``): cosine annealing from ``cfg.lr`` at epoch 0 towards ``cfg.lr_min`` (reached
+    after the last epoch), ``lr_min + (lr - lr_min) (1 + cos(pi e / E)) / 2``."""
+    total = cfg.epochs if epochs is None else epochs
+    return cfg.lr_min + (cfg.lr - cfg.lr_min) * (1.0 + math.cos(math.pi * epoch / total)) / 2.0
+
+
+def _device(device: str | None) -> torch.device:
+    if device is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError, TypeError):
+        raise FitError(f"--device {device}: not a torch device (cpu, cuda, cuda:1 ...)") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise FitError(f"--device {device}: no CUDA device is available here")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise FitError(
+                f"--device {device}: there are {torch.cuda.device_count()} CUDA devices here"
+            )
+    elif dev.type not in ("cpu", "mps"):
+        raise FitError(f"--device {device}: lftrain trains on cpu or cuda (got {dev.type})")
+    return dev
+
+
+def _changed_settings(path: Path, old, new) -> list[str]:
+    """What a resume changes in the run record (RunRecord ``old`` -> ``new``) that it may not:
+    ``FIELD: RECORDED -> NOW`` strings (module docstring)."""
+    import dataclasses
+
+    out = []
+    of, nf = dataclasses.asdict(old.fit), dataclasses.asdict(new.fit)
+    for k in of:
+        if k not in RESUMABLE_CHANGES and of[k] != nf.get(k):
+            out.append(f"{k}: {of[k]!r} -> {nf.get(k)!r}")
+    for k in ("decoder", "target", "split"):
+        if getattr(old, k) != getattr(new, k):
+            out.append(f"{k}: {getattr(old, k)} -> {getattr(new, k)}")
+    if old.config != new.config:
+        out.append(f"camera: {old.config.name or '?'!r} -> {new.config.name or '?'!r} (camera_toml differs)")
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -132,16 +203,21 @@ def fit(
     progress: bool = True,
     log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
     stop_after: int | None = None,
+    side_files: dict[str, str] | None = None,
 ) -> FitResult:
     """Train on ``train_ds`` (indexed by (epoch, i); items: dict with ``views`` (V, H, W),
     ``target`` (K, fH, fW), ``concentration_ppm``; None for a skipped sample),
     validate on ``val_ds`` every epoch, write ``out/{last,best}.pt``, ``log.csv``, ``curve.png``.
     ``train_ds.run_record(cfg, model_config)`` gives the run record
     (:meth:`lftrain.dataset.ShardDataset.run_record`) written into every checkpoint.
-    ``stop_after``: stop after that many epochs of this call (an interruption, for tests)."""
+    ``stop_after``: stop after that many epochs of this call (an interruption, for tests).
+    ``side_files``: name -> text of files written into ``out`` with the first checkpoint of
+    the call (the CLI's ``split.json``), like ``fit.json``: a call that fails before its first
+    checkpoint writes nothing (and removes ``out`` if it made it and left it empty)."""
     out = Path(out)
+    cfg.validate("fit settings")  # a FitConfig built by hand, or changed with object.__setattr__
+    dev = _device(device)
     dist = init_dist()
-    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     if dev.type == "cuda" and dist.world > 1:
         dev = torch.device("cuda", dist.local_rank)
     torch.manual_seed(cfg.seed)
@@ -161,9 +237,9 @@ def fit(
     if dev.type == "cuda":
         model = model.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs, eta_min=cfg.lr_min)
     start_epoch, step, best_val = 0, 0, math.inf
     history: list[dict] = []
+    schedule = [{"from_epoch": 0, "epochs": cfg.epochs}]
     if resume:
         path = out / "last.pt"
         ck = load_checkpoint(path, dev)
@@ -172,141 +248,222 @@ def fit(
                 f"{path}: the checkpoint's model {ck['run'].model.config()} differs from "
                 f"{model.config()}"
             )
+        changed = _changed_settings(path, ck["run"], record)
+        if changed:
+            raise FitError(
+                f"--resume {path}: the run was trained with other settings than these, and a "
+                f"checkpoint records what it trained with: {'; '.join(changed)} (recorded -> "
+                f"now). Resume with the recorded settings, or start a new run in another --out"
+            )
+        start_epoch, step, best_val = int(ck["epoch"]), int(ck["step"]), float(ck["best_val"])
+        if start_epoch > cfg.epochs:
+            raise FitError(
+                f"--epochs {cfg.epochs}: {path} has finished {start_epoch} epochs already"
+            )
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
-        sched.load_state_dict(ck["scheduler"])
-        start_epoch, step, best_val = int(ck["epoch"]), int(ck["step"]), float(ck["best_val"])
         history = list(ck.get("history", []))
+        old_epochs = ck["run"].fit.epochs
+        schedule = list(ck.get("schedule") or [{"from_epoch": 0, "epochs": old_epochs}])
         set_rng_state(ck["rng"])
         log(f"lftrain fit: resuming {path} after epoch {start_epoch}")
+        if old_epochs != cfg.epochs and start_epoch < cfg.epochs:
+            schedule.append({"from_epoch": start_epoch, "epochs": cfg.epochs})
+            log(
+                f"lftrain fit: epochs {old_epochs} -> {cfg.epochs}: the cosine schedule is "
+                f"re-planned over {cfg.epochs} epochs from epoch {start_epoch + 1} (lr "
+                f"{cosine_lr(cfg, start_epoch):.3g}; it was {cosine_lr(cfg, start_epoch, old_epochs):.3g})"
+            )
+        for k in RESUMABLE_CHANGES[1:]:
+            if getattr(ck["run"].fit, k) != getattr(cfg, k):
+                log(f"lftrain fit: {k} {getattr(ck['run'].fit, k)} -> {getattr(cfg, k)} (recorded)")
+        if ck["run"].data != record.data:
+            log(f"lftrain fit: data {ck['run'].data} -> {record.data} (recorded)")
     elif (out / "last.pt").exists():
         raise FitError(
             f"--out {out}: holds a run already (last.pt); use --resume or another folder"
         )
+    if not len(val_ds):
+        log(
+            "lftrain fit: no validation samples: best.pt is the last epoch's checkpoint "
+            "(nothing to choose it by)"
+        )
+    fit_json = json.dumps(
+        {
+            "run": record.to_dict(),
+            "parameters": parameter_count(model),
+            "samples": {"train": len(train_ds), "val": len(val_ds)},
+        },
+        indent=1,
+    )
+    made = dist.main and not out.exists()
     if dist.main:
-        out.mkdir(parents=True, exist_ok=True)
+        _check_writable(out)
         n_par = parameter_count(model)
         log(
             f"lftrain fit: LF-DNN {model.config()}: {n_par:,} parameters, {model_size_mb(model):.1f} MB; "
             f"{len(train_ds)} training and {len(val_ds)} validation samples on {dev}"
         )
-        (out / "fit.json").write_text(
-            json.dumps(
-                {
-                    "run": record.to_dict(),
-                    "parameters": n_par,
-                    "samples": {"train": len(train_ds), "val": len(val_ds)},
-                },
-                indent=1,
+    written = False  # a checkpoint of this call is on disk (then fit.json and side files too)
+    try:
+        ddp_model = model
+        if dist.world > 1:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+
+            ddp_model = DDP(model, device_ids=[dist.local_rank] if dev.type == "cuda" else None)
+
+        micro = cfg.micro_batch or cfg.batch_size
+        loss_fn = loss_of(cfg)
+        n_train = (
+            len(train_ds) if not cfg.max_train_samples else min(len(train_ds), cfg.max_train_samples)
+        )
+        bar = None
+        if progress and dist.main:
+            from tqdm import tqdm
+
+            bar = tqdm(
+                total=(cfg.epochs - start_epoch) * n_train,
+                unit="sample",
+                desc="fit",
+                dynamic_ncols=True,
+                file=sys.stderr,
             )
-        )
-    ddp_model = model
-    if dist.world > 1:
-        from torch.nn.parallel import DistributedDataParallel as DDP
-
-        ddp_model = DDP(model, device_ids=[dist.local_rank] if dev.type == "cuda" else None)
-
-    micro = cfg.micro_batch or cfg.batch_size
-    loss_fn = loss_of(cfg)
-    n_train = (
-        len(train_ds) if not cfg.max_train_samples else min(len(train_ds), cfg.max_train_samples)
-    )
-    bar = None
-    if progress and dist.main:
-        from tqdm import tqdm
-
-        bar = tqdm(
-            total=(cfg.epochs - start_epoch) * n_train,
-            unit="sample",
-            desc="fit",
-            dynamic_ncols=True,
-            file=sys.stderr,
-        )
-    last_epoch = cfg.epochs if stop_after is None else min(cfg.epochs, start_epoch + stop_after)
-    for epoch in range(start_epoch, last_epoch):
-        t0 = time.perf_counter()
-        ddp_model.train()
-        if hasattr(train_ds, "set_epoch"):
-            train_ds.set_epoch(epoch)
-        gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
-        run_loss, seen = 0.0, 0
-        # fresh data every epoch (lftrain.synthetic) needs no shuffling, and keeps its order
-        shuffle = getattr(train_ds, "shuffle", True)
-        batches = rank_batches(n_train, cfg.batch_size, gen, dist, shuffle)
-        # micro-batches in order, each tagged with the size of its batch and whether it ends it
-        parts, tags = [], []
-        for batch in batches:
-            for j in range(0, len(batch), micro):
-                parts.append([(epoch, i) for i in batch[j : j + micro]])
-                tags.append((len(batch), j + micro >= len(batch)))
-        opt.zero_grad(set_to_none=True)
-        for b, (size, last) in zip(_loader(train_ds, parts, cfg.workers), tags, strict=True):
-            if b is not None:
-                x, y, c = _to(b, dev)
-                with _autocast(dev, cfg.amp):
-                    out_ = ddp_model(x)
-                loss = loss_fn(out_, y, c) * (len(c) / size)
-                loss.backward()
-                run_loss += float(loss.detach()) * size
-                seen += len(c)
-                if bar:
-                    bar.update(len(c) * dist.world)
-            if last:
-                opt.step()
-                opt.zero_grad(set_to_none=True)
-                step += 1
-        sched.step()
-        val = (
-            evaluate(model, val_ds, dev, micro, cfg.amp, loss_fn=loss_fn)
-            if len(val_ds)
-            else {"loss": float("nan"), "q": float("nan")}
-        )
-        row = {
-            "epoch": epoch + 1,
-            "step": step,
-            "lr": opt.param_groups[0]["lr"],
-            "train_loss": run_loss / max(1, seen),
-            "val_loss": val["loss"],
-            "val_q": val["q"],
-            "seconds": time.perf_counter() - t0,
-        }
-        history.append(row)
-        if dist.main:
-            is_best = val["loss"] < best_val
-            best_val = min(best_val, val["loss"]) if math.isfinite(val["loss"]) else best_val
-            state = {
-                "model": model.state_dict(),
-                "optimizer": opt.state_dict(),
-                "scheduler": sched.state_dict(),
+        last_epoch = cfg.epochs if stop_after is None else min(cfg.epochs, start_epoch + stop_after)
+        for epoch in range(start_epoch, last_epoch):
+            t0 = time.perf_counter()
+            lr = cosine_lr(cfg, epoch)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            ddp_model.train()
+            if hasattr(train_ds, "set_epoch"):
+                train_ds.set_epoch(epoch)
+            gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
+            run_loss, seen, steps_now = 0.0, 0, 0
+            # fresh data every epoch (lftrain.synthetic) needs no shuffling, and keeps its order
+            shuffle = getattr(train_ds, "shuffle", True)
+            batches = rank_batches(n_train, cfg.batch_size, gen, dist, shuffle)
+            # micro-batches in order, each tagged with the size of its batch and whether it ends it
+            parts, tags = [], []
+            for batch in batches:
+                for j in range(0, len(batch), micro):
+                    parts.append([(epoch, i) for i in batch[j : j + micro]])
+                    tags.append((len(batch), j + micro >= len(batch)))
+            opt.zero_grad(set_to_none=True)
+            for b, (size, last) in zip(_loader(train_ds, parts, cfg.workers), tags, strict=True):
+                if b is not None:
+                    x, y, c = _to(b, dev)
+                    with _autocast(dev, cfg.amp):
+                        out_ = ddp_model(x)
+                    loss = loss_fn(out_, y, c) * (len(c) / size)
+                    value = float(loss.detach())
+                    if not math.isfinite(value):
+                        raise FitError(
+                            f"epoch {epoch + 1}, step {step + 1}: the training loss is {value} (lr "
+                            f"{lr:.3g}): the run diverged, or a sample holds NaN/Inf; nothing of "
+                            f"this epoch is saved"
+                            + (f" ({out / 'last.pt'} holds epoch {epoch})" if epoch else "")
+                        )
+                    loss.backward()
+                    run_loss += value * size
+                    seen += len(c)
+                    if bar:
+                        bar.update(len(c) * dist.world)
+                if last:
+                    opt.step()
+                    opt.zero_grad(set_to_none=True)
+                    step += 1
+                    steps_now += 1
+            if steps_now == 0:
+                raise FitError(
+                    f"epoch {epoch + 1}: no optimiser step ({n_train} training samples, batch "
+                    f"{cfg.batch_size}): every sample was skipped"
+                )
+            val = (
+                evaluate(model, val_ds, dev, micro, cfg.amp, loss_fn=loss_fn)
+                if len(val_ds)
+                else {"loss": float("nan"), "q": float("nan")}
+            )
+            row = {
                 "epoch": epoch + 1,
                 "step": step,
-                "best_val": best_val,
-                "rng": rng_state(),
-                "history": history,
+                "lr": lr,
+                "train_loss": run_loss / max(1, seen),
+                "val_loss": val["loss"],
+                "val_q": val["q"],
+                "seconds": time.perf_counter() - t0,
             }
-            save_checkpoint(out / "last.pt", state, record)
-            if is_best:
-                save_checkpoint(out / "best.pt", state, record)
-            _write_log(out, history)
-            if bar:
-                bar.set_postfix(loss=f"{row['train_loss']:.4f}", val_q=f"{row['val_q']:.3f}")
-            else:
-                log(
-                    f"epoch {epoch + 1}: train {row['train_loss']:.4f}, val {row['val_loss']:.4f}, Q {row['val_q']:.3f}"
-                )
-    if bar:
-        bar.close()
-    if dist.main:
-        _tensorboard(out, history)
-        save_training_curve(out / "curve.png", history)
+            history.append(row)
+            if dist.main:
+                # no validation samples: nothing to choose by, best.pt is the last epoch (said above)
+                is_best = val["loss"] < best_val or not len(val_ds)
+                best_val = min(best_val, val["loss"]) if math.isfinite(val["loss"]) else best_val
+                state = {
+                    "model": model.state_dict(),
+                    "optimizer": opt.state_dict(),
+                    "scheduler": {"rule": "cosine", "epochs": cfg.epochs, "lr": cfg.lr,
+                                  "lr_min": cfg.lr_min, "next_epoch": epoch + 1},
+                    "schedule": schedule,
+                    "epoch": epoch + 1,
+                    "step": step,
+                    "best_val": best_val,
+                    "rng": rng_state(),
+                    "history": history,
+                }  # fmt: skip
+                save_checkpoint(out / "last.pt", state, record)
+                if is_best:
+                    save_checkpoint(out / "best.pt", state, record)
+                if not written:
+                    _write_text(out / "fit.json", fit_json)
+                    for name, text in (side_files or {}).items():
+                        _write_text(out / name, text)
+                    written = True
+                _write_log(out, history)
+                if bar:
+                    bar.set_postfix(loss=f"{row['train_loss']:.4f}", val_q=f"{row['val_q']:.3f}")
+                else:
+                    log(
+                        f"epoch {epoch + 1}: train {row['train_loss']:.4f}, val {row['val_loss']:.4f}, Q {row['val_q']:.3f}"
+                    )
+        if bar:
+            bar.close()
+        if dist.main:
+            _tensorboard(out, history)
+            save_training_curve(out / "curve.png", history)
+    except BaseException:
+        if made and not written:  # nothing finished: leave no folder behind
+            with contextlib.suppress(OSError):
+                out.rmdir()  # only when empty
+        raise
     close_dist(dist)
     return FitResult(cfg.epochs, best_val, history)
 
 
-def _write_log(out: Path, history: list[dict]) -> None:
-    from lfsim.io import atomic_output
+def _check_writable(out: Path) -> None:
+    """Make ``out`` and write a probe file into it before any training, so that a read-only or
+    missing folder is an :class:`lfsim.errors.EnvironmentFailure` naming it at once, not after
+    the first epoch."""
+    import tempfile
 
-    with atomic_output(out / "log.csv") as tmp, open(tmp, "w", newline="") as f:
+    from lfsim.errors import environment_failure
+
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out):
+            pass
+    except OSError as exc:
+        raise environment_failure(exc, out) from None
+
+
+def _write_text(path: Path, text: str) -> None:
+    from lfsim.io import write_bytes
+
+    write_bytes(path, text.encode("utf-8"), what="fit output")
+
+
+def _write_log(out: Path, history: list[dict]) -> None:
+    from lfsim.io import output_file
+
+    with output_file(out / "log.csv", what="fit log") as tmp, open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(history[0]))
         w.writeheader()
         w.writerows(history)

@@ -230,9 +230,12 @@ class MartOperator:
         s = settings
         w = self.weights
         full = np.asarray(image)
-        if full.shape == w.sensor and (not np.all(np.isfinite(full)) or (full < 0).any()):
-            raise ValueError("image must be finite and non-negative")
-        I_np = w.rows_of(full)
+        I_np = w.rows_of(full)  # ValueError for another sensor's image
+        if not np.all(np.isfinite(full)):
+            n = int((~np.isfinite(full)).sum())
+            raise ValueError(f"the image has {n} NaN or infinite pixels: MART needs a finite image")
+        if (full < 0).any():
+            raise ValueError(f"the image has negative pixels (down to {float(full.min()):g}): MART needs I >= 0")
         seconds = {"pre_recognition": 0.0, "init": 0.0, "iterations": 0.0}
         nz, ny, nx = w.grid_shape
         cz, cy, cx = w.coarse_shape

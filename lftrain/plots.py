@@ -6,7 +6,7 @@ import os
 
 import numpy as np
 
-from lfsim.io import atomic_output
+from lfsim.io import output_file
 
 __all__ = ["save_montage", "save_training_curve"]
 
@@ -52,9 +52,11 @@ def save_montage(
         fontsize=8,
     )
     fig.tight_layout()
-    with atomic_output(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    try:
+        with output_file(path, what="--png") as tmp:
+            fig.savefig(tmp, format="png")
+    finally:
+        plt.close(fig)
 
 
 def save_training_curve(path: str | os.PathLike[str], history: list[dict]) -> None:
@@ -78,6 +80,8 @@ def save_training_curve(path: str | os.PathLike[str], history: list[dict]) -> No
     for ax in (a, b):
         ax.grid(True, alpha=0.3)
     fig.tight_layout()
-    with atomic_output(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    try:
+        with output_file(path, what="curve") as tmp:
+            fig.savefig(tmp, format="png")
+    finally:
+        plt.close(fig)

@@ -63,6 +63,9 @@ class LFDNNReconstructor:
                 f"the raw image is {raw.shape[0]} x {raw.shape[1]}, "
                 f"the run's camera {self.sensor[0]} x {self.sensor[1]}"
             )
+        if not np.all(np.isfinite(raw)):
+            n = int((~np.isfinite(raw)).sum())
+            raise ValueError(f"the raw image has {n} NaN or infinite pixels (a damaged image)")
         dev = self.device
         t0 = time.perf_counter()
         views = self.decoder(
@@ -89,11 +92,13 @@ def reconstruct(
 
 
 def write_volume(path: str | Path, rec: Reconstruction, meta: dict) -> None:
-    import h5py
+    """Write VOLUME.h5 (dataset ``volume``, attributes ``origin_mm``, ``spacing_mm``, ...). The
+    file is built in memory and written atomically (:func:`lfsim.io.write_bytes`): a full disk
+    is an :class:`lfsim.errors.EnvironmentFailure` naming ``path``, nothing half-written (h5py
+    writing straight to a full disk crashed the process)."""
+    from lfsim.io import hdf5_bytes, write_bytes
 
-    from lfsim.io import atomic_output
-
-    with atomic_output(path) as tmp, h5py.File(tmp, "w") as f:
+    def fill(f) -> None:
         f.create_dataset("volume", data=rec.volume, compression="gzip", compression_opts=4)
         f.attrs.update(
             {
@@ -105,3 +110,5 @@ def write_volume(path: str | Path, rec: Reconstruction, meta: dict) -> None:
                 **meta,
             }
         )
+
+    write_bytes(path, hdf5_bytes(fill))

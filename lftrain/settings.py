@@ -39,6 +39,34 @@ DataSource = Literal["shards", "analytic"]
 
 TABLES = ("model", "train", "target", "data")
 
+#: the largest learning rate accepted: Adam's step is ~lr per weight, and above 1 a step moves a
+#: weight of this network (|w| ~ 0.1) by more than ten times its size (the run diverges)
+MAX_LR = 1.0
+#: seeds: numpy's SeedSequence and the split need 0 <= seed < 2^32
+MAX_SEED = 2**32
+
+
+def _integer(source, field_path: str, value: Any, lo: int, hi: int | None = None) -> None:
+    """``value`` is an int (not a bool) in [lo, hi) (hi None: no bound), else ConfigError."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(source, field_path, f"must be an integer (got {value!r})")
+    if value < lo or (hi is not None and value >= hi):
+        bound = f">= {lo}" if hi is None else f"in [{lo}, {hi})"
+        raise ConfigError(source, field_path, f"must be {bound} (got {value})")
+
+
+def _number(
+    source, field_path: str, value: Any, lo: float, hi: float = math.inf, *, lo_open: bool = False
+) -> None:
+    """``value`` is a finite real number in [lo, hi] ((lo, hi] with ``lo_open``), else ConfigError."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(source, field_path, f"must be a number (got {value!r})")
+    if not math.isfinite(value):
+        raise ConfigError(source, field_path, f"must be finite (got {value!r})")
+    if (value <= lo if lo_open else value < lo) or value > hi:
+        left = "(" if lo_open else "["
+        raise ConfigError(source, field_path, f"must lie in {left}{lo:g}, {hi:g}] (got {value!r})")
+
 
 @dataclass(frozen=True)
 class ModelSettings:
@@ -58,13 +86,15 @@ class ModelSettings:
         )
 
     def validate(self, source: str | Path | None) -> None:
-        if self.width < 0:
-            raise ConfigError(source, "model.width", f"must be >= 0 (got {self.width})")
+        if not isinstance(self.preset, str) or self.preset not in typing.get_args(Preset):
+            raise ConfigError(
+                source, "model.preset",
+                f"must be one of {', '.join(typing.get_args(Preset))} (got {self.preset!r})",
+            )  # fmt: skip
+        # 4096 channels: 16x the paper's 256, far beyond any memory the network would fit in
+        _integer(source, "model.width", self.width, 0, 4097)
         for name in ("enc_blocks", "dec_blocks"):
-            if getattr(self, name) < -1:
-                raise ConfigError(
-                    source, f"model.{name}", f"must be >= 0, or -1 (got {getattr(self, name)})"
-                )
+            _integer(source, f"model.{name}", getattr(self, name), -1, 65)
 
 
 @dataclass(frozen=True)
@@ -89,26 +119,23 @@ class TrainSettings:
     nonzero_weight: float = 0.0
 
     def validate(self, source: str | Path | None) -> None:
-        for name in ("nonzero_threshold", "nonzero_weight"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ConfigError(source, f"train.{name}", f"must be >= 0 (got {v})")
+        """Every field finite and in range; errors name the field (``train.lr``) and ``source``."""
+        for name in ("epochs", "batch_size"):
+            _integer(source, f"train.{name}", getattr(self, name), 1)
+        for name in ("micro_batch", "workers", "max_train_samples"):
+            _integer(source, f"train.{name}", getattr(self, name), 0)
+        _integer(source, "train.seed", self.seed, 0, MAX_SEED)
+        _number(source, "train.lr", self.lr, 0.0, MAX_LR, lo_open=True)
+        _number(source, "train.lr_min", self.lr_min, 0.0, self.lr)
+        _number(source, "train.alpha", self.alpha, 0.0)
+        _number(source, "train.nonzero_threshold", self.nonzero_threshold, 0.0)
         if self.nonzero_threshold >= 1:
             raise ConfigError(
                 source, "train.nonzero_threshold", f"must be < 1 (got {self.nonzero_threshold})"
             )
-        for name in ("epochs", "batch_size"):
-            if getattr(self, name) < 1:
-                raise ConfigError(
-                    source, f"train.{name}", f"must be >= 1 (got {getattr(self, name)})"
-                )
-        if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise ConfigError(source, "train.lr", f"must be > 0 (got {self.lr})")
-        for name in ("micro_batch", "workers", "max_train_samples"):
-            if getattr(self, name) < 0:
-                raise ConfigError(
-                    source, f"train.{name}", f"must be >= 0 (got {getattr(self, name)})"
-                )
+        _number(source, "train.nonzero_weight", self.nonzero_weight, 0.0)
+        if not isinstance(self.augment, bool):
+            raise ConfigError(source, "train.augment", f"must be true or false (got {self.augment!r})")
         if self.amp not in typing.get_args(Amp):
             raise ConfigError(source, "train.amp", f"must be auto, off or bf16 (got {self.amp!r})")
 
@@ -127,10 +154,13 @@ class DataSettings:
     symmetries: int = 1
 
     def validate(self, source: str | Path | None) -> None:
+        if self.source not in typing.get_args(DataSource):
+            raise ConfigError(source, "data.source", f"must be shards or analytic (got {self.source!r})")
+        if not isinstance(self.camera, str):
+            raise ConfigError(source, "data.camera", f"must be a string (got {self.camera!r})")
         for name in ("samples_per_epoch", "val_samples"):
-            if getattr(self, name) < 1:
-                raise ConfigError(source, f"data.{name}", f"must be >= 1 (got {getattr(self, name)})")
-        if self.symmetries not in (1, 2, 4, 8):
+            _integer(source, f"data.{name}", getattr(self, name), 1)
+        if self.symmetries not in (1, 2, 4, 8) or isinstance(self.symmetries, bool):
             raise ConfigError(
                 source, "data.symmetries", f"must be 1, 2, 4 or 8 (got {self.symmetries})"
             )
@@ -139,7 +169,13 @@ class DataSettings:
 @dataclass(frozen=True)
 class FitConfig(DataSettings, TargetSettings, TrainSettings, ModelSettings):
     """All the training settings, flat: the fields of the [model], [train], [target]
-    (:class:`lftrain.targets.TargetSettings`) and [data] tables."""
+    (:class:`lftrain.targets.TargetSettings`) and [data] tables. Checked when built
+    (:meth:`validate`), from a file or from Python: ``FitConfig(lr=float("nan"))`` raises the
+    :class:`lfsim.settings.ConfigError` a fit config file with ``lr = nan`` does."""
+
+    def __post_init__(self) -> None:
+        TargetSettings.__post_init__(self)
+        self.validate(None)
 
     def validate(self, source: str | Path | None) -> None:
         ModelSettings.validate(self, source)
@@ -178,21 +214,34 @@ _TABLE_CLASSES: dict[str, type] = {
 
 def _combine(tables: dict[str, dict[str, Any]], source) -> FitConfig:
     parts = {name: build(t, tables.get(name, {}), source, name) for name, t in _TABLE_CLASSES.items()}
-    cfg = FitConfig(**{k: v for p in parts.values() for k, v in dataclasses.asdict(p).items()})
-    cfg.validate(source)
-    return cfg
+    fields = {k: v for p in parts.values() for k, v in dataclasses.asdict(p).items()}
+    try:
+        return FitConfig(**fields)  # validates itself (the rules across tables)
+    except ConfigError as exc:
+        raise ConfigError(source, exc.field, exc.message) from None
+
+
+def _table_of(name: str) -> str:
+    for table, t in _TABLE_CLASSES.items():
+        if name in {f.name for f in dataclasses.fields(t)}:
+            return table
+    raise KeyError(name)
 
 
 def load_fit_config(path: str | Path, overrides: dict[str, Any] | None = None) -> FitConfig:
     """Read a fit settings file (``configs/fit-*.toml``); ``overrides`` (None values ignored)
-    replace fields after reading, and are checked like the file's values."""
-    data = load_toml(path)
+    replace fields after reading, and are checked like the file's values (an error names the
+    file and the field). A file that is not UTF-8 text is a ConfigError naming it."""
+    try:
+        data = load_toml(path)
+    except UnicodeDecodeError as exc:  # lfsim.settings.load_toml reads UTF-8
+        raise ConfigError(path, "<file>", f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     for table in data:
         if table not in TABLES or not isinstance(data[table], dict):
             raise ConfigError(
                 path, table, f"unknown table (expected {', '.join(f'[{t}]' for t in TABLES)})"
             )
-    cfg = _combine(data, path)
-    cfg = dataclasses.replace(cfg, **{k: v for k, v in (overrides or {}).items() if v is not None})
-    cfg.validate(path)
-    return cfg
+    for key, value in (overrides or {}).items():
+        if value is not None:
+            data.setdefault(_table_of(key), {})[key] = value
+    return _combine(data, path)

@@ -39,6 +39,7 @@ __all__ = [
     "InputError",
     "RawInput",
     "read_raw",
+    "check_finite_raw",
     "shard_files",
     "config_from_toml",
 ]
@@ -91,7 +92,21 @@ def _from_shard(path: Path, sample: int | None) -> RawInput:
                 path, "sample", f"no sample {sample} (the shard holds {ids[0]} ... {ids[-1]})"
             )
         s = reader.read(sample)
+        check_finite_raw(s.raw, path, f"sample {sample}: raw")
         return RawInput(s.raw, reader.config_toml, f"{path} sample {sample}", s)
+
+
+def check_finite_raw(raw: np.ndarray, path: str | os.PathLike[str], what: str) -> None:
+    """A raw image with no NaN or Inf pixel, else :class:`InputError` naming the file, the
+    sample (``what``) and how many pixels are bad: decode, reconstruct, calibrate and MART would
+    otherwise give NaN views, an all-NaN volume or all-zero views without a word."""
+    bad = ~np.isfinite(raw)
+    if bad.any():
+        r, c = (int(v) for v in np.argwhere(bad)[0])
+        raise InputError(
+            path, what, f"{int(bad.sum())} of {raw.size} pixels are NaN or infinite (the first at "
+            f"row {r}, col {c}): a damaged image"
+        )  # fmt: skip
 
 
 def read_raw(path: str | os.PathLike[str], sample: int | None = None) -> RawInput:
@@ -134,8 +149,7 @@ def read_raw(path: str | os.PathLike[str], sample: int | None = None) -> RawInpu
                 cfg = f.attrs.get("config_toml")
                 cfg = cfg.decode() if isinstance(cfg, bytes) else cfg
                 cfg = cfg if isinstance(cfg, str) else None
-                if not np.all(np.isfinite(raw)):
-                    raise InputError(path, "raw", "has NaN/Inf values")
+                check_finite_raw(raw, path, "raw")
                 return RawInput(raw, cfg, f"{path}:/raw", None)
     except OSError as exc:
         raise InputError(path, "<file>", f"cannot read as HDF5: {exc}") from None

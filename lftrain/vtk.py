@@ -21,7 +21,7 @@ def write_vti(
 
     ``origin_mm`` is the centre of voxel (0, 0, 0) as (x, y, z); ``spacing_mm`` the voxel size.
     """
-    from lfsim.io import atomic_output
+    from lfsim.io import write_bytes
 
     vol = np.ascontiguousarray(volume, dtype="<f4")
     if vol.ndim != 3:
@@ -44,8 +44,7 @@ def write_vti(
         "  </ImageData>\n"
         "</VTKFile>\n"
     )
-    with atomic_output(path) as tmp:
-        tmp.write_text(text)
+    write_bytes(path, text.encode("ascii"), what="--vti")
 
 
 def read_vti(path: str | Path) -> tuple[np.ndarray, tuple[float, ...], tuple[float, ...]]:

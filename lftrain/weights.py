@@ -47,7 +47,17 @@ if TYPE_CHECKING:  # pragma: no cover
     from lfsim.config import Config
     from lfsim.optics import Camera
 
-__all__ = ["WeightMatrix", "build_weights", "pixel_views", "load_weights", "BASES"]
+__all__ = [
+    "WeightMatrix",
+    "build_weights",
+    "pixel_views",
+    "load_weights",
+    "BASES",
+    "WeightEstimate",
+    "estimate_weights",
+    "MemoryError_",
+    "check_memory",
+]
 
 Basis = Literal["point", "box"]
 BASES = ("point", "box")
@@ -183,9 +193,9 @@ class WeightMatrix:
 
     def save(self, path: str | Path) -> None:
         """Write an ``.npz`` (uncompressed, atomically)."""
-        from lfsim.io import atomic_output
+        from lfsim.io import output_file
 
-        with atomic_output(Path(path)) as tmp, open(tmp, "wb") as f:
+        with output_file(Path(path), what="--weights") as tmp, open(tmp, "wb") as f:
             np.savez(
                 f,
                 version=FORMAT_VERSION,
@@ -224,6 +234,82 @@ def load_weights(path: str | Path) -> WeightMatrix:
             )
     except (OSError, KeyError, ValueError) as exc:
         raise ValueError(f"{path}: not a weight matrix file ({exc})") from exc
+
+
+class MemoryError_(ValueError):
+    """A weight matrix (or what is built with it) that would not fit in the memory available:
+    refused before anything is allocated. The message gives the estimate and the memory."""
+
+
+@dataclass(frozen=True)
+class WeightEstimate:
+    """What :func:`build_weights` and :class:`lftrain.mart.MartOperator` would need, before
+    building: ``voxels``, ``nnz`` (non-zeros, from tracing a sample of voxels), ``bytes`` (the
+    peak while building and holding W with its operator)."""
+
+    voxels: int
+    nnz: int
+    nnz_per_voxel: float
+    bytes: int
+
+
+#: voxels traced to estimate the non-zeros per voxel (spread over depth, where the footprint grows)
+_PROBE_VOXELS = 64
+
+
+def estimate_weights(
+    cfg: Config, *, basis: Basis = "point", supersample: int = 1, box_samples: int = 2
+) -> WeightEstimate:
+    """The size of W before it is built: its non-zeros from tracing :data:`_PROBE_VOXELS`
+    voxels spread over the depths (the footprint grows with the defocus) and the lateral
+    positions, times the voxel count; its bytes as the build and MART hold them (the build's
+    peak, ~24 bytes per non-zero, or :attr:`WeightMatrix.nbytes` with every view block,
+    whichever is larger). The non-zeros come within 1 % of the built matrix's on the shipped
+    cameras (tested); the paper camera's estimate is 14.3 GB against 11.8-14.3 GB measured
+    (docs/mart.md). Milliseconds."""
+    from lfsim.analytic import contributions
+    from lfsim.optics import Camera
+
+    cam = Camera.from_config(cfg)
+    grid = VoxelGrid.from_config(cfg)
+    grid = VoxelGrid(grid.size, grid.voxel / supersample)
+    nz, ny, nx = grid.shape
+    n_vox = nz * ny * nx
+    rng = np.random.default_rng(0)  # fixed probe voxels: the estimate is reproducible
+    probe = np.unique(
+        (np.linspace(0, nz - 1, _PROBE_VOXELS).round().astype(np.int64) * ny
+         + rng.integers(0, ny, _PROBE_VOXELS)) * nx + rng.integers(0, nx, _PROBE_VOXELS)
+    )  # fmt: skip
+    P = _sources(cfg, grid, probe, basis, box_samples)
+    c = contributions(cam, P)
+    rows, cols = cam.pixels[1], cam.pixels[0]
+    on = c.on((rows, cols))
+    n_sub = P.shape[0] // probe.size
+    key = probe[c.pid[on] // n_sub] * (rows * cols) + c.row[on] * cols + c.col[on]
+    per_voxel = np.unique(key).size / probe.size
+    nnz = int(math.ceil(per_voxel * n_vox))
+    half = int(math.ceil(cam.subimage_pitch / cam.pixel / 2))
+    blocks = (2 * half + 1) ** 2
+    # the build's peak (~24 bytes per non-zero: 14.3 GB measured for the paper camera's 590 M,
+    # docs/mart.md) or the matrix with its operator (WeightMatrix.nbytes, every view block
+    # counted), whichever is larger; plus the sensor-sized index arrays
+    held = 16 * nnz + 4 * (n_vox + 1) * blocks
+    need = max(24 * nnz, held) + 16 * rows * cols
+    return WeightEstimate(n_vox, nnz, per_voxel, int(need))
+
+
+def check_memory(need: int, what: str, *, available: int | None = None) -> None:
+    """Refuse (:class:`MemoryError_`) ``need`` bytes for ``what`` when more than the memory
+    available (:func:`lfsim.sysinfo.available_memory_bytes`, or ``available``); a machine that
+    does not say is not checked."""
+    from lfsim.sysinfo import available_memory_bytes, format_bytes
+
+    avail = available_memory_bytes() if available is None else available
+    if avail is not None and need > avail:
+        raise MemoryError_(
+            f"{what} needs about {format_bytes(need)} ({need / 1e9:.3g} GB) of memory, and "
+            f"{format_bytes(avail)} ({avail / 1e9:.3g} GB) is available"
+        )
 
 
 def release_freed_memory() -> None:

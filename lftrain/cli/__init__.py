@@ -3,7 +3,10 @@
 One module per subcommand (:mod:`lftrain.cli.decode`, ``calibrate``, ``split``, ``fit``,
 ``reconstruct``, ``evaluate``, ``export``), each an ``add_parser(sub)`` and a ``run(args)``. Subcommands are
 thin: parse, call the library, report. Bad input (a config, a file, an argument) exits with
-status 2 and a message naming the file and the field; nothing is written then.
+status 2 and a message naming the file and the field; nothing is written then. The environment
+failing (disk full, permission denied, a read-only folder) exits with status 1 and a message
+naming the file; Ctrl-C 130, SIGTERM 143 (:mod:`lfsim.errors`, docs/reliability.md). Every file
+is written through :func:`lfsim.io.output_file` (atomic, never onto its own input).
 """
 
 from __future__ import annotations
@@ -35,7 +38,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Parse ``argv`` and run the subcommand under the one policy of both CLIs
+    (:func:`lfsim.errors.run_command`): bad input exits 2, the environment failing (disk full,
+    permission denied) 1 naming the file, Ctrl-C 130, SIGTERM 143; no tracebacks."""
     from lfsim.config import ConfigError
+    from lfsim.errors import run_command
     from lfsim.shards import CorruptShardError, MissingFilterError
     from lftrain.calibrate import CalibrationError
     from lftrain.checkpoint import CheckpointError
@@ -43,21 +50,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
-    try:
-        return args.func(args)
-    except (
+    bad_input = (
         ConfigError,
         InputError,
         CalibrationError,
         CheckpointError,
         CorruptShardError,
         MissingFilterError,
-    ) as exc:
-        print(f"lftrain {args.command}: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except BadInput as exc:
-        print(f"lftrain {args.command}: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        BadInput,
+    )
+    return run_command(f"lftrain {args.command}", args.func, args, bad_input=bad_input)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -34,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     from lftrain.decode import SubimageGrid
     from lftrain.shards import read_raw
 
-    out = check_out(args.out)
+    out = check_out(args.out, inputs=(args.input, args.config))
     cfg = load_config(args.config)
     cam = Camera.from_config(cfg)
     inp = read_raw(args.input, args.sample)

@@ -4,19 +4,19 @@ from __future__ import annotations
 
 from pathlib import Path
 
-EXIT_BAD_INPUT = 2
+from lfsim.errors import EXIT_BAD_INPUT, BadInput
 
-
-class BadInput(Exception):
-    """An argument or input that cannot be used (exit status 2)."""
+__all__ = ["EXIT_BAD_INPUT", "BadInput", "load_config", "config_from_text", "check_out", "parse_device"]
 
 
 def load_config(path: str):
-    """A camera config file, its warnings printed."""
+    """A camera config file (or a shipped config's short name: tiny, small, paper), its
+    warnings printed."""
     from lfsim.config import load_config, printed_warnings
+    from lfsim.resources import config_path
 
     with printed_warnings("lftrain"):
-        return load_config(path)
+        return load_config(config_path(path))
 
 
 def config_from_text(text: str, source: str):
@@ -28,9 +28,26 @@ def config_from_text(text: str, source: str):
         return config_from_toml(text, source)
 
 
-def check_out(path: str, *, what: str = "--out") -> Path:
-    """An output file path that is not a folder."""
-    p = Path(path)
-    if p.is_dir():
-        raise BadInput(f"{what} {p} is a folder, not a file")
-    return p
+def check_out(path: str, *, what: str = "--out", inputs=()) -> Path:
+    """An output file path that can be one (:func:`lfsim.io.check_output`: not a folder, not
+    one of the command's ``inputs``); call it for every output before any work."""
+    from lfsim.io import check_output
+
+    return check_output(path, inputs=[i for i in inputs if i], what=what)
+
+
+def parse_device(text: str | None, what: str = "--device"):
+    """A torch device the machine has (None: cuda when available, else cpu), else BadInput."""
+    import torch
+
+    if text is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(text)
+    except (RuntimeError, ValueError, TypeError):
+        raise BadInput(f"{what} {text}: not a torch device (cpu, cuda, cuda:1 ...)") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise BadInput(f"{what} {text}: no CUDA device is available here")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise BadInput(f"{what} {text}: there are {torch.cuda.device_count()} CUDA devices here")
+    return dev

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 
 from lftrain.cli.common import BadInput, check_out, config_from_text, load_config
 
@@ -57,14 +58,16 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     from lfsim.config import to_toml
     from lfsim.grids import sensor_shape
+    from lfsim.io import output_file
     from lfsim.optics import Camera
     from lftrain.calibrate import load_calibration
     from lftrain.decode import SubimageGrid, decoder_for, save_views, volume_crop
     from lftrain.shards import read_raw
 
-    out = check_out(args.out)
+    inputs = (args.input, args.calibration, args.config)
+    out = check_out(args.out, inputs=inputs)
     if args.png:
-        check_out(args.png, what="--png")
+        check_out(args.png, what="--png", inputs=(*inputs, args.out))
     if args.sample is not None and args.sample < 0:
         raise BadInput(f"--sample must be >= 0 (got {args.sample})")
     inp = read_raw(args.input, args.sample)
@@ -86,20 +89,22 @@ def run(args: argparse.Namespace) -> int:
     crop = volume_crop(cfg, grid.lenses)
     dec = decoder_for(grid, crop, args.views, args.orientation, args.interpolation)
     views = dec(inp.raw)
-    save_views(
-        out,
-        views,
-        dec,
-        cam,
-        input=inp.description,
-        config_toml=to_toml(cfg),
-        grid="calibration" if args.calibration else "geometry",
-        calibration=str(args.calibration or ""),
-    )
-    if args.png:
-        from lftrain.plots import save_montage
+    with contextlib.ExitStack() as stack:
+        if args.png:  # the montage first, renamed into place only after VIEWS.h5: both or none
+            from lftrain.plots import save_montage
 
-        save_montage(args.png, views, dec.view_index, grid.views_per_axis, title=inp.description)
+            png = stack.enter_context(output_file(args.png, what="--png"))
+            save_montage(png, views, dec.view_index, grid.views_per_axis, title=inp.description)
+        save_views(
+            out,
+            views,
+            dec,
+            cam,
+            input=inp.description,
+            config_toml=to_toml(cfg),
+            grid="calibration" if args.calibration else "geometry",
+            calibration=str(args.calibration or ""),
+        )
     print(
         f"lftrain decode: {inp.description} -> {views.shape[0]} views of {views.shape[1]} x "
         f"{views.shape[2]} lenses ({args.interpolation}, {args.orientation} orientation) -> {out}"

@@ -90,6 +90,12 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--weights", metavar="W.npz", help="load W from this file, or build and save it there"
     )
+    p.add_argument(
+        "--no-memory-check",
+        action="store_true",
+        help="build MART's weight matrix even when its estimate exceeds the memory available "
+        "(by default such a run is refused up front, with the estimate in GB)",
+    )
     p.add_argument("--device", default="cpu", help="cpu, cuda ... (default cpu)")
     p.add_argument(
         "--radii",
@@ -108,19 +114,16 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from lftrain.cli.common import parse_device
     from lftrain.evaluate import EvalSettings, evaluate
     from lftrain.mart import MartSettings
 
-    if Path(args.out).is_file():
+    if Path(args.out).exists() and not Path(args.out).is_dir():
         raise BadInput(f"--out {args.out} is a file, not a folder")
-    import torch
-
-    try:
-        dev = torch.device(args.device)
-    except RuntimeError:
-        raise BadInput(f"--device {args.device}: not a torch device (cpu, cuda, cuda:1 ...)") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise BadInput(f"--device {args.device}: no CUDA device is available here")
+    for what, given in (("--run", args.run), ("--data", args.data)):
+        if Path(args.out).exists() and Path(given).exists() and Path(args.out).samefile(given):
+            raise BadInput(f"--out {args.out} is the command's own input ({what}): write elsewhere")
+    parse_device(args.device)
     try:
         noise = tuple(float(v) for v in args.noise.split(",") if v.strip())
         radii = tuple(float(v) for v in args.radii.split(",") if v.strip())
@@ -137,11 +140,16 @@ def run(args: argparse.Namespace) -> int:
                                  pr_dilate_px=args.pr_dilate),
             weights=args.weights or "", basis=args.basis, supersample=args.supersample,
             device=args.device, expect_target=args.expect_target, radii=radii,
+            memory_check=not args.no_memory_check,
         )  # fmt: skip
     except ValueError as exc:  # a number that does not parse, or a ConfigError naming the field
         raise BadInput(str(exc)) from None
+    from lfsim.errors import is_environment_error
+
     try:
         evaluate(args.run, args.data, args.out, s)
-    except (ValueError, OSError) as exc:
+    except ValueError as exc:  # bad input (a mismatched run, a memory estimate): nothing written
+        if is_environment_error(exc):
+            raise
         raise BadInput(str(exc)) from None
     return 0

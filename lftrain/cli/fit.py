@@ -23,9 +23,13 @@ def add_parser(sub) -> None:
         "on fresh random fields rendered by the exact analytic tracer every step, validating on a "
         "fixed set of fields of its own. Without arguments: --data data/paper, the fit settings "
         "of the shards' camera, --out runs/NAME (printed). Writes "
-        "RUN/last.pt and best.pt (model, optimiser, scheduler, step, RNG states, configs; loaded "
-        "with weights_only), log.csv, curve.png, fit.json and split.json. --resume continues a "
-        "run from its last epoch. Multi-GPU: torchrun --nproc_per_node N -m lftrain fit ...",
+        "RUN/last.pt and best.pt (model, optimiser, schedule, step, RNG states, configs; loaded "
+        "with weights_only, their CRCs checked), log.csv, curve.png, fit.json and split.json "
+        "(written with the first checkpoint: a fit that fails before it leaves nothing). --resume "
+        "continues a run from its last epoch with the recorded settings: --epochs may change "
+        "(the cosine schedule is re-planned over the new total, continuing from the current "
+        "epoch), and --workers and micro_batch; any other changed setting is refused, naming it. "
+        "Without validation samples best.pt is the last epoch. Multi-GPU: torchrun --nproc_per_node N -m lftrain fit ...",
     )
     p.add_argument(
         "--config",
@@ -110,13 +114,22 @@ def run(args: argparse.Namespace) -> int:
     from lfsim.noise import PAPER_MU_RANGE
     from lfsim.resources import config_path
     from lftrain.cli.common import load_config
-    from lftrain.dataset import ShardDataset, save_split
+    from lftrain.dataset import ShardDataset, split_json
     from lftrain.fit import FitError, fit
     from lftrain.settings import load_fit_config
     from lftrain.synthetic import TRAIN, VALIDATION, FieldStream
 
     if args.epochs is not None and args.epochs < 1:
         raise BadInput(f"--epochs must be >= 1 (got {args.epochs})")
+    if args.workers is not None and args.workers < 0:
+        raise BadInput(f"--workers must be >= 0 (got {args.workers})")
+    if args.device is not None:
+        from lftrain.fit import FitError, _device
+
+        try:
+            _device(args.device)
+        except FitError as exc:
+            raise BadInput(str(exc)) from None
     if args.camera and args.data:
         raise BadInput("--camera (fields rendered on the fly) and --data (shards) exclude each other")
     chosen = []
@@ -175,9 +188,9 @@ def run(args: argparse.Namespace) -> int:
             raise BadInput(f"--data {args.data}: {exc}") from None
         if len(train) == 0:
             raise BadInput(f"--data {args.data}: the training split is empty")
-    out.mkdir(parents=True, exist_ok=True)
+    side = {}
     if int(os.environ.get("RANK", "0")) == 0 and camera is None:
-        save_split(out / "split.json", train.split_record())
+        side["split.json"] = split_json(train.split_record())
     try:
         res = fit(
             cfg,
@@ -187,14 +200,20 @@ def run(args: argparse.Namespace) -> int:
             resume=args.resume,
             device=args.device,
             progress=not args.quiet,
+            side_files=side,
         )
     except FitError as exc:
         raise BadInput(str(exc)) from None
     last = res.history[-1] if res.history else {}
     if int(os.environ.get("RANK", "0")) != 0:
         return 0
+    best = (
+        f"best validation loss {res.best_val:.4f}"
+        if len(val)
+        else "no validation samples: best.pt is the last epoch"
+    )
     print(
         f"lftrain fit: {res.epochs} epochs; last validation loss {last.get('val_loss', float('nan')):.4f}, "
-        f"Q {last.get('val_q', float('nan')):.3f}; best validation loss {res.best_val:.4f} -> {out}"
+        f"Q {last.get('val_q', float('nan')):.3f}; {best} -> {out}"
     )
     return 0

@@ -3,9 +3,21 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
+import contextlib
 
-from lftrain.cli.common import BadInput
+from lftrain.cli.common import BadInput, check_out, parse_device
+
+
+def _run_camera(ck: dict, run: str):
+    """The camera of a checkpoint's record; a record whose camera config does not make a camera
+    is refused naming the checkpoint (not the input image)."""
+    from lfsim.optics import Camera
+    from lftrain.checkpoint import CheckpointError
+
+    try:
+        return Camera.from_config(ck["run"].config)
+    except ValueError as exc:
+        raise CheckpointError(f"{run}: run.camera_toml: not a usable camera ({exc})") from None
 
 
 def add_parser(sub) -> None:
@@ -44,15 +56,19 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from lfsim.io import output_file
     from lfsim.units import mm_to_um
     from lftrain.calibrate import load_calibration
     from lftrain.checkpoint import load_run_checkpoint
     from lftrain.reconstruct import reconstruct, write_volume
     from lftrain.shards import read_raw
 
+    inputs = (args.input, args.run, args.calibration)
+    check_out(args.out, inputs=inputs)
+    if args.vti:
+        check_out(args.vti, what="--vti", inputs=(*inputs, args.out))
+    device = parse_device(args.device)
     ck = load_run_checkpoint(args.run, args.checkpoint)
-    if args.vti and Path(args.vti).is_dir():
-        raise BadInput(f"--vti {args.vti} is a folder, not a file")
     inp = read_raw(args.input, args.sample)
     if inp.config_toml is not None and args.calibration is None:
         from lfsim.optics import Camera
@@ -60,32 +76,32 @@ def run(args: argparse.Namespace) -> int:
 
         theirs = config_from_text(inp.config_toml, f"{inp.description}: config_toml")
         ours = ck["run"].config
-        if Camera.from_config(theirs) != Camera.from_config(ours):
+        if Camera.from_config(theirs) != _run_camera(ck, args.run):
             raise BadInput(
                 f"{inp.description}: made with the camera {theirs.name or '?'!r}, the run "
                 f"{args.run} was trained on the camera {ours.name or '?'!r}: use a run of that camera"
             )
     cal = load_calibration(args.calibration) if args.calibration else None
+    _run_camera(ck, args.run)  # a bad camera in the checkpoint is the checkpoint's fault
     try:
         rec = reconstruct(
-            ck, np.asarray(inp.raw, dtype=np.float32), cal, device=args.device, amp=args.amp
+            ck, np.asarray(inp.raw, dtype=np.float32), cal, device=str(device), amp=args.amp
         )
     except ValueError as exc:
         raise BadInput(f"{inp.description}: {exc}") from None
-    write_volume(
-        args.out,
-        rec,
-        {
-            "input": inp.description,
-            "run": str(args.run),
-            "checkpoint_epoch": int(ck["epoch"]),
-            "camera_toml": ck["run"].camera_toml,
-        },
-    )
-    if args.vti:
-        from lftrain.vtk import write_vti
+    meta = {
+        "input": inp.description,
+        "run": str(args.run),
+        "checkpoint_epoch": int(ck["epoch"]),
+        "camera_toml": ck["run"].camera_toml,
+    }
+    with contextlib.ExitStack() as stack:
+        if args.vti:  # written first, renamed into place after VOLUME.h5: both or none
+            from lftrain.vtk import write_vti
 
-        write_vti(args.vti, rec.volume, rec.origin_mm, rec.spacing_mm)
+            vti = stack.enter_context(output_file(args.vti, what="--vti"))
+            write_vti(vti, rec.volume, rec.origin_mm, rec.spacing_mm)
+        write_volume(args.out, rec, meta)
     nz, ny, nx = rec.volume.shape
     print(
         f"lftrain reconstruct: {inp.description} -> volume {nx} x {ny} x {nz} voxels of "

@@ -8,8 +8,9 @@ rows) -> :func:`lftrain.evaluate.report.build_report` (report.json, report.md) a
 
 from __future__ import annotations
 
+import contextlib
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from lftrain.evaluate.protocol import LABELS, METHODS, METRICS, EvalSettings
@@ -39,7 +40,42 @@ def evaluate(
         s, res.cfg, res.weights, res.operator, run, data, res.rows, res.cross, res.curve,
         time.perf_counter() - t_start, res.matches, res.grid, res.record,
     )  # fmt: skip
-    write_reports(out, report)
-    save_figures(out, report, res.example, res.grid)
+    with staged_folder(out) as stage:
+        write_reports(stage, report)
+        save_figures(stage, report, res.example, res.grid)
     log(f"wrote {out / 'report.json'}, {out / 'report.md'} and figures")
     return report
+
+
+@contextlib.contextmanager
+def staged_folder(out: Path) -> Iterator[Path]:
+    """A hidden folder beside ``out`` to write a report into; its files are moved into ``out``
+    (renames on one file system: they cannot run out of space) only when the block succeeds,
+    so a report is whole or absent. A failure while writing (disk full) is an
+    :class:`lfsim.errors.EnvironmentFailure` naming the file under ``out``; the staging folder
+    is removed either way."""
+    import os
+    import shutil
+    import tempfile
+
+    from lfsim.errors import EnvironmentFailure, environment_failure
+
+    out = Path(out)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    except OSError as exc:
+        raise environment_failure(exc, exc.filename or out.parent) from None
+    try:
+        try:
+            yield stage
+        except EnvironmentFailure as exc:  # name the file as it was meant to be, not the stage
+            raise EnvironmentFailure(exc.path.replace(str(stage), str(out)), exc.reason) from None
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            for f in sorted(stage.iterdir()):
+                os.replace(f, out / f.name)
+        except OSError as exc:
+            raise environment_failure(exc, out) from None
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)

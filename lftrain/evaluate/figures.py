@@ -12,6 +12,14 @@ from lftrain.evaluate.protocol import LABELS, METHODS
 __all__ = ["save_figures"]
 
 
+def _save(fig, path: Path) -> None:
+    """One figure through :func:`lfsim.io.output_file` (atomic; an OSError names the file)."""
+    from lfsim.io import output_file
+
+    with output_file(path, what="figure") as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+
+
 def save_figures(out: Path, rep: dict, example, grid) -> None:
     """fig11.png (the panels of paper Fig. 11 from the report's rows), slices.png (x-z maximum
     projections of ``example`` = (C, id, target, {method: volume}), on ``grid``) and
@@ -44,7 +52,7 @@ def save_figures(out: Path, rep: dict, example, grid) -> None:
             ax.grid(alpha=0.3)
     axes[0, 0].legend()
     fig.tight_layout()
-    fig.savefig(out / "fig11.png", dpi=110)
+    _save(fig, out / "fig11.png")
     plt.close(fig)
 
     if example is not None:
@@ -61,7 +69,7 @@ def save_figures(out: Path, rep: dict, example, grid) -> None:
         axes[0, 0].set_ylabel("z (mm)")
         fig.suptitle(f"x-z maximum projection over y, sample {i}, C = {c:g} ppm")
         fig.tight_layout()
-        fig.savefig(out / "slices.png", dpi=110)
+        _save(fig, out / "slices.png")
         plt.close(fig)
 
     curve = rep["quality_vs_time"]
@@ -87,7 +95,7 @@ def save_figures(out: Path, rep: dict, example, grid) -> None:
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(out / "quality_time.png", dpi=110)
+    _save(fig, out / "quality_time.png")
     plt.close(fig)
 
     pos = rep.get("positions")
@@ -109,5 +117,5 @@ def save_figures(out: Path, rep: dict, example, grid) -> None:
         axes[0].legend()
         fig.suptitle("particle positions against depth (noise-free samples pooled)")
         fig.tight_layout()
-        fig.savefig(out / "positions_depth.png", dpi=110)
+        _save(fig, out / "positions_depth.png")
         plt.close(fig)

@@ -95,6 +95,9 @@ class EvalSettings:
     supersample: int = 1
     device: str = "cpu"
     seed: int = 0
+    #: refuse a weight matrix whose estimate (lftrain.weights.estimate_weights) exceeds the
+    #: memory available, before building it (False: build anyway)
+    memory_check: bool = True
 
     def __post_init__(self) -> None:
         self.validate(None)
@@ -155,11 +158,30 @@ class WeightCache:
     loaded from a file when it holds the matrix asked for (checked: camera, grid, supersampling,
     basis), else built (and saved to the file when one is given)."""
 
-    def __init__(self, cfg, grid, basis: Basis, log: Callable[[str], None] = print):
+    def __init__(
+        self, cfg, grid, basis: Basis, log: Callable[[str], None] = print, memory_check: bool = True
+    ):
         from lfsim.grids import sensor_shape
 
         self.cfg, self.grid, self.basis, self.log = cfg, grid, basis, log
         self.sensor = sensor_shape(cfg)
+        self.memory_check = memory_check
+
+    def check(self, supersamples: tuple[int, ...]) -> int:
+        """Refuse (:class:`lftrain.weights.MemoryError_`) the matrices of ``supersamples``
+        together when their estimate exceeds the memory available (unless ``memory_check`` is
+        off). Returns the estimate in bytes."""
+        from lftrain.weights import check_memory, estimate_weights
+
+        ests = [estimate_weights(self.cfg, basis=self.basis, supersample=k) for k in supersamples]
+        need = sum(e.bytes for e in ests)
+        if self.memory_check:
+            what = " and ".join(
+                f"the weight matrix ({self.basis} basis, supersample {k}: {e.voxels:,} voxels, "
+                f"~{e.nnz:,} non-zeros)" for k, e in zip(supersamples, ests, strict=True)
+            )  # fmt: skip
+            check_memory(need, what + " (override: --no-memory-check)")
+        return need
 
     def get(self, supersample: int, path: Path | None = None):
         from lftrain.weights import build_weights, load_weights
@@ -262,7 +284,8 @@ def run_protocol(
 
     # ---- the weight matrices: MART's (maybe supersampled), and the config grid's for the
     # reprojection residual of every method (the same matrix unless supersampled) ----------
-    weights = WeightCache(cfg, grid, s.basis, log)
+    weights = WeightCache(cfg, grid, s.basis, log, s.memory_check)
+    weights.check((s.supersample,) if s.supersample == 1 else (s.supersample, 1))
     wpath = Path(s.weights) if s.weights else None
     W = weights.get(s.supersample, wpath)
     W_res = W if s.supersample == 1 else weights.get(1)
@@ -282,9 +305,13 @@ def run_protocol(
     readers: dict[Path, Any] = {}
 
     def read(f: Path, i: int):
+        from lftrain.shards import check_finite_raw
+
         if f not in readers:
             readers[f] = open_shard(f)
-        return readers[f].read(i)
+        smp = readers[f].read(i)
+        check_finite_raw(smp.raw, f, f"sample {i}: raw")
+        return smp
 
     rows: list[dict] = []
     matches: dict[tuple, list] = defaultdict(list)

@@ -271,9 +271,8 @@ def markdown(rep: dict) -> str:
 
 def write_reports(out: Path, report: dict) -> None:
     """Write ``out/report.json`` and ``out/report.md``, each atomically."""
-    from lfsim.io import atomic_output
+    from lfsim.io import write_bytes
 
     for name, text in (("report.json", json.dumps(report, indent=1, default=float)),
                        ("report.md", markdown(report))):  # fmt: skip
-        with atomic_output(out / name) as tmp:
-            Path(tmp).write_text(text)
+        write_bytes(out / name, text.encode("utf-8"), what="report")

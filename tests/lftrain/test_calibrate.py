@@ -181,7 +181,8 @@ def test_calibration_file_round_trip_and_errors(tmp_path, tiny_cam):
         load_calibration(tmp_path / "junk.json")
     with pytest.raises(CalibrationError, match="white image is 200 x 201"):
         calibrate_white(white[:200], SubimageGrid.from_camera(tiny_cam), source="w.h5")
-    with pytest.raises(CalibrationError, match="sub-images could be measured"):
+    # one lit column: refused by the lit-pixel test before any sub-image is measured
+    with pytest.raises(CalibrationError, match="not a white image: 0.5 % of the pixels are lit"):
         calibrate_white(
             np.zeros_like(white) + 1e-3 * (np.arange(201) == 100),
             SubimageGrid.from_camera(tiny_cam),
