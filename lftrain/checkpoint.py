@@ -304,28 +304,30 @@ def export_model(run: str | Path, out: str | Path, card: dict[str, Any] | None =
     import json
 
     from lfsim.io import write_bytes
+    from lftrain.outputs import staged_folder
 
     run, out = Path(run), Path(out)
     ck = load_run_checkpoint(run)
     record: RunRecord = ck[RECORD_KEY]
-    out.mkdir(parents=True, exist_ok=True)
     state = {k: ck[k] for k in ("model", "epoch", "step", "best_val", "history") if k in ck}
     path = out / "best.pt"
-    save_checkpoint(path, state, record)
-    n_par = sum(int(v.numel()) for v in ck["model"].values())
-    full = {
-        **(card or {}),
-        "checkpoint": path.name,
-        "checkpoint_sha256": _sha256(path),
-        "checkpoint_bytes": path.stat().st_size,
-        "parameters": n_par,
-        **_card_summary(record),
-        "fit": record.to_dict()["fit"],
-        "epochs": ck.get("epoch"),
-        "best_val_loss": ck.get("best_val"),
-    }
-    write_bytes(out / CARD, (json.dumps(full, indent=1, default=float) + "\n").encode("utf-8"))
-    write_bytes(out / "README.md", _card_markdown(full).encode("utf-8"))
+    with staged_folder(out) as stage:  # the three files whole, or none of them
+        save_checkpoint(stage / path.name, state, record)
+        n_par = sum(int(v.numel()) for v in ck["model"].values())
+        full = {
+            **(card or {}),
+            "checkpoint": path.name,
+            "checkpoint_sha256": _sha256(stage / path.name),
+            "checkpoint_bytes": (stage / path.name).stat().st_size,
+            "parameters": n_par,
+            **_card_summary(record),
+            "fit": record.to_dict()["fit"],
+            "epochs": ck.get("epoch"),
+            "best_val_loss": ck.get("best_val"),
+        }
+        text = json.dumps(full, indent=1, default=float) + "\n"
+        write_bytes(stage / CARD, text.encode("utf-8"), what="model card")
+        write_bytes(stage / "README.md", _card_markdown(full).encode("utf-8"), what="model card")
     return path
 
 

@@ -298,7 +298,13 @@ def fit(
     )
     made = dist.main and not out.exists()
     if dist.main:
-        _check_writable(out)
+        try:
+            _check_writable(out, parameter_count(model))
+        except BaseException:
+            if made:
+                with contextlib.suppress(OSError):
+                    out.rmdir()
+            raise
         n_par = parameter_count(model)
         log(
             f"lftrain fit: LF-DNN {model.config()}: {n_par:,} parameters, {model_size_mb(model):.1f} MB; "
@@ -338,7 +344,7 @@ def fit(
             if hasattr(train_ds, "set_epoch"):
                 train_ds.set_epoch(epoch)
             gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
-            run_loss, seen, steps_now = 0.0, 0, 0
+            run_loss, seen, steps_now, batch_seen = 0.0, 0, 0, 0
             # fresh data every epoch (lftrain.synthetic) needs no shuffling, and keeps its order
             shuffle = getattr(train_ds, "shuffle", True)
             batches = rank_batches(n_train, cfg.batch_size, gen, dist, shuffle)
@@ -366,13 +372,16 @@ def fit(
                     loss.backward()
                     run_loss += value * size
                     seen += len(c)
+                    batch_seen += len(c)
                     if bar:
                         bar.update(len(c) * dist.world)
                 if last:
-                    opt.step()
+                    if batch_seen:  # a batch whose every sample was skipped is no step
+                        opt.step()
+                        step += 1
+                        steps_now += 1
                     opt.zero_grad(set_to_none=True)
-                    step += 1
-                    steps_now += 1
+                    batch_seen = 0
             if steps_now == 0:
                 raise FitError(
                     f"epoch {epoch + 1}: no optimiser step ({n_train} training samples, batch "
@@ -438,20 +447,30 @@ def fit(
     return FitResult(cfg.epochs, best_val, history)
 
 
-def _check_writable(out: Path) -> None:
+def _check_writable(out: Path, parameters: int) -> None:
     """Make ``out`` and write a probe file into it before any training, so that a read-only or
     missing folder is an :class:`lfsim.errors.EnvironmentFailure` naming it at once, not after
-    the first epoch."""
+    the first epoch; and refuse (the same, with the figures) a disk without room for the
+    checkpoints: last.pt, best.pt and the next last.pt while it is written, each ~12 bytes per
+    parameter (float32 weights and Adam's two moments) plus ~64 kB of record and RNG state."""
     import tempfile
 
-    from lfsim.errors import environment_failure
+    from lfsim.errors import EnvironmentFailure, environment_failure
+    from lfsim.sysinfo import free_disk_bytes
 
     try:
         out.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryFile(dir=out):
             pass
+        free = free_disk_bytes(out)
     except OSError as exc:
         raise environment_failure(exc, out) from None
+    need = 3 * (12 * parameters + (1 << 16))
+    if free < need:
+        raise EnvironmentFailure(
+            out, f"no room for the checkpoints: they need about {need / 1e6:.3g} MB, and "
+            f"{free / 1e6:.3g} MB is free"
+        )  # fmt: skip
 
 
 def _write_text(path: Path, text: str) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import os
 
 import numpy as np
@@ -20,7 +21,8 @@ def save_montage(
     title: str = "",
     gap: int = 2,
 ) -> None:
-    """Save the views as one picture, view (jx, jy) at tile column jx, tile row jy.
+    """Save the views as one picture, view (jx, jy) at tile column jx, tile row jy, into the
+    file ``path`` (atomically) or an open binary file.
 
     Args:
         views: (V, ny, nx) sub-aperture stack.
@@ -53,8 +55,11 @@ def save_montage(
     )
     fig.tight_layout()
     try:
-        with output_file(path, what="--png") as tmp:
-            fig.savefig(tmp, format="png")
+        if isinstance(path, io.IOBase):  # an open file (a temporary one of lfsim.io.output_file)
+            fig.savefig(path, format="png")
+        else:
+            with output_file(path, what="--png") as tmp:
+                fig.savefig(tmp, format="png")
     finally:
         plt.close(fig)
 

@@ -84,11 +84,14 @@ class RunRecord:
             from lfsim.config import printed_warnings
             from lftrain.shards import config_from_toml
 
+            where = f"{RECORD_KEY}.camera_toml"
             try:
                 with printed_warnings("lftrain"):
-                    cfg = config_from_toml(self.camera_toml, f"{source}: {RECORD_KEY}.camera_toml")
-            except ValueError as exc:
-                raise ConfigError(source, f"{RECORD_KEY}.camera_toml", str(exc)) from None
+                    cfg = config_from_toml(self.camera_toml, f"{source}: {where}")
+            except ConfigError as exc:  # name the checkpoint once, then the camera's field
+                raise ConfigError(source, f"{where}: {exc.field}", exc.message) from None
+            except ValueError as exc:  # not TOML
+                raise ConfigError(source, where, str(exc)) from None
             object.__setattr__(self, "config", cfg)
 
     @classmethod

@@ -17,11 +17,23 @@ def write_vti(
     spacing_mm: tuple[float, float, float],
     name: str = "intensity",
 ) -> None:
-    """Write ``volume`` [iz, iy, ix] (x varies fastest, VTK's order) as float32 point data.
+    """Write ``volume`` [iz, iy, ix] (x varies fastest, VTK's order) as float32 point data
+    (:func:`vti_bytes`), atomically (:func:`lfsim.io.write_bytes`).
 
     ``origin_mm`` is the centre of voxel (0, 0, 0) as (x, y, z); ``spacing_mm`` the voxel size.
     """
     from lfsim.io import write_bytes
+
+    write_bytes(path, vti_bytes(volume, origin_mm, spacing_mm, name), what="--vti")
+
+
+def vti_bytes(
+    volume: np.ndarray,
+    origin_mm: tuple[float, float, float],
+    spacing_mm: tuple[float, float, float],
+    name: str = "intensity",
+) -> bytes:
+    """The .vti file :func:`write_vti` writes, as bytes."""
 
     vol = np.ascontiguousarray(volume, dtype="<f4")
     if vol.ndim != 3:
@@ -44,7 +56,7 @@ def write_vti(
         "  </ImageData>\n"
         "</VTKFile>\n"
     )
-    write_bytes(path, text.encode("ascii"), what="--vti")
+    return text.encode("ascii")
 
 
 def read_vti(path: str | Path) -> tuple[np.ndarray, tuple[float, ...], tuple[float, ...]]:

@@ -298,17 +298,18 @@ def estimate_weights(
     return WeightEstimate(n_vox, nnz, per_voxel, int(need))
 
 
-def check_memory(need: int, what: str, *, available: int | None = None) -> None:
+def check_memory(need: int, what: str, *, available: int | None = None, override: str = "") -> None:
     """Refuse (:class:`MemoryError_`) ``need`` bytes for ``what`` when more than the memory
     available (:func:`lfsim.sysinfo.available_memory_bytes`, or ``available``); a machine that
-    does not say is not checked."""
-    from lfsim.sysinfo import available_memory_bytes, format_bytes
+    does not say is not checked. ``override``: the option that skips the check, for the message."""
+    from lfsim.sysinfo import available_memory_bytes
 
     avail = available_memory_bytes() if available is None else available
     if avail is not None and need > avail:
         raise MemoryError_(
-            f"{what} needs about {format_bytes(need)} ({need / 1e9:.3g} GB) of memory, and "
-            f"{format_bytes(avail)} ({avail / 1e9:.3g} GB) is available"
+            f"{what} needs about {need / 1e9:.3g} GB of memory, and {avail / 1e9:.3g} GB is "
+            "available: refused before building"
+            + (f" ({override} builds it anyway)" if override else "")
         )
 
 

@@ -94,7 +94,8 @@ def run(args: argparse.Namespace) -> int:
             from lftrain.plots import save_montage
 
             png = stack.enter_context(output_file(args.png, what="--png"))
-            save_montage(png, views, dec.view_index, grid.views_per_axis, title=inp.description)
+            with open(png, "wb") as fh:
+                save_montage(fh, views, dec.view_index, grid.views_per_axis, title=inp.description)
         save_views(
             out,
             views,

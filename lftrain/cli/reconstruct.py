@@ -97,10 +97,10 @@ def run(args: argparse.Namespace) -> int:
     }
     with contextlib.ExitStack() as stack:
         if args.vti:  # written first, renamed into place after VOLUME.h5: both or none
-            from lftrain.vtk import write_vti
+            from lftrain.vtk import vti_bytes
 
             vti = stack.enter_context(output_file(args.vti, what="--vti"))
-            write_vti(vti, rec.volume, rec.origin_mm, rec.spacing_mm)
+            vti.write_bytes(vti_bytes(rec.volume, rec.origin_mm, rec.spacing_mm))
         write_volume(args.out, rec, meta)
     nz, ny, nx = rec.volume.shape
     print(

@@ -8,9 +8,8 @@ rows) -> :func:`lftrain.evaluate.report.build_report` (report.json, report.md) a
 
 from __future__ import annotations
 
-import contextlib
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 from lftrain.evaluate.protocol import LABELS, METHODS, METRICS, EvalSettings
@@ -31,6 +30,7 @@ def evaluate(
     from lftrain.evaluate.figures import save_figures
     from lftrain.evaluate.protocol import run_protocol
     from lftrain.evaluate.report import build_report, write_reports
+    from lftrain.outputs import staged_folder
 
     s = settings or EvalSettings()
     out = Path(out)
@@ -45,37 +45,3 @@ def evaluate(
         save_figures(stage, report, res.example, res.grid)
     log(f"wrote {out / 'report.json'}, {out / 'report.md'} and figures")
     return report
-
-
-@contextlib.contextmanager
-def staged_folder(out: Path) -> Iterator[Path]:
-    """A hidden folder beside ``out`` to write a report into; its files are moved into ``out``
-    (renames on one file system: they cannot run out of space) only when the block succeeds,
-    so a report is whole or absent. A failure while writing (disk full) is an
-    :class:`lfsim.errors.EnvironmentFailure` naming the file under ``out``; the staging folder
-    is removed either way."""
-    import os
-    import shutil
-    import tempfile
-
-    from lfsim.errors import EnvironmentFailure, environment_failure
-
-    out = Path(out)
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
-    except OSError as exc:
-        raise environment_failure(exc, exc.filename or out.parent) from None
-    try:
-        try:
-            yield stage
-        except EnvironmentFailure as exc:  # name the file as it was meant to be, not the stage
-            raise EnvironmentFailure(exc.path.replace(str(stage), str(out)), exc.reason) from None
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-            for f in sorted(stage.iterdir()):
-                os.replace(f, out / f.name)
-        except OSError as exc:
-            raise environment_failure(exc, out) from None
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)

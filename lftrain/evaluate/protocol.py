@@ -180,7 +180,7 @@ class WeightCache:
                 f"the weight matrix ({self.basis} basis, supersample {k}: {e.voxels:,} voxels, "
                 f"~{e.nnz:,} non-zeros)" for k, e in zip(supersamples, ests, strict=True)
             )  # fmt: skip
-            check_memory(need, what + " (override: --no-memory-check)")
+            check_memory(need, what, override="--no-memory-check")
         return need
 
     def get(self, supersample: int, path: Path | None = None):
