@@ -206,8 +206,12 @@ def hold_lock(lock: str | os.PathLike[str], *, shared: bool = False, what: str =
             raise LockHeld(lock, holder, f"{what}held by {holder} (lock file {lock})") from None
         if not shared:
             stamp = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime())
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()} since {stamp}\n".encode(), 0)
+            text = f"pid {os.getpid()} on {socket.gethostname()} since {stamp}\n"
+            try:
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, text.encode(), 0)
+            except OSError:  # a full disk: the lock holds anyway, only unsigned
+                pass
         try:
             yield lock
         finally:
