@@ -128,9 +128,7 @@ def _check_fields(cfg: Config, src: str) -> None:
     """Per-field rules the schema cannot express."""
     bad = [c for c in cfg.name if unicodedata.category(c) in ("Cc", "Cf", "Zl", "Zp")]
     if bad:
-        raise ConfigError(
-            src, "name", f"must not contain control characters (got {cfg.name!r})"
-        )
+        raise ConfigError(src, "name", f"must not contain control characters (got {cfg.name!r})")
     if len(cfg.name) > MAX_NAME_LENGTH:
         raise ConfigError(
             src, "name", f"must be at most {MAX_NAME_LENGTH} characters (got {len(cfg.name)})"

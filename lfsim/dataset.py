@@ -258,7 +258,9 @@ def _init_renderer(cfg_toml: str, cfg_source: str, run: RunSettings, variant, th
     _worker_state["r"] = SampleRenderer(cfg, run, variant, threads)
 
 
-def _init_worker_process(cfg_toml: str, cfg_source: str, run: RunSettings, variant, threads) -> None:
+def _init_worker_process(
+    cfg_toml: str, cfg_source: str, run: RunSettings, variant, threads
+) -> None:
     """The initialiser of a pool worker (a spawned process, never the main one): Ctrl-C reaches
     the whole process group, and the parent decides when to stop (it terminates the pool)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -376,7 +378,11 @@ def check_run_file(out: Path, cfg: Config, run: RunSettings) -> bool:
     new["run"].pop("count")
     if old != new:
         a, b = _flat(old), _flat(new)
-        diffs = [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+        diffs = [
+            f"{k}: {a.get(k)!r} -> {b.get(k)!r}"
+            for k in sorted(set(a) | set(b))
+            if a.get(k) != b.get(k)
+        ]
         raise RunError(
             f"{path}: this folder was rendered with other settings ({'; '.join(diffs[:4])}); "
             "use another --out or the same options"
@@ -467,7 +473,11 @@ def _sample_checker(cfg: Config, run: RunSettings) -> Callable[[shards.Sample], 
             ("rays_per_particle", s.rays_per_particle, rays),
             ("seed", s.seed, seed_int(run.seed, s.id, 1)),
             ("concentration_ppm", s.concentration_ppm, float(concentration_of(cfg, run, s.id))),
-            ("diffraction_nm", s.attrs.get("diffraction_nm", "<missing>"), float(run.diffraction_nm)),
+            (
+                "diffraction_nm",
+                s.attrs.get("diffraction_nm", "<missing>"),
+                float(run.diffraction_nm),
+            ),
             *((f"{k}", s.attrs.get(k, "<missing>"), v) for k, v in noise_attrs.items()),
         ):
             if have != want:
@@ -578,7 +588,11 @@ def _plan(
 
 def _belongs_elsewhere(path: Path, exc: _NotThisRun) -> RunError:
     where = f"sample {exc.sample}: " if exc.sample is not None else ""
-    what = exc.field if exc.have is None else f"{exc.field} is {exc.have!r} there, {exc.want!r} in this run"
+    what = (
+        exc.field
+        if exc.have is None
+        else f"{exc.field} is {exc.have!r} there, {exc.want!r} in this run"
+    )
     return RunError(
         f"{path}: {where}belongs to another run ({what}); it is left as it is: move it away, "
         "use another --out, or render with that shard's settings"

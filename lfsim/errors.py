@@ -118,7 +118,9 @@ def is_environment_error(exc: BaseException) -> bool:
     return False
 
 
-def environment_failure(exc: BaseException, path: str | os.PathLike[str] | None = None) -> EnvironmentFailure:
+def environment_failure(
+    exc: BaseException, path: str | os.PathLike[str] | None = None
+) -> EnvironmentFailure:
     """``exc`` (an OSError, or h5py's RuntimeError about a full disk) as an
     :class:`EnvironmentFailure` naming ``path`` (default: the file the error names)."""
     if isinstance(exc, EnvironmentFailure):

@@ -177,7 +177,9 @@ def lock_holder(lock: str | os.PathLike[str]) -> str | None:
 
 
 @contextlib.contextmanager
-def hold_lock(lock: str | os.PathLike[str], *, shared: bool = False, what: str = "") -> Iterator[Path]:
+def hold_lock(
+    lock: str | os.PathLike[str], *, shared: bool = False, what: str = ""
+) -> Iterator[Path]:
     """Hold the advisory lock (``flock``) on the file ``lock`` for the block; create the file
     when missing. Exclusive by default: the holder writes ``pid N on HOST since TIME`` into it
     (and clears that on release). ``shared=True`` lets other shared holders in and keeps

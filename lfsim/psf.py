@@ -137,10 +137,14 @@ class SweepSettings:
             raise ConfigError(source, "positions", f"must be finite (got {self.positions})")
         if not (math.isfinite(self.image_concentration) and self.image_concentration > 0):
             raise ConfigError(
-                source, "image_concentration", f"must be finite and > 0 (got {self.image_concentration})"
+                source,
+                "image_concentration",
+                f"must be finite and > 0 (got {self.image_concentration})",
             )
         if not (math.isfinite(self.diameter_mm) and self.diameter_mm >= 0):
-            raise ConfigError(source, "diameter_mm", f"must be finite and >= 0 (got {self.diameter_mm})")
+            raise ConfigError(
+                source, "diameter_mm", f"must be finite and >= 0 (got {self.diameter_mm})"
+            )
         if not 0 <= self.seed <= MAX_SEED:
             raise ConfigError(source, "seed", f"must lie in [0, 2^63 - 1] (got {self.seed})")
         bad = [v for v in self.samplers if v not in SAMPLINGS]
@@ -188,7 +192,9 @@ def check_point(
     pitch_mm = cfg.mla.pitch_um / 1000.0
     if not (math.isfinite(diameter_mm) and 0 <= diameter_mm <= pitch_mm):
         raise ConfigError(
-            src, "diameter_um", f"must lie in [0, {cfg.mla.pitch_um:g}] (got {diameter_mm * 1000:g})"
+            src,
+            "diameter_um",
+            f"must lie in [0, {cfg.mla.pitch_um:g}] (got {diameter_mm * 1000:g})",
         )
     if not (math.isfinite(flux) and flux > 0):
         raise ConfigError(src, "flux", f"must be a finite number > 0 (got {flux})")

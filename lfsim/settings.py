@@ -179,7 +179,9 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(path, "<file>", f"cannot read: {exc.strerror or exc}") from None
     except UnicodeDecodeError as exc:
         raise ConfigError(
-            path, "<file>", f"is not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset {exc.start})"
+            path,
+            "<file>",
+            f"is not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset {exc.start})",
         ) from None
     try:
         return tomllib.loads(text)

@@ -30,7 +30,13 @@ from tests.helpers import ROOT
 
 
 def test_exit_codes():
-    assert (EXIT_OK, EXIT_ENVIRONMENT, EXIT_BAD_INPUT, EXIT_SIGINT, EXIT_SIGTERM) == (0, 1, 2, 130, 143)
+    assert (EXIT_OK, EXIT_ENVIRONMENT, EXIT_BAD_INPUT, EXIT_SIGINT, EXIT_SIGTERM) == (
+        0,
+        1,
+        2,
+        130,
+        143,
+    )
 
 
 def test_bad_input_is_the_one_class_everywhere():
@@ -53,7 +59,11 @@ class _Mine(Exception):
 @pytest.mark.parametrize(
     "exc, status, words",
     [
-        (ConfigError("c.toml", "mla.pitch_um", "must be > 0"), 2, ["c.toml: mla.pitch_um: must be > 0"]),
+        (
+            ConfigError("c.toml", "mla.pitch_um", "must be > 0"),
+            2,
+            ["c.toml: mla.pitch_um: must be > 0"],
+        ),
         (BadInput("--count must be > 0"), 2, ["--count must be > 0"]),
         (_Mine("shard.h5: corrupt"), 2, ["shard.h5: corrupt"]),
         (EnvironmentFailure("/d/x.h5", "No space left on device"), 1, ["/d/x.h5", "No space left"]),
@@ -61,8 +71,14 @@ class _Mine(Exception):
         (PermissionError(errno.EACCES, "Permission denied", "/ro/z"), 1, ["/ro/z", "Permission"]),
         (OSError(errno.EROFS, "Read-only file system", "/ro/w"), 1, ["/ro/w", "Read-only"]),
         (FileNotFoundError(errno.ENOENT, "No such file or directory", "in.h5"), 2, ["in.h5"]),
-        (RuntimeError("Can't write data (file write failed: errno = 28, error message = "
-                      "'No space left on device')"), 1, ["No space left"]),
+        (
+            RuntimeError(
+                "Can't write data (file write failed: errno = 28, error message = "
+                "'No space left on device')"
+            ),
+            1,
+            ["No space left"],
+        ),
         (KeyboardInterrupt(), 130, ["prog: interrupted"]),
         (Terminated(), 143, ["prog: terminated"]),
     ],

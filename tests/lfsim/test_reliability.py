@@ -185,9 +185,15 @@ def test_two_renders_started_together_never_mix(tmp_path):
     out = tmp_path / "run"
     procs = [
         subprocess.Popen(
-            [sys.executable, "-m", "lfsim",
-             *render_args(out, "--seed", str(seed), count=20, k=2, rays=SIG_RAYS)],
-            cwd=ROOT, stderr=subprocess.PIPE, text=True,
+            [
+                sys.executable,
+                "-m",
+                "lfsim",
+                *render_args(out, "--seed", str(seed), count=20, k=2, rays=SIG_RAYS),
+            ],
+            cwd=ROOT,
+            stderr=subprocess.PIPE,
+            text=True,
         )  # fmt: skip
         for seed in (0, 1)
     ]
@@ -209,8 +215,9 @@ def test_two_renders_started_together_never_mix(tmp_path):
 def test_split_parts_share_the_folder_and_exclude_an_unsplit_run(tmp_path, capsys):
     out = tmp_path / "run"
     out.mkdir()
-    with hold_lock(out / ".lfsim-render.lock", shared=True), hold_lock(
-        out / ".lfsim-render.part-0-of-2.lock"
+    with (
+        hold_lock(out / ".lfsim-render.lock", shared=True),
+        hold_lock(out / ".lfsim-render.part-0-of-2.lock"),
     ):
         assert render(out, "--shard-index", "0", "--num-shards", "2") == 2  # the same part
         assert f"pid {os.getpid()}" in capsys.readouterr().err
@@ -482,7 +489,17 @@ def test_bad_psf_options_exit_2_and_write_nothing(tmp_path, capsys, extra, words
 @pytest.mark.parametrize(
     "argv",
     [
-        ["psf", "--config", TINY, "--point", "0,0,0", "--out", "{tmp}/psf.h5", "--png", "{tmp}/pics"],
+        [
+            "psf",
+            "--config",
+            TINY,
+            "--point",
+            "0,0,0",
+            "--out",
+            "{tmp}/psf.h5",
+            "--png",
+            "{tmp}/pics",
+        ],
         ["psf", "--config", TINY, "--point", "0,0,0", "--out", "{tmp}/pics"],
         ["white", "--config", TINY, "--out", "{tmp}/w.h5", "--png", "{tmp}/pics"],
         ["white", "--config", TINY, "--out", "{tmp}/w.h5", "--png", "{tmp}/w.h5"],
@@ -519,7 +536,9 @@ def test_a_huge_count_is_refused_up_front_with_the_estimate(tmp_path, capsys):
     assert not out.exists()
 
 
-def test_the_disk_estimate_uses_the_kept_shards_and_can_be_overridden(tmp_path, capsys, monkeypatch):
+def test_the_disk_estimate_uses_the_kept_shards_and_can_be_overridden(
+    tmp_path, capsys, monkeypatch
+):
     from lfsim import sysinfo
 
     out = tmp_path / "out"
@@ -532,7 +551,7 @@ def test_the_disk_estimate_uses_the_kept_shards_and_can_be_overridden(tmp_path, 
     assert "8 samples" in err and "measured" in err
     assert sorted(shard_bytes(out)) == ["shard-00000.h5"]
     assert render(out, count=8, k=2) == 0  # 3 more fit
-    assert render(out, count=14, k=2, *()) == 2
+    assert render(out, count=14, k=2) == 2
     assert render(out, "--no-space-check", count=14, k=2) == 0
 
 
