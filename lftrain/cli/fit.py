@@ -124,12 +124,9 @@ def run(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 0:
         raise BadInput(f"--workers must be >= 0 (got {args.workers})")
     if args.device is not None:
-        from lftrain.fit import FitError, _device
+        from lftrain.cli.common import parse_device
 
-        try:
-            _device(args.device)
-        except FitError as exc:
-            raise BadInput(str(exc)) from None
+        parse_device(args.device)
     if args.camera and args.data:
         raise BadInput("--camera (fields rendered on the fly) and --data (shards) exclude each other")
     chosen = []
