@@ -795,8 +795,8 @@ def render_dataset(
     if not os.access(out, os.W_OK | os.X_OK):
         raise EnvironmentFailure(out, "cannot write there (permission denied or read-only)")
     wrote = False
-    try:
-        with _locked(out, shard_index, num_shards):
+    with _locked(out, shard_index, num_shards):
+        try:
             rewrite = check_run_file(out, cfg, run)
             plan = _plan(out, cfg, run, shard_index, num_shards, log)
             todo_samples = mine_samples - sum(len(run.shard_ids(s)) for s in plan.kept)
@@ -808,21 +808,20 @@ def render_dataset(
                 check_space=check_space,
                 check_memory=False,
             )
-            if rewrite:
-                wrote = True
-                _write_run_file(out, cfg, run, replace=(out / RUN_FILE).exists())
             wrote = True
-            return _render(
-                out, cfg, run, plan, todo_samples, mine, shard_index, num_shards,
-                workers=workers, variant=variant, progress=progress, log=log,
-            )  # fmt: skip
-    except BaseException:
-        if created and not wrote:  # refused in a folder this call made: leave nothing behind
-            for p in out.glob(".lfsim-render*.lock"):
-                p.unlink(missing_ok=True)
-            with contextlib.suppress(OSError):
-                out.rmdir()
-        raise
+            if rewrite:
+                _write_run_file(out, cfg, run, replace=(out / RUN_FILE).exists())
+        except BaseException:
+            if created and not wrote:  # refused in a folder this call made: leave nothing
+                for p in out.glob(".lfsim-render*.lock"):  # (still held: nobody else has it)
+                    p.unlink(missing_ok=True)
+                with contextlib.suppress(OSError):
+                    out.rmdir()
+            raise
+        return _render(
+            out, cfg, run, plan, todo_samples, mine, shard_index, num_shards,
+            workers=workers, variant=variant, progress=progress, log=log,
+        )  # fmt: skip
 
 
 def _count_mine(total: int, shard_index: int, num_shards: int) -> int:
