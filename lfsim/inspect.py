@@ -89,8 +89,13 @@ def save_sample_png(path: str | Path, s: shards.Sample, cfg: dict) -> None:
 
     plt = pyplot()
     raw = s.raw
-    sub_px = cfg["mla"]["pitch_um"] / cfg["sensor"]["pixel_um"] * 1.004  # ~ sub-image pitch, px
-    half = int(round(2.5 * sub_px))
+    try:
+        sub_px = float(cfg["mla"]["pitch_um"]) / float(cfg["sensor"]["pixel_um"]) * 1.004
+    except (KeyError, TypeError, ValueError, ZeroDivisionError):
+        sub_px = 20.0  # a shard without a usable config: a fixed zoom
+    if not (sub_px > 0 and sub_px < 1e4):
+        sub_px = 20.0
+    half = max(1, min(int(round(2.5 * sub_px)), min(raw.shape) // 2))
     r0, c0 = np.unravel_index(int(np.argmax(raw)), raw.shape)
     r0 = int(np.clip(r0, half, raw.shape[0] - half))
     c0 = int(np.clip(c0, half, raw.shape[1] - half))

@@ -32,6 +32,7 @@ import numbers
 import os
 import re
 import struct
+import tomllib
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -933,6 +934,10 @@ def verify_shard(
         if len(set(expected)) != len(expected):
             raise ValueError("expected_ids has duplicates")
     with open_shard(path) as reader:
+        try:
+            tomllib.loads(reader.config_toml)
+        except tomllib.TOMLDecodeError as exc:
+            raise CorruptShardError(path, None, f"config_toml is not TOML: {exc}") from None
         ids = reader.ids()
         if not ids:
             raise CorruptShardError(path, None, "no samples")

@@ -726,3 +726,17 @@ def test_mitsuba_psf_of_a_point_on_a_lens_corner_is_cropped_from_its_own_image(t
     on, off_s, off_m = (f.attrs[k] for k in ("flux_on_sensor", "flux_off_sensor", "flux_off_mla"))
     assert on + off_s + off_m == pytest.approx(f.attrs["flux"])
     assert "warning" in err and "exact PSF is dark" in err
+
+
+def test_a_shard_whose_config_is_not_toml_is_corrupt_not_a_traceback(tmp_path, capsys):
+    s = shards.Sample(
+        id=0, raw=np.zeros((8, 8), np.float32), particles=np.zeros((0, 5), np.float32), seed=1,
+        concentration_ppm=0.1, renderer="analytic", rays_per_particle=0,
+    )  # fmt: skip
+    path = tmp_path / "shard-00000.h5"
+    shards.write_shard(path, [s], config_toml="name = [not toml")
+    with pytest.raises(shards.CorruptShardError, match="config_toml is not TOML"):
+        shards.verify_shard(path)
+    assert run_cli(["inspect", str(path), "--png", str(tmp_path / "x.png")]) == 1
+    out = capsys.readouterr()
+    assert "CORRUPT" in out.out and "Traceback" not in out.err
