@@ -213,13 +213,14 @@ class WeightMatrix:
 
 
 def load_weights(path: str | Path) -> WeightMatrix:
-    """Read a matrix written by :meth:`WeightMatrix.save` (ValueError names the file)."""
+    """Read a matrix written by :meth:`WeightMatrix.save` (ValueError names the file; the
+    arrays are checked: consistent, finite weights >= 0, indices in range)."""
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as z:
             if int(z["version"]) != FORMAT_VERSION:
                 raise ValueError(f"format version {int(z['version'])}, expected {FORMAT_VERSION}")
-            return WeightMatrix(
+            w = WeightMatrix(
                 sensor=tuple(int(v) for v in z["sensor"]),  # type: ignore[arg-type]
                 grid_shape=tuple(int(v) for v in z["grid_shape"]),  # type: ignore[arg-type]
                 basis=str(z["basis"]),
@@ -234,6 +235,22 @@ def load_weights(path: str | Path) -> WeightMatrix:
             )
     except (OSError, KeyError, ValueError) as exc:
         raise ValueError(f"{path}: not a weight matrix file ({exc})") from exc
+    return _checked(w, path)
+
+
+def _checked(w: WeightMatrix, path: Path) -> WeightMatrix:
+    """A loaded matrix whose arrays are consistent and whose weights are finite and >= 0 (MART
+    would turn one NaN weight into an all-NaN volume), else ValueError naming the file."""
+    n_rows = w.pixel.size
+    if w.indptr.size != n_rows + 1 or int(w.indptr[-1]) != w.data.size or w.indices.size != w.data.size:
+        raise ValueError(f"{path}: not a consistent weight matrix (row offsets, indices and values disagree)")
+    if w.data.size and not (np.isfinite(w.data).all() and float(w.data.min()) >= 0):
+        raise ValueError(f"{path}: data: the weights must be finite and >= 0 (a damaged file)")
+    if w.indices.size and (int(w.indices.min()) < 0 or int(w.indices.max()) >= w.n_voxels):
+        raise ValueError(f"{path}: indices: voxel indices outside the {w.n_voxels} voxels")
+    if n_rows and (int(w.pixel.min()) < 0 or int(w.pixel.max()) >= w.sensor[0] * w.sensor[1]):
+        raise ValueError(f"{path}: pixel: pixel indices outside the sensor")
+    return w
 
 
 class MemoryError_(ValueError):
@@ -358,6 +375,7 @@ def build_weights(
     chunk: int = 1024,
     threads: int | None = None,
     progress: Callable[[int], None] | None = None,
+    memory_check: bool = True,
 ) -> WeightMatrix:
     """Build W for a config, vectorised over voxels and threaded over chunks.
 
@@ -372,6 +390,8 @@ def build_weights(
         chunk: voxels per batch of the tracer (bounds memory: ~1 MB per voxel in flight).
         threads: worker threads (numpy releases the GIL); default: the CPUs (at most 8).
         progress: called with the number of voxels finished after each chunk.
+        memory_check: refuse (:class:`MemoryError_`, before allocating anything) a matrix whose
+            estimate (:func:`estimate_weights`) exceeds the memory available.
 
     Returns:
         :class:`WeightMatrix`. The result does not depend on ``chunk`` or ``threads``.
@@ -386,6 +406,13 @@ def build_weights(
         raise ValueError(f"supersample must be an integer >= 1 (got {supersample!r})")
     if box_samples < 1:
         raise ValueError(f"box_samples must be >= 1 (got {box_samples})")
+    if memory_check:
+        est = estimate_weights(cfg, basis=basis, supersample=supersample, box_samples=box_samples)
+        check_memory(
+            est.bytes,
+            f"the weight matrix ({basis} basis, supersample {supersample}: {est.voxels:,} "
+            f"voxels, ~{est.nnz:,} non-zeros)",
+        )
     t0 = time.perf_counter()
     cam = Camera.from_config(cfg)
     grid = VoxelGrid.from_config(cfg)

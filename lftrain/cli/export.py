@@ -45,6 +45,8 @@ def run(args: argparse.Namespace) -> int:
         raise BadInput(f"--run {run_dir}: not a run folder")
     if out.exists() and not out.is_dir():
         raise BadInput(f"--out {out}: exists and is not a folder")
+    if out.exists() and out.samefile(run_dir):
+        raise BadInput(f"--out {out} is the run folder itself (--run): export into another folder")
     ck = load_run_checkpoint(run_dir)
     rec = ck["run"]
     card: dict = {

@@ -26,7 +26,7 @@ def run(args: argparse.Namespace) -> int:
     from lftrain.dataset import save_split, split_record
     from lftrain.shards import shard_files
 
-    out = check_out(args.out)
+    out = check_out(args.out, inputs=(args.data,))
     if not 0 <= args.seed < 2**32:
         raise BadInput(f"--seed must be in [0, 2^32) (got {args.seed})")
     ids: list[int] = []

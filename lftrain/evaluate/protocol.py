@@ -30,6 +30,7 @@ Mitsuba). Every number is a mean over the samples of its condition (their count 
 
 from __future__ import annotations
 
+import math
 import typing
 from collections import defaultdict
 from collections.abc import Callable
@@ -125,6 +126,10 @@ class EvalSettings:
         for mu in self.noise_levels:
             if not 0 < mu <= 1:
                 raise bad("noise_levels", f"must lie in (0, 1] (got {mu})")
+        if not (isinstance(self.noise_c, int | float) and math.isfinite(self.noise_c) and self.noise_c > 0):
+            raise bad("noise_c", f"must be a finite concentration > 0 ppm (got {self.noise_c!r})")
+        if not (isinstance(self.seed, int) and 0 <= self.seed < 2**32):
+            raise bad("seed", f"must be an integer in [0, 2^32) (got {self.seed!r})")
         if not self.radii or not all(np.isfinite(r) and r > 0 for r in self.radii):
             raise bad("radii", f"every matching radius must be > 0 voxels (got {self.radii})")
         self.mart.validate(source, "mart.")
@@ -199,7 +204,7 @@ class WeightCache:
             log(f"weight matrix: loaded {path} ({w.nnz:,} non-zeros)")
             return w
         log(f"weight matrix ({self.basis} basis, supersample {k}): building ...")
-        w = build_weights(self.cfg, basis=self.basis, supersample=k)
+        w = build_weights(self.cfg, basis=self.basis, supersample=k, memory_check=False)  # checked
         log(f"weight matrix: {w.nnz:,} non-zeros, {w.nbytes / 1e9:.2f} GB, {w.build_seconds:.1f} s")
         if path:
             w.save(path)
@@ -305,12 +310,14 @@ def run_protocol(
     readers: dict[Path, Any] = {}
 
     def read(f: Path, i: int):
-        from lftrain.shards import check_finite_raw
+        from lftrain.shards import InputError, check_finite_raw
 
         if f not in readers:
             readers[f] = open_shard(f)
         smp = readers[f].read(i)
         check_finite_raw(smp.raw, f, f"sample {i}: raw")
+        if not np.all(np.isfinite(smp.particles)):
+            raise InputError(f, f"sample {i}: particles", "has NaN or infinite values")
         return smp
 
     rows: list[dict] = []

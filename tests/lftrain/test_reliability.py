@@ -120,6 +120,18 @@ def test_a_flipped_bit_in_a_weight_is_refused_naming_the_file(trained, tmp_path,
     assert not (tmp_path / "v.h5").exists()
 
 
+def test_a_truncated_or_foreign_checkpoint_is_refused(trained, tmp_path):
+    half = tmp_path / "half.pt"
+    half.write_bytes((trained / "last.pt").read_bytes()[:100_000])
+    with pytest.raises(CheckpointError, match="half.pt: not a readable lftrain checkpoint"):
+        load_checkpoint(half)
+    foreign = tmp_path / "foreign.pt"
+    with zipfile.ZipFile(foreign, "w") as z:
+        z.writestr("readme.txt", "not a checkpoint")
+    with pytest.raises(CheckpointError, match="foreign.pt: not a readable lftrain checkpoint"):
+        load_checkpoint(foreign)
+
+
 def test_non_finite_weights_are_refused(trained, data, tmp_path, capsys):
     ck = torch.load(trained / "last.pt", weights_only=True)
     name = next(k for k, v in ck["model"].items() if v.is_floating_point() and v.numel() > 4)
@@ -239,6 +251,10 @@ def test_outputs_that_are_their_own_input_or_a_folder_are_refused(data, trained,
                 "--out", tmp_path / "v.h5", "--vti", shard]) == 2  # fmt: skip
     assert "own input" in capsys.readouterr().err and sha(shard) == before
     assert listing(tmp_path) == ["shard.h5"]
+    assert run(["export", "--run", trained, "--out", trained]) == 2
+    assert "the run folder itself" in capsys.readouterr().err
+    assert run(["split", "--data", shard, "--out", shard]) == 2
+    assert "own input" in capsys.readouterr().err and sha(shard) == before
 
 
 # --------------------------------------------------------------------------------------------
@@ -386,6 +402,23 @@ def test_evaluate_refuses_a_weight_matrix_that_cannot_fit(trained, data, tmp_pat
     assert "--no-memory-check" in err and listing(tmp_path) == []
 
 
+def test_evaluate_refuses_a_damaged_weight_file_and_nonsense_settings(trained, data, tmp_path, capsys):
+    from lfsim.config import load_config
+    from lftrain.evaluate import EvalSettings
+    from lftrain.weights import build_weights
+
+    w = build_weights(load_config(CONFIGS / "tiny.toml"))
+    w.data[5] = np.nan
+    bad = tmp_path / "w.npz"
+    w.save(bad)
+    assert run(["evaluate", "--run", trained, "--data", data, "--out", tmp_path / "rep",
+                "--weights", bad]) == 2  # fmt: skip
+    assert f"{bad}: data: the weights must be finite" in capsys.readouterr().err
+    assert listing(tmp_path) == ["w.npz"]
+    with pytest.raises(ConfigError, match="noise_c: must be a finite concentration"):
+        EvalSettings(noise_c=float("nan"))
+
+
 def test_the_weight_estimate_matches_the_built_matrix_and_refuses_over_the_memory():
     from lfsim.config import load_config
     from lftrain.weights import MemoryError_, build_weights, check_memory, estimate_weights
@@ -397,6 +430,8 @@ def test_the_weight_estimate_matches_the_built_matrix_and_refuses_over_the_memor
     check_memory(est.bytes, "W", available=est.bytes)
     with pytest.raises(MemoryError_, match=r"W needs about 0.\d+ GB of memory, and 0.001 GB"):
         check_memory(est.bytes, "W", available=10**6)
+    with pytest.raises(MemoryError_, match=r"supersample 100: 1,775,000,000 voxels.* GB of memory"):
+        build_weights(cfg, supersample=100)  # refused before allocating anything
 
 
 # --------------------------------------------------------------------------------------------
