@@ -177,6 +177,16 @@ def _point(args, cfg, diameter_um: float) -> int:
         check_output(args.png, inputs=[out], what="--png")
         if Path(args.png).resolve() == out.resolve():
             raise BadInput(f"--png {args.png} is the --out file")
+    if args.renderer == "mitsuba":  # rendered on the whole sensor: a uint64 and two float64 images
+        from lfsim.sysinfo import available_memory_bytes, format_bytes
+
+        cols, rows = cfg.sensor.pixels
+        need, avail = 3 * 8.0 * rows * cols + 700e6, available_memory_bytes()
+        if avail is not None and need > avail:
+            raise BadInput(
+                f"{cfg.source}: a Mitsuba PSF on {rows} x {cols} px needs about "
+                f"{format_bytes(need)} of memory, {format_bytes(avail)} are available"
+            )
     psf, rays_used = psfmod.render_point(
         cfg,
         x,
