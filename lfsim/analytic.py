@@ -303,20 +303,13 @@ def render_image(
     on_sum = off_sum = 0.0
     evals = 0
     slices = list(_chunks(P.shape[0], chunk))
-    pool = ThreadPoolExecutor(max_workers=threads)
-    try:
+    with ThreadPoolExecutor(max_workers=threads) as pool:
         # results are added in chunk order, so the sums do not depend on ``threads``
         for lo, band, on_s, off_s, ev in pool.map(work, slices):
             image[lo : lo + band.size] += band
             on_sum += on_s
             off_sum += off_s
             evals += ev
-    except BaseException:
-        # Ctrl-C, SIGTERM or an error: drop the chunks not started instead of waiting for
-        # the whole image (``with`` would), so that the command stops at once
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise
-    pool.shutdown(wait=True)
     total = float(P[:, INTENSITY].sum())
     stats = RenderStats(
         particles=P.shape[0],

@@ -740,3 +740,29 @@ def test_a_shard_whose_config_is_not_toml_is_corrupt_not_a_traceback(tmp_path, c
     assert run_cli(["inspect", str(path), "--png", str(tmp_path / "x.png")]) == 1
     out = capsys.readouterr()
     assert "CORRUPT" in out.out and "Traceback" not in out.err
+
+
+def test_an_interrupted_analytic_image_does_not_wait_for_its_other_chunks(tiny_cam, monkeypatch):
+    """render_image runs chunks in threads; on Ctrl-C it does not finish the whole image first
+    (Executor.map cancels the chunks not started when the exception passes through it)."""
+    from lfsim import analytic
+
+    calls = []
+    real = analytic.contributions
+
+    def slow(cam, particles):
+        calls.append(1)
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+        time.sleep(0.05)
+        return real(cam, particles)
+
+    monkeypatch.setattr(analytic, "contributions", slow)
+    table = np.zeros((60, 5))
+    table[:, 4] = 1.0
+    t0 = time.time()
+    with pytest.raises(KeyboardInterrupt):
+        analytic.render_image(tiny_cam, table, chunk=1, threads=2)
+    assert time.time() - t0 < 1.0
+    time.sleep(0.2)
+    assert len(calls) < 10  # not the 60 chunks
