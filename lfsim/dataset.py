@@ -94,6 +94,11 @@ class RunSettings:
             raise bad("count", f"must be a positive number of samples (got {self.count})")
         if not self.samples_per_shard > 0:
             raise bad("samples_per_shard", f"must be > 0 (got {self.samples_per_shard})")
+        if not self.samples_per_shard <= MAX_INT64:
+            raise bad(
+                "samples_per_shard",
+                f"must be at most 2^63 - 1 (it is stored as int64; got {self.samples_per_shard})",
+            )
         if self.renderer not in RENDERERS:
             raise bad("renderer", f"must be one of {', '.join(RENDERERS)} (got {self.renderer!r})")
         if self.sampling not in SAMPLINGS:
@@ -618,6 +623,8 @@ class Estimate:
     disk: float
     disk_per_sample: float
     measured: bool  # disk_per_sample measured on kept shards (else the lower bound above)
+    held_samples: int  # the samples a worker holds at once (a shard)
+    particles: float  # particles per sample at the highest concentration
 
 
 def estimate(cfg: Config, run: RunSettings, samples_todo: int, kept_files: list[Path]) -> Estimate:
@@ -649,7 +656,7 @@ def estimate(cfg: Config, run: RunSettings, samples_todo: int, kept_files: list[
         per_sample = sum(measured) / (len(measured) * run.samples_per_shard)
     else:
         per_sample = _DISK_RATIO["noisy" if noisy else "none"] * image + table + 2e3
-    return Estimate(memory, per_sample * samples_todo, per_sample, bool(measured))
+    return Estimate(memory, per_sample * samples_todo, per_sample, bool(measured), k, particles)
 
 
 def _check_estimates(
@@ -669,9 +676,10 @@ def _check_estimates(
         if avail is not None and need > avail:
             raise RunError(
                 f"this run needs about {format_bytes(need)} of memory ({workers} worker(s) x "
-                f"{format_bytes(est.memory_per_worker)}: a worker holds a whole shard of "
-                f"--samples-per-shard images), {format_bytes(avail)} are available: lower "
-                "--workers or --samples-per-shard (or add --no-memory-check)"
+                f"{format_bytes(est.memory_per_worker)}: a worker holds a whole shard, "
+                f"{est.held_samples} image(s), in memory, with up to {est.particles:.3g} "
+                f"particles per image), {format_bytes(avail)} are available: lower --workers, "
+                "--samples-per-shard or the concentration (or add --no-memory-check)"
             )
     if check_space and samples_todo:
         free = free_disk_bytes(out)

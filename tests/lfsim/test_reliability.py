@@ -378,6 +378,8 @@ def test_run_toml_records_the_identity_and_reads_back(tmp_path):
         (["--num-shards", "0", "--shard-index", "0"], "--num-shards"),
         (["--num-shards", "2", "--shard-index", "-1"], "--shard-index"),
         (["--workers", "0"], "--workers"),
+        (["--samples-per-shard", "99999999999999999999"], "--samples-per-shard"),
+        (["--concentration", "1e300"], "particles per image"),
         (["--diffraction-nm", "nan"], "--diffraction-nm"),
     ],
 )
