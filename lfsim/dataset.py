@@ -869,9 +869,26 @@ def _render(
                 initargs=(to_toml(cfg), cfg.source, run, variant, threads),
             )
             try:
-                for s, n in pool.imap_unordered(
+                results = pool.imap_unordered(
                     _render_shard_in_worker, ((s, str(out)) for s in todo)
-                ):
+                )
+                workers_at_start = _worker_pids(pool)
+                while True:
+                    try:
+                        s, n = results.next(timeout=0.5)
+                    except StopIteration:
+                        break
+                    except _mp_context().TimeoutError:
+                        # a worker killed from outside (the kernel's OOM killer, kill -9) is
+                        # replaced by the pool, and its shard's result never comes: notice
+                        if _worker_pids(pool) != workers_at_start:
+                            raise EnvironmentFailure(
+                                out,
+                                "a render worker process died (killed by the system, for "
+                                "memory?); the finished shards are kept whole: run the same "
+                                "command to resume, with fewer --workers if memory is short",
+                            ) from None
+                        continue
                     rendered.append(s)
                     bar.update(n)
                 pool.close()
@@ -885,6 +902,12 @@ def _render(
         for stale in _stale_parts(out, mine):
             stale.unlink(missing_ok=True)
     return RunReport(sorted(rendered), sorted(kept), sorted(redo), todo_samples)
+
+
+def _worker_pids(pool) -> set[int]:
+    """The pids of a multiprocessing pool's workers (``Pool._pool``, the standard library's own
+    list: a worker that dies is replaced there by a new process)."""
+    return {p.pid for p in getattr(pool, "_pool", [])}
 
 
 def _mp_context():

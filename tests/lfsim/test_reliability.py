@@ -163,6 +163,35 @@ def test_a_signal_stops_the_last_shard_left_with_several_workers(tmp_path, refer
     assert shard_bytes(out) == references[20]
 
 
+def _spawned_workers(pid):
+    kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    return [int(k) for k in kids if b"spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes()]
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux /proc")
+def test_a_worker_killed_from_outside_stops_the_render_instead_of_hanging(tmp_path, references):
+    """multiprocessing.Pool replaces a dead worker and waits forever for its shard: the render
+    notices the new worker and stops (exit 1), and the same command resumes."""
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "lfsim", *render_args(out, count=40, k=2, rays=SIG_RAYS),
+           "--workers", "2"]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not list(out.glob("shard-*.h5")):
+        time.sleep(0.01)
+    workers = _spawned_workers(proc.pid)
+    assert workers and proc.poll() is None
+    os.kill(workers[0], signal.SIGKILL)
+    t0 = time.time()
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1, err
+    assert time.time() - t0 < 10
+    assert "worker process died" in err and "Traceback" not in err
+    assert not list(out.glob("*.part"))
+    assert render(out, count=40, k=2, rays=SIG_RAYS) == 0
+    assert shard_bytes(out) == references[2]
+
+
 # --------------------------------------------------------------------------------------------
 # one render per folder: the lock
 
