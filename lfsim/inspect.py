@@ -21,8 +21,9 @@ def _files(path: Path) -> list[Path]:
 
 
 def inspect_path(path: str | Path, png: str | Path | None = None, sample: int | None = None) -> int:
-    """Print a summary of each shard under ``path``; 0 if all verify, 1 if any is corrupt, 2 if
-    there is nothing to inspect. A ``png`` that cannot be written (a folder, one of the shards)
+    """Print a summary of each shard under ``path``; 0 if all verify, 1 if any is corrupt or the
+    folder mixes shards of several runs (another config, master seed, sampling, noise, renderer
+    or rays), 2 if there is nothing to inspect. A ``png`` that cannot be written (a folder, one of the shards)
     is a :class:`lfsim.errors.BadInput` before anything is read; a full disk while writing it an
     :class:`lfsim.errors.EnvironmentFailure` naming it."""
     path = Path(path)
@@ -37,6 +38,7 @@ def inspect_path(path: str | Path, png: str | Path | None = None, sample: int | 
         check_output(png, inputs=files, what="--png")  # a folder, a shard: refused up front
     bad = 0
     pictured = False
+    runs: dict[tuple, Path] = {}  # what makes a shard one run's -> the first shard with it
     for f in files:
         try:
             shards.verify_shard(f)
@@ -57,6 +59,10 @@ def inspect_path(path: str | Path, png: str | Path | None = None, sample: int | 
                 counts.append(s.particles.shape[0])
                 renderers.add(s.renderer)
                 rays.add(s.rays_per_particle)
+            root = {k: v for k, v in r.root_attrs.items() if k != "shard_index"}
+            key = (r.format, r.config_toml, tuple(sorted(root.items())),
+                   tuple(sorted(renderers)), tuple(sorted(rays)))  # fmt: skip
+            runs.setdefault(key, f)
             shape = r.read(ids[0]).raw.shape if ids else (0, 0)
             print(
                 f"  format {r.format}, schema {r.schema_version}, config {cfg.get('name', '?')!r}, "
@@ -77,10 +83,31 @@ def inspect_path(path: str | Path, png: str | Path | None = None, sample: int | 
                 save_sample_png(png, s, cfg)
                 print(f"  picture of sample {s.id} -> {png}")
                 pictured = True
+    if len(runs) > 1:  # shards of several runs in one folder: lftrain would mix them
+        (a, fa), (b, fb) = list(runs.items())[:2]
+        print(f"MIXED: {path} holds shards of {len(runs)} runs: {_difference(a, b)} ({fa.name} "
+              f"vs {fb.name})", file=sys.stderr)  # fmt: skip
+        bad += 1
     if png and not pictured and not bad:
         print(f"lfsim inspect: error: sample {sample} is in none of the shards", file=sys.stderr)
         return 2
     return 1 if bad else 0
+
+
+def _difference(a: tuple, b: tuple) -> str:
+    """The first thing two shard identities (inspect_path's keys) differ in, in words."""
+    names = ("format", "config", None, "renderer", "rays per particle")
+    for name, x, y in zip(names, a, b, strict=True):
+        if x == y:
+            continue
+        if name is None:  # the root attributes: master_seed, sampling, noise, ...
+            dx, dy = dict(x), dict(y)
+            k = next(k for k in sorted(set(dx) | set(dy)) if dx.get(k) != dy.get(k))
+            return f"{k} {dx.get(k)!r} vs {dy.get(k)!r}"
+        if name == "config":
+            return "their configs differ"
+        return f"{name} {x!r} vs {y!r}"
+    return "they differ"  # pragma: no cover
 
 
 def save_sample_png(path: str | Path, s: shards.Sample, cfg: dict) -> None:

@@ -797,3 +797,15 @@ def test_an_interrupted_analytic_image_does_not_wait_for_its_other_chunks(tiny_c
     assert time.time() - t0 < 1.0
     time.sleep(0.2)
     assert len(calls) < 10  # not the 60 chunks
+
+
+def test_inspect_reports_a_folder_that_mixes_runs(tmp_path, capsys):
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert render(a) == 0
+    assert run_cli(["inspect", str(a)]) == 0
+    assert render(b, "--seed", "3") == 0
+    shutil.copy(b / "shard-00001.h5", a / "shard-00001.h5")  # what lfsim render now refuses
+    capsys.readouterr()
+    assert run_cli(["inspect", str(a)]) == 1
+    err = capsys.readouterr().err
+    assert "MIXED" in err and "master_seed 0 vs 3" in err
