@@ -25,6 +25,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m lfsim",
         description="Simulate a plenoptic 1.0 (unfocused light-field) camera imaging tracer particles.",
+        epilog="Exit status: 0 done; 1 the environment failed (disk full, permission, read-only "
+        "folder: the message names the file); 2 refused before writing anything (a bad option, "
+        "config or input: the message names it); 130 / 143 stopped by Ctrl-C / SIGTERM, "
+        "finished work kept whole (docs/reliability.md).",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for command in COMMANDS:
