@@ -204,6 +204,22 @@ def check_point(
         raise ConfigError(src, "seed", f"must lie in [0, 2^63 - 1] (got {seed})")
 
 
+def check_sweep(cfg: Config, st: SweepSettings, source: str | None = None) -> None:
+    """:meth:`SweepSettings.validate`, then every (position, depth) of the sweep checked on
+    ``cfg``'s camera like a point (:func:`check_point`: in front of the main lens, a diameter
+    within the lens pitch); a :class:`ConfigError` names ``depths_mm``, ``positions`` or
+    ``diameter_mm``."""
+    st.validate(source)
+    field = {"point": None, "diameter_um": "diameter_mm"}
+    for x, y in st.positions.values():
+        for z in st.depths_mm:
+            try:
+                check_point(cfg, x, y, z, st.diameter_mm, seed=st.seed, source=source)
+            except ConfigError as exc:
+                name = field.get(exc.field, exc.field) or "depths_mm"
+                raise ConfigError(source, name, exc.message) from None
+
+
 def render_point(
     cfg: Config,
     x: float,
@@ -381,7 +397,9 @@ def sweep_meta(cfg: Config, st: SweepSettings, rows: list[dict]) -> dict:
 
 
 def sweep(cfg: Config, st: SweepSettings, progress=None) -> list[dict]:
-    """PSF rows (``kind = "psf"``): every depth x position x (analytic, sampler x rays)."""
+    """PSF rows (``kind = "psf"``): every depth x position x (analytic, sampler x rays).
+    The settings are checked first (:func:`check_sweep`)."""
+    check_sweep(cfg, st)
     from lfsim.render import render_mitsuba
     from lfsim.scene import load_scene
 

@@ -286,7 +286,7 @@ def _sweep(args, cfg, diameter_um: float) -> int:
         seed=args.seed,
     )
     try:
-        st.validate("<command line>")
+        psfmod.check_sweep(cfg, st, "<command line>")
     except ConfigError as exc:
         raise _option_error(exc) from None
     out = Path(args.out)

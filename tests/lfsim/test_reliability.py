@@ -809,3 +809,13 @@ def test_inspect_reports_a_folder_that_mixes_runs(tmp_path, capsys):
     assert run_cli(["inspect", str(a)]) == 1
     err = capsys.readouterr().err
     assert "MIXED" in err and "master_seed 0 vs 3" in err
+
+
+def test_a_psf_sweep_through_the_main_lens_is_refused_before_rendering(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    argv = ["psf", "--config", TINY, "--sweep", "--depths=-210:0:10", "--image-rays", "",
+            "--out", str(out)]  # fmt: skip
+    assert run_cli(argv) == 2
+    err = capsys.readouterr().err
+    assert "--depths" in err and "in front of the main lens" in err
+    assert not out.exists()
