@@ -8,9 +8,13 @@ Sample ``i`` of a run is fully determined by (config, master seed, i, run settin
   the bytes of a shard do not depend on workers, batches, shards split or restarts.
 
 Shard ``s`` holds samples ``[s K, (s + 1) K)`` (K = ``samples_per_shard``) in
-``OUT/shard-SSSSS.h5`` (or ``.exr``); ``OUT/run.toml`` records the resolved config and the run's
-settings, and a resumed run must match it. A shard is written atomically; on resume every shard
-already present is verified and kept, or reported and re-rendered.
+``OUT/shard-SSSSS.h5`` (or ``.exr``); ``OUT/run.toml`` records the resolved config, the run's
+settings and its identity (:func:`run_identity`), and a resumed run must match it. A shard is
+written atomically. On resume every file named like a shard must be this run's: verified and
+checked against the identity (its own attributes) it is kept, damaged it is rendered again; a
+shard of another run, a file that is no shard, a shard beyond ``count`` is refused, naming it,
+and never deleted. One render at a time writes into a folder (a lock), memory and disk are
+estimated before anything is written (docs/reliability.md).
 """
 
 from __future__ import annotations
