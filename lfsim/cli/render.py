@@ -207,6 +207,6 @@ def run(args: argparse.Namespace) -> int:
         raise  # lfsim.errors.run_command: exit status 130 (SIGINT) or 143 (SIGTERM)
     print(
         f"lfsim render: {len(rep.rendered)} shard(s) rendered ({rep.samples} samples), "
-        f"{len(rep.kept)} kept, {len(rep.replaced)} corrupt re-rendered -> {out}"
+        f"{len(rep.kept)} kept, {len(rep.replaced)} damaged or incomplete re-rendered -> {out}"
     )
     return 0
