@@ -59,16 +59,20 @@ def listing(folder):
 # signals: SIGINT and SIGTERM stop a render at once, finished shards whole and resumable
 
 SIG_RAYS = 262144  # ~0.07 s per tiny sample on a 2-core CPU: a run of seconds
+#: the CPU variant everywhere (a GPU would finish before the signal; and the reference must be
+#: rendered by the same variant as the runs it is compared with)
+SIG_VARIANT = ("--variant", "llvm_ad_mono")
 
 
 @pytest.fixture(scope="module")
 def references(tmp_path_factory):
     """Uninterrupted runs (in this process) that the resumed ones must equal byte for byte."""
     base = tmp_path_factory.mktemp("reference")
+    pytest.importorskip("mitsuba")
     refs = {}
-    for k in (2, 20):
+    for k in (2, 40):
         out = base / f"k{k}"
-        assert render(out, count=40, k=k, rays=SIG_RAYS) == 0
+        assert render(out, *SIG_VARIANT, count=40, k=k, rays=SIG_RAYS) == 0
         refs[k] = shard_bytes(out)
     return refs
 
@@ -93,7 +97,8 @@ class _Stderr:
 
 
 def _interrupt(out, sig, *, k, workers=1, group=False, when="first shard", progress=False):
-    cmd = [sys.executable, "-m", "lfsim", *render_args(out, count=40, k=k, rays=SIG_RAYS),
+    cmd = [sys.executable, "-m", "lfsim",
+           *render_args(out, *SIG_VARIANT, count=40, k=k, rays=SIG_RAYS),
            "--workers", str(workers)]  # fmt: skip
     if progress:
         cmd.remove("--quiet")
@@ -143,24 +148,21 @@ def test_a_signal_stops_the_render_at_once_and_it_resumes_identically(
     assert 1 <= len(done) < 20
     for f in done:
         assert f.read_bytes() == references[2][f.name]  # finished shards are whole and right
-    assert render(out, count=40, k=2, rays=SIG_RAYS) == 0  # the same command resumes
+    assert render(out, *SIG_VARIANT, count=40, k=2, rays=SIG_RAYS) == 0  # the same command
     assert shard_bytes(out) == references[2]
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_stops_the_last_shard_left_with_several_workers(tmp_path, references, sig):
-    """One shard left is rendered in the main process even with --workers 2 (issue 16.1)."""
+    """One shard left is rendered in the main process even with --workers 2, where the
+    initialiser that ignored SIGINT used to run (issue 16.1). Here the run is one shard."""
     out = tmp_path / "run"
-    assert render(out, count=20, k=20, rays=SIG_RAYS) == 0  # shard 0 of the 40-sample run
-    first = (out / "shard-00000.h5").read_bytes()
-    assert first == references[20]["shard-00000.h5"]
-    rc, elapsed, err = _interrupt(out, sig, k=20, workers=2, when="first sample", progress=True)
+    rc, elapsed, err = _interrupt(out, sig, k=40, workers=2, when="first sample", progress=True)
     assert rc == (130 if sig == signal.SIGINT else 143), err
     assert elapsed < 5, f"took {elapsed:.1f} s to stop"
-    assert not list(out.glob("*.part"))
-    assert shard_bytes(out) == {"shard-00000.h5": first}
-    assert render(out, count=40, k=20, rays=SIG_RAYS) == 0
-    assert shard_bytes(out) == references[20]
+    assert not list(out.glob("*.part")) and shard_bytes(out) == {}
+    assert render(out, *SIG_VARIANT, count=40, k=40, rays=SIG_RAYS) == 0
+    assert shard_bytes(out) == references[40]
 
 
 def _spawned_workers(pid):
@@ -173,8 +175,8 @@ def test_a_worker_killed_from_outside_stops_the_render_instead_of_hanging(tmp_pa
     """multiprocessing.Pool replaces a dead worker and waits forever for its shard: the render
     notices the new worker and stops (exit 1), and the same command resumes."""
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "lfsim", *render_args(out, count=40, k=2, rays=SIG_RAYS),
-           "--workers", "2"]  # fmt: skip
+    cmd = [sys.executable, "-m", "lfsim",
+           *render_args(out, *SIG_VARIANT, count=40, k=2, rays=SIG_RAYS), "--workers", "2"]  # fmt: skip
     proc = subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while time.time() < deadline and not list(out.glob("shard-*.h5")):
@@ -188,7 +190,7 @@ def test_a_worker_killed_from_outside_stops_the_render_instead_of_hanging(tmp_pa
     assert time.time() - t0 < 10
     assert "worker process died" in err and "Traceback" not in err
     assert not list(out.glob("*.part"))
-    assert render(out, count=40, k=2, rays=SIG_RAYS) == 0
+    assert render(out, *SIG_VARIANT, count=40, k=2, rays=SIG_RAYS) == 0
     assert shard_bytes(out) == references[2]
 
 
