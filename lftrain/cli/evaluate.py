@@ -113,6 +113,23 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
+#: EvalSettings fields -> the options that set them (for messages)
+_FLAGS = {
+    "noise_levels": "--noise", "mart.iterations": "--iterations", "pr_mart.iterations": "--iterations",
+    "mart.relax": "--relax", "pr_mart.relax": "--relax", "mart.floor": "--floor",
+    "pr_mart.floor": "--floor", "mart.init": "--init", "pr_mart.init": "--init",
+    "pr_mart.pr_threshold": "--pr-threshold", "pr_mart.pr_dilate_px": "--pr-dilate",
+    "pr_dilate_px": "--pr-dilate",
+}  # fmt: skip
+
+
+def _floats(text: str, flag: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise BadInput(f"{flag} {text}: not a comma-separated list of numbers") from None
+
+
 def run(args: argparse.Namespace) -> int:
     from lftrain.cli.common import parse_device
     from lftrain.evaluate import EvalSettings, evaluate
@@ -124,9 +141,11 @@ def run(args: argparse.Namespace) -> int:
         if Path(args.out).exists() and Path(given).exists() and Path(args.out).samefile(given):
             raise BadInput(f"--out {args.out} is the command's own input ({what}): write elsewhere")
     parse_device(args.device)
+    from lfsim.settings import ConfigError
+
+    noise = _floats(args.noise, "--noise")
+    radii = _floats(args.radii, "--radii")
     try:
-        noise = tuple(float(v) for v in args.noise.split(",") if v.strip())
-        radii = tuple(float(v) for v in args.radii.split(",") if v.strip())
         common = dict(
             iterations=args.iterations, relax=args.relax, floor=args.floor, init=args.init
         )
@@ -142,8 +161,9 @@ def run(args: argparse.Namespace) -> int:
             device=args.device, expect_target=args.expect_target, radii=radii,
             memory_check=not args.no_memory_check,
         )  # fmt: skip
-    except ValueError as exc:  # a number that does not parse, or a ConfigError naming the field
-        raise BadInput(str(exc)) from None
+    except ConfigError as exc:  # name the option, not the settings field
+        flag = _FLAGS.get(exc.field, "--" + exc.field.replace("_", "-"))
+        raise BadInput(f"{flag}: {exc.message}") from None
     from lfsim.errors import is_environment_error
 
     try:

@@ -144,6 +144,7 @@ def run(args: argparse.Namespace) -> int:
         name = name or _shards_camera_name(args.data)
         args.config = _fit_config_for(name)
         chosen.append(f"--config {args.config}")
+    args.config = str(config_path(args.config))  # a shipped short name (fit-tiny) works too
     cfg = load_fit_config(args.config, {"epochs": args.epochs, "workers": args.workers})
     if camera is None and cfg.source == "analytic":
         if not cfg.camera:
@@ -162,6 +163,8 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise BadInput(f"--out {out}: exists and is not a folder")
+    if args.data and out.exists() and Path(args.data).exists() and out.samefile(args.data):
+        raise BadInput(f"--out {out} is the --data folder: keep the run beside the shards, not among them")
     if (out / "last.pt").exists() and not args.resume:
         raise BadInput(f"--out {out}: holds a run already (last.pt); add --resume to continue it")
     if args.resume and not (out / "last.pt").exists():

@@ -312,6 +312,9 @@ def test_fit_bad_flags_blame_the_flag_and_write_nothing(data, tmp_path, capsys):
         assert run([*base, *extra]) == 2
         err = capsys.readouterr().err
         assert words in err and "Traceback" not in err and "fit-tiny.toml" not in err
+    before = listing(data)
+    assert run(["fit", "--config", "fit-tiny", "--data", data, "--out", data, "--quiet"]) == 2
+    assert "is the --data folder" in capsys.readouterr().err and listing(data) == before
     binary = tmp_path / "binary.toml"
     binary.write_bytes(b"[train]\nepochs = 1 # \xff\xfe\n")
     assert run(["fit", "--config", binary, "--data", data, "--out", tmp_path / "r"]) == 2
@@ -417,6 +420,22 @@ def test_evaluate_refuses_a_damaged_weight_file_and_nonsense_settings(trained, d
     assert listing(tmp_path) == ["w.npz"]
     with pytest.raises(ConfigError, match="noise_c: must be a finite concentration"):
         EvalSettings(noise_c=float("nan"))
+
+
+@pytest.mark.parametrize(
+    "flag, value, words",
+    [("--noise", "abc", "--noise abc: not a comma-separated list"),
+     ("--radii", "nan", "--radii: every matching radius must be > 0"),
+     ("--relax", "nan", r"--relax: must lie in \(0, 2\]"),
+     ("--pr-dilate", "-1", "--pr-dilate: must be an integer >= 0"),
+     ("--noise-c", "nan", "--noise-c: must be a finite concentration"),
+     ("--per-c", "0", "--per-c: must be >= 1")],
+)  # fmt: skip
+def test_evaluate_nonsense_options_are_refused_naming_the_option(trained, data, tmp_path, capsys,
+                                                                 flag, value, words):
+    assert run(["evaluate", "--run", trained, "--data", data, "--out", tmp_path / "rep",
+                f"{flag}={value}"]) == 2  # fmt: skip
+    assert re.search(words, capsys.readouterr().err) and listing(tmp_path) == []
 
 
 def test_the_weight_estimate_matches_the_built_matrix_and_refuses_over_the_memory():
