@@ -59,6 +59,9 @@ class FitError(Exception):
     """Bad training input; the message names the file or option."""
 
 
+#: the lock file of a run folder (lfsim.io.hold_lock): one fit at a time trains into it
+FIT_LOCK = ".lftrain-fit.lock"
+
 #: the fit settings a resumed run may change (module docstring): they change how the work is
 #: done, not what is computed; ``epochs`` re-plans the schedule
 RESUMABLE_CHANGES = ("epochs", "workers", "micro_batch")
@@ -297,21 +300,23 @@ def fit(
         indent=1,
     )
     made = dist.main and not out.exists()
-    if dist.main:
-        try:
-            _check_writable(out, parameter_count(model))
-        except BaseException:
-            if made:
-                with contextlib.suppress(OSError):
-                    out.rmdir()
-            raise
-        n_par = parameter_count(model)
-        log(
-            f"lftrain fit: LF-DNN {model.config()}: {n_par:,} parameters, {model_size_mb(model):.1f} MB; "
-            f"{len(train_ds)} training and {len(val_ds)} validation samples on {dev}"
-        )
     written = False  # a checkpoint of this call is on disk (then fit.json and side files too)
+    lock = contextlib.ExitStack()
     try:
+        if dist.main:
+            from lfsim.io import hold_lock
+
+            _check_writable(out, parameter_count(model))
+            # one fit per run folder: a second one (or a --resume beside a running fit) is
+            # refused at once, naming the holder; the kernel drops the lock if this one dies
+            lock.enter_context(hold_lock(
+                out / FIT_LOCK, what=f"--out {out}: another lftrain fit is training into it: "
+            ))  # fmt: skip
+            n_par = parameter_count(model)
+            log(
+                f"lftrain fit: LF-DNN {model.config()}: {n_par:,} parameters, {model_size_mb(model):.1f} MB; "
+                f"{len(train_ds)} training and {len(val_ds)} validation samples on {dev}"
+            )
         ddp_model = model
         if dist.world > 1:
             from torch.nn.parallel import DistributedDataParallel as DDP
@@ -439,10 +444,13 @@ def fit(
             _tensorboard(out, history)
             save_training_curve(out / "curve.png", history)
     except BaseException:
+        lock.close()
         if made and not written:  # nothing finished: leave no folder behind
             with contextlib.suppress(OSError):
+                (out / FIT_LOCK).unlink(missing_ok=True)
                 out.rmdir()  # only when empty
         raise
+    lock.close()
     close_dist(dist)
     return FitResult(cfg.epochs, best_val, history)
 

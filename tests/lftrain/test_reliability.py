@@ -361,6 +361,20 @@ def test_resume_with_other_settings_is_refused_naming_them(data, tmp_path, capsy
     assert ck["history"][1]["lr"] == pytest.approx(5e-4)
 
 
+def test_two_fits_into_one_folder_are_refused(trained, data, tmp_path, capsys):
+    from lfsim.io import hold_lock
+    from lftrain.fit import FIT_LOCK
+
+    out = tmp_path / "r"
+    out.mkdir()
+    with hold_lock(out / FIT_LOCK):  # a fit training there (the lock is all the other sees)
+        assert run(["fit", "--config", FIT_TINY, "--data", data, "--out", out, "--epochs", 1,
+                    "--quiet"]) == 2  # fmt: skip
+        err = capsys.readouterr().err
+        assert "another lftrain fit is training into it: held by pid" in err
+        assert listing(out) == [FIT_LOCK]
+
+
 def test_no_validation_samples_gives_best_as_the_last_epoch(tmp_path):
     cfg = FitConfig(preset="tiny", epochs=2, batch_size=4, lr=1e-3)
     fit(cfg, ToyData(8), ToyData(0), tmp_path, progress=False)
@@ -557,8 +571,10 @@ def test_a_read_only_out_exits_1_before_training(data, tmp_path, capsys):
 # signals
 
 
-def test_ctrl_c_stops_fit_with_130_and_the_run_resumes(data, tmp_path):
-    """SIGINT during a fit exits 130 at once; a finished epoch stays whole and resumable."""
+@pytest.mark.parametrize("signum, status", [(2, 130), (15, 143)])
+def test_a_signal_stops_fit_at_once_and_the_run_resumes(data, tmp_path, signum, status):
+    """SIGINT (Ctrl-C) or SIGTERM during a fit exits 130 / 143 within seconds, without a
+    traceback; the finished epochs stay whole and the run resumes."""
     import signal
     import time
 
@@ -571,10 +587,11 @@ def test_ctrl_c_stops_fit_with_130_and_the_run_resumes(data, tmp_path):
     t0 = time.monotonic()
     while not (out / "last.pt").exists() and time.monotonic() - t0 < 120:
         time.sleep(0.2)
-    p.send_signal(signal.SIGINT)
+    p.send_signal(signum)
     t1 = time.monotonic()
     _, err = p.communicate(timeout=60)
-    assert p.returncode == 130 and "interrupted" in err and "Traceback" not in err
+    word = "interrupted" if signum == signal.SIGINT else "terminated"
+    assert p.returncode == status and word in err and "Traceback" not in err, err[-2000:]
     assert time.monotonic() - t1 < 10
     done = load_checkpoint(out / "last.pt")["epoch"]
     assert 1 <= done < 200
