@@ -29,7 +29,9 @@ def add_parser(sub) -> None:
         "continues a run from its last epoch with the recorded settings: --epochs may change "
         "(the cosine schedule is re-planned over the new total, continuing from the current "
         "epoch), and --workers and micro_batch; any other changed setting is refused, naming it. "
-        "Without validation samples best.pt is the last epoch. Multi-GPU: torchrun --nproc_per_node N -m lftrain fit ...",
+        "Without validation samples best.pt is the last epoch. One fit at a time trains into a RUN "
+        "folder (a lock; a second is refused naming the first's pid); the checkpoints' room on "
+        "disk is checked before training. Multi-GPU: torchrun --nproc_per_node N -m lftrain fit ...",
     )
     p.add_argument(
         "--config",
