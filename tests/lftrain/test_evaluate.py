@@ -112,7 +112,7 @@ def test_evaluate_refuses_shards_of_another_camera_naming_both(tiny_run, tmp_pat
 @pytest.mark.parametrize(
     "extra, message",
     [(["--methods", "sart"], "methods"), (["--relax", "5"], "relax"),
-     (["--noise", "0.5,abc"], "could not convert"), (["--device", "gpu7"], "--device"),
+     (["--noise", "0.5,abc"], "--noise 0.5,abc: not a comma-separated list of numbers"), (["--device", "gpu7"], "--device"),
      (["--radii", "2,0"], "radii"), (["--radii", "-1"], "radii")],
 )  # fmt: skip
 def test_evaluate_rejects_bad_options(tiny_run, tiny_shards, tmp_path, capsys, extra, message):

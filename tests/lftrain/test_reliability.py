@@ -528,7 +528,7 @@ def test_evaluate_on_a_full_disk_exits_1_and_leaves_no_report(data, trained, ful
     """It exited 2 (the bad-input status) naming no file; a report is now whole or absent."""
     assert run(["evaluate", "--run", trained, "--data", data, "--out", full_disk / "rep",
                 "--per-c", 1, "--noise=", "--no-cross-renderer", "--curve-iterations", 1,
-                "--iterations", 1, "--split", "train"]) == 1  # fmt: skip
+                "--iterations", 1, "--split", "val", "--methods", "lfdnn"]) == 1  # fmt: skip
     err = capsys.readouterr().err
     assert re.search(rf"{full_disk}/rep/[a-z0-9_]+\.(json|md|png): No space left", err), err
     assert "Traceback" not in err and listing(full_disk) == ["fill"]
