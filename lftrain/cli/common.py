@@ -28,11 +28,17 @@ def config_from_text(text: str, source: str):
         return config_from_toml(text, source)
 
 
-def check_out(path: str, *, what: str = "--out", inputs=()) -> Path:
+def check_out(path: str, *, what: str = "--out", inputs=(), outputs=()) -> Path:
     """An output file path that can be one (:func:`lfsim.io.check_output`: not a folder, not
-    one of the command's ``inputs``); call it for every output before any work."""
+    one of the command's ``inputs``) and is not one of its other ``outputs`` (which need not
+    exist yet); call it for every output before any work."""
+    import os
+
     from lfsim.io import check_output
 
+    for other in (o for o in outputs if o):
+        if os.path.abspath(path) == os.path.abspath(other):
+            raise BadInput(f"{what} {path}: the same file as another output of the command")
     return check_output(path, inputs=[i for i in inputs if i], what=what)
 
 

@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     inputs = (args.input, args.calibration, args.config)
     out = check_out(args.out, inputs=inputs)
     if args.png:
-        check_out(args.png, what="--png", inputs=(*inputs, args.out))
+        check_out(args.png, what="--png", inputs=inputs, outputs=(args.out,))
     if args.sample is not None and args.sample < 0:
         raise BadInput(f"--sample must be >= 0 (got {args.sample})")
     inp = read_raw(args.input, args.sample)

@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     inputs = (args.input, args.run, args.calibration)
     check_out(args.out, inputs=inputs)
     if args.vti:
-        check_out(args.vti, what="--vti", inputs=(*inputs, args.out))
+        check_out(args.vti, what="--vti", inputs=inputs, outputs=(args.out,))
     device = parse_device(args.device)
     ck = load_run_checkpoint(args.run, args.checkpoint)
     inp = read_raw(args.input, args.sample)

@@ -251,6 +251,13 @@ def test_outputs_that_are_their_own_input_or_a_folder_are_refused(data, trained,
                 "--out", tmp_path / "v.h5", "--vti", shard]) == 2  # fmt: skip
     assert "own input" in capsys.readouterr().err and sha(shard) == before
     assert listing(tmp_path) == ["shard.h5"]
+    assert run(["decode", "--input", shard, "--sample", 2, "--out", tmp_path / "v.h5",
+                "--png", tmp_path / "v.h5"]) == 2  # fmt: skip
+    assert "the same file as another output" in capsys.readouterr().err
+    assert run(["reconstruct", "--run", trained, "--input", shard, "--sample", 2,
+                "--out", tmp_path / "v.h5", "--vti", tmp_path / "v.h5"]) == 2  # fmt: skip
+    assert "the same file as another output" in capsys.readouterr().err
+    assert listing(tmp_path) == ["shard.h5"]
     assert run(["export", "--run", trained, "--out", trained]) == 2
     assert "the run folder itself" in capsys.readouterr().err
     assert run(["split", "--data", shard, "--out", shard]) == 2
