@@ -1,0 +1,594 @@
+"""The 3-D correlator: multi-pass FFT cross-correlation with symmetric window deformation,
+sub-voxel peak fit, universal outlier detection (docs/piv.md; paper §4.1: 16³ windows, 50 %
+overlap).
+
+Axes (docs/conventions.md): volumes are arrays ``[iz, iy, ix]``; vector components are
+``(u, v, w)`` along ``(x, y, z)``, in voxels per frame (frame A -> frame B). Settings and the
+command line give windows as ``(x, y, z)``; inside this module everything is in array order
+``(z, y, x)`` and the names say so (``win_zyx``).
+
+One pass, for window ``W`` (per axis) and step ``S = round(W (1 - overlap))``:
+
+1. the predictor ``D`` (the previous pass's validated field, zero in the first pass) is
+   interpolated to every voxel (a not-a-knot cubic spline per axis between window centres,
+   applied as a tensor product) and the volumes are deformed symmetrically, half-way each:
+   ``A'(x) = A(x - D(x)/2)``, ``B'(x) = B(x + D(x)/2)`` (``scipy.ndimage.map_coordinates``),
+   so that ``D`` is the displacement of the particles whose mid-point is ``x``;
+2. every window of ``A'`` and ``B'`` is made zero-mean and correlated by FFT (circular, batched):
+   ``R(s) = sum_x a(x) b(x + s) / sqrt(sum a^2 sum b^2)``, so ``R`` <= 1 and a window pair of one
+   pattern shifted by ``s0`` peaks at ``s0``;
+3. the highest value's integer position is refined per axis by a 3-point Gaussian fit,
+   ``delta = (ln R- - ln R+) / (2 (ln R- - 2 ln R0 + ln R+))``, or a parabola where one of the
+   three is not positive; the total is ``D(centre) + s``;
+4. the normalised median test (Westerweel & Scarano 2005) flags outliers among the 26
+   neighbours and replaces them by the median of their valid neighbours.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+__all__ = [
+    "Interpolation",
+    "PIVSettings",
+    "WindowGrid",
+    "PassResult",
+    "window_grid",
+    "extract_windows",
+    "correlate_windows",
+    "subvoxel_offset",
+    "find_peaks",
+    "normalised_median_test",
+    "replace_outliers",
+    "interpolation_matrix",
+    "dense_field",
+    "spline_coefficients",
+    "deform",
+    "correlate_volumes",
+    "FLAG_OUTLIER",
+    "FLAG_NO_PEAK",
+    "FLAG_UNREPLACED",
+]
+
+Interpolation = Literal["linear", "cubic"]
+_INTERPOLATIONS = ("linear", "cubic")
+
+#: flag bits of a vector (``flags`` in FIELD.h5)
+FLAG_OUTLIER = 1  # failed the normalised median test; replaced
+FLAG_NO_PEAK = 2  # no correlation: a window without signal in A or B (flat); replaced
+FLAG_UNREPLACED = 4  # flagged and no valid vector anywhere near: left NaN
+
+#: a window pair whose energy sqrt(sum a^2 sum b^2) is below this has no correlation (flat)
+_TINY = 1e-12
+#: a window whose standard deviation is below this share of its volume's has no signal
+_FLAT = 1e-2
+#: windows per FFT batch: 2048 windows of 16^3 in complex64 are ~40 MB per transform
+_BATCH_VOXELS = 2048 * 16**3
+#: zeros padded around a volume before its spline filter (scipy's own choice, 12)
+_SPLINE_PAD = 12
+#: smallest window per axis: a 3-point peak fit needs the peak's two neighbours and room around
+_MIN_WINDOW = 4
+
+
+def _xyz(value, name: str) -> tuple[int, int, int]:
+    """A window (x, y, z) of whole voxels, each >= _MIN_WINDOW, else ConfigError naming ``name``."""
+    from lfsim.settings import ConfigError
+
+    try:
+        vals = [float(v) for v in value]
+    except (TypeError, ValueError):
+        raise ConfigError(None, name, f"must be 3 integers (x, y, z), got {value!r}") from None
+    if len(vals) != 3 or not all(math.isfinite(v) and v == int(v) for v in vals):
+        raise ConfigError(None, name, f"must be 3 integers (x, y, z), got {value!r}")
+    t = tuple(int(v) for v in vals)
+    if any(v < _MIN_WINDOW for v in t):
+        raise ConfigError(None, name, f"must be >= {_MIN_WINDOW} voxels per axis, got {t}")
+    return t  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class PIVSettings:
+    """How a volume pair is correlated. Windows are (x, y, z) in voxels.
+
+    Defaults are the paper's (§4.1): 16³ windows, 50 % overlap; 3 passes, the first with
+    windows twice as large (32³, where that fits the volume) to catch displacements up to a
+    quarter of it (8 voxels), then two at 16³ with the window deformation."""
+
+    window: tuple[int, int, int] = (16, 16, 16)  # final window (x, y, z), voxels
+    overlap: float = 0.5  # fraction of a window shared with the next, in [0, 1)
+    passes: int = 3
+    #: the first pass's window (x, y, z); None: twice ``window`` along each axis where that fits
+    #: the volume (else ``window``), when passes > 1
+    first_window: tuple[int, int, int] | None = None
+    #: of the volumes in the deformation: "cubic" (B-spline); "linear" is faster and biased (the
+    #: trilinear interpolator shifts fine structure by less than asked: docs/piv.md)
+    interpolation: Interpolation = "cubic"
+    median_threshold: float = 2.0  # normalised median test (Westerweel & Scarano 2005)
+    median_eps_vox: float = 0.1  # the test's noise level, voxels (their eps = 0.1 px)
+    validate: bool = True  # outlier detection and replacement after every pass
+
+    def __post_init__(self) -> None:
+        from lfsim.settings import ConfigError
+
+        object.__setattr__(self, "window", _xyz(self.window, "window"))
+        if self.first_window is not None:
+            object.__setattr__(self, "first_window", _xyz(self.first_window, "first_window"))
+        ov = self.overlap
+        if not (isinstance(ov, int | float) and math.isfinite(ov) and 0.0 <= ov < 1.0):
+            raise ConfigError(None, "overlap", f"must be in [0, 1), got {ov!r}")
+        if not (isinstance(self.passes, int) and 1 <= self.passes <= 20):
+            raise ConfigError(None, "passes", f"must be an integer in [1, 20], got {self.passes!r}")
+        if self.interpolation not in _INTERPOLATIONS:
+            raise ConfigError(
+                None,
+                "interpolation",
+                f"must be one of {', '.join(_INTERPOLATIONS)}, got {self.interpolation!r}",
+            )
+        for name in ("median_threshold", "median_eps_vox"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ConfigError(None, name, f"must be > 0 and finite, got {v!r}")
+
+    def schedule(self, shape_zyx: tuple[int, int, int]) -> list[tuple[int, int, int]]:
+        """The window of every pass, (x, y, z), for a volume of ``shape_zyx`` = (nz, ny, nx)
+        voxels; ConfigError (field ``window`` or ``first_window``) when one is larger than the
+        volume."""
+        from lfsim.settings import ConfigError
+
+        n_xyz = tuple(int(v) for v in shape_zyx[::-1])
+        for name, win in (("window", self.window), ("first_window", self.first_window)):
+            if win is None:
+                continue
+            over = [
+                f"{'xyz'[i]}: {w} > {n}"
+                for i, (w, n) in enumerate(zip(win, n_xyz, strict=True))
+                if w > n
+            ]
+            if over:
+                raise ConfigError(
+                    None,
+                    name,
+                    f"{','.join(map(str, win))} is larger than the volume "
+                    f"({n_xyz[0]} x {n_xyz[1]} x {n_xyz[2]} voxels, x y z) along {', '.join(over)}",
+                )
+        if self.passes == 1:
+            return [self.window]
+        first = self.first_window
+        if first is None:
+            first = tuple(
+                2 * w if 2 * w <= n else w for w, n in zip(self.window, n_xyz, strict=True)
+            )
+        return [first] + [self.window] * (self.passes - 1)  # type: ignore[list-item]
+
+
+@dataclass(frozen=True)
+class WindowGrid:
+    """The windows of one pass, in array order: ``starts[a]`` the first voxel index of every
+    window along array axis ``a`` (0 = z, 1 = y, 2 = x), ``win_zyx`` its size. Window centres
+    are at ``starts + (win - 1) / 2`` in voxel indices (voxel centres are integers)."""
+
+    win_zyx: tuple[int, int, int]
+    step_zyx: tuple[int, int, int]
+    starts: tuple[np.ndarray, np.ndarray, np.ndarray]
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """Windows along (z, y, x)."""
+        return tuple(len(s) for s in self.starts)  # type: ignore[return-value]
+
+    def centres(self, axis: int) -> np.ndarray:
+        """Window centres along array axis ``axis`` (0 = z), in voxel indices (float)."""
+        return self.starts[axis] + 0.5 * (self.win_zyx[axis] - 1)
+
+
+def window_grid(shape_zyx, win_xyz, overlap: float) -> WindowGrid:
+    """The windows of size ``win_xyz`` (x, y, z) with ``overlap`` on a volume of ``shape_zyx``:
+    step ``max(1, round(W (1 - overlap)))``, as many windows as fit, the set centred in the
+    volume (the voxels left over split between both ends)."""
+    win = tuple(int(w) for w in win_xyz[::-1])
+    steps, starts = [], []
+    for n, w in zip(shape_zyx, win, strict=True):
+        if w > n:
+            raise ValueError(f"a window of {w} voxels does not fit an axis of {n}")
+        s = max(1, int(round(w * (1.0 - overlap))))
+        count = (n - w) // s + 1
+        first = (n - ((count - 1) * s + w)) // 2
+        steps.append(s)
+        starts.append(first + s * np.arange(count))
+    return WindowGrid(win, tuple(steps), tuple(starts))  # type: ignore[arg-type]
+
+
+def extract_windows(volume: np.ndarray, grid: WindowGrid) -> np.ndarray:
+    """All windows of ``volume`` [iz, iy, ix]: (gz, gy, gx, wz, wy, wx), a copy."""
+    view = np.lib.stride_tricks.sliding_window_view(volume, grid.win_zyx)
+    return view[np.ix_(*grid.starts)]
+
+
+def correlate_windows(
+    a: np.ndarray,
+    b: np.ndarray,
+    mask: np.ndarray | None = None,
+    workers: int = -1,
+    floor: tuple[float, float] = (0.0, 0.0),
+) -> tuple[np.ndarray, np.ndarray]:
+    """The normalised circular cross-correlation of window pairs.
+
+    Args:
+        a, b: (n, wz, wy, wx) float windows of frames A and B.
+        mask: None, or (n, wz, wy, wx) bool: the voxels both deformed frames have (a frame
+            deformed near a face samples outside the volume); the means are taken over these
+            and the other voxels set to 0 in both, so that particles only one frame can see
+            and the empty slab do not enter the correlation.
+        workers: threads for scipy.fft (-1: all cores).
+        floor: (A, B): a window whose standard deviation is not above this is flat (no
+            signal), for frame A and B.
+
+    Returns:
+        ``(R, ok)``: R (n, wz, wy, wx) float32 with ``R[k, s]`` = sum_x a'(x) b'(x + s) /
+        sqrt(sum a'^2 sum b'^2) over the window (a', b' zero-mean, s taken modulo the window:
+        index ``s`` stands for the shift ``s`` or ``s - w``); ``ok`` (n,) bool, False where a
+        window is flat (no correlation).
+    """
+    import scipy.fft as sfft
+
+    axes = (1, 2, 3)
+    shape = a.shape[1:]
+    a = a.astype(np.float32, copy=True)
+    b = b.astype(np.float32, copy=True)
+    if mask is None:
+        a -= a.mean(axis=axes, keepdims=True)
+        b -= b.mean(axis=axes, keepdims=True)
+    else:
+        m = mask.astype(np.float32)
+        count = np.maximum(m.sum(axis=axes, keepdims=True), 1.0)
+        a -= (a * m).sum(axis=axes, keepdims=True) / count
+        b -= (b * m).sum(axis=axes, keepdims=True) / count
+        a *= m
+        b *= m
+    ea = np.einsum("nijk,nijk->n", a, a, dtype=np.float64)
+    eb = np.einsum("nijk,nijk->n", b, b, dtype=np.float64)
+    size = float(np.prod(shape))
+    energy = np.sqrt(ea * eb)
+    ok = (energy > _TINY) & (ea > size * floor[0] ** 2) & (eb > size * floor[1] ** 2)
+    fa = sfft.rfftn(a, axes=axes, workers=workers)
+    fb = sfft.rfftn(b, axes=axes, workers=workers)
+    del a, b
+    fb *= np.conj(fa)
+    r = sfft.irfftn(fb, s=shape, axes=axes, workers=workers)
+    r /= np.where(ok, energy, 1.0).astype(np.float32)[:, None, None, None]
+    r[~ok] = 0.0
+    return r, ok
+
+
+def subvoxel_offset(cm: np.ndarray, c0: np.ndarray, cp: np.ndarray) -> np.ndarray:
+    """The 3-point sub-voxel offset of a peak from its value ``c0`` and its neighbours ``cm``
+    (at -1) and ``cp`` (at +1), elementwise: the Gaussian fit
+    ``(ln cm - ln cp) / (2 (ln cm - 2 ln c0 + ln cp))`` (exact for a sampled Gaussian) where all
+    three are > 0 and the curvature is negative, else the parabolic fit
+    ``(cm - cp) / (2 (cm - 2 c0 + cp))``, else 0; clipped to [-0.5, 0.5]."""
+    cm, c0, cp = (np.asarray(v, dtype=np.float64) for v in (cm, c0, cp))
+    pos = (cm > 0) & (c0 > 0) & (cp > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lm, l0, lp = (np.log(np.where(pos, v, 1.0)) for v in (cm, c0, cp))
+        den_g = lm - 2.0 * l0 + lp
+        gauss = (lm - lp) / (2.0 * den_g)
+        den_p = cm - 2.0 * c0 + cp
+        parab = (cm - cp) / (2.0 * den_p)
+    out = np.where(pos & (den_g < 0), gauss, np.where(den_p < 0, parab, 0.0))
+    out = np.where(np.isfinite(out), out, 0.0)
+    return np.clip(out, -0.5, 0.5)
+
+
+def find_peaks(r: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The displacement, peak height and peak ratio of every correlation.
+
+    Args:
+        r: (n, wz, wy, wx) circular correlations (:func:`correlate_windows`).
+        ok: (n,) which of them exist.
+
+    Returns:
+        ``(disp_zyx (n, 3) float64 voxels, peak (n,) float32, ratio (n,) float32)``: the
+        displacement in array order (dz, dy, dx), integer position of the highest value in
+        [-w/2, w/2) plus the sub-voxel fit; the peak ratio is the highest value over the second
+        highest local maximum (26-neighbour maxima, circular), inf when that is <= 0; NaN
+        where ``ok`` is False.
+    """
+    n = r.shape[0]
+    win = np.array(r.shape[1:])
+    flat = r.reshape(n, -1)
+    k = np.argmax(flat, axis=1)
+    idx = np.stack(np.unravel_index(k, r.shape[1:]), axis=1)  # (n, 3)
+    rows = np.arange(n)
+    peak = flat[rows, k]
+    disp = np.empty((n, 3))
+    for ax in range(3):
+        lo, hi = idx.copy(), idx.copy()
+        lo[:, ax] = (lo[:, ax] - 1) % win[ax]
+        hi[:, ax] = (hi[:, ax] + 1) % win[ax]
+        cm = r[rows, lo[:, 0], lo[:, 1], lo[:, 2]]
+        cp = r[rows, hi[:, 0], hi[:, 1], hi[:, 2]]
+        whole = (idx[:, ax] + win[ax] // 2) % win[ax] - win[ax] // 2
+        disp[:, ax] = whole + subvoxel_offset(cm, peak, cp)
+    # the second peak: the highest local maximum other than the first
+    mx = r
+    for ax in (1, 2, 3):
+        mx = np.maximum(mx, np.maximum(np.roll(mx, 1, axis=ax), np.roll(mx, -1, axis=ax)))
+    is_max = r >= mx
+    is_max.reshape(n, -1)[rows, k] = False
+    second = np.where(is_max, r, -np.inf).reshape(n, -1).max(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(second > 0, peak / np.where(second > 0, second, 1.0), np.inf)
+    disp[~ok] = np.nan
+    peak = np.where(ok, peak, np.nan)
+    ratio = np.where(ok, ratio, np.nan)
+    return disp, peak.astype(np.float32), ratio.astype(np.float32)
+
+
+def _neighbours(values: np.ndarray, extrapolate: bool = False) -> np.ndarray:
+    """(26, ...) the 3 x 3 x 3 neighbours (the centre left out) of every point of the last three
+    axes of ``values`` (..., gz, gy, gx). Beyond the edges NaN, or with ``extrapolate`` the
+    linear extrapolation ``2 u_edge - u_inner`` (an odd reflection), so that a face vector of a
+    smooth field has neighbours on both sides as an interior one has."""
+    lead = values.ndim - 3
+    width = [(0, 0)] * lead + [(1, 1)] * 3
+    if extrapolate:
+        pad = np.pad(values, width, mode="reflect", reflect_type="odd")
+    else:
+        pad = np.pad(values, width, constant_values=np.nan)
+    gz, gy, gx = values.shape[-3:]
+    out = []
+    for dz in (0, 1, 2):
+        for dy in (0, 1, 2):
+            for dx in (0, 1, 2):
+                if (dz, dy, dx) != (1, 1, 1):
+                    out.append(pad[..., dz : dz + gz, dy : dy + gy, dx : dx + gx])
+    return np.stack(out)
+
+
+def _nanmedian(x: np.ndarray, axis: int = 0) -> np.ndarray:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN slices: no neighbours
+        return np.nanmedian(x, axis=axis)
+
+
+def normalised_median_test(
+    disp: np.ndarray, threshold: float = 2.0, eps: float = 0.1
+) -> np.ndarray:
+    """The universal outlier detection of Westerweel & Scarano (2005) in 3-D.
+
+    For every vector and every component, with ``um`` the median of its (up to) 26 neighbours
+    and ``rm`` the median of the neighbours' residuals ``|u_i - um|``, the normalised residual is
+    ``r = |u0 - um| / (rm + eps)``; the three components are combined by the L2 norm
+    (DESIGN.md §8, as PIVlab does in 2-D) and a vector is an outlier when that exceeds
+    ``threshold``. NaN vectors (no correlation) are no neighbours and are not flagged here.
+    Beyond the faces the field is extrapolated linearly (an odd reflection): with one-sided
+    neighbours the exact field of an ABC flow had 19 of its 218 face vectors flagged, with the
+    extrapolation none (docs/piv.md).
+
+    Args:
+        disp: (3, gz, gy, gx) displacement in voxels (NaN: missing).
+        threshold: 2 in the paper's test.
+        eps: the noise level in voxels (0.1).
+
+    Returns:
+        (gz, gy, gx) bool: the outliers.
+    """
+    nb = _neighbours(disp, extrapolate=True)  # (26, 3, gz, gy, gx)
+    um = _nanmedian(nb)
+    rm = _nanmedian(np.abs(nb - um[None]))
+    with np.errstate(invalid="ignore"):
+        r = np.abs(disp - um) / (rm + eps)
+        norm = np.sqrt(np.sum(r**2, axis=0))
+    return np.nan_to_num(norm, nan=0.0) > threshold
+
+
+def replace_outliers(disp: np.ndarray, bad: np.ndarray, max_rounds: int = 10) -> np.ndarray:
+    """``disp`` (3, gz, gy, gx) with every ``bad`` vector replaced by the median (per component)
+    of its valid 26 neighbours; vectors whose neighbours are all bad are filled in later rounds
+    from the ones filled before (up to ``max_rounds``); what is left stays NaN."""
+    out = np.array(disp, dtype=np.float64, copy=True)
+    todo = np.asarray(bad, dtype=bool).copy()
+    out[:, todo] = np.nan
+    for _ in range(max_rounds):
+        if not todo.any():
+            break
+        med = _nanmedian(_neighbours(out))  # (3, gz, gy, gx)
+        fill = todo & np.all(np.isfinite(med), axis=0)
+        if not fill.any():
+            break
+        out[:, fill] = med[:, fill]
+        todo &= ~fill
+    return out
+
+
+def interpolation_matrix(centres: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(len(points), len(centres)): the weights of a not-a-knot cubic spline through values at
+    ``centres`` evaluated at ``points`` (one axis; extrapolated beyond the end centres by the end
+    pieces). Two centres give the straight line, three the parabola, one a constant."""
+    from scipy.interpolate import CubicSpline
+
+    centres = np.asarray(centres, dtype=np.float64)
+    points = np.asarray(points, dtype=np.float64)
+    if len(centres) == 1:
+        return np.ones((len(points), 1))
+    spline = CubicSpline(centres, np.eye(len(centres)), axis=0, bc_type="not-a-knot")
+    return spline(points)
+
+
+def dense_field(values: np.ndarray, grid: WindowGrid, points: tuple[np.ndarray, ...]) -> np.ndarray:
+    """A field on the window centres of ``grid`` (..., gz, gy, gx) evaluated on the tensor grid
+    ``points`` = (z indices, y indices, x indices) (voxel indices, float): (..., pz, py, px),
+    the spline of :func:`interpolation_matrix` along each axis in turn."""
+    out = np.asarray(values, dtype=np.float64)
+    lead = out.ndim - 3
+    for ax in range(3):
+        m = interpolation_matrix(grid.centres(ax), points[ax])
+        out = np.moveaxis(np.tensordot(m, out, axes=(1, lead + ax)), 0, lead + ax)
+    return out
+
+
+def spline_coefficients(volume: np.ndarray, order: int) -> np.ndarray:
+    """The B-spline coefficients :func:`deform` interpolates (the volume itself for order 1),
+    computed once per volume and reused by every pass."""
+    from scipy import ndimage
+
+    if order == 1:
+        return np.asarray(volume, dtype=np.float32)
+    # zeros around the volume (no particles outside), far enough that the mirror boundary of
+    # the filter does not reach it: what map_coordinates(prefilter=True, mode="grid-constant")
+    # does inside, done once here
+    padded = np.pad(np.asarray(volume, dtype=np.float32), _SPLINE_PAD)
+    return ndimage.spline_filter(padded, order=order, mode="mirror", output=np.float32)
+
+
+def deform(
+    coefficients: np.ndarray, disp_zyx: np.ndarray, sign: float, order: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The volume sampled at ``x + sign * disp(x)``: ((nz, ny, nx) float32, (nz, ny, nx) bool
+    where the sample point lies inside the volume, within half a voxel of the outer voxel
+    centres). ``coefficients`` from :func:`spline_coefficients`; ``disp_zyx`` (3, nz, ny, nx)
+    in array order and voxels; outside the volume is 0 (no particles). ``order`` 1 (trilinear)
+    or 3 (cubic B-spline). scipy.ndimage releases the GIL: the two frames deform in parallel
+    threads."""
+    from scipy import ndimage
+
+    pad = 0 if order == 1 else _SPLINE_PAD
+    nz, ny, nx = (n - 2 * pad for n in coefficients.shape)
+    coords = np.empty((3, nz, ny, nx), dtype=np.float64)
+    coords[0] = np.arange(nz)[:, None, None]
+    coords[1] = np.arange(ny)[None, :, None]
+    coords[2] = np.arange(nx)[None, None, :]
+    coords += sign * disp_zyx
+    inside = np.ones((nz, ny, nx), dtype=bool)
+    for ax, n in enumerate((nz, ny, nx)):
+        inside &= (coords[ax] >= -0.5) & (coords[ax] <= n - 0.5)
+    coords += pad
+    out = ndimage.map_coordinates(
+        coefficients, coords, order=order, mode="grid-constant", cval=0.0, output=np.float32,
+        prefilter=False,
+    )  # fmt: skip
+    return out, inside
+
+
+@dataclass
+class PassResult:
+    """The field after one pass, in array order: ``disp_zyx`` (3, gz, gy, gx) voxels (validated
+    and replaced), ``flags`` (gz, gy, gx) uint8 (FLAG_*), ``peak`` and ``ratio`` (gz, gy, gx)."""
+
+    grid: WindowGrid
+    window_xyz: tuple[int, int, int]
+    disp_zyx: np.ndarray
+    flags: np.ndarray
+    peak: np.ndarray
+    ratio: np.ndarray
+    seconds: float = 0.0
+    stats: dict = field(default_factory=dict)
+
+
+def _correlate_pass(a, b, valid, grid: WindowGrid, workers: int, floor):
+    """Correlate every window of ``grid``; ``valid`` None or the (nz, ny, nx) bool voxels both
+    frames have. Windows with all voxels valid are correlated without a mask."""
+    gshape = grid.shape
+    n = int(np.prod(gshape))
+    per = max(1, _BATCH_VOXELS // int(np.prod(grid.win_zyx)))
+    wa = extract_windows(a, grid).reshape(n, *grid.win_zyx)
+    wb = extract_windows(b, grid).reshape(n, *grid.win_zyx)
+    disp = np.empty((n, 3))
+    peak = np.empty(n, dtype=np.float32)
+    ratio = np.empty(n, dtype=np.float32)
+    masked = np.zeros(n, dtype=bool)
+    wm = None
+    if valid is not None and not valid.all():
+        wm = extract_windows(valid, grid).reshape(n, *grid.win_zyx)
+        masked = ~wm.reshape(n, -1).all(axis=1)
+    for sel in (np.flatnonzero(~masked), np.flatnonzero(masked)):
+        for i in range(0, len(sel), per):
+            j = sel[i : i + per]
+            m = wm[j] if wm is not None and masked[j].any() else None
+            r, ok = correlate_windows(wa[j], wb[j], m, workers, floor)
+            disp[j], peak[j], ratio[j] = find_peaks(r, ok)
+    return (
+        np.moveaxis(disp.reshape(*gshape, 3), -1, 0),
+        peak.reshape(gshape),
+        ratio.reshape(gshape),
+    )
+
+
+def correlate_volumes(
+    a: np.ndarray,
+    b: np.ndarray,
+    settings: PIVSettings | None = None,
+    *,
+    workers: int = -1,
+) -> list[PassResult]:
+    """Correlate the volume pair ``a`` -> ``b`` (both (nz, ny, nx), finite, the same shape).
+
+    Returns every pass's :class:`PassResult`; the last is the result. Raises ConfigError (field
+    ``window``/``first_window``) for a window larger than the volume and ValueError for volumes
+    that cannot be correlated (shapes, dimensions, non-finite values)."""
+    settings = settings or PIVSettings()
+    a = np.asarray(a, dtype=np.float32)
+    b = np.asarray(b, dtype=np.float32)
+    if a.ndim != 3 or b.ndim != 3:
+        raise ValueError(f"volumes must be 3-D [z, y, x], got {a.shape} and {b.shape}")
+    if a.shape != b.shape:
+        raise ValueError(f"the volumes differ in shape: {a.shape} and {b.shape} (z, y, x)")
+    for name, v in (("A", a), ("B", b)):
+        if not np.all(np.isfinite(v)):
+            raise ValueError(
+                f"volume {name} has {int((~np.isfinite(v)).sum())} NaN or infinite voxels"
+            )
+    order = 1 if settings.interpolation == "linear" else 3
+    # a window is flat (no correlation) when its standard deviation is below this share of the
+    # volume's: the spline's ringing leaves ~1e-4 of a particle's peak a few voxels away
+    floor = (_FLAT * float(a.std()), _FLAT * float(b.std()))
+    coef = None  # the spline coefficients of (a, b), computed when the first deformation needs them
+    pool = ThreadPoolExecutor(2) if workers != 1 else None
+    results: list[PassResult] = []
+    prev: PassResult | None = None
+    for win_xyz in settings.schedule(a.shape):
+        t0 = time.perf_counter()
+        grid = window_grid(a.shape, win_xyz, settings.overlap)
+        if prev is None:
+            pred = np.zeros((3, *grid.shape))
+            ad, bd, valid = a, b, None
+        else:
+            known = np.where(np.isfinite(prev.disp_zyx), prev.disp_zyx, 0.0)
+            voxels = tuple(np.arange(n, dtype=np.float64) for n in a.shape)
+            dense = dense_field(known, prev.grid, voxels)
+            if coef is None:
+                coef = (spline_coefficients(a, order), spline_coefficients(b, order))
+            if pool is not None:
+                fa = pool.submit(deform, coef[0], dense, -0.5, order)
+                bd, inb = deform(coef[1], dense, +0.5, order)
+                ad, ina = fa.result()
+            else:
+                ad, ina = deform(coef[0], dense, -0.5, order)
+                bd, inb = deform(coef[1], dense, +0.5, order)
+            valid = ina & inb
+            del dense
+            pred = dense_field(known, prev.grid, tuple(grid.centres(ax) for ax in range(3)))
+        resid, peak, ratio = _correlate_pass(ad, bd, valid, grid, workers, floor)
+        disp = pred + resid
+        flags = np.zeros(grid.shape, dtype=np.uint8)
+        no_peak = ~np.all(np.isfinite(disp), axis=0)
+        flags[no_peak] |= FLAG_NO_PEAK
+        if settings.validate:
+            out = normalised_median_test(disp, settings.median_threshold, settings.median_eps_vox)
+            flags[out] |= FLAG_OUTLIER
+            bad = out | no_peak
+            disp = replace_outliers(disp, bad)
+        left = ~np.all(np.isfinite(disp), axis=0)
+        flags[left] |= FLAG_UNREPLACED
+        prev = PassResult(grid, tuple(win_xyz), disp, flags, peak, ratio, time.perf_counter() - t0)
+        results.append(prev)
+    if pool is not None:
+        pool.shutdown()
+    return results

@@ -1,0 +1,351 @@
+"""The vector field as data with coordinates: volumes in (VOLUME.h5 of ``lftrain reconstruct``),
+the field out (FIELD.h5, a VTK ImageData file with the vectors, a picture of slices).
+
+FIELD.h5 (format ``lftrain-piv-field``, version 1; docs/piv.md):
+
+* ``x_mm`` (gx,), ``y_mm`` (gy,), ``z_mm`` (gz,): the window centres, a regular grid in the
+  volume's object-space coordinates (docs/conventions.md);
+* ``u_vox``, ``v_vox``, ``w_vox`` (gz, gy, gx) float32: the displacement along x, y, z from
+  frame A to frame B, voxels per frame, validated (outliers replaced);
+* ``u_mm_s``, ``v_mm_s``, ``w_mm_s``: the same in mm/s, when dt is known;
+* ``peak`` (the normalised correlation peak, <= 1), ``peak_ratio`` (first over second peak),
+  ``flags`` (uint8 bits: 1 outlier replaced, 2 no correlation replaced, 4 left NaN);
+* attributes: ``window`` and ``overlap``, ``passes``, ``windows`` (every pass's), ``step_vox``,
+  ``interpolation``, ``median_threshold``, ``median_eps_vox``, ``dt_s`` (when known),
+  ``spacing_mm`` (the voxel), ``source_a``, ``source_b``, ``outliers``, ``seconds``.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import math
+import os
+import struct
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lftrain.piv.core import FLAG_NO_PEAK, FLAG_OUTLIER, PIVSettings, correlate_volumes
+
+__all__ = [
+    "FORMAT",
+    "VERSION",
+    "Volume",
+    "VectorField",
+    "read_volume",
+    "check_pair",
+    "piv",
+    "field_bytes",
+    "write_field",
+    "read_field",
+    "field_vti_bytes",
+    "slices_png_bytes",
+]
+
+FORMAT = "lftrain-piv-field"
+VERSION = 1
+#: two grids are the same when origins and spacings agree to this (mm): far below a voxel, above
+#: float32 rounding of attributes
+_GRID_TOL_MM = 1e-6
+
+
+@dataclass(frozen=True)
+class Volume:
+    """A volume [iz, iy, ix] with its grid: ``origin_mm`` the centre of voxel (0, 0, 0) and
+    ``spacing_mm`` the voxel size, both (x, y, z)."""
+
+    data: np.ndarray
+    origin_mm: tuple[float, float, float]
+    spacing_mm: tuple[float, float, float]
+    source: str = ""
+
+
+def read_volume(path: str | os.PathLike[str], what: str = "--a") -> Volume:
+    """VOLUME.h5 as ``lftrain reconstruct`` writes it (:func:`lftrain.reconstruct.write_volume`:
+    dataset ``volume`` [iz, iy, ix], attributes ``origin_mm``, ``spacing_mm``); BadInput naming
+    ``what`` and the file when it is not one, or has NaN or infinite voxels."""
+    import h5py
+
+    from lfsim.errors import BadInput
+
+    p = Path(path)
+    if not p.is_file():
+        raise BadInput(f"{what} {p}: no such file")
+    try:
+        with h5py.File(p, "r") as f:
+            if "volume" not in f or not isinstance(f["volume"], h5py.Dataset):
+                raise BadInput(
+                    f"{what} {p}: no 'volume' dataset (a VOLUME.h5 of lftrain reconstruct?)"
+                )
+            data = np.asarray(f["volume"][()], dtype=np.float32)
+            attrs = {k: f.attrs[k] for k in ("origin_mm", "spacing_mm") if k in f.attrs}
+    except OSError as exc:
+        raise BadInput(f"{what} {p}: not an HDF5 file ({exc})") from None
+    if data.ndim != 3:
+        raise BadInput(f"{what} {p}: 'volume' is {data.ndim}-D, not a volume [z, y, x]")
+    grid = []
+    for key in ("origin_mm", "spacing_mm"):
+        if key not in attrs:
+            raise BadInput(f"{what} {p}: no '{key}' attribute (the grid in mm)")
+        v = np.asarray(attrs[key], dtype=np.float64).ravel()
+        if v.size != 3 or not np.all(np.isfinite(v)):
+            raise BadInput(
+                f"{what} {p}: '{key}' must be 3 finite numbers (x, y, z), got {v.tolist()}"
+            )
+        grid.append(tuple(float(x) for x in v))
+    if any(s <= 0 for s in grid[1]):
+        raise BadInput(f"{what} {p}: 'spacing_mm' must be > 0, got {list(grid[1])}")
+    bad = int((~np.isfinite(data)).sum())
+    if bad:
+        raise BadInput(f"{what} {p}: {bad} NaN or infinite voxels (a damaged volume)")
+    return Volume(data, grid[0], grid[1], str(p))  # type: ignore[arg-type]
+
+
+def check_pair(a: Volume, b: Volume) -> None:
+    """BadInput naming both files when the volumes are not on one grid (shape, origin, spacing)."""
+    from lfsim.errors import BadInput
+
+    def shape(v: Volume) -> str:
+        nz, ny, nx = v.data.shape
+        return f"{nx} x {ny} x {nz}"
+
+    if a.data.shape != b.data.shape:
+        raise BadInput(
+            f"--b {b.source}: {shape(b)} voxels (x y z), --a {a.source} {shape(a)}: "
+            "the volumes must be on one grid"
+        )
+    for key in ("origin_mm", "spacing_mm"):
+        va, vb = getattr(a, key), getattr(b, key)
+        if not np.allclose(va, vb, rtol=0, atol=_GRID_TOL_MM):
+            raise BadInput(
+                f"--b {b.source}: {key} {list(vb)}, --a {a.source} {list(va)}: "
+                "the volumes must be on one grid"
+            )
+
+
+@dataclass
+class VectorField:
+    """A 3-D vector field on window centres: coordinates (mm, 1-D each), the displacement
+    ``disp_vox`` (3, gz, gy, gx) = (u, v, w) along (x, y, z) in voxels per frame, ``flags``,
+    ``peak``, ``peak_ratio`` (gz, gy, gx); ``dt_s`` the frame separation when known."""
+
+    x_mm: np.ndarray
+    y_mm: np.ndarray
+    z_mm: np.ndarray
+    disp_vox: np.ndarray
+    flags: np.ndarray
+    peak: np.ndarray
+    peak_ratio: np.ndarray
+    spacing_mm: tuple[float, float, float]
+    settings: PIVSettings
+    windows: list[tuple[int, int, int]]
+    step_vox: tuple[int, int, int]  # (x, y, z)
+    dt_s: float | None = None
+    seconds: float = 0.0
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def velocity_mm_s(self) -> np.ndarray | None:
+        """(3, gz, gy, gx) mm/s, or None without dt: u_vox * voxel_x / dt, ..."""
+        if self.dt_s is None:
+            return None
+        h = np.asarray(self.spacing_mm, dtype=np.float64)[:, None, None, None]
+        return self.disp_vox * h / self.dt_s
+
+    @property
+    def outliers(self) -> int:
+        """Vectors replaced (outliers and windows without correlation)."""
+        return int(np.count_nonzero(self.flags & (FLAG_OUTLIER | FLAG_NO_PEAK)))
+
+
+def piv(
+    a: Volume,
+    b: Volume,
+    settings: PIVSettings | None = None,
+    dt_s: float | None = None,
+    *,
+    workers: int = -1,
+) -> VectorField:
+    """Correlate ``a`` -> ``b`` (:func:`lftrain.piv.core.correlate_volumes`; ``settings`` None:
+    the defaults) and put the field on the volumes' grid in mm. ValueError for a dt that is
+    not > 0 and finite."""
+    settings = settings or PIVSettings()
+    if dt_s is not None and not (math.isfinite(dt_s) and dt_s > 0):
+        raise ValueError(f"dt must be > 0 and finite (got {dt_s})")
+    t0 = time.perf_counter()
+    passes = correlate_volumes(a.data, b.data, settings, workers=workers)
+    last = passes[-1]
+    g = last.grid
+    coords = [
+        a.origin_mm[i] + a.spacing_mm[i] * g.centres(2 - i) for i in range(3)
+    ]  # x from array axis 2, ...
+    disp = last.disp_zyx[::-1].copy()  # (dz, dy, dx) -> (u, v, w)
+    return VectorField(
+        *coords,
+        disp_vox=disp,
+        flags=last.flags,
+        peak=last.peak,
+        peak_ratio=last.ratio,
+        spacing_mm=a.spacing_mm,
+        settings=settings,
+        windows=[p.window_xyz for p in passes],
+        step_vox=tuple(g.step_zyx[::-1]),  # type: ignore[arg-type]
+        dt_s=dt_s,
+        seconds=time.perf_counter() - t0,
+        meta={"source_a": a.source, "source_b": b.source},
+    )
+
+
+def field_bytes(vf: VectorField) -> bytes:
+    """FIELD.h5 (module docstring) as bytes, built in memory (:func:`lfsim.io.hdf5_bytes`)."""
+    from lfsim.io import hdf5_bytes
+
+    s = vf.settings
+
+    def fill(f) -> None:
+        for name, v in (("x_mm", vf.x_mm), ("y_mm", vf.y_mm), ("z_mm", vf.z_mm)):
+            f.create_dataset(name, data=np.asarray(v, dtype=np.float64))
+        for c, name in enumerate("uvw"):
+            f.create_dataset(f"{name}_vox", data=vf.disp_vox[c].astype(np.float32))
+        vel = vf.velocity_mm_s
+        if vel is not None:
+            for c, name in enumerate("uvw"):
+                f.create_dataset(f"{name}_mm_s", data=vel[c].astype(np.float32))
+        f.create_dataset("peak", data=vf.peak.astype(np.float32))
+        f.create_dataset("peak_ratio", data=vf.peak_ratio.astype(np.float32))
+        f.create_dataset("flags", data=vf.flags.astype(np.uint8))
+        attrs = {
+            "format": FORMAT,
+            "version": VERSION,
+            "layout": "arrays [iz, iy, ix] over the window centres x_mm, y_mm, z_mm (object "
+            "space, docs/conventions.md); u, v, w along x, y, z from frame A to frame B; "
+            "flags: 1 outlier replaced, 2 no correlation replaced, 4 left NaN",
+            "window": list(s.window),
+            "overlap": float(s.overlap),
+            "passes": int(s.passes),
+            "windows": np.asarray(vf.windows, dtype=np.int64),
+            "step_vox": list(vf.step_vox),
+            "interpolation": s.interpolation,
+            "validate": bool(s.validate),
+            "median_threshold": float(s.median_threshold),
+            "median_eps_vox": float(s.median_eps_vox),
+            "spacing_mm": list(vf.spacing_mm),
+            "outliers": vf.outliers,
+            "seconds": float(vf.seconds),
+            **{k: str(v) for k, v in vf.meta.items()},
+        }
+        if vf.dt_s is not None:
+            attrs["dt_s"] = float(vf.dt_s)
+        f.attrs.update(attrs)
+
+    return hdf5_bytes(fill)
+
+
+def write_field(path: str | os.PathLike[str], vf: VectorField, inputs=()) -> None:
+    """FIELD.h5, atomically (:func:`lfsim.io.write_bytes`: nothing half-written)."""
+    from lfsim.io import write_bytes
+
+    write_bytes(path, field_bytes(vf), inputs=inputs)
+
+
+def read_field(path: str | os.PathLike[str]) -> dict:
+    """FIELD.h5 back as a dict: every dataset (numpy arrays) and ``attrs``."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        out = {k: f[k][()] for k in f}
+        out["attrs"] = {k: f.attrs[k] for k in f.attrs}
+    return out
+
+
+def field_vti_bytes(vf: VectorField) -> bytes:
+    """A VTK ImageData file (.vti, XML, base64 binary; as :mod:`lftrain.vtk`) on the window
+    centres: the point vectors ``velocity_mm_s`` (with dt) or ``displacement_vox`` (the active
+    vectors: ParaView's glyphs and stream tracer take them), both when dt is known, and the
+    scalars ``peak_ratio`` and ``flags``."""
+
+    def array(name: str, values: np.ndarray, comps: int) -> str:
+        raw = np.ascontiguousarray(values, dtype="<f4").tobytes()
+        payload = base64.b64encode(struct.pack("<I", len(raw)) + raw).decode("ascii")
+        return (
+            f'        <DataArray type="Float32" Name="{name}" NumberOfComponents="{comps}" '
+            f'format="binary">{payload}</DataArray>\n'
+        )
+
+    gz, gy, gx = vf.flags.shape
+    # point data with x fastest: [iz, iy, ix, component]
+    disp = np.moveaxis(vf.disp_vox, 0, -1)
+    vel = vf.velocity_mm_s
+    vectors = "velocity_mm_s" if vel is not None else "displacement_vox"
+    body = ""
+    if vel is not None:
+        body += array("velocity_mm_s", np.moveaxis(vel, 0, -1), 3)
+    body += array("displacement_vox", disp, 3)
+    body += array("peak_ratio", np.nan_to_num(vf.peak_ratio, nan=0.0, posinf=1e6), 1)
+    body += array("flags", vf.flags.astype(np.float32), 1)
+    h = [
+        float(vf.x_mm[1] - vf.x_mm[0]) if gx > 1 else vf.spacing_mm[0] * vf.step_vox[0],
+        float(vf.y_mm[1] - vf.y_mm[0]) if gy > 1 else vf.spacing_mm[1] * vf.step_vox[1],
+        float(vf.z_mm[1] - vf.z_mm[0]) if gz > 1 else vf.spacing_mm[2] * vf.step_vox[2],
+    ]
+    o = [float(vf.x_mm[0]), float(vf.y_mm[0]), float(vf.z_mm[0])]
+    ext = f"0 {gx - 1} 0 {gy - 1} 0 {gz - 1}"
+    text = (
+        '<?xml version="1.0"?>\n'
+        '<VTKFile type="ImageData" version="1.0" byte_order="LittleEndian" header_type="UInt32">\n'
+        f'  <ImageData WholeExtent="{ext}" Origin="{o[0]!r} {o[1]!r} {o[2]!r}" '
+        f'Spacing="{h[0]!r} {h[1]!r} {h[2]!r}">\n'
+        f'    <Piece Extent="{ext}">\n'
+        f'      <PointData Vectors="{vectors}" Scalars="peak_ratio">\n'
+        f"{body}"
+        "      </PointData>\n"
+        "    </Piece>\n"
+        "  </ImageData>\n"
+        "</VTKFile>\n"
+    )
+    return text.encode("ascii")
+
+
+def slices_png_bytes(vf: VectorField, component: str = "v", slices: int = 5) -> bytes:
+    """A picture like the paper's Fig. 14: x–y slices at ``slices`` depths (evenly spread over the
+    z grid), the colour one component (``u``, ``v``, ``w`` or ``mag``; mm/s with dt, else
+    voxels), arrows the in-plane (u, v); flagged vectors are marked with a cross."""
+    from lfsim.plots import pyplot
+
+    plt = pyplot()
+    vel = vf.velocity_mm_s
+    data = vel if vel is not None else vf.disp_vox
+    unit = "mm/s" if vel is not None else "voxels"
+    if component == "mag":
+        scal = np.sqrt(np.sum(data**2, axis=0))
+    else:
+        scal = data["uvw".index(component)]
+    gz = data.shape[1]
+    ks = sorted({int(round(v)) for v in np.linspace(0, gz - 1, min(slices, gz))})
+    finite = scal[np.isfinite(scal)]
+    lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+    if hi <= lo:
+        hi = lo + 1e-9
+    fig, axes = plt.subplots(1, len(ks), figsize=(3.2 * len(ks) + 1.2, 3.6), squeeze=False)
+    ext = [vf.x_mm[0], vf.x_mm[-1], vf.y_mm[0], vf.y_mm[-1]]
+    im = None
+    X, Y = np.meshgrid(vf.x_mm, vf.y_mm)
+    for ax, k in zip(axes[0], ks, strict=True):
+        im = ax.imshow(scal[k], origin="lower", extent=ext, vmin=lo, vmax=hi, cmap="viridis",
+                       interpolation="bilinear", aspect="equal")  # fmt: skip
+        ax.quiver(X, Y, data[0, k], data[1, k], color="white", pivot="mid", width=0.006)
+        bad = vf.flags[k] != 0
+        if bad.any():
+            ax.plot(X[bad], Y[bad], "rx", ms=4)
+        ax.set_title(f"z = {vf.z_mm[k]:.2f} mm", fontsize=9)
+        ax.set_xlabel("x (mm)")
+    axes[0][0].set_ylabel("y (mm)")
+    label = "|u|" if component == "mag" else component
+    fig.colorbar(im, ax=list(axes[0]), shrink=0.85, label=f"{label} ({unit})")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()
