@@ -15,12 +15,12 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from lftrain.cli import calibrate, decode, evaluate, export, fit, reconstruct, split
+from lftrain.cli import calibrate, decode, evaluate, export, fit, piv, reconstruct, split
 from lftrain.cli.common import EXIT_BAD_INPUT, BadInput
 
 __all__ = ["main", "build_parser", "BadInput", "EXIT_BAD_INPUT"]
 
-SUBCOMMANDS = (decode, calibrate, split, fit, reconstruct, evaluate, export)
+SUBCOMMANDS = (decode, calibrate, split, fit, reconstruct, evaluate, export, piv)
 
 
 def build_parser() -> argparse.ArgumentParser:
