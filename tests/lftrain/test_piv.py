@@ -1,0 +1,332 @@
+"""lftrain.piv: the 3-D correlator on known truths, and ``lftrain piv`` (files, bad input).
+
+Tolerances come from benchmarks/piv.py (docs/piv.md): with 16³ windows, sigma = 1 voxel and 10
+particles per window, 3 passes give an RMS error of 0.01-0.02 voxel per component on uniform
+shifts (edge windows included); the tests allow three times that. A single pass without
+deformation has a bias of ~0.1 voxel at such shifts, so a broken deformation fails them.
+"""
+
+from __future__ import annotations
+
+import re
+
+import h5py
+import numpy as np
+import pytest
+
+from lftrain.cli import main
+from lftrain.piv.core import (
+    FLAG_NO_PEAK,
+    FLAG_OUTLIER,
+    PIVSettings,
+    correlate_volumes,
+    correlate_windows,
+    find_peaks,
+    normalised_median_test,
+    replace_outliers,
+    subvoxel_offset,
+    window_grid,
+)
+from lftrain.piv.field import read_field
+from lftrain.piv.synthetic import abc_flow, synthetic_pair, uniform
+from lftrain.reconstruct import Reconstruction, write_volume
+from tests.helpers import run_cli
+
+SPACING_MM = 0.1
+
+
+def _errors(result, truth_xyz):
+    """(bias, rms) per component (u, v, w) of a uniform shift."""
+    d = result.disp_zyx[::-1]  # (u, v, w)
+    e = d - np.asarray(truth_xyz)[:, None, None, None]
+    return np.nanmean(e, axis=(1, 2, 3)), np.sqrt(np.nanmean(e**2, axis=(1, 2, 3)))
+
+
+# ---- the pieces ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("sigma", [0.7, 1.4, 3.0])
+def test_gaussian_peak_fit_is_exact_on_a_sampled_gaussian(sigma):
+    x0 = np.linspace(-0.49, 0.49, 23)
+    c = [np.exp(-((k - x0) ** 2) / (2 * sigma**2)) for k in (-1, 0, 1)]
+    np.testing.assert_allclose(subvoxel_offset(*c), x0, atol=1e-12)
+
+
+def test_peak_fit_falls_back_to_the_parabola_where_a_neighbour_is_not_positive():
+    x0 = np.array([0.05, 0.2, 0.4])
+    a = (1 + x0) ** 2  # a parabola A - (k - x0)^2 that is 0 at k = -1
+    cm, c0, cp = (a - (k - x0) ** 2 for k in (-1, 0, 1))
+    assert np.all(cm <= 1e-12)
+    np.testing.assert_allclose(subvoxel_offset(cm, c0, cp), x0, atol=1e-12)
+    # flat: no curvature, no offset (and no NaN)
+    assert subvoxel_offset(np.ones(1), np.ones(1), np.ones(1))[0] == 0.0
+
+
+def test_circular_correlation_finds_an_integer_shift_exactly():
+    rng = np.random.default_rng(0)
+    a = rng.random((2, 16, 16, 16)).astype(np.float32)
+    shift = (2, -3, 5)  # (z, y, x)
+    b = np.roll(a, shift, axis=(1, 2, 3))
+    b[1] = 0.5  # a flat window: no correlation
+    r, ok = correlate_windows(a, b, workers=1)
+    disp, peak, ratio = find_peaks(r, ok)
+    assert ok.tolist() == [True, False]
+    np.testing.assert_allclose(disp[0], shift, atol=1e-9)
+    assert peak[0] == pytest.approx(1.0, abs=1e-5)  # normalised: the same pattern peaks at 1
+    assert ratio[0] > 2
+    assert np.all(np.isnan(disp[1])) and np.isnan(peak[1])
+
+
+def test_window_grid_of_the_paper_volume():
+    # DESIGN.md §8: 141 x 141 x 71 voxels, 16^3 at 50 %: 16 x 16 x 7 vectors
+    g = window_grid((71, 141, 141), (16, 16, 16), 0.5)
+    assert g.shape == (7, 16, 16) and g.step_zyx == (8, 8, 8)
+    # centred: 141 - (15 * 8 + 16) = 5 voxels left over, 2 before and 3 after
+    assert g.starts[2][0] == 2 and g.starts[2][-1] + 16 == 141 - 3
+    assert g.centres(2)[0] == 2 + 7.5
+    aniso = window_grid((71, 141, 141), (16, 16, 32), 0.5)  # longer along z
+    assert aniso.win_zyx == (32, 16, 16) and aniso.shape == (3, 16, 16)
+
+
+def test_median_test_flags_and_replaces_an_outlier_and_keeps_a_smooth_field():
+    gz, gy, gx = 5, 6, 7
+    z, y, x = np.meshgrid(np.arange(gz), np.arange(gy), np.arange(gx), indexing="ij")
+    # a linear field: the faces too (extrapolated neighbours) must pass
+    field = np.stack([0.3 * x + 1.0, -0.2 * y + 0.5 * z, 0.1 * x * 0 + 2.0]).astype(float)
+    assert not normalised_median_test(field).any()
+    bad = field.copy()
+    bad[:, 2, 3, 4] = (9.0, -4.0, 0.0)
+    bad[:, 0, 0, 0] += (0.0, 3.0, 0.0)  # on a corner
+    flags = normalised_median_test(bad)
+    assert set(zip(*np.nonzero(flags), strict=True)) == {(2, 3, 4), (0, 0, 0)}
+    fixed = replace_outliers(bad, flags)
+    np.testing.assert_allclose(fixed[:, 2, 3, 4], field[:, 2, 3, 4], atol=1e-12)  # symmetric
+    assert np.all(np.isfinite(fixed))
+    np.testing.assert_array_equal(fixed[:, ~flags], bad[:, ~flags])  # the rest untouched
+
+
+def test_settings_refuse_what_cannot_work():
+    from lfsim.settings import ConfigError
+
+    for kw, field in (
+        ({"overlap": 1.0}, "overlap"),
+        ({"overlap": float("nan")}, "overlap"),
+        ({"window": (16, 16, 2)}, "window"),
+        ({"window": (16, 16.5, 16)}, "window"),
+        ({"passes": 0}, "passes"),
+        ({"median_eps_vox": -1}, "median_eps_vox"),
+        ({"interpolation": "sinc"}, "interpolation"),
+    ):
+        with pytest.raises(ConfigError) as exc:
+            PIVSettings(**kw)
+        assert exc.value.field == field
+    with pytest.raises(ConfigError, match="larger than the volume") as exc:
+        PIVSettings(window=(16, 16, 32)).schedule((24, 64, 64))
+    assert exc.value.field == "window"
+    # the first window doubles where it fits, and stays where it does not
+    assert PIVSettings().schedule((24, 64, 64)) == [(32, 32, 16), (16, 16, 16), (16, 16, 16)]
+
+
+# ---- known truths ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "shift",
+    [(1.3, -0.6, 0.45), (0.5, -0.5, 0.25), (-2.2, 3.5, -1.8)],
+    ids=["small", "half", "large"],
+)
+def test_uniform_shift_recovered(shift):
+    pair = synthetic_pair((48, 48, 48), uniform(shift), sigma_vox=1.0, per_window=10, seed=11)
+    result = correlate_volumes(pair.a, pair.b, PIVSettings(), workers=1)[-1]
+    bias, rms = _errors(result, shift)
+    assert np.all(np.abs(bias) < 0.03), bias
+    assert np.all(rms < 0.06), rms
+    assert not (result.flags & FLAG_OUTLIER).any()
+    # the same pair in one pass, no deformation: the bias the passes remove is there
+    single = correlate_volumes(pair.a, pair.b, PIVSettings(passes=1), workers=1)[-1]
+    assert np.max(np.abs(_errors(single, shift)[0])) > 2 * np.max(np.abs(bias))
+
+
+def test_a_displacement_of_six_voxels_needs_the_large_first_window():
+    shift = (6.0, -5.5, 0.0)
+    pair = synthetic_pair((64, 64, 40), uniform(shift), sigma_vox=1.0, per_window=10, seed=5)
+    result = correlate_volumes(pair.a, pair.b, PIVSettings(), workers=1)
+    assert [r.window_xyz for r in result] == [(32, 32, 32), (16, 16, 16), (16, 16, 16)]
+    bias, rms = _errors(result[-1], shift)
+    assert np.all(rms < 0.06), rms
+
+
+def test_anisotropic_windows_and_a_varying_field():
+    # ABC of wavelength 96 voxels, at most 1 voxel: the windows (16, 16, 24) smooth it by
+    # sinc(L / lambda) >= 0.93, so the error stays well inside 0.15 voxel RMS
+    f = abc_flow(96.0, 0.5)
+    pair = synthetic_pair((48, 64, 64), f, sigma_vox=1.0, per_window=12, seed=2)
+    result = correlate_volumes(pair.a, pair.b, PIVSettings(window=(16, 16, 24)), workers=1)[-1]
+    g = result.grid
+    assert g.win_zyx == (24, 16, 16)
+    zc, yc, xc = np.meshgrid(*(g.centres(a) for a in range(3)), indexing="ij")
+    truth = f(np.stack([xc.ravel(), yc.ravel(), zc.ravel()], 1)).T.reshape(3, *g.shape)
+    err = result.disp_zyx[::-1] - truth
+    rms = np.sqrt(np.mean(err**2, axis=(1, 2, 3)))
+    assert np.all(rms < 0.15), rms
+
+
+def test_an_empty_region_has_no_peak_and_is_replaced():
+    pair = synthetic_pair((32, 48, 48), uniform((1.0, 0.5, 0.0)), sigma_vox=1.0, seed=1)
+    a, b = pair.a.copy(), pair.b.copy()
+    a[:, :, :20] = 0.0  # no particles in the first windows along x (0-15, deformed by < 1)
+    b[:, :, :20] = 0.0
+    result = correlate_volumes(a, b, PIVSettings(), workers=1)[-1]
+    no_peak = (result.flags & FLAG_NO_PEAK) != 0
+    assert no_peak[:, :, 0].all() and not no_peak[:, :, 2:].any()
+    assert np.all(np.isfinite(result.disp_zyx))  # replaced from the neighbours
+    # ... which are the windows of the next column only (a median of theirs)
+    first, nxt = result.disp_zyx[:, :, :, 0], result.disp_zyx[:, :, :, 1]
+    lo, hi = nxt.min(axis=(1, 2)), nxt.max(axis=(1, 2))
+    assert np.all((first >= lo[:, None, None]) & (first <= hi[:, None, None]))
+
+
+# ---- the command line ------------------------------------------------------------------------
+
+
+def _write(path, vol, origin=(-2.35, -2.35, -1.55), spacing=(SPACING_MM,) * 3):
+    write_volume(path, Reconstruction(vol, origin, spacing, 0.0), {"input": "synthetic"})
+
+
+@pytest.fixture(scope="module")
+def volumes(tmp_path_factory):
+    d = tmp_path_factory.mktemp("piv")
+    shift = (1.25, -0.75, 0.5)
+    pair = synthetic_pair((32, 48, 48), uniform(shift), sigma_vox=1.0, seed=7)
+    _write(d / "a.h5", pair.a)
+    _write(d / "b.h5", pair.b)
+    return d, shift, pair
+
+
+def _leftovers(folder):
+    return sorted(p.name for p in folder.iterdir() if p.name.endswith(".part"))
+
+
+def test_cli_writes_the_field_vti_and_png(volumes, tmp_path, capsys):
+    d, shift, _ = volumes
+    out, vti, png = (
+        tmp_path / "f" / "field.h5",
+        tmp_path / "f" / "field.vti",
+        tmp_path / "f" / "s.png",
+    )
+    argv = ["piv", "--a", str(d / "a.h5"), "--b", str(d / "b.h5"), "--out", str(out),
+            "--vti", str(vti), "--png", str(png), "--dt", "0.002"]  # fmt: skip
+    assert run_cli(main, argv) == 0
+    assert "5 x 5 x 3 vectors" in capsys.readouterr().out
+    f = read_field(out)
+    assert f["attrs"]["format"] == "lftrain-piv-field"
+    assert list(f["attrs"]["window"]) == [16, 16, 16] and f["attrs"]["overlap"] == 0.5
+    assert f["attrs"]["source_a"] == str(d / "a.h5")
+    assert f["u_vox"].shape == (3, 5, 5) and f["x_mm"].shape == (5,) and f["z_mm"].shape == (3,)
+    # the window centres in mm: voxel i at origin + i * spacing, the first window from voxel 0
+    assert f["x_mm"][0] == pytest.approx(-2.35 + 7.5 * SPACING_MM)
+    for c, name in enumerate("uvw"):
+        np.testing.assert_allclose(f[f"{name}_vox"], shift[c], atol=0.08)
+        np.testing.assert_allclose(
+            f[f"{name}_mm_s"], f[f"{name}_vox"] * SPACING_MM / 0.002, rtol=1e-5
+        )
+    assert f["flags"].dtype == np.uint8 and f["peak_ratio"].shape == (3, 5, 5)
+    text = vti.read_text()
+    assert 'Vectors="velocity_mm_s"' in text and 'WholeExtent="0 4 0 4 0 2"' in text
+    assert re.findall(r'Name="(\w+)" NumberOfComponents="(\d)"', text) == [
+        ("velocity_mm_s", "3"), ("displacement_vox", "3"), ("peak_ratio", "1"), ("flags", "1")
+    ]  # fmt: skip
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert _leftovers(out.parent) == []
+
+
+def _bad_volume(d, name, vol, **kw):
+    p = d / name
+    _write(p, vol, **kw)
+    return p
+
+
+@pytest.mark.parametrize(
+    "case, expect",
+    [
+        ("shape", "--b .*48 x 48 x 24 voxels"),
+        ("spacing", "--b .*spacing_mm"),
+        ("nan", "--b .*NaN or infinite voxels"),
+        ("missing", "--b .*no such file"),
+        ("not_volume", "--b .*no 'volume' dataset"),
+        ("window", "--window 64,64,64 is larger than the volume"),
+        ("overlap", "--overlap: must be in"),
+        ("dt", "--dt -1.0: must be > 0"),
+        ("png_below_file", "--png .* is a file, not a folder"),
+        ("out_is_input", "--out .* own input"),
+    ],
+)
+def test_cli_bad_input_exits_2_naming_it_and_writes_nothing(
+    volumes, tmp_path, capsys, case, expect
+):
+    d, _, pair = volumes
+    a, b = d / "a.h5", d / "b.h5"
+    out = tmp_path / "field.h5"
+    extra: list[str] = []
+    if case == "shape":
+        b = _bad_volume(tmp_path, "b.h5", pair.b[:24])
+    elif case == "spacing":
+        b = _bad_volume(tmp_path, "b.h5", pair.b, spacing=(0.1, 0.1, 0.2))
+    elif case == "nan":
+        vol = pair.b.copy()
+        vol[3, 4, 5] = np.nan
+        b = _bad_volume(tmp_path, "b.h5", vol)
+    elif case == "missing":
+        b = tmp_path / "nothing.h5"
+    elif case == "not_volume":
+        b = tmp_path / "other.h5"
+        with h5py.File(b, "w") as f:
+            f["raw"] = np.zeros((4, 4))
+    elif case == "window":
+        extra = ["--window", "64"]
+    elif case == "overlap":
+        extra = ["--overlap", "1"]
+    elif case == "dt":
+        extra = ["--dt", "-1"]
+    elif case == "png_below_file":
+        (tmp_path / "afile").write_text("x")
+        extra = ["--png", str(tmp_path / "afile" / "s.png")]
+    elif case == "out_is_input":
+        out = a
+    before = sorted(p.name for p in tmp_path.iterdir())
+    argv = ["piv", "--a", str(a), "--b", str(b), "--out", str(out), *extra]
+    assert run_cli(main, argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("lftrain piv: error: ") and re.search(expect, err), err
+    assert "Traceback" not in err
+    if case != "out_is_input":
+        assert sorted(p.name for p in tmp_path.iterdir()) == before  # nothing written
+    assert _leftovers(tmp_path) == [] and _leftovers(d) == []
+
+
+def test_cli_full_disk_leaves_nothing_half_written(volumes, tmp_path, monkeypatch, capsys):
+    """A write that fails (as a full disk does) exits 1 naming the file; the VTI written first
+    is not renamed into place and no temporary file stays."""
+    import lftrain.piv.field as field_mod
+
+    d, _, _ = volumes
+
+    def broken(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(field_mod, "write_field", broken)
+    out, vti = tmp_path / "field.h5", tmp_path / "field.vti"
+    argv = [
+        "piv",
+        "--a",
+        str(d / "a.h5"),
+        "--b",
+        str(d / "b.h5"),
+        "--out",
+        str(out),
+        "--vti",
+        str(vti),
+    ]
+    assert run_cli(main, argv) == 1
+    assert "No space left" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
