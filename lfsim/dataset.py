@@ -7,6 +7,13 @@ Sample ``i`` of a run is fully determined by (config, master seed, i, run settin
   with k = 0 (particles), 1 (rays), 2 (baked noise), so any sample can be re-rendered alone and
   the bytes of a shard do not depend on workers, batches, shards split or restarts.
 
+A pair run (``flow`` and ``dt_s`` set: ``lfsim render --flow SPEC --dt S``) renders ``count``
+image pairs of a known flow (:mod:`lfsim.flows`, :mod:`lfsim.pairs`): pair p is samples 2p (frame
+A) and 2p + 1 (frame B). Its concentration is the p-th, its fields come from stream k = 0 (frame
+A) and k = 3 (the particles that come in) of key p, and each frame's rays and noise from streams
+1 and 2 of its own sample id. Shard s holds pairs ``[s K, (s + 1) K)``, 2K samples, written as
+shard schema 2.
+
 Shard ``s`` holds samples ``[s K, (s + 1) K)`` (K = ``samples_per_shard``) in
 ``OUT/shard-SSSSS.h5`` (or ``.exr``); ``OUT/run.toml`` records the resolved config, the run's
 settings and its identity (:func:`run_identity`), and a resumed run must match it. A shard is
@@ -37,7 +44,7 @@ from typing import Literal
 
 import numpy as np
 
-from lfsim import shards
+from lfsim import flows, shards
 from lfsim.config import Config, parse_config, to_toml
 from lfsim.errors import EnvironmentFailure, environment_failure
 from lfsim.io import LockHeld, hold_lock, lock_holder, write_bytes
@@ -86,6 +93,22 @@ class RunSettings:
     format: Literal["hdf5", "exr"] = "hdf5"
     noise: str = "none"  # a NoiseSpec text (lfsim.noise)
     diffraction_nm: float = 0.0  # microlens diffraction (lfsim.diffraction); 0: geometric only
+    flow: str = "none"  # a flow spec (lfsim.flows): image pairs; "none": single frames
+    dt_s: float = 0.0  # the time between the frames of a pair (s); 0 without a flow
+
+    #: fields a single-frame run leaves out of run.toml (so its file and identity are what they
+    #: were before pairs existed)
+    _PAIR_FIELDS = ("flow", "dt_s")
+
+    @property
+    def pairs(self) -> bool:
+        """Whether this run renders image pairs."""
+        return self.flow != "none"
+
+    @property
+    def frames(self) -> int:
+        """Samples per item of ``count``: 2 for a pair run (frames A and B), else 1."""
+        return 2 if self.pairs else 1
 
     def validate(self, source: str | None = None) -> None:
         """Raise :class:`ConfigError` naming the first field (``count``, ``rays_per_particle``,
@@ -142,14 +165,31 @@ class RunSettings:
             NoiseSpec.parse(self.noise)
         except ValueError as exc:
             raise bad("noise", f"is not a noise spec: {exc}") from None
+        if not math.isfinite(self.dt_s):
+            raise bad("dt_s", f"must be finite (got {self.dt_s})")
+        if self.pairs:
+            try:
+                flows.parse_flow(self.flow, source or "<run settings>")
+            except ConfigError as exc:
+                raise bad("flow", f"{exc.field}: {exc.message}") from None
+            if not self.dt_s > 0:
+                raise bad("dt_s", f"must be > 0 s with a flow (got {self.dt_s})")
+            if not self.count <= MAX_INT64 // 2:
+                raise bad("count", f"must be at most 2^62 pairs (got {self.count})")
+        elif self.dt_s != 0:
+            raise bad("dt_s", f"applies to image pairs only: give a flow too (got {self.dt_s})")
 
     def resolved(self) -> RunSettings:
-        """The same run with its noise spec in canonical text (what ``run.toml`` records)."""
-        return dataclasses.replace(self, noise=NoiseSpec.parse(self.noise).to_text())
+        """The same run with its noise and flow specs in canonical text (what ``run.toml``
+        records)."""
+        flow = flows.flow_to_text(flows.parse_flow(self.flow)) if self.pairs else self.flow
+        return dataclasses.replace(self, noise=NoiseSpec.parse(self.noise).to_text(), flow=flow)
 
     def to_toml(self) -> str:
         lines = ["[run]"]
         for f in dataclasses.fields(self):
+            if f.name in self._PAIR_FIELDS and not self.pairs:
+                continue
             lines.append(f"{f.name} = {toml_value(getattr(self, f.name))}")
         return "\n".join(lines) + "\n"
 
@@ -157,9 +197,15 @@ class RunSettings:
     def num_shards(self) -> int:
         return -(-self.count // self.samples_per_shard)
 
-    def shard_ids(self, shard: int) -> list[int]:
+    def shard_items(self, shard: int) -> range:
+        """The items (samples, or pairs in a pair run) of shard ``shard``."""
         k = self.samples_per_shard
-        return list(range(shard * k, min(self.count, (shard + 1) * k)))
+        return range(shard * k, min(self.count, (shard + 1) * k))
+
+    def shard_ids(self, shard: int) -> list[int]:
+        """The sample ids of shard ``shard`` (a pair run: both frames of each pair)."""
+        f = self.frames
+        return [f * i + j for i in self.shard_items(shard) for j in range(f)]
 
     def shard_path(self, out: Path, shard: int) -> Path:
         return out / f"shard-{shard:05d}{'.exr' if self.format == 'exr' else '.h5'}"
@@ -178,10 +224,12 @@ def seed_int(master_seed: int, sample_id: int, stream: int) -> int:
 
 
 def concentration_of(cfg: Config, run: RunSettings, sample_id: int) -> float:
+    """The concentration of a sample (in a pair run: of its pair, the same for both frames)."""
     if run.concentration_ppm > 0:
         return run.concentration_ppm
     cs = cfg.particles.concentration_ppm
-    return cs[sample_id % len(cs)]
+    item = sample_id // run.frames
+    return cs[item % len(cs)]
 
 
 # --------------------------------------------------------------------------------------------
@@ -203,6 +251,8 @@ class SampleRenderer:
 
         self.cfg, self.run = cfg, run
         self.cam = Camera.from_config(cfg)
+        self.flow = flows.parse_flow(run.flow) if run.pairs else None
+        self._pair_cache: tuple[int, tuple[np.ndarray, np.ndarray]] | None = None
         self.scene = None
         if run.renderer in ("mitsuba", "ptracer"):
             from lfsim.mitsuba_env import use_variant
@@ -216,12 +266,35 @@ class SampleRenderer:
 
             self.scene = load_scene(cfg, variant)
 
+    def pair_tables(self, pair_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """The particle tables (float64) of frames A and B of pair ``pair_id`` (kept for the
+        second frame)."""
+        if self._pair_cache is None or self._pair_cache[0] != pair_id:
+            from lfsim.pairs import pair_particles
+
+            cfg, run = self.cfg, self.run
+            c = concentration_of(cfg, run, 2 * pair_id)
+            a, b, _ = pair_particles(
+                cfg,
+                self.flow,
+                run.dt_s,
+                c,
+                seed_for(run.seed, pair_id, 0),
+                seed_for(run.seed, pair_id, 3),
+            )
+            self._pair_cache = (pair_id, (a, b))
+        return self._pair_cache[1]
+
     def sample(self, sample_id: int) -> shards.Sample:
         from lfsim import render
 
         cfg, run = self.cfg, self.run
         c = concentration_of(cfg, run, sample_id)
-        table = generate_particles(cfg, c, seed_for(run.seed, sample_id, 0))
+        if run.pairs:
+            pair, frame = divmod(sample_id, 2)
+            table = self.pair_tables(pair)[frame]
+        else:
+            table = generate_particles(cfg, c, seed_for(run.seed, sample_id, 0))
         rseed = seed_int(run.seed, sample_id, 1)
         if run.renderer == "analytic":
             res = render.render_analytic(self.cam, table)
@@ -242,6 +315,8 @@ class SampleRenderer:
             "flux_on_sensor": res.flux_on_sensor,
             "diffraction_nm": float(run.diffraction_nm),
         }
+        if run.pairs:
+            attrs.update(pair_id=pair, frame=frame, dt_s=float(run.dt_s))
         if spec.kind != "none":
             raw = spec.apply(raw, np.random.default_rng(seed_for(run.seed, sample_id, 2))).astype(
                 np.float32
@@ -294,6 +369,8 @@ def _render_shard(
         "sampling": run.sampling,
         "noise": run.noise,
     }
+    if run.pairs:
+        root.update(flow=run.flow, dt_s=float(run.dt_s))
     path = run.shard_path(Path(out), shard)
     try:
         shards.write_shard(
@@ -324,10 +401,13 @@ def run_identity(cfg: Config, run: RunSettings) -> dict:
     """What makes a shard this run's (recorded in ``run.toml``'s ``[identity]`` table and checked
     against every kept shard's own attributes): the shard schema, the config (its SHA-256 of the
     resolved TOML), the master seed, renderer, rays, sampling, noise, diffraction, fixed
-    concentration, samples per shard and format. ``count`` is not in it: a run may be extended
-    or cut (sample i depends only on i)."""
-    return {
-        "schema_version": shards.SCHEMA_VERSION,
+    concentration, samples per shard and format, and for a pair run the flow spec and dt (its
+    shards are schema 2; a single-frame run's identity is what it was before pairs). ``count``
+    is not in it: a run may be extended or cut (sample i depends only on i)."""
+    ident = {
+        "schema_version": (
+            shards.PAIR_SCHEMA_VERSION if run.pairs else shards.SINGLE_SCHEMA_VERSION
+        ),
         "config_sha256": hashlib.sha256(to_toml(cfg).encode()).hexdigest(),
         "seed": run.seed,
         "renderer": run.renderer,
@@ -339,6 +419,9 @@ def run_identity(cfg: Config, run: RunSettings) -> dict:
         "samples_per_shard": run.samples_per_shard,
         "format": run.format,
     }
+    if run.pairs:
+        ident.update(flow=run.flow, dt_s=float(run.dt_s))
+    return ident
 
 
 def run_toml_text(cfg: Config, run: RunSettings) -> str:
@@ -465,6 +548,8 @@ def _check_root_identity(reader, cfg: Config, run: RunSettings, shard: int) -> N
         ("samples_per_shard", run.samples_per_shard),
         ("sampling", run.sampling),
         ("noise", run.noise),
+        ("flow", run.flow if run.pairs else "<missing>"),
+        ("dt_s", float(run.dt_s) if run.pairs else "<missing>"),
     ):
         have = root.get(key, "<missing>")
         if have != want:
@@ -488,6 +573,14 @@ def _sample_checker(cfg: Config, run: RunSettings) -> Callable[[shards.Sample], 
                 float(run.diffraction_nm),
             ),
             *((f"{k}", s.attrs.get(k, "<missing>"), v) for k, v in noise_attrs.items()),
+            *(
+                (k, s.attrs.get(k, "<missing>"), v)
+                for k, v in (
+                    (("pair_id", s.id // 2), ("frame", s.id % 2), ("dt_s", float(run.dt_s)))
+                    if run.pairs
+                    else ()
+                )
+            ),
         ):
             if have != want:
                 raise _NotThisRun(key, have, want, s.id)
@@ -569,11 +662,11 @@ def _plan(
             raise environment_failure(exc, path) from None
         extra = sorted(set(ids) - set(want))
         if extra:
-            if extra[-1] >= run.count:
+            if extra[-1] >= run.count * run.frames:
                 raise RunError(
                     f"{path}: holds samples {ids[0]}..{ids[-1]}, but --count {run.count} ends at "
-                    f"sample {run.count - 1}; lftrain reads every sample of a shard: move it away, "
-                    "or give the --count that rendered it"
+                    f"sample {run.count * run.frames - 1}; lftrain reads every sample of a shard: "
+                    "move it away, or give the --count that rendered it"
                 )
             raise _refuse_foreign(path, f"holds sample {extra[0]}, not one of shard {s}'s")
         try:
@@ -647,7 +740,7 @@ def estimate(cfg: Config, run: RunSettings, samples_todo: int, kept_files: list[
     c_max = run.concentration_ppm or max(cfg.particles.concentration_ppm)
     particles = c_max * particles_per_ppm(cfg)
     table = particles * 5 * 4
-    k = min(run.samples_per_shard, run.count)  # the samples a worker holds at once
+    k = min(run.samples_per_shard, run.count) * run.frames  # the samples a worker holds at once
     noisy = NoiseSpec.parse(run.noise).kind != "none"
     memory = (
         k * (image + table) * (2.0 if noisy else 1.5)
@@ -657,7 +750,7 @@ def estimate(cfg: Config, run: RunSettings, samples_todo: int, kept_files: list[
     )
     measured = [p.stat().st_size for p in kept_files if p.exists()]
     if measured:
-        per_sample = sum(measured) / (len(measured) * run.samples_per_shard)
+        per_sample = sum(measured) / (len(measured) * run.samples_per_shard * run.frames)
     else:
         per_sample = _DISK_RATIO["noisy" if noisy else "none"] * image + table + 2e3
     return Estimate(memory, per_sample * samples_todo, per_sample, bool(measured), k, particles)
@@ -785,8 +878,9 @@ def render_dataset(
         return s % num_shards == shard_index
 
     n_mine = _count_mine(run.num_shards, shard_index, num_shards)
-    mine_samples = n_mine * run.samples_per_shard - (
-        run.num_shards * run.samples_per_shard - run.count if mine(run.num_shards - 1) else 0
+    mine_samples = run.frames * (
+        n_mine * run.samples_per_shard
+        - (run.num_shards * run.samples_per_shard - run.count if mine(run.num_shards - 1) else 0)
     )
     # a first figure before touching the folder (a huge --count is refused without a scan)
     _check_estimates(

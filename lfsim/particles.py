@@ -41,6 +41,8 @@ __all__ = [
     "particle_count",
     "illumination",
     "generate_particles",
+    "diameters",
+    "intensity",
 ]
 
 #: the columns of the particle table (the one definition: shards and the tracers import it)
@@ -65,6 +67,29 @@ def illumination(cfg: Config, z_mm: np.ndarray) -> np.ndarray:
     return np.exp(-0.5 * (z_mm / sigma) ** 2)
 
 
+def diameters(cfg: Config, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n particle diameters (mm) of the config's distribution (fixed, or log-normal capped so a
+    particle's image stays smaller than a lens); draws n normals from ``rng`` when log-normal."""
+    pc = cfg.particles
+    d_ref = um_to_mm(pc.diameter_um)
+    if pc.diameter_distribution == "lognormal" and pc.diameter_sigma > 0:
+        d = d_ref * np.exp(pc.diameter_sigma * rng.standard_normal(n))
+        # a particle's image must stay smaller than a lens (the tracer's particle model)
+        cam = Camera.from_config(cfg)
+        return np.minimum(d, cam.mla_pitch / abs(cam.magnification))
+    return np.full(n, d_ref)
+
+
+def intensity(cfg: Config, diameter_mm: np.ndarray, z_mm: np.ndarray) -> np.ndarray:
+    """The ``intensity`` column (module docstring): (d_p / d_ref)^2 I(z) (s_o / (s_o + z))^2."""
+    d = np.asarray(diameter_mm, dtype=np.float64)
+    d_ref = um_to_mm(cfg.particles.diameter_um)
+    so = Camera.from_config(cfg).object_distance
+    size_term = (d / d_ref) ** 2 if d_ref > 0 else np.ones(len(d))
+    z_mm = np.asarray(z_mm, dtype=np.float64)
+    return size_term * illumination(cfg, z_mm) * (so / (so + z_mm)) ** 2
+
+
 def generate_particles(
     cfg: Config, concentration_ppm: float, seed: int | np.random.SeedSequence
 ) -> np.ndarray:
@@ -82,16 +107,5 @@ def generate_particles(
     rng = np.random.default_rng(seed)
     sx, sy, sz = cfg.volume.size_mm
     pos = (rng.random((n, 3)) - 0.5) * np.array([sx, sy, sz])
-    pc = cfg.particles
-    d_ref = um_to_mm(pc.diameter_um)
-    if pc.diameter_distribution == "lognormal" and pc.diameter_sigma > 0:
-        d = d_ref * np.exp(pc.diameter_sigma * rng.standard_normal(n))
-        # a particle's image must stay smaller than a lens (the tracer's particle model)
-        cam = Camera.from_config(cfg)
-        d = np.minimum(d, cam.mla_pitch / abs(cam.magnification))
-    else:
-        d = np.full(n, d_ref)
-    so = Camera.from_config(cfg).object_distance
-    size_term = (d / d_ref) ** 2 if d_ref > 0 else np.ones(n)
-    intensity = size_term * illumination(cfg, pos[:, 2]) * (so / (so + pos[:, 2])) ** 2
-    return np.column_stack([pos, d, intensity])
+    d = diameters(cfg, n, rng)
+    return np.column_stack([pos, d, intensity(cfg, d, pos[:, 2])])

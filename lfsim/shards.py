@@ -1,4 +1,4 @@
-"""Shards: the one contract between lfsim (writer) and lftrain (reader), schema version 1.
+"""Shards: the one contract between lfsim (writer) and lftrain (reader), schema versions 1 and 2.
 
 A shard is one file holding whole samples: each with its raw image, its particle table, its seed
 and concentration and the renderer that made it; the file carries the full resolved config (TOML)
@@ -12,6 +12,13 @@ and the schema version, so it describes itself. Two formats, the same content:
   ``sample_<id>`` (the raw image as FLOAT channel ``Y``) and ``particles_<id>`` (one FLOAT
   channel per particle column, a 1 x P image). Metadata are string header attributes
   ``lfsim.*`` holding JSON scalars (OpenEXR's own int and float attributes are 32-bit).
+
+Schema version 2 (image pairs of a known flow, ``lfsim render --flow``) is version 1 plus the
+pair attributes: root attributes ``flow`` (the flow spec) and ``dt_s``; every sample is one frame,
+sample ``2 p + f`` frame ``f`` (0: A, 1: B) of pair ``p``, with the attributes ``pair_id``,
+``frame`` and ``dt_s``; both frames of a pair lie in one shard. A shard without pairs is written
+as version 1, byte for byte what the code before pairs wrote; both versions are read
+(:func:`read_pair` reads a pair back).
 
 The exact layout is ``docs/shards.md``. This module imports only numpy, h5py, OpenEXR (lazily)
 and hdf5plugin (lazily, when present) -- never the renderer.
@@ -56,9 +63,24 @@ __all__ = [
     "open_shard",
     "verify_shard",
     "compression",
+    "SINGLE_SCHEMA_VERSION",
+    "PAIR_SCHEMA_VERSION",
+    "READABLE_SCHEMA_VERSIONS",
+    "PairNotFoundError",
+    "read_pair",
 ]
 
-SCHEMA_VERSION = 1
+#: the newest schema this code writes and reads
+SCHEMA_VERSION = 2
+#: what a shard of single frames is written as (unchanged since version 1)
+SINGLE_SCHEMA_VERSION = 1
+#: what a shard of image pairs is written as
+PAIR_SCHEMA_VERSION = 2
+#: the versions :func:`open_shard` reads
+READABLE_SCHEMA_VERSIONS = (1, 2)
+#: the root and per-sample attributes of a pair shard (schema 2)
+_PAIR_ROOT_KEYS = ("flow", "dt_s")
+_PAIR_SAMPLE_KEYS = ("pair_id", "frame", "dt_s")
 RENDERERS = ("mitsuba", "analytic", "ptracer")
 
 #: the per-sample fields stored as attributes (extra attrs must not use these names)
@@ -335,16 +357,59 @@ def write_shard(
         problem = _check_values(s)
         if problem:
             raise ValueError(f"sample {s.id}: {problem}")
+    version = _check_pairs(samples, root)
     # The file is built in memory and written by Python: a full disk or a failing write is then
     # a plain OSError, and never leaves the HDF5 library holding a half-closed file (which can
     # crash the process later). The shard is in memory anyway, compressed it is smaller.
     build = _h5_bytes if fmt == "hdf5" else _exr_bytes
-    data = build(samples, config_toml, root)
+    data = build(samples, config_toml, root, version)
     with atomic_output(path) as tmp:
         with open(tmp, "wb") as fh:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())  # on disk before the rename makes it visible
+
+
+def _pair_problem(samples: Sequence[Any], root: dict[str, Any]) -> str | None:
+    """Why the samples (anything with ``id`` and ``attrs``) and root attributes of a pair shard
+    break schema 2, or None."""
+    flow, dt = root.get("flow"), root.get("dt_s")
+    if not isinstance(flow, str) or not flow:
+        return f"root attribute flow must be a non-empty string (got {flow!r})"
+    if not isinstance(dt, float) or not (math.isfinite(dt) and dt > 0):
+        return f"root attribute dt_s must be a float > 0 (got {dt!r})"
+    ids = set()
+    for s in samples:
+        pair, frame, sdt = (s.attrs.get(k) for k in _PAIR_SAMPLE_KEYS)
+        if not isinstance(pair, int) or not isinstance(frame, int) or frame not in (0, 1):
+            return f"sample {s.id}: pair_id and frame must be integers, frame 0 or 1"
+        if s.id != 2 * pair + frame:
+            return f"sample {s.id}: is frame {frame} of pair {pair}, so its id must be {2 * pair + frame}"
+        if sdt != dt:
+            return f"sample {s.id}: dt_s {sdt!r} differs from the shard's {dt!r}"
+        ids.add(s.id)
+    for i in sorted(ids):
+        if i ^ 1 not in ids:
+            return f"sample {i}: the other frame of pair {i // 2} (sample {i ^ 1}) is missing"
+    return None
+
+
+def _check_pairs(samples: Sequence[Sample], root: dict[str, Any]) -> int:
+    """The schema version a shard of ``samples`` is written as; raise ValueError when pair
+    attributes are incomplete (a pair shard names its flow, dt and the frames of every pair)."""
+    if "flow" not in root and "dt_s" not in root:
+        for s in samples:
+            stray = [k for k in _PAIR_SAMPLE_KEYS if k in s.attrs]
+            if stray:
+                raise ValueError(
+                    f"sample {s.id}: attribute {stray[0]!r} belongs to pair shards (schema 2): "
+                    "give root_attrs flow and dt_s"
+                )
+        return SINGLE_SCHEMA_VERSION
+    problem = _pair_problem(samples, root)
+    if problem:
+        raise ValueError(f"a pair shard (schema 2): {problem}")
+    return PAIR_SCHEMA_VERSION
 
 
 def _h5_attr(value: Any) -> Any:
@@ -355,12 +420,12 @@ def _h5_attr(value: Any) -> Any:
     return value  # str: variable-length UTF-8
 
 
-def _h5_bytes(samples: list[Sample], config_toml: str, root: dict[str, Any]) -> bytes:
+def _h5_bytes(samples: list[Sample], config_toml: str, root: dict[str, Any], version: int) -> bytes:
     comp = compression()
     filt = _h5_filter(comp)
     buf = io.BytesIO()
     with h5py.File(buf, "w") as f:
-        f.attrs["schema_version"] = np.int64(SCHEMA_VERSION)
+        f.attrs["schema_version"] = np.int64(version)
         f.attrs["config_toml"] = config_toml
         f.attrs["compression"] = comp
         for k, v in root.items():
@@ -396,14 +461,16 @@ def _exr_value(value: Any) -> str:
     return json.dumps(value, allow_nan=True)
 
 
-def _exr_bytes(samples: list[Sample], config_toml: str, root: dict[str, Any]) -> bytes:
+def _exr_bytes(
+    samples: list[Sample], config_toml: str, root: dict[str, Any], version: int
+) -> bytes:
     import OpenEXR
 
     rows, cols = samples[0].raw.shape
     # attributes every part of a multi-part file must share
     display = (np.array([0, 0], np.int32), np.array([cols - 1, rows - 1], np.int32))
     root_header = {
-        f"{_EXR_PREFIX}schema_version": _exr_value(SCHEMA_VERSION),
+        f"{_EXR_PREFIX}schema_version": _exr_value(version),
         f"{_EXR_PREFIX}config_toml": _exr_value(config_toml),
     }
     root_header.update({f"{_EXR_PREFIX}root.{k}": _exr_value(v) for k, v in root.items()})
@@ -460,8 +527,10 @@ class ShardReader:
     Attributes:
         path: the file.
         format: "hdf5" or "exr".
-        schema_version: the file's schema version (always :data:`SCHEMA_VERSION`: others are
-            refused when opening).
+        schema_version: the file's schema version (1 or 2, :data:`READABLE_SCHEMA_VERSIONS`:
+            others are refused when opening).
+        flow, dt_s: a pair shard's flow spec and time between its frames (schema 2); ``None``
+            in a shard of single frames.
         config_toml: the resolved config the samples were made with.
         root_attrs: the extra file-level attributes (``root_attrs`` of :func:`write_shard`).
         compression: "zstd" | "gzip" (HDF5) or "zip" (EXR).
@@ -535,6 +604,44 @@ class ShardReader:
     def _set_ids(self, ids: list[int]) -> None:
         self._ids = sorted(ids)
         self._id_set = frozenset(ids)
+
+    @property
+    def is_pairs(self) -> bool:
+        """Whether the shard holds image pairs (schema 2)."""
+        return self.schema_version == PAIR_SCHEMA_VERSION
+
+    @property
+    def flow(self) -> str | None:
+        """The flow spec of a pair shard (``lfsim.flows``), else None."""
+        return self.root_attrs.get("flow") if self.is_pairs else None
+
+    @property
+    def dt_s(self) -> float | None:
+        """The time between the frames of a pair shard (s), else None."""
+        return self.root_attrs.get("dt_s") if self.is_pairs else None
+
+    def pair_ids(self) -> list[int]:
+        """The pair ids of a pair shard, ascending (empty for a shard of single frames)."""
+        return sorted({i // 2 for i in self._ids}) if self.is_pairs else []
+
+    def _check_pair_root(self) -> None:
+        has = [k for k in _PAIR_ROOT_KEYS if k in self.root_attrs]
+        if self.is_pairs:
+            flow, dt = self.root_attrs.get("flow"), self.root_attrs.get("dt_s")
+            if not (isinstance(flow, str) and flow) or not (
+                isinstance(dt, float) and math.isfinite(dt) and dt > 0
+            ):
+                raise CorruptShardError(
+                    self.path,
+                    None,
+                    f"schema 2 needs root attributes flow and dt_s > 0 (got {flow!r}, {dt!r})",
+                )
+        elif has:
+            raise CorruptShardError(
+                self.path,
+                None,
+                f"root attribute {has[0]!r} in a schema 1 shard (pairs are schema 2)",
+            )
 
     def ids(self) -> list[int]:
         """The sample ids in the shard, ascending."""
@@ -682,9 +789,10 @@ def _check_schema(path: Path, version: Any) -> None:
         raise CorruptShardError(path, None, "no schema_version")
     if isinstance(version, bool) or not isinstance(version, int):
         raise CorruptShardError(path, None, f"schema_version is not an integer ({version!r})")
-    if version != SCHEMA_VERSION:
+    if version not in READABLE_SCHEMA_VERSIONS:
+        readable = " and ".join(str(v) for v in READABLE_SCHEMA_VERSIONS)
         raise CorruptShardError(
-            path, None, f"schema version {version}; this code reads version {SCHEMA_VERSION}"
+            path, None, f"schema version {version}; this code reads versions {readable}"
         )
 
 
@@ -902,10 +1010,14 @@ def open_shard(path: str | os.PathLike[str]) -> ShardReader:
     path = Path(path)
     with open(path, "rb") as fh:
         magic = fh.read(8)
+    reader: ShardReader | None = None
     if magic == _H5_SIGNATURE:
-        return _H5Reader(path)
-    if magic[:4] == _EXR_MAGIC:
-        return _ExrReader(path)
+        reader = _H5Reader(path)
+    elif magic[:4] == _EXR_MAGIC:
+        reader = _ExrReader(path)
+    if reader is not None:
+        reader._check_pair_root()
+        return reader
     hint = f" (extension {path.suffix})" if path.suffix else ""
     raise CorruptShardError(
         path, None, f"neither an HDF5 nor an OpenEXR file{hint}: starts {magic!r}"
@@ -920,7 +1032,7 @@ def verify_shard(
 ) -> None:
     """Check a whole shard; raise :class:`CorruptShardError` on the first problem.
 
-    Checks: the file opens and has schema version :data:`SCHEMA_VERSION`; it holds at least one
+    Checks: the file opens and has schema version 1 or 2; it holds at least one
     sample, exactly ``expected_ids`` when given, and nothing the schema does not have; every
     sample reads completely (catches truncation) with the right dtypes and shapes; raw images all
     have one shape, are finite and lie in [0, 1]; particle tables are finite.
@@ -958,8 +1070,10 @@ def verify_shard(
         if problems:
             raise CorruptShardError(path, *problems[0])
         shape = None
+        frames = []
         for sid in ids:
             s = reader.read(sid)
+            frames.append(_Frame(s.id, s.attrs))
             if shape is None:
                 shape = s.raw.shape
             elif s.raw.shape != shape:
@@ -969,3 +1083,102 @@ def verify_shard(
                 raise CorruptShardError(path, sid, problem)
             if check_sample is not None:
                 check_sample(s)
+        if reader.is_pairs:
+            problem = _pair_problem(frames, reader.root_attrs)
+            if problem:
+                raise CorruptShardError(path, None, problem)
+        else:
+            for f in frames:
+                stray = [k for k in _PAIR_SAMPLE_KEYS if k in f.attrs]
+                if stray:
+                    raise CorruptShardError(
+                        path,
+                        f.id,
+                        f"attribute {stray[0]!r} in a schema 1 shard (pairs are schema 2)",
+                    )
+
+
+@dataclass(frozen=True)
+class _Frame:
+    id: int
+    attrs: dict[str, Any]
+
+
+class PairNotFoundError(KeyError):
+    """:func:`read_pair` found no such pair (or no pair shard); ``str()`` is the message."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
+def _shard_files(path: Path) -> list[Path]:
+    if path.is_dir():
+        files = sorted(
+            p for p in path.iterdir() if p.name.startswith("shard-") and p.suffix in (".h5", ".exr")
+        )
+        if not files:
+            raise FileNotFoundError(f"{path}: no shard-*.h5 or shard-*.exr files")
+        return files
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such file or folder")
+    return [path]
+
+
+def read_pair(path_or_dir: str | os.PathLike[str], pair_id: int) -> dict[str, Any]:
+    """Both frames of image pair ``pair_id`` from a pair shard (schema 2), or from the shard
+    that holds it in a folder of shards (``lfsim render --flow ... --out DIR``).
+
+    Returns a dict: ``raw_a``, ``raw_b`` (float32 (rows, cols) raw images, frames A and B),
+    ``particles_a``, ``particles_b`` (float32 (P, 5) particle tables, ``PARTICLE_COLUMNS``; B's
+    particles are A's advected by the flow over dt, less those that left the volume, plus those
+    that came in), ``dt_s`` (float, s), ``flow`` (the flow spec, ``lfsim.flows.parse_flow``
+    reads it), ``pair_id``, ``config_toml`` (the camera config), ``path`` (the shard file),
+    ``sample_a``, ``sample_b`` (the two :class:`Sample` objects, attrs included).
+
+    Raises FileNotFoundError (no such file, or no shards in the folder),
+    :class:`PairNotFoundError` (a KeyError: no pair ``pair_id``, or no pair shard: the message
+    says which pairs there are), :class:`CorruptShardError` (a damaged shard).
+    """
+    if isinstance(pair_id, bool) or not isinstance(pair_id, numbers.Integral) or pair_id < 0:
+        raise PairNotFoundError(f"pair id must be an integer >= 0 (got {pair_id!r})")
+    pair_id = int(pair_id)
+    path = Path(path_or_dir)
+    seen: list[tuple[int, int]] = []
+    any_pairs = False
+    for f in _shard_files(path):
+        with open_shard(f) as r:
+            if not r.is_pairs:
+                continue
+            any_pairs = True
+            pairs = r.pair_ids()
+            if pairs:
+                seen.append((pairs[0], pairs[-1]))
+            if 2 * pair_id in r and 2 * pair_id + 1 in r:
+                a, b = r.read(2 * pair_id), r.read(2 * pair_id + 1)
+                for s, frame in ((a, 0), (b, 1)):
+                    if s.attrs.get("pair_id") != pair_id or s.attrs.get("frame") != frame:
+                        raise CorruptShardError(
+                            f,
+                            s.id,
+                            f"is not frame {frame} of pair {pair_id} ({s.attrs.get('pair_id')!r}, {s.attrs.get('frame')!r})",
+                        )
+                return {
+                    "raw_a": a.raw,
+                    "raw_b": b.raw,
+                    "particles_a": a.particles,
+                    "particles_b": b.particles,
+                    "dt_s": float(r.dt_s),
+                    "flow": r.flow,
+                    "pair_id": pair_id,
+                    "config_toml": r.config_toml,
+                    "path": str(f),
+                    "sample_a": a,
+                    "sample_b": b,
+                }
+    if not any_pairs:
+        raise PairNotFoundError(
+            f"{path}: holds no image pairs (schema 1 shards of single frames; render pairs with "
+            "lfsim render --flow SPEC --dt S)"
+        )
+    have = ", ".join(f"{lo}..{hi}" if lo != hi else f"{lo}" for lo, hi in sorted(seen))
+    raise PairNotFoundError(f"{path}: no pair {pair_id} (pairs there: {have or 'none'})")

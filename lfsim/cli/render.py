@@ -21,6 +21,8 @@ OPTION_OF_FIELD = {
     "format": "--format",
     "noise": "--noise",
     "diffraction_nm": "--diffraction-nm",
+    "flow": "--flow",
+    "dt_s": "--dt",
 }
 
 
@@ -47,7 +49,12 @@ def add_parser(sub) -> None:
         metavar="FILE",
         help="TOML config (default: configs/paper.toml)",
     )
-    p.add_argument("--count", type=int, required=True, help="number of samples (images)")
+    p.add_argument(
+        "--count",
+        type=int,
+        required=True,
+        help="number of samples (images); with --flow, of image pairs (2 samples each)",
+    )
     p.add_argument("--out", metavar="DIR", help="output folder (default: data/<config name>)")
     p.add_argument(
         "--renderer",
@@ -93,6 +100,21 @@ def add_parser(sub) -> None:
         help="add microlens diffraction at this wavelength (e.g. 532; default 0: geometric "
         "optics only; docs/psf.md measures what it changes)",
     )
+    p.add_argument(
+        "--flow",
+        metavar="SPEC",
+        help="render image pairs of this known flow: NAME[:key=value,...] (uniform, rotation, "
+        "lamb-oseen, burgers, hill, abc, cylinder; e.g. lamb-oseen:gamma_mm2_s=800,rc_mm=1.5), "
+        "or a TOML file with a [flow] table (name = ..., parameters); mm and mm/s "
+        "(docs/flows.md). --count then counts pairs: pair p is samples 2p (frame A) and 2p+1 "
+        "(frame B, the particles advected over --dt); needs --dt",
+    )
+    p.add_argument(
+        "--dt",
+        type=float,
+        metavar="SECONDS",
+        help="time between the two frames of a pair (s, > 0; with --flow)",
+    )
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     p.add_argument("--shard-index", type=int, metavar="I", help="render shards s with s %% n == I")
     p.add_argument("--num-shards", type=int, metavar="N", help="how many ways the run is split")
@@ -135,6 +157,15 @@ def run_settings(args: argparse.Namespace):
     # 0 is how the settings say "cycle over the config's list": a given concentration is > 0
     if args.concentration is not None and not args.concentration > 0:
         raise BadInput(f"--concentration must be > 0 ppm (got {args.concentration})")
+    if (args.flow is None) != (args.dt is None):
+        raise BadInput(
+            "--dt needs --flow (the flow the particles move with)"
+            if args.flow is None
+            else "--flow needs --dt (the time between the frames of a pair, s)"
+        )
+    flow = "none"
+    if args.flow is not None:
+        flow = _flow_spec(args.flow)
     default_rays = 0 if args.renderer == "analytic" else DEFAULT_RAYS
     settings = RunSettings(
         count=args.count,
@@ -148,12 +179,30 @@ def run_settings(args: argparse.Namespace):
         format=args.format,
         noise=args.noise,
         diffraction_nm=args.diffraction_nm,
+        flow=flow,
+        dt_s=0.0 if args.dt is None else args.dt,
     )
     try:
         settings.validate("<command line>")
     except ConfigError as exc:
         raise BadInput(f"{OPTION_OF_FIELD[exc.field]} {exc.message}") from None
     return settings.resolved()
+
+
+def _flow_spec(text: str) -> str:
+    """The canonical spec of ``--flow``: a spec, or a TOML file with a [flow] table."""
+    from lfsim import flows
+    from lfsim.settings import ConfigError
+
+    try:
+        if text.endswith(".toml"):
+            flow = flows.load_flow(text)
+        else:
+            flow = flows.parse_flow(text, "--flow")
+    except ConfigError as exc:
+        where = "" if exc.source == "--flow" else f"{exc.source}: "
+        raise BadInput(f"--flow {where}{exc.field}: {exc.message}") from None
+    return flows.flow_to_text(flow)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -205,8 +254,11 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         raise  # lfsim.errors.run_command: exit status 130 (SIGINT) or 143 (SIGTERM)
+    what = f"{rep.samples} samples" + (
+        f", {rep.samples // 2} pairs of {settings.flow.split(':')[0]}" if settings.pairs else ""
+    )
     print(
-        f"lfsim render: {len(rep.rendered)} shard(s) rendered ({rep.samples} samples), "
+        f"lfsim render: {len(rep.rendered)} shard(s) rendered ({what}), "
         f"{len(rep.kept)} kept, {len(rep.replaced)} damaged or incomplete re-rendered -> {out}"
     )
     return 0

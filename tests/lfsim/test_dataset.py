@@ -55,7 +55,7 @@ def test_render_end_to_end_and_schema(tmp_path, tiny_cfg, tiny_cam):
     assert [f.name for f in files] == ["shard-00000.h5", "shard-00001.h5", "shard-00002.h5"]
     assert (out / "run.toml").exists()
     with h5py.File(files[0]) as f:
-        assert f.attrs["schema_version"] == shards.SCHEMA_VERSION
+        assert f.attrs["schema_version"] == shards.SINGLE_SCHEMA_VERSION == 1  # no pairs
         assert "[mla]" in f.attrs["config_toml"]
         g = f["samples/0"]
         assert g["raw"].dtype == np.float32 and g["raw"].shape == (201, 201)

@@ -15,7 +15,7 @@ from lfsim.noise import NoiseSpec
 from lfsim.particles import COLUMNS
 from lfsim.shards import (
     PARTICLE_COLUMNS,
-    SCHEMA_VERSION,
+    SINGLE_SCHEMA_VERSION,
     CorruptShardError,
     MissingFilterError,
     Sample,
@@ -119,7 +119,7 @@ def test_round_trip_is_bitwise(tmp_path, samples, fmt):
     )
     with open_shard(path) as r:
         assert r.format == fmt
-        assert r.schema_version == SCHEMA_VERSION
+        assert r.schema_version == SINGLE_SCHEMA_VERSION == 1  # no pairs: version 1 as ever
         assert r.config_toml == CONFIG
         assert r.root_attrs == {"run": "r1", "shard_index": 2}
         assert r.ids() == [3, 17, 250] and len(r) == 3 and 17 in r and 4 not in r
@@ -177,7 +177,7 @@ def test_hdf5_layout_is_exactly_the_schema(tmp_path, samples):
     with h5py.File(path, "r") as f:
         assert set(f) == {"samples"} and set(f["samples"]) == {"3", "17", "250"}
         assert dict(f.attrs) == {
-            "schema_version": SCHEMA_VERSION,
+            "schema_version": SINGLE_SCHEMA_VERSION,
             "config_toml": CONFIG,
             "compression": compression(),
             "run": "r1",
@@ -356,11 +356,13 @@ def test_verify_catches_bad_raw_values(tmp_path, monkeypatch, fmt, bad):
 def test_verify_and_open_refuse_another_schema_version(tmp_path, monkeypatch, fmt):
     path = shard_path(tmp_path, fmt)
     with monkeypatch.context() as m:
-        m.setattr(shards, "SCHEMA_VERSION", 2)
+        m.setattr(shards, "SINGLE_SCHEMA_VERSION", 3)  # a version from the future
         write_shard(path, [make_sample(1, 1)], config_toml="", fmt=fmt)
-    with pytest.raises(CorruptShardError, match="schema version 2"):
+    with pytest.raises(
+        CorruptShardError, match="schema version 3; this code reads versions 1 and 2"
+    ):
         verify_shard(path)
-    with pytest.raises(CorruptShardError, match="schema version 2"):
+    with pytest.raises(CorruptShardError, match="schema version 3"):
         open_shard(path)
 
 
