@@ -226,8 +226,9 @@ class HillVortex(Flow):
         outside (R ≥ a):  u_z = U (1 − a³/R³) + (3U/2) a³ r² / R⁵,   u_r = −(3U/2) a³ r z / R⁵
 
     u = −(3/2) U e_axis at the centre, 0 at the stagnation points (0, 0, ±a), +(3/2) U on the
-    equator (r = a, z = 0). The velocity is continuous at R = a, its gradient is not (the
-    vorticity jumps from (15/2) U r / a² to 0... inside it is ω_φ = −(15/2)... see docs/flows.md).
+    equator (r = a, z = 0); the sphere is a stream surface. The velocity is continuous at R = a,
+    its gradient is not: the azimuthal vorticity, 15 U r / (2 a²) in magnitude inside, is 0
+    outside (the flow is irrotational there).
     """
 
     name: ClassVar[str] = "hill"
@@ -319,7 +320,10 @@ class CylinderWake(Flow):
     d_mm: float = positive(default=2.0)  # the paper's cylinder
     u_mm_s: float = 50.0  # free stream: Re_d = 100 in water (ν = 1 mm²/s) with d = 2 mm
     cd: float = 1.4  # drag coefficient near Re_d = 100 (measured 1.3–1.4)
-    re_wake: float = positive(default=10.0)  # Re of the mean wake's spreading (see docs/flows.md)
+    # the Reynolds number of the wake's spreading, U d / ν_w: 20 gives a mean-wake-like field
+    # (reversed flow to 1 d behind the axis, 0.5 U on the centreline at 3 d; docs/flows.md);
+    # the laminar value, Re_d itself, gives a far narrower and stronger wake
+    re_wake: float = positive(default=20.0)
     axis: Axis = "z"
     stream: Axis = "y"
     x0_mm: float = 0.0

@@ -69,6 +69,10 @@ def inspect_path(path: str | Path, png: str | Path | None = None, sample: int | 
                 f"image {shape[0]} x {shape[1]}"
             )
             print(f"  {len(ids)} samples, ids {ids[0]}..{ids[-1]}" if ids else "  0 samples")
+            if r.is_pairs and ids:
+                pairs = r.pair_ids()
+                print(f"  {len(pairs)} image pairs, ids {pairs[0]}..{pairs[-1]}, dt {r.dt_s:g} s")
+                print(f"  flow {r.flow}")
             if ids:
                 cs = ", ".join(f"{c:g}" for c in sorted(set(concs)))
                 print(f"  concentrations (ppm): {cs}")

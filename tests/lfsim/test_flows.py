@@ -370,7 +370,7 @@ def test_lamb_oseen_circles_meet_the_error_bound_and_a_loose_tolerance_does_not(
     f = F.parse_flow("lamb-oseen:gamma_mm2_s=500,rc_mm=1")
     rng = np.random.default_rng(2)
     p = (rng.random((300, 3)) - 0.5) * [6, 6, 2]
-    dt = 0.2  # ~1.3 turns in the core
+    dt = 0.2  # 2.5 turns near the axis (Γ / (2π r_c²) = 80 rad/s), less outside
     r2 = p[:, 0] ** 2 + p[:, 1] ** 2
     w = 500 / (2 * math.pi * r2) * (1 - np.exp(-r2))
     ang = w * dt

@@ -145,7 +145,7 @@ def test_the_advection_bound_is_a_ten_thousandth_of_a_voxel(small_cfg):
 # lfsim render --flow --dt
 
 
-def test_pair_run_writes_schema_2_and_read_pair_reads_it(tmp_path):
+def test_pair_run_writes_schema_2_and_read_pair_reads_it(tmp_path, capsys):
     out = tmp_path / "pairs"
     assert render_pairs(out, count=3, k=2) == 0
     files = sorted(out.glob("shard-*.h5"))
@@ -173,6 +173,10 @@ def test_pair_run_writes_schema_2_and_read_pair_reads_it(tmp_path):
         shards.read_pair(out, 3)
     with pytest.raises(shards.PairNotFoundError, match=r"no pair 2"):
         shards.read_pair(files[0], 2)
+    # lfsim inspect lists them
+    assert run_cli(["inspect", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "2 image pairs, ids 0..1, dt 0.002 s" in printed and f"flow {canon}" in printed
     # run.toml: the flow and dt in the settings and the identity
     text = (out / "run.toml").read_text()
     assert f'flow = "{canon}"' in text and "dt_s = 0.002" in text and "schema_version = 2" in text
