@@ -870,6 +870,14 @@ def render_dataset(
             f"shard_index must lie in [0, num_shards) with num_shards >= 1 (got {shard_index} of "
             f"{num_shards})"
         )
+    if run.pairs:
+        from lfsim.pairs import PairSettingsError, check_pair_settings
+
+        try:
+            check_pair_settings(cfg, flows.parse_flow(run.flow), run.dt_s)
+        except PairSettingsError as exc:
+            option = f"--dt {run.dt_s:g}" if exc.what == "dt" else f"--flow {run.flow}"
+            raise RunError(f"{option}: {exc}") from None
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise RunError(f"--out {out}: exists and is not a folder")

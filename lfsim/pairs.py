@@ -36,7 +36,16 @@ from lfsim.particles import (
     particle_count,
 )
 
-__all__ = ["TOL_VOXEL", "MARGIN_VOXELS", "PairInfo", "pair_particles", "seeding_growth"]
+__all__ = [
+    "TOL_VOXEL",
+    "MARGIN_VOXELS",
+    "MAX_SEEDING_RATIO",
+    "PairInfo",
+    "pair_particles",
+    "seeding_growth",
+    "check_pair_settings",
+    "PairSettingsError",
+]
 
 #: the position error the advection allows, in voxels (1e-4 voxel = 10 nm at 0.1 mm voxels:
 #: far below the particle table's float32 rounding at paper scale and any PIV resolution)
@@ -45,6 +54,9 @@ TOL_VOXEL = 1e-4
 MARGIN_VOXELS = 2.0
 #: the safety factor on the largest speed found on the grid (its spacing can miss a peak)
 SPEED_FACTOR = 1.25
+#: the largest seeding region, in volumes (27: grown by a whole volume size on every side of a
+#: cube); beyond it dt is far too long for PIV, and the shell's particles would fill the memory
+MAX_SEEDING_RATIO = 27.0
 
 
 @dataclass(frozen=True)
@@ -82,6 +94,51 @@ def seeding_growth(
     return g, u
 
 
+class PairSettingsError(ValueError):
+    """A flow and dt that cannot make pairs on this camera; ``what`` is "flow" or "dt"."""
+
+    def __init__(self, what: str, message: str):
+        self.what = what
+        super().__init__(message)
+
+
+def _check(cfg: Config, flow: Flow, dt_s: float) -> tuple[float, float]:
+    """(g, U) of :func:`seeding_growth`; :class:`PairSettingsError` when the pair cannot be
+    made."""
+    if not (math.isfinite(dt_s) and dt_s > 0):
+        raise PairSettingsError("dt", f"must be finite and > 0 s (got {dt_s})")
+    voxel = cfg.volume.voxel_um * 1e-3
+    size = np.array(cfg.volume.size_mm, dtype=np.float64)
+    half = 0.5 * size
+    axes = [np.linspace(-h, h, 17) for h in half]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    if flow.solid(grid).all():
+        raise PairSettingsError(
+            "flow",
+            f"the flow's solid body fills the whole {size[0]:g} x {size[1]:g} x {size[2]:g} mm "
+            "volume: no particle could be seeded (a smaller body, or move it)",
+        )
+    g, u = seeding_growth(flow, half, dt_s, voxel)
+    ratio = float(np.prod(size + 2 * g) / np.prod(size))
+    if not ratio <= MAX_SEEDING_RATIO:
+        raise PairSettingsError(
+            "dt",
+            f"the flow moves particles up to {u * dt_s:.4g} mm "
+            f"({u * dt_s / voxel:.4g} voxels) in dt, so the seeding region would be "
+            f"{ratio:.3g} times the volume (at most {MAX_SEEDING_RATIO:g}); PIV wants a few "
+            "voxels per frame: lower dt",
+        )
+    return g, u
+
+
+def check_pair_settings(cfg: Config, flow: Flow, dt_s: float) -> None:
+    """Raise :class:`PairSettingsError` (a ValueError naming dt or the flow) when pairs of this
+    flow and dt cannot be made on this camera: a solid body that fills the volume, or a dt so long that the
+    seeding region would exceed :data:`MAX_SEEDING_RATIO` volumes. ``lfsim render`` calls it
+    before writing anything."""
+    _check(cfg, flow, dt_s)
+
+
 def pair_particles(
     cfg: Config,
     flow: Flow,
@@ -99,15 +156,15 @@ def pair_particles(
         concentration_ppm: seeding concentration C of frame A.
         seed_a: seeds frame A's field (as :func:`generate_particles`).
         seed_in: seeds the particles of the shell around the volume.
+
+    Raises :class:`PairSettingsError` as :func:`check_pair_settings`.
     """
-    if not (math.isfinite(dt_s) and dt_s > 0):
-        raise ValueError(f"dt_s must be finite and > 0 (got {dt_s})")
+    g, u = _check(cfg, flow, dt_s)
     voxel = cfg.volume.voxel_um * 1e-3
     size = np.array(cfg.volume.size_mm, dtype=np.float64)
     half = 0.5 * size
     a = generate_particles(cfg, concentration_ppm, seed_a)
     a = a[~flow.solid(a[:, :3])] if len(a) else a
-    g, u = seeding_growth(flow, half, dt_s, voxel)
     lo, hi = -half - g, half + g
     density = particle_count(cfg, concentration_ppm) / float(np.prod(size))
     rng = np.random.default_rng(seed_in)

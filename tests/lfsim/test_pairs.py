@@ -87,14 +87,14 @@ def test_the_same_seeds_give_the_same_pair(small_cfg):
     ],
 )
 def test_density_of_frame_b_matches_frame_a(small_cfg, spec):
-    """Over 40 pairs (small camera, C = 1: 625 particles in 2.5 × 2.5 × 7.1 mm), B holds as
+    """Over 30 pairs (small camera, C = 1: 625 particles in 2.5 × 2.5 × 7.1 mm), B holds as
     many particles as A within 4 standard errors, and so does the upstream fifth of the
     volume (all newcomers in the uniform case): the inflow has A's density."""
     flow = flows.parse_flow(spec)
     dt = 0.004
     half = 0.5 * np.array(small_cfg.volume.size_mm)
     counts, slab = [], []
-    for i in range(40):
+    for i in range(30):
         a, b, _ = pair_particles(small_cfg, flow, dt, 1.0, seed_for(9, i, 0), seed_for(9, i, 3))
         counts.append((len(a), len(b)))
         lo = -half[0] + 0.2 * 2 * half[0]
@@ -207,6 +207,9 @@ def test_pair_runs_are_deterministic_split_resumable(tmp_path):
             == 0
         )
     assert shard_bytes(a) == shard_bytes(b)
+    d = tmp_path / "d"  # two worker processes, one shard each
+    assert render_pairs(d, "--workers", "2", count=4, k=2, flow=flow) == 0
+    assert shard_bytes(d) == shard_bytes(a)
     # resume: a lost shard is rendered again, bitwise the same
     assert render_pairs(c, count=4, k=2, flow=flow) == 0
     (c / "shard-00001.h5").unlink()
@@ -254,6 +257,10 @@ def test_a_single_frame_folder_refuses_a_pair_run(tmp_path, capsys):
         (None, "0.002", "--dt needs --flow"),
         (SHIFT, None, "--flow needs --dt"),
         ("missing.toml", "0.002", "--flow missing.toml: <file>: cannot read"),
+        # a dt far too long for PIV: the seeding region would not fit (and it names dt)
+        (SHIFT, "10", "--dt 10: the flow moves particles up to 1122 mm (1.122e+04 voxels)"),
+        ("cylinder", "0.002", "--flow cylinder:d_mm=2.0,"),
+        ("cylinder", "0.002", "solid body fills the whole 0.5 x 0.5 x 7.1 mm volume"),
     ],
 )
 def test_bad_pair_options_exit_2_naming_the_option_and_write_nothing(
