@@ -33,8 +33,34 @@ def add_parser(sub) -> None:
         "(docs/piv.md). Windows are x,y,z voxels; the defaults are the paper's 16^3 and 50 %% "
         "overlap (3 passes: 32^3 where it fits, then 16^3 twice).",
     )
-    p.add_argument("--a", required=True, metavar="VOL_A.h5", help="frame A (the first exposure)")
-    p.add_argument("--b", required=True, metavar="VOL_B.h5", help="frame B, on the same grid")
+    p.add_argument("--a", metavar="VOL_A.h5", help="frame A (the first exposure)")
+    p.add_argument("--b", metavar="VOL_B.h5", help="frame B, on the same grid")
+    p.add_argument(
+        "--input",
+        metavar="PAIRS",
+        help="instead of --a/--b: a pair shard of lfsim render --flow (or its folder), with --pair",
+    )
+    p.add_argument("--pair", type=int, metavar="ID", help="the pair id in --input")
+    p.add_argument(
+        "--method",
+        default="lf-dnn",
+        choices=["lf-dnn", "mart", "pr-mart", "truth"],
+        help="how --input's frames become volumes: the LF-DNN of --run (default), MART, PR-MART "
+        "(the camera's weight matrix: --weights), or truth (the particle tables as Gaussians of "
+        "sigma 0.75 voxel)",
+    )
+    p.add_argument("--run", metavar="RUN", help="a trained run or model folder (--method lf-dnn)")
+    p.add_argument(
+        "--weights",
+        metavar="W.npz",
+        help="MART's weight matrix: loaded when the file exists, else built and saved there",
+    )
+    p.add_argument(
+        "--iterations", type=int, default=5, help="MART iterations (default 5, the paper's)"
+    )
+    p.add_argument(
+        "--device", help="cpu, cuda ... for the reconstruction (default: cuda when available)"
+    )
     p.add_argument("--out", required=True, metavar="FIELD.h5")
     p.add_argument(
         "--vti", metavar="FIELD.vti", help="also the vectors for ParaView (glyphs, streamlines)"
@@ -56,8 +82,8 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--passes", type=int, default=3, help="passes (default 3; 1: plain FFT correlation)"
     )
-    p.add_argument("--interpolation", default="cubic", choices=["cubic", "linear"],
-                   help="volume interpolation in the window deformation (default cubic B-spline)")  # fmt: skip
+    p.add_argument("--interpolation", default="cubic", choices=["cubic", "quadratic", "linear"],
+                   help="B-spline of the volumes in the window deformation (default cubic; quadratic and linear are faster and less accurate: docs/piv.md)")  # fmt: skip
     p.add_argument("--median-threshold", type=float, default=2.0,
                    help="normalised median test threshold (default 2)")  # fmt: skip
     p.add_argument("--median-eps", type=float, default=0.1,
@@ -99,7 +125,23 @@ def run(args: argparse.Namespace) -> int:
         write_field,
     )
 
-    inputs = (args.a, args.b)
+    pair_mode = args.input is not None or args.pair is not None
+    if pair_mode:
+        if args.a or args.b:
+            raise BadInput(
+                "--a/--b and --input/--pair: give two volumes or one image pair, not both"
+            )
+        if args.input is None or args.pair is None:
+            raise BadInput("--input PAIRS and --pair ID go together")
+        if args.dt is not None:
+            raise BadInput("--dt: an image pair brings its own dt (lfsim render --dt)")
+        if args.iterations < 0:
+            raise BadInput(f"--iterations {args.iterations}: must be >= 0")
+        inputs = (args.input, args.run, args.weights)
+    else:
+        if not (args.a and args.b):
+            raise BadInput("give --a VOL_A.h5 --b VOL_B.h5, or --input PAIRS --pair ID")
+        inputs = (args.a, args.b)
     outs = [("--out", args.out), ("--vti", args.vti), ("--png", args.png)]
     outs = [(w, p) for w, p in outs if p]
     for i, (what, path) in enumerate(outs):
@@ -122,14 +164,36 @@ def run(args: argparse.Namespace) -> int:
         )
     except ConfigError as exc:  # name the option, not the settings field
         raise BadInput(f"{_FLAGS.get(exc.field, exc.field)}: {exc.message}") from None
-    a = read_volume(args.a, "--a")
-    b = read_volume(args.b, "--b")
-    check_pair(a, b)
-    try:
-        settings.schedule(a.data.shape)
-    except ConfigError as exc:
-        raise BadInput(f"{_FLAGS.get(exc.field, exc.field)} {exc.message}") from None
-    vf = piv(a, b, settings, args.dt)
+
+    def check(shape) -> None:
+        """A window that does not fit the volume: refused before any work."""
+        try:
+            settings.schedule(shape)
+        except ConfigError as exc:
+            raise BadInput(f"{_FLAGS.get(exc.field, exc.field)} {exc.message}") from None
+
+    meta: dict = {}
+    dt = args.dt
+    if pair_mode:
+        from lftrain.cli.common import parse_device
+        from lftrain.piv.pairs import pair_volumes
+
+        device = str(parse_device(args.device))
+        a, b, pair = pair_volumes(
+            args.input, args.pair, args.method, run=args.run, weights=args.weights,
+            device=device, iterations=args.iterations, check=check,
+        )  # fmt: skip
+        dt = pair["dt_s"]
+        meta = {"input": pair["path"], "pair_id": args.pair, "method": args.method,
+                "flow": pair["flow"], "run": str(args.run or "")}  # fmt: skip
+    else:
+        a = read_volume(args.a, "--a")
+        b = read_volume(args.b, "--b")
+        check_pair(a, b)
+        check(a.data.shape)
+
+    vf = piv(a, b, settings, dt)
+    vf.meta.update(meta)
     with contextlib.ExitStack() as stack:
         # the extras are written first and renamed into place after FIELD.h5: all or none
         if args.vti:
@@ -143,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
     n = gx * gy * gz
     wins = " -> ".join(",".join(map(str, w)) for w in vf.windows)
     print(
-        f"lftrain piv: {args.a} -> {args.b}: {gx} x {gy} x {gz} vectors (windows {wins}, "
+        f"lftrain piv: {a.source} -> {b.source}: {gx} x {gy} x {gz} vectors (windows {wins}, "
         f"overlap {settings.overlap:g}), {vf.outliers} of {n} replaced "
         f"({100.0 * vf.outliers / n:.1f} %), in {vf.seconds:.2f} s -> {args.out}"
         + "".join(f", {p}" for _, p in outs[1:])

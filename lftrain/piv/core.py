@@ -57,8 +57,10 @@ __all__ = [
     "FLAG_UNREPLACED",
 ]
 
-Interpolation = Literal["linear", "cubic"]
-_INTERPOLATIONS = ("linear", "cubic")
+Interpolation = Literal["linear", "quadratic", "cubic"]
+#: the B-spline order of each interpolation
+_ORDERS = {"linear": 1, "quadratic": 2, "cubic": 3}
+_INTERPOLATIONS = tuple(_ORDERS)
 
 #: flag bits of a vector (``flags`` in FIELD.h5)
 FLAG_OUTLIER = 1  # failed the normalised median test; replaced
@@ -107,8 +109,9 @@ class PIVSettings:
     #: the first pass's window (x, y, z); None: twice ``window`` along each axis where that fits
     #: the volume (else ``window``), when passes > 1
     first_window: tuple[int, int, int] | None = None
-    #: of the volumes in the deformation: "cubic" (B-spline); "linear" is faster and biased (the
-    #: trilinear interpolator shifts fine structure by less than asked: docs/piv.md)
+    #: the B-spline of the volumes in the deformation: "cubic"; "quadratic" and "linear" are
+    #: faster and biased (a low-order interpolator shifts fine structure by less than asked, so
+    #: the passes overshoot: docs/piv.md)
     interpolation: Interpolation = "cubic"
     median_threshold: float = 2.0  # normalised median test (Westerweel & Scarano 2005)
     median_eps_vox: float = 0.1  # the test's noise level, voxels (their eps = 0.1 px)
@@ -240,18 +243,16 @@ def correlate_windows(
 
     axes = (1, 2, 3)
     shape = a.shape[1:]
-    a = a.astype(np.float32, copy=True)
-    b = b.astype(np.float32, copy=True)
+    a = np.asarray(a, dtype=np.float32)
+    b = np.asarray(b, dtype=np.float32)
     if mask is None:
-        a -= a.mean(axis=axes, keepdims=True)
-        b -= b.mean(axis=axes, keepdims=True)
+        a = a - a.mean(axis=axes, keepdims=True)
+        b = b - b.mean(axis=axes, keepdims=True)
     else:
-        m = mask.astype(np.float32)
+        m = np.asarray(mask, dtype=np.float32)
         count = np.maximum(m.sum(axis=axes, keepdims=True), 1.0)
-        a -= (a * m).sum(axis=axes, keepdims=True) / count
-        b -= (b * m).sum(axis=axes, keepdims=True) / count
-        a *= m
-        b *= m
+        a = (a - (a * m).sum(axis=axes, keepdims=True) / count) * m
+        b = (b - (b * m).sum(axis=axes, keepdims=True) / count) * m
     ea = np.einsum("nijk,nijk->n", a, a, dtype=np.float64)
     eb = np.einsum("nijk,nijk->n", b, b, dtype=np.float64)
     size = float(np.prod(shape))
@@ -286,7 +287,9 @@ def subvoxel_offset(cm: np.ndarray, c0: np.ndarray, cp: np.ndarray) -> np.ndarra
     return np.clip(out, -0.5, 0.5)
 
 
-def find_peaks(r: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def find_peaks(
+    r: np.ndarray, ok: np.ndarray, with_ratio: bool = True
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The displacement, peak height and peak ratio of every correlation.
 
     Args:
@@ -298,7 +301,8 @@ def find_peaks(r: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray, n
         displacement in array order (dz, dy, dx), integer position of the highest value in
         [-w/2, w/2) plus the sub-voxel fit; the peak ratio is the highest value over the second
         highest local maximum (26-neighbour maxima, circular), inf when that is <= 0; NaN
-        where ``ok`` is False.
+        where ``ok`` is False. ``with_ratio`` False: the ratio is NaN (not computed: the passes
+        before the last do not need it).
     """
     n = r.shape[0]
     win = np.array(r.shape[1:])
@@ -316,15 +320,19 @@ def find_peaks(r: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray, n
         cp = r[rows, hi[:, 0], hi[:, 1], hi[:, 2]]
         whole = (idx[:, ax] + win[ax] // 2) % win[ax] - win[ax] // 2
         disp[:, ax] = whole + subvoxel_offset(cm, peak, cp)
-    # the second peak: the highest local maximum other than the first
-    mx = r
-    for ax in (1, 2, 3):
-        mx = np.maximum(mx, np.maximum(np.roll(mx, 1, axis=ax), np.roll(mx, -1, axis=ax)))
-    is_max = r >= mx
-    is_max.reshape(n, -1)[rows, k] = False
-    second = np.where(is_max, r, -np.inf).reshape(n, -1).max(axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(second > 0, peak / np.where(second > 0, second, 1.0), np.inf)
+    if with_ratio:
+        # the second peak: the highest local maximum other than the first (the 3 x 3 x 3 maximum
+        # is separable: a 3-maximum along each axis in turn, circular)
+        mx = r
+        for ax in (1, 2, 3):
+            mx = np.maximum(mx, np.maximum(np.roll(mx, 1, axis=ax), np.roll(mx, -1, axis=ax)))
+        is_max = r >= mx
+        is_max.reshape(n, -1)[rows, k] = False
+        second = np.where(is_max, r, -np.inf).reshape(n, -1).max(axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(second > 0, peak / np.where(second > 0, second, 1.0), np.inf)
+    else:
+        ratio = np.full(n, np.nan)
     disp[~ok] = np.nan
     peak = np.where(ok, peak, np.nan)
     ratio = np.where(ok, ratio, np.nan)
@@ -461,14 +469,19 @@ def deform(
 
     pad = 0 if order == 1 else _SPLINE_PAD
     nz, ny, nx = (n - 2 * pad for n in coefficients.shape)
-    coords = np.empty((3, nz, ny, nx), dtype=np.float64)
-    coords[0] = np.arange(nz)[:, None, None]
-    coords[1] = np.arange(ny)[None, :, None]
-    coords[2] = np.arange(nx)[None, None, :]
-    coords += sign * disp_zyx
+    coords = np.multiply(disp_zyx, sign, dtype=np.float64)
+    coords[0] += np.arange(nz)[:, None, None]
+    coords[1] += np.arange(ny)[None, :, None]
+    coords[2] += np.arange(nx)[None, None, :]
     inside = np.ones((nz, ny, nx), dtype=bool)
     for ax, n in enumerate((nz, ny, nx)):
-        inside &= (coords[ax] >= -0.5) & (coords[ax] <= n - 0.5)
+        # only voxels within the largest displacement of a face can sample outside
+        reach = min(n, int(math.ceil(float(np.max(np.abs(disp_zyx[ax]))))) + 1)
+        for part in (slice(0, reach), slice(n - reach, n)):
+            sl = [slice(None)] * 3
+            sl[ax] = part
+            c = coords[ax][tuple(sl)]
+            inside[tuple(sl)] &= (c >= -0.5) & (c <= n - 0.5)
     coords += pad
     out = ndimage.map_coordinates(
         coefficients, coords, order=order, mode="grid-constant", cval=0.0, output=np.float32,
@@ -492,9 +505,9 @@ class PassResult:
     stats: dict = field(default_factory=dict)
 
 
-def _correlate_pass(a, b, valid, grid: WindowGrid, workers: int, floor):
+def _correlate_pass(a, b, valid, grid: WindowGrid, workers: int, floor, with_ratio: bool):
     """Correlate every window of ``grid``; ``valid`` None or the (nz, ny, nx) bool voxels both
-    frames have. Windows with all voxels valid are correlated without a mask."""
+    frames have (the mask of :func:`correlate_windows`, applied to the batches that need it)."""
     gshape = grid.shape
     n = int(np.prod(gshape))
     per = max(1, _BATCH_VOXELS // int(np.prod(grid.win_zyx)))
@@ -503,17 +516,14 @@ def _correlate_pass(a, b, valid, grid: WindowGrid, workers: int, floor):
     disp = np.empty((n, 3))
     peak = np.empty(n, dtype=np.float32)
     ratio = np.empty(n, dtype=np.float32)
-    masked = np.zeros(n, dtype=bool)
     wm = None
     if valid is not None and not valid.all():
         wm = extract_windows(valid, grid).reshape(n, *grid.win_zyx)
-        masked = ~wm.reshape(n, -1).all(axis=1)
-    for sel in (np.flatnonzero(~masked), np.flatnonzero(masked)):
-        for i in range(0, len(sel), per):
-            j = sel[i : i + per]
-            m = wm[j] if wm is not None and masked[j].any() else None
-            r, ok = correlate_windows(wa[j], wb[j], m, workers, floor)
-            disp[j], peak[j], ratio[j] = find_peaks(r, ok)
+    for i in range(0, n, per):
+        j = slice(i, i + per)
+        m = wm[j] if wm is not None and not wm[j].all() else None
+        r, ok = correlate_windows(wa[j], wb[j], m, workers, floor)
+        disp[j], peak[j], ratio[j] = find_peaks(r, ok, with_ratio)
     return (
         np.moveaxis(disp.reshape(*gshape, 3), -1, 0),
         peak.reshape(gshape),
@@ -545,7 +555,7 @@ def correlate_volumes(
             raise ValueError(
                 f"volume {name} has {int((~np.isfinite(v)).sum())} NaN or infinite voxels"
             )
-    order = 1 if settings.interpolation == "linear" else 3
+    order = _ORDERS[settings.interpolation]
     # a window is flat (no correlation) when its standard deviation is below this share of the
     # volume's: the spline's ringing leaves ~1e-4 of a particle's peak a few voxels away
     floor = (_FLAT * float(a.std()), _FLAT * float(b.std()))
@@ -553,7 +563,8 @@ def correlate_volumes(
     pool = ThreadPoolExecutor(2) if workers != 1 else None
     results: list[PassResult] = []
     prev: PassResult | None = None
-    for win_xyz in settings.schedule(a.shape):
+    schedule = settings.schedule(a.shape)
+    for p, win_xyz in enumerate(schedule):
         t0 = time.perf_counter()
         grid = window_grid(a.shape, win_xyz, settings.overlap)
         if prev is None:
@@ -575,7 +586,8 @@ def correlate_volumes(
             valid = ina & inb
             del dense
             pred = dense_field(known, prev.grid, tuple(grid.centres(ax) for ax in range(3)))
-        resid, peak, ratio = _correlate_pass(ad, bd, valid, grid, workers, floor)
+        last = p == len(schedule) - 1
+        resid, peak, ratio = _correlate_pass(ad, bd, valid, grid, workers, floor, last)
         disp = pred + resid
         flags = np.zeros(grid.shape, dtype=np.uint8)
         no_peak = ~np.all(np.isfinite(disp), axis=0)

@@ -330,3 +330,50 @@ def test_cli_full_disk_leaves_nothing_half_written(volumes, tmp_path, monkeypatc
     assert run_cli(main, argv) == 1
     assert "No space left" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+# ---- image pairs (lfsim render --flow): --input PAIRS --pair ID --method ... ---------------------
+
+
+@pytest.fixture(scope="module")
+def pairs(tmp_path_factory):
+    """One pair of the small camera (25 x 25 x 71 voxels of 0.1 mm), 1 ppm (~58 particles per
+    16^3 window), moving (50, -25, 100) mm/s for 2 ms: (1, -0.5, 2) voxels."""
+    from lfsim.cli import main as lfsim_main
+
+    out = tmp_path_factory.mktemp("pairs")
+    argv = ["render", "--config", "small", "--count", "1", "--renderer", "analytic", "--quiet",
+            "--flow", "uniform:u_mm_s=50,v_mm_s=-25,w_mm_s=100", "--dt", "0.002",
+            "--concentration", "1.0", "--out", str(out)]  # fmt: skip
+    assert run_cli(lfsim_main, argv) == 0
+    return out
+
+
+def test_cli_pair_through_the_truth_volumes(pairs, tmp_path):
+    out = tmp_path / "field.h5"
+    argv = ["piv", "--input", str(pairs), "--pair", "0", "--method", "truth", "--out", str(out)]
+    assert run_cli(main, argv) == 0
+    f = read_field(out)
+    assert f["attrs"]["dt_s"] == 0.002 and f["attrs"]["method"] == "truth"
+    assert f["attrs"]["flow"].startswith("uniform:") and f["attrs"]["pair_id"] == "0"
+    assert f["u_vox"].shape == (7, 2, 2)  # 25 x 25 x 71 voxels, 16^3 at 50 %
+    # the particles move exactly (1, -0.5, 2) voxels; 28 vectors, edge windows included:
+    # the median within 0.05 voxel (2.5 mm/s)
+    for name, truth in (("u", 50.0), ("v", -25.0), ("w", 100.0)):
+        assert abs(float(np.median(f[f"{name}_mm_s"])) - truth) < 2.5, name
+
+
+def test_cli_pair_bad_input(pairs, tmp_path, capsys):
+    out = tmp_path / "field.h5"
+    base = ["piv", "--input", str(pairs), "--out", str(out)]
+    for extra, expect in (
+        (["--pair", "3", "--method", "truth"], r"--pair 3: .*no pair 3"),
+        (["--pair", "0", "--method", "lf-dnn"], r"--method lf-dnn needs --run"),
+        (["--pair", "0", "--method", "truth", "--window", "32"], r"--window 32,32,32 is larger"),
+        (["--pair", "0", "--dt", "0.1"], r"--dt: an image pair brings its own dt"),
+        (["--method", "truth"], r"--input PAIRS and --pair ID go together"),
+    ):
+        assert run_cli(main, base + extra) == 2, extra
+        err = capsys.readouterr().err
+        assert re.search(expect, err), err
+    assert sorted(tmp_path.iterdir()) == []

@@ -1,0 +1,328 @@
+"""The 3-D correlator (lftrain.piv) against known truth, and its speed (docs/piv.md).
+
+Prints (pinned seeds; synthetic Gaussian particles integrated over voxels, lftrain.piv.synthetic):
+
+1. uniform shifts of n + f voxels, f from -0.5 to 0.5, along (1, -1, 1), for sigma = 0.5, 0.75,
+   1, 1.5 voxel at ~10 particles per 16^3 window: bias and RMS per component, against the
+   targets (sigma = 1: RMS <= 0.05 voxel, |bias| <= 0.02 voxel, issue 12);
+2. peak locking: volumes whose displacement 1 + f ramps f from 0 to 1 across the volume, so
+   that every window has its own sub-voxel part: the histogram of the measured sub-voxel parts
+   against the true ones, and the mean error by f (the S-curve), 3 passes against a single pass;
+3. flows: solid-body rotation (about z and about x), a Lamb-Oseen vortex (axis y) and ABC fields
+   of wavelength 32 ... 128 voxels: RMS error per component and the amplitude ratio (the
+   regression slope of measured on true), beside sinc(W / lambda), the response of one pass of
+   a W-voxel top-hat window;
+4. speed: one paper-scale pair (141 x 141 x 71 voxels, 16^3 windows, 50 % overlap, 3 passes) and
+   a single-pass FFT correlation of the same pair in the same process (medians after a
+   warm-up), the peak memory (tracemalloc peak during a 3-pass call, and the process's maximum
+   RSS), the load average before and after (this machine is shared: figures under load are not
+   its speed).
+
+Run: ``.venv/bin/python -m benchmarks.piv [--quick] [--only shifts,locking,flows,speed]
+[--repeats N] [--json FILE]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import resource
+import statistics
+import time
+import tracemalloc
+
+import numpy as np
+
+from lfsim.sysinfo import machine_name
+from lftrain.piv.core import PIVSettings, correlate_volumes
+from lftrain.piv.synthetic import (
+    abc_flow,
+    lamb_oseen,
+    solid_body_rotation,
+    synthetic_pair,
+    uniform,
+)
+
+#: issue 12's targets for the correlator alone (16^3, sigma = 1 voxel, ~10 particles / window)
+TARGET_RMS_VOX = 0.05
+TARGET_BIAS_VOX = 0.02
+#: issue 12's speed targets (paper-scale pair, 3 passes, this 2-core CPU)
+TARGET_SECONDS = 2.0
+TARGET_PEAK_GB = 2.0
+PAPER_SHAPE = (71, 141, 141)
+
+
+def _truth(disp_fn, result) -> np.ndarray:
+    """The true displacement (u, v, w) at the window centres of a pass result."""
+    g = result.grid
+    zc, yc, xc = np.meshgrid(*(g.centres(a) for a in range(3)), indexing="ij")
+    pts = np.stack([xc.ravel(), yc.ravel(), zc.ravel()], axis=1)
+    return np.asarray(disp_fn(pts)).T.reshape(3, *g.shape)
+
+
+def _measured(result) -> np.ndarray:
+    return result.disp_zyx[::-1]  # (u, v, w)
+
+
+# ---- 1. uniform shifts -----------------------------------------------------------------------
+
+
+def uniform_shifts(quick: bool) -> list[dict]:
+    shape = (48, 48, 48) if quick else (64, 64, 64)
+    sigmas = (1.0,) if quick else (0.5, 0.75, 1.0, 1.5)
+    fracs = np.linspace(-0.5, 0.5, 5 if quick else 11)
+    n = 2
+    direction = np.array([1.0, -1.0, 1.0])
+    rows = []
+    print(
+        f"\n1. uniform shifts of (n + f) (1, -1, 1) voxels, n = {n}, volume {shape[::-1]} (x y z),"
+    )
+    print("   16^3 windows, 50 % overlap, 3 passes (32^3, 16^3, 16^3), ~10 particles / window")
+    print(
+        f"   {'sigma':>5} {'f':>6} | {'bias u':>7} {'bias v':>7} {'bias w':>7} | {'rms u':>6} {'rms v':>6} {'rms w':>6} | flagged"
+    )
+    for sigma in sigmas:
+        errs = []
+        for i, f in enumerate(fracs):
+            shift = (n + f) * direction
+            pair = synthetic_pair(
+                shape, uniform(shift), sigma_vox=sigma, per_window=10, seed=100 + i
+            )
+            res = correlate_volumes(pair.a, pair.b, PIVSettings())[-1]
+            e = _measured(res) - shift[:, None, None, None]
+            errs.append(e.reshape(3, -1))
+            bias = e.reshape(3, -1).mean(axis=1)
+            rms = np.sqrt((e.reshape(3, -1) ** 2).mean(axis=1))
+            flagged = int(np.count_nonzero(res.flags))
+            rows.append({"sigma_vox": sigma, "f": float(f), "bias": bias.tolist(), "rms": rms.tolist(),
+                         "flagged": flagged, "vectors": int(res.flags.size)})  # fmt: skip
+            print(f"   {sigma:5.2f} {f:+6.2f} | {bias[0]:+7.4f} {bias[1]:+7.4f} {bias[2]:+7.4f} | "
+                  f"{rms[0]:6.4f} {rms[1]:6.4f} {rms[2]:6.4f} | {flagged}/{res.flags.size}")  # fmt: skip
+        allerr = np.concatenate(errs, axis=1)
+        rms_all = np.sqrt((allerr**2).mean(axis=1))
+        max_bias = np.max(np.abs([r["bias"] for r in rows if r["sigma_vox"] == sigma]), axis=0)
+        summary = {
+            "sigma_vox": sigma,
+            "summary": True,
+            "rms": rms_all.tolist(),
+            "max_abs_bias": max_bias.tolist(),
+        }
+        rows.append(summary)
+        line = f"   sigma {sigma:g}: RMS over all f (u, v, w) = {', '.join(f'{v:.4f}' for v in rms_all)}; max |bias| = {', '.join(f'{v:.4f}' for v in max_bias)}"
+        if sigma == 1.0:
+            ok_rms = bool(np.all(rms_all <= TARGET_RMS_VOX))
+            ok_bias = bool(np.all(max_bias <= TARGET_BIAS_VOX))
+            summary.update(target_rms_met=ok_rms, target_bias_met=ok_bias)
+            line += (f"\n   target (sigma 1): RMS <= {TARGET_RMS_VOX}: {'MET' if ok_rms else 'NOT MET'}; "
+                     f"|bias| <= {TARGET_BIAS_VOX}: {'MET' if ok_bias else 'NOT MET'}")  # fmt: skip
+        print(line)
+    return rows
+
+
+# ---- 2. peak locking -------------------------------------------------------------------------
+
+
+def _ramps(shape_zyx):
+    """u, v, w = 1 + f with f a linear ramp from -0.25 to 1.25 across the volume (the window
+    centres then cover every sub-voxel part), along a different diagonal per component: every
+    window has its own sub-voxel part, and the gradient (< 0.02 voxel per voxel) is linear,
+    which a symmetric window measures without bias."""
+    nz, ny, nx = shape_zyx
+    dirs = np.array([[1.0, 2.0, 4.0], [4.0, 1.0, 2.0], [2.0, 4.0, 1.0]])  # (component, x y z)
+    span = dirs @ np.array([nx - 1, ny - 1, nz - 1], dtype=np.float64)
+
+    def d(p: np.ndarray) -> np.ndarray:
+        return 0.75 + 1.5 * (p @ dirs.T) / span
+
+    return d
+
+
+def peak_locking(quick: bool) -> dict:
+    volumes = 2 if quick else 6
+    shape = (48, 48, 48) if quick else (64, 64, 64)
+    fn = _ramps(shape)
+    true, meas = [], {"3 passes": [], "1 pass": []}
+    for i in range(volumes):
+        pair = synthetic_pair(shape, fn, sigma_vox=1.0, per_window=10, seed=500 + i)
+        for key, s in (("3 passes", PIVSettings()), ("1 pass", PIVSettings(passes=1))):
+            res = correlate_volumes(pair.a, pair.b, s)[-1]
+            meas[key].append(_measured(res).ravel())
+        true.append(_truth(fn, res).ravel())
+    t = np.concatenate(true)
+    bins = np.linspace(0.0, 1.0, 11)
+    print(
+        f"\n2. peak locking: {volumes} volumes {shape[::-1]}, u, v, w = 1 + f with f ramping from -0.25"
+    )
+    print(
+        "   to 1.25 across the volume (a different diagonal per component; sigma 1 voxel, ~10 / window):"
+    )
+    print(
+        "   histogram of the sub-voxel parts, 10 bins over [0, 1), 1 = as many as the true values have;"
+    )
+    print("   and the mean error in each bin of the true f (the peak-locking S-curve), voxels:")
+    ht, _ = np.histogram(np.mod(t, 1.0), bins=bins)
+    out: dict = {"values": int(t.size), "true_hist": ht.tolist()}
+    for key, parts in meas.items():
+        m = np.concatenate(parts)
+        hm, _ = np.histogram(np.mod(m, 1.0), bins=bins)
+        rel = hm / np.maximum(ht, 1)
+        k = np.clip(np.digitize(np.mod(t, 1.0), bins) - 1, 0, 9)
+        err = m - t
+        curve = np.array([err[k == j].mean() if np.any(k == j) else np.nan for j in range(10)])
+        out[key] = {"hist_rel": rel.tolist(), "bias_by_f": curve.tolist(),
+                    "rms": float(np.sqrt(np.mean(err**2)))}  # fmt: skip
+        print(f"   {key:>8} histogram: " + " ".join(f"{v:6.2f}" for v in rel))
+        print(f"   {key:>8} bias(f):   " + " ".join(f"{v:+6.3f}" for v in curve)
+              + f"   RMS {np.sqrt(np.mean(err**2)):.4f} over {t.size} values")  # fmt: skip
+    return out
+
+
+# ---- 3. flows --------------------------------------------------------------------------------
+
+
+def flows(quick: bool) -> list[dict]:
+    shape = (48, 48, 48) if quick else (64, 64, 64)
+    nz, ny, nx = shape
+    c = ((nx - 1) / 2, (ny - 1) / 2, (nz - 1) / 2)
+    r_max = math.hypot(nx / 2, ny / 2)
+    cases = [
+        (
+            "rotation about z (3 voxels at the corners)",
+            solid_body_rotation(c, (0, 0, 3.0 / r_max)),
+            None,
+        ),
+        (
+            "rotation about x (3 voxels at the corners)",
+            solid_body_rotation(c, (3.0 / r_max, 0, 0)),
+            None,
+        ),
+        ("Lamb-Oseen, axis y, 2 voxels peak, core 8", lamb_oseen(c, 1, 2.0, 8.0), None),
+        ("Lamb-Oseen, axis y, 2 voxels peak, core 16", lamb_oseen(c, 1, 2.0, 16.0), None),
+    ]
+    for lam in (32, 48, 64) if quick else (32, 48, 64, 96, 128):
+        cases.append((f"ABC, wavelength {lam}, amplitude 0.5", abc_flow(lam, 0.5), lam))
+    rows = []
+    print(f"\n3. flows, volume {shape[::-1]}, sigma 1 voxel, ~10 particles / window, 16^3, 50 %:")
+    print(
+        f"   {'flow':<44} {'passes':>6} | {'rms u':>6} {'rms v':>6} {'rms w':>6} | {'slope u':>7} {'slope v':>7} {'slope w':>7} | {'sinc':>5} | flagged"
+    )
+    for i, (name, fn, lam) in enumerate(cases):
+        pair = synthetic_pair(shape, fn, sigma_vox=1.0, per_window=10, seed=300 + i)
+        for passes in (3, 1):
+            res = correlate_volumes(pair.a, pair.b, PIVSettings(passes=passes))[-1]
+            t = _truth(fn, res)
+            d = _measured(res)
+            e = (d - t).reshape(3, -1)
+            rms = np.sqrt((e**2).mean(axis=1))
+            tt, dd = t.reshape(3, -1), d.reshape(3, -1)
+            den = (tt**2).sum(axis=1)
+            slope = np.where(
+                den > 1e-9, (dd * tt).sum(axis=1) / np.where(den > 1e-9, den, 1), np.nan
+            )
+            sinc = float(np.sinc(16 / lam)) if lam else float("nan")
+            flagged = int(np.count_nonzero(res.flags))
+            rows.append({"flow": name, "passes": passes, "rms": rms.tolist(), "slope": slope.tolist(),
+                         "sinc_window": sinc, "flagged": flagged, "vectors": int(res.flags.size)})  # fmt: skip
+            sl = " ".join(f"{v:7.3f}" if np.isfinite(v) else f"{'-':>7}" for v in slope)
+            print(f"   {name:<44} {passes:>6} | {rms[0]:6.3f} {rms[1]:6.3f} {rms[2]:6.3f} | {sl} | "
+                  f"{sinc:5.3f} | {flagged}/{res.flags.size}")  # fmt: skip
+    return rows
+
+
+# ---- 4. speed --------------------------------------------------------------------------------
+
+
+def speed(repeats: int) -> dict:
+    t0 = time.perf_counter()
+    fn = abc_flow(64.0, 1.0)  # up to 2 voxels
+    pair = synthetic_pair(PAPER_SHAPE, fn, sigma_vox=1.0, per_window=10, seed=1)
+    gen = time.perf_counter() - t0
+    load0 = os.getloadavg()
+
+    def timed(settings: PIVSettings) -> tuple[float, list]:
+        correlate_volumes(pair.a, pair.b, settings)  # warm-up
+        times, res = [], None
+        for _ in range(repeats):
+            t = time.perf_counter()
+            res = correlate_volumes(pair.a, pair.b, settings)
+            times.append(time.perf_counter() - t)
+        return statistics.median(times), res
+
+    t3, res3 = timed(PIVSettings())
+    t1, _ = timed(PIVSettings(passes=1))
+    tracemalloc.start()
+    correlate_volumes(pair.a, pair.b, PIVSettings())
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # kB on Linux
+    load1 = os.getloadavg()
+    per_pass = [round(p.seconds, 3) for p in res3]
+    out = {
+        "shape_zyx": list(PAPER_SHAPE),
+        "vectors": int(res3[-1].flags.size),
+        "seconds_3_passes": t3,
+        "seconds_per_pass": per_pass,
+        "seconds_1_pass": t1,
+        "tracemalloc_peak_gb": peak / 1e9,
+        "max_rss_gb": rss_gb,
+        "load_before": list(load0),
+        "load_after": list(load1),
+        "cpus": os.cpu_count(),
+        "repeats": repeats,
+        "target_seconds_met": t3 <= TARGET_SECONDS,
+        "target_memory_met": max(peak / 1e9, rss_gb) <= TARGET_PEAK_GB,
+    }
+    gz, gy, gx = res3[-1].flags.shape
+    print(
+        f"\n4. speed: a paper-scale pair, 141 x 141 x 71 voxels (made in {gen:.1f} s), {gx} x {gy} x {gz} vectors,"
+    )
+    print(f"   median of {repeats} after a warm-up:")
+    print(
+        f"   3 passes (32^3, 16^3, 16^3; cubic deformation): {t3:.3f} s  (last run's passes: {per_pass} s)"
+    )
+    print(f"   1 pass (16^3 FFT, no deformation):              {t1:.3f} s")
+    print(f"   peak memory: {peak / 1e9:.3f} GB allocated by the 3-pass call (tracemalloc), "
+          f"process max RSS {rss_gb:.3f} GB")  # fmt: skip
+    print(f"   target <= {TARGET_SECONDS} s: {'MET' if out['target_seconds_met'] else 'NOT MET'}; "
+          f"<= {TARGET_PEAK_GB} GB: {'MET' if out['target_memory_met'] else 'NOT MET'}")  # fmt: skip
+    print(
+        f"   load average {load0[0]:.2f} before, {load1[0]:.2f} after, on {os.cpu_count()} CPUs"
+        + (
+            "  -- a loaded machine: these timings are not its speed"
+            if max(load0[0], load1[0]) > 0.5
+            else ""
+        )
+    )
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.piv", description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="fewer and smaller cases")
+    p.add_argument("--only", default="shifts,locking,flows,speed")
+    p.add_argument("--repeats", type=int, default=5, help="timed runs of the speed benchmark")
+    p.add_argument("--json", metavar="FILE", help="also the figures as JSON")
+    args = p.parse_args(argv)
+    only = {s.strip() for s in args.only.split(",")}
+    print(f"benchmarks.piv on {machine_name()}, {time.strftime('%Y-%m-%d %H:%M')}, "
+          f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")  # fmt: skip
+    out: dict = {"machine": machine_name(), "date": time.strftime("%Y-%m-%d %H:%M")}
+    if "shifts" in only:
+        out["uniform_shifts"] = uniform_shifts(args.quick)
+    if "locking" in only:
+        out["peak_locking"] = peak_locking(args.quick)
+    if "flows" in only:
+        out["flows"] = flows(args.quick)
+    if "speed" in only:
+        out["speed"] = speed(args.repeats)
+    if args.json:
+        from lfsim.io import write_bytes
+
+        write_bytes(args.json, json.dumps(out, indent=1).encode(), what="--json")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,127 @@
+"""Both frames of a rendered image pair (``lfsim render --flow SPEC --dt S``, read with
+:func:`lfsim.shards.read_pair`) reconstructed into a volume pair on the camera's voxel grid,
+ready for :func:`lftrain.piv.field.piv`.
+
+Methods: ``lf-dnn`` (a trained run, :class:`lftrain.reconstruct.LFDNNReconstructor`), ``mart``
+and ``pr-mart`` (:class:`lftrain.mart.MartOperator` with the weight matrix of the pair's camera:
+loaded from ``weights`` when that file exists, else built, and saved there when a path is
+given), and ``truth`` (the particle tables voxelised as Gaussians of sigma 0.75 voxel, the
+headline truth of ``lftrain evaluate``: what the correlator alone gets from these particles).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from lftrain.piv.field import Volume
+
+__all__ = ["Method", "METHODS", "pair_volumes"]
+
+Method = Literal["lf-dnn", "mart", "pr-mart", "truth"]
+METHODS: tuple[str, ...] = ("lf-dnn", "mart", "pr-mart", "truth")
+
+
+def pair_volumes(
+    input_path: str | os.PathLike[str],
+    pair_id: int,
+    method: str,
+    *,
+    run: str | os.PathLike[str] | None = None,
+    weights: str | os.PathLike[str] | None = None,
+    device: str | None = None,
+    iterations: int = 5,
+    check=None,
+    log=print,
+) -> tuple[Volume, Volume, dict]:
+    """(volume A, volume B, pair) of pair ``pair_id`` of ``input_path`` (a pair shard or a folder
+    of them) reconstructed by ``method``; ``pair`` is :func:`lfsim.shards.read_pair`'s dict.
+    ``check(shape_zyx)``, when given, is called with the voxel grid before anything is
+    reconstructed (so that a window that cannot fit is refused at once).
+
+    Raises BadInput naming the option (``--pair``, ``--input``, ``--run``, ``--method``) for a
+    pair that is not there, a run of another camera, or a method without what it needs."""
+    from lfsim.errors import BadInput
+    from lfsim.grids import VoxelGrid
+    from lfsim.optics import Camera
+    from lfsim.shards import PairNotFoundError, read_pair
+    from lftrain.shards import config_from_toml
+
+    if method not in METHODS:
+        raise BadInput(f"--method {method}: one of {', '.join(METHODS)}")
+    try:
+        pair = read_pair(input_path, pair_id)
+    except PairNotFoundError as exc:
+        raise BadInput(f"--pair {pair_id}: {exc}") from None
+    except FileNotFoundError as exc:
+        raise BadInput(f"--input {exc}") from None
+    cfg = config_from_toml(pair["config_toml"], f"{pair['path']}: config_toml")
+    grid = VoxelGrid.from_config(cfg)
+    if check is not None:
+        check(grid.shape)
+    where = f"{pair['path']} pair {pair_id}"
+    for frame in ("a", "b"):
+        if not np.all(np.isfinite(pair[f"raw_{frame}"])):
+            raise BadInput(f"--input {where}: frame {frame.upper()} has NaN or infinite pixels")
+    spacing = (grid.voxel,) * 3
+    if method == "truth":
+        from lftrain.targets import DEFAULT_SIGMA_VOX, TargetSettings
+
+        t = TargetSettings("gaussian", DEFAULT_SIGMA_VOX)
+        vols = [t.voxelize(pair[f"particles_{f}"], grid).volume for f in ("a", "b")]
+    elif method == "lf-dnn":
+        from lftrain.checkpoint import load_run_checkpoint
+        from lftrain.reconstruct import LFDNNReconstructor
+
+        if run is None:
+            raise BadInput("--method lf-dnn needs --run RUN (a trained run or model folder)")
+        ck = load_run_checkpoint(run)
+        theirs = ck["run"].config
+        if Camera.from_config(theirs) != Camera.from_config(cfg):
+            raise BadInput(
+                f"--input {where}: made with the camera {cfg.name or '?'!r}, the run {run} was "
+                f"trained on the camera {theirs.name or '?'!r}: use a run of that camera"
+            )
+        net = LFDNNReconstructor(ck, device=device)
+        vols = [net(np.asarray(pair[f"raw_{f}"], dtype=np.float32)).volume for f in ("a", "b")]
+    else:
+        from lftrain.mart import MartOperator, MartSettings
+        from lftrain.weights import (
+            MemoryError_,
+            build_weights,
+            check_memory,
+            estimate_weights,
+            load_weights,
+        )
+
+        path = Path(weights) if weights else None
+        if path is not None and path.exists():
+            w = load_weights(path)
+            if w.grid_shape != grid.shape or w.supersample != 1:
+                raise BadInput(
+                    f"--weights {path}: for a grid of {w.grid_shape} voxels (supersample "
+                    f"{w.supersample}), the pair's camera has {grid.shape}"
+                )
+        else:
+            est = estimate_weights(cfg)
+            try:
+                check_memory(est.bytes, f"--method {method}: the weight matrix of the camera")
+            except MemoryError_ as exc:
+                raise BadInput(str(exc)) from None
+            log(f"lftrain piv: building the weight matrix ({est.voxels:,} voxels) ...")
+            w = build_weights(cfg, memory_check=False)
+            if path is not None:
+                w.save(path)
+        op = MartOperator(w, device or "cpu")
+        s = MartSettings(iterations=iterations, pre_recognition=method == "pr-mart")
+        vols = [op.reconstruct(np.asarray(pair[f"raw_{f}"]), s).volume for f in ("a", "b")]
+    out = [
+        Volume(
+            np.asarray(v, dtype=np.float32), grid.origin, spacing, f"{where} frame {f} ({method})"
+        )
+        for v, f in zip(vols, ("A", "B"), strict=True)
+    ]
+    return out[0], out[1], pair
