@@ -31,7 +31,9 @@ def add_parser(sub) -> None:
         "render",
         help="render a dataset of raw light-field images into HDF5/EXR shards",
         description="Render --count random particle fields (concentrations cycling over the "
-        "config's list) into OUT/shard-NNNNN.h5 (or .exr), K samples per shard. Resumable: run "
+        "config's list) into OUT/shard-NNNNN.h5 (or .exr), K samples per shard; with --flow "
+        "and --dt, --count image pairs of a known flow (frame B = frame A's particles moved by "
+        "the flow over dt; docs/flows.md), K pairs per shard. Resumable: run "
         "the same command again and finished shards are verified and kept, corrupt ones "
         "re-rendered. The same --seed gives the same bytes whatever --workers, batching or "
         "restarts. Split a run over a cluster with --shard-index/--num-shards (docs/render.md). "
@@ -106,8 +108,8 @@ def add_parser(sub) -> None:
         help="render image pairs of this known flow: NAME[:key=value,...] (uniform, rotation, "
         "lamb-oseen, burgers, hill, abc, cylinder; e.g. lamb-oseen:gamma_mm2_s=800,rc_mm=1.5), "
         "or a TOML file with a [flow] table (name = ..., parameters); mm and mm/s "
-        "(docs/flows.md). --count then counts pairs: pair p is samples 2p (frame A) and 2p+1 "
-        "(frame B, the particles advected over --dt); needs --dt",
+        "(docs/flows.md). --count and --samples-per-shard then count pairs: pair p is samples "
+        "2p (frame A) and 2p+1 (frame B, the particles advected over --dt); needs --dt",
     )
     p.add_argument(
         "--dt",
