@@ -241,17 +241,19 @@ def speed(repeats: int) -> dict:
     gen = time.perf_counter() - t0
     load0 = os.getloadavg()
 
-    def timed(settings: PIVSettings) -> tuple[float, list]:
+    def timed(settings: PIVSettings) -> tuple[float, float, list]:
+        """Median wall time and median CPU time (all threads of the process) of a call."""
         correlate_volumes(pair.a, pair.b, settings)  # warm-up
-        times, res = [], None
+        times, cpu, res = [], [], None
         for _ in range(repeats):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             res = correlate_volumes(pair.a, pair.b, settings)
             times.append(time.perf_counter() - t)
-        return statistics.median(times), res
+            cpu.append(time.process_time() - c)
+        return statistics.median(times), statistics.median(cpu), res
 
-    t3, res3 = timed(PIVSettings())
-    t1, _ = timed(PIVSettings(passes=1))
+    t3, c3, res3 = timed(PIVSettings())
+    t1, c1, _ = timed(PIVSettings(passes=1))
     tracemalloc.start()
     correlate_volumes(pair.a, pair.b, PIVSettings())
     _, peak = tracemalloc.get_traced_memory()
@@ -265,6 +267,8 @@ def speed(repeats: int) -> dict:
         "seconds_3_passes": t3,
         "seconds_per_pass": per_pass,
         "seconds_1_pass": t1,
+        "cpu_seconds_3_passes": c3,
+        "cpu_seconds_1_pass": c1,
         "tracemalloc_peak_gb": peak / 1e9,
         "max_rss_gb": rss_gb,
         "load_before": list(load0),
@@ -279,10 +283,9 @@ def speed(repeats: int) -> dict:
         f"\n4. speed: a paper-scale pair, 141 x 141 x 71 voxels (made in {gen:.1f} s), {gx} x {gy} x {gz} vectors,"
     )
     print(f"   median of {repeats} after a warm-up:")
-    print(
-        f"   3 passes (32^3, 16^3, 16^3; cubic deformation): {t3:.3f} s  (last run's passes: {per_pass} s)"
-    )
-    print(f"   1 pass (16^3 FFT, no deformation):              {t1:.3f} s")
+    print(f"   3 passes (32^3, 16^3, 16^3; cubic deformation): {t3:.3f} s wall, {c3:.3f} s CPU "
+          f"(last run's passes: {per_pass} s)")  # fmt: skip
+    print(f"   1 pass (16^3 FFT, no deformation):              {t1:.3f} s wall, {c1:.3f} s CPU")
     print(f"   peak memory: {peak / 1e9:.3f} GB allocated by the 3-pass call (tracemalloc), "
           f"process max RSS {rss_gb:.3f} GB")  # fmt: skip
     print(f"   target <= {TARGET_SECONDS} s: {'MET' if out['target_seconds_met'] else 'NOT MET'}; "

@@ -160,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
             interpolation=args.interpolation,
             median_threshold=args.median_threshold,
             median_eps_vox=args.median_eps,
-            validate=not args.no_validation,
+            outlier_detection=not args.no_validation,
         )
     except ConfigError as exc:  # name the option, not the settings field
         raise BadInput(f"{_FLAGS.get(exc.field, exc.field)}: {exc.message}") from None

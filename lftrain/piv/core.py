@@ -73,8 +73,10 @@ _TINY = 1e-12
 _FLAT = 1e-2
 #: windows per FFT batch: 2048 windows of 16^3 in complex64 are ~40 MB per transform
 _BATCH_VOXELS = 2048 * 16**3
-#: zeros padded around a volume before its spline filter (scipy's own choice, 12)
-_SPLINE_PAD = 12
+#: zeros padded around a volume before its spline filter, so that the filter's mirror boundary
+#: lies in empty space: the cubic filter's response decays as 0.268^n, 4e-4 after 6 voxels of
+#: zeros (scipy pads 12; 6 makes the filter of a 141 x 141 x 71 volume 25 % cheaper)
+_SPLINE_PAD = 6
 #: smallest window per axis: a 3-point peak fit needs the peak's two neighbours and room around
 _MIN_WINDOW = 4
 
@@ -115,7 +117,7 @@ class PIVSettings:
     interpolation: Interpolation = "cubic"
     median_threshold: float = 2.0  # normalised median test (Westerweel & Scarano 2005)
     median_eps_vox: float = 0.1  # the test's noise level, voxels (their eps = 0.1 px)
-    validate: bool = True  # outlier detection and replacement after every pass
+    outlier_detection: bool = True  # the median test and replacement after every pass
 
     def __post_init__(self) -> None:
         from lfsim.settings import ConfigError
@@ -245,14 +247,15 @@ def correlate_windows(
     shape = a.shape[1:]
     a = np.asarray(a, dtype=np.float32)
     b = np.asarray(b, dtype=np.float32)
-    if mask is None:
-        a = a - a.mean(axis=axes, keepdims=True)
-        b = b - b.mean(axis=axes, keepdims=True)
-    else:
-        m = np.asarray(mask, dtype=np.float32)
+    a = a - a.mean(axis=axes, keepdims=True)
+    b = b - b.mean(axis=axes, keepdims=True)
+    if mask is not None:
+        part = np.flatnonzero(~mask.reshape(len(mask), -1).all(axis=1))  # the windows it cuts
+        m = np.asarray(mask[part], dtype=np.float32)
         count = np.maximum(m.sum(axis=axes, keepdims=True), 1.0)
-        a = (a - (a * m).sum(axis=axes, keepdims=True) / count) * m
-        b = (b - (b * m).sum(axis=axes, keepdims=True) / count) * m
+        for x in (a, b):
+            x[part] -= (x[part] * m).sum(axis=axes, keepdims=True) / count
+            x[part] *= m
     ea = np.einsum("nijk,nijk->n", a, a, dtype=np.float64)
     eb = np.einsum("nijk,nijk->n", b, b, dtype=np.float64)
     size = float(np.prod(shape))
@@ -592,7 +595,7 @@ def correlate_volumes(
         flags = np.zeros(grid.shape, dtype=np.uint8)
         no_peak = ~np.all(np.isfinite(disp), axis=0)
         flags[no_peak] |= FLAG_NO_PEAK
-        if settings.validate:
+        if settings.outlier_detection:
             out = normalised_median_test(disp, settings.median_threshold, settings.median_eps_vox)
             flags[out] |= FLAG_OUTLIER
             bad = out | no_peak

@@ -229,7 +229,7 @@ def field_bytes(vf: VectorField) -> bytes:
             "windows": np.asarray(vf.windows, dtype=np.int64),
             "step_vox": list(vf.step_vox),
             "interpolation": s.interpolation,
-            "validate": bool(s.validate),
+            "outlier_detection": bool(s.outlier_detection),
             "median_threshold": float(s.median_threshold),
             "median_eps_vox": float(s.median_eps_vox),
             "spacing_mm": list(vf.spacing_mm),

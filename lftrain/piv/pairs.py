@@ -44,11 +44,12 @@ def pair_volumes(
 
     Raises BadInput naming the option (``--pair``, ``--input``, ``--run``, ``--method``) for a
     pair that is not there, a run of another camera, or a method without what it needs."""
-    from lfsim.errors import BadInput
+    from lfsim.errors import BadInput, is_environment_error
     from lfsim.grids import VoxelGrid
-    from lfsim.optics import Camera
+    from lfsim.settings import ConfigError
     from lfsim.shards import PairNotFoundError, read_pair
-    from lftrain.shards import config_from_toml
+    from lftrain.checkpoint import CheckpointError
+    from lftrain.shards import InputError, config_from_toml
 
     if method not in METHODS:
         raise BadInput(f"--method {method}: one of {', '.join(METHODS)}")
@@ -67,6 +68,26 @@ def pair_volumes(
         if not np.all(np.isfinite(pair[f"raw_{frame}"])):
             raise BadInput(f"--input {where}: frame {frame.upper()} has NaN or infinite pixels")
     spacing = (grid.voxel,) * 3
+    try:
+        vols = _reconstruct(pair, cfg, grid, where, method, run, weights, device, iterations, log)
+    except ValueError as exc:  # an image the method cannot use (shape, negative pixels ...)
+        if is_environment_error(exc) or isinstance(exc, ConfigError | CheckpointError | InputError):
+            raise  # these name their own file
+        raise BadInput(f"--input {where}: {exc}") from None
+    out = [
+        Volume(
+            np.asarray(v, dtype=np.float32), grid.origin, spacing, f"{where} frame {f} ({method})"
+        )
+        for v, f in zip(vols, ("A", "B"), strict=True)
+    ]
+    return out[0], out[1], pair
+
+
+def _reconstruct(pair, cfg, grid, where, method, run, weights, device, iterations, log):
+    """The two volumes [frame A, frame B] of ``method`` (pair_volumes)."""
+    from lfsim.errors import BadInput
+    from lfsim.optics import Camera
+
     if method == "truth":
         from lftrain.targets import DEFAULT_SIGMA_VOX, TargetSettings
 
@@ -118,10 +139,4 @@ def pair_volumes(
         op = MartOperator(w, device or "cpu")
         s = MartSettings(iterations=iterations, pre_recognition=method == "pr-mart")
         vols = [op.reconstruct(np.asarray(pair[f"raw_{f}"]), s).volume for f in ("a", "b")]
-    out = [
-        Volume(
-            np.asarray(v, dtype=np.float32), grid.origin, spacing, f"{where} frame {f} ({method})"
-        )
-        for v, f in zip(vols, ("A", "B"), strict=True)
-    ]
-    return out[0], out[1], pair
+    return vols
