@@ -377,3 +377,27 @@ def test_cli_pair_bad_input(pairs, tmp_path, capsys):
         err = capsys.readouterr().err
         assert re.search(expect, err), err
     assert sorted(tmp_path.iterdir()) == []
+
+
+@pytest.mark.slow  # 36 s of CPU (the tiny camera's weight matrix and four MART volumes)
+def test_cli_pair_through_mart_and_pr_mart_saves_and_reuses_the_weights(tmp_path, capsys):
+    """MART and PR-MART on a pair of the tiny camera (5 x 5 x 71 voxels: windows 4,4,16): the
+    path runs, the weight matrix is built once, saved, and loaded by the second call."""
+    from lfsim.cli import main as lfsim_main
+
+    pairs = tmp_path / "pairs"
+    argv = ["render", "--config", "tiny", "--count", "1", "--renderer", "analytic", "--quiet",
+            "--flow", "uniform:w_mm_s=100", "--dt", "0.002", "--out", str(pairs)]  # fmt: skip
+    assert run_cli(lfsim_main, argv) == 0
+    w = tmp_path / "w.npz"
+    for method in ("mart", "pr-mart"):
+        out = tmp_path / f"{method}.h5"
+        argv = ["piv", "--input", str(pairs), "--pair", "0", "--method", method, "--weights",
+                str(w), "--window", "4,4,16", "--device", "cpu", "--out", str(out)]  # fmt: skip
+        assert run_cli(main, argv) == 0, capsys.readouterr().err
+        printed = capsys.readouterr().out
+        assert ("building the weight matrix" in printed) == (method == "mart")
+        f = read_field(out)
+        assert f["attrs"]["method"] == method and f["w_mm_s"].shape == (7, 1, 1)
+        assert np.all(np.isfinite(f["w_mm_s"]))
+    assert w.exists()
