@@ -30,8 +30,11 @@ def add_parser(sub) -> None:
         "3-point Gaussian sub-voxel fit and the normalised median test, and write FIELD.h5: the "
         "window centres x_mm, y_mm, z_mm, u_vox, v_vox, w_vox (voxels per frame along x, y, z), "
         "with --dt also u_mm_s, v_mm_s, w_mm_s, the peak, the peak ratio and the outlier flags "
-        "(docs/piv.md). Windows are x,y,z voxels; the defaults are the paper's 16^3 and 50 %% "
-        "overlap (3 passes: 32^3 where it fits, then 16^3 twice).",
+        "(docs/piv.md). Windows are x,y,z voxels; the defaults are the paper's 16^3 and 50 % "
+        "overlap (3 passes: 32^3 where it fits, then 16^3 twice). With --input PAIRS --pair ID "
+        "instead of --a/--b, both frames of an image pair of lfsim render --flow are "
+        "reconstructed by --method first, and the pair's dt gives mm/s. Bad input exits with "
+        "status 2, a failing disk with 1; nothing is left half-written.",
     )
     p.add_argument("--a", metavar="VOL_A.h5", help="frame A (the first exposure)")
     p.add_argument("--b", metavar="VOL_B.h5", help="frame B, on the same grid")
@@ -61,7 +64,9 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--device", help="cpu, cuda ... for the reconstruction (default: cuda when available)"
     )
-    p.add_argument("--out", required=True, metavar="FIELD.h5")
+    p.add_argument(
+        "--out", required=True, metavar="FIELD.h5", help="the vector field (docs/piv.md)"
+    )
     p.add_argument(
         "--vti", metavar="FIELD.vti", help="also the vectors for ParaView (glyphs, streamlines)"
     )
