@@ -207,6 +207,7 @@ def fit(
     log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
     stop_after: int | None = None,
     side_files: dict[str, str] | None = None,
+    space_check: bool = True,
 ) -> FitResult:
     """Train on ``train_ds`` (indexed by (epoch, i); items: dict with ``views`` (V, H, W),
     ``target`` (K, fH, fW), ``concentration_ppm``; None for a skipped sample),
@@ -216,7 +217,8 @@ def fit(
     ``stop_after``: stop after that many epochs of this call (an interruption, for tests).
     ``side_files``: name -> text of files written into ``out`` with the first checkpoint of
     the call (the CLI's ``split.json``), like ``fit.json``: a call that fails before its first
-    checkpoint writes nothing (and removes ``out`` if it made it and left it empty)."""
+    checkpoint writes nothing (and removes ``out`` if it made it and left it empty).
+    ``space_check``: refuse (:class:`FitError`) a disk without room for the checkpoints."""
     out = Path(out)
     cfg.validate("fit settings")  # a FitConfig built by hand, or changed with object.__setattr__
     dev = _device(device)
@@ -306,7 +308,7 @@ def fit(
         if dist.main:
             from lfsim.io import hold_lock
 
-            _check_writable(out, parameter_count(model))
+            _check_writable(out, parameter_count(model), space_check)
             # one fit per run folder: a second one (or a --resume beside a running fit) is
             # refused at once, naming the holder; the kernel drops the lock if this one dies
             lock.enter_context(hold_lock(
@@ -455,15 +457,15 @@ def fit(
     return FitResult(cfg.epochs, best_val, history)
 
 
-def _check_writable(out: Path, parameters: int) -> None:
+def _check_writable(out: Path, parameters: int, space_check: bool = True) -> None:
     """Make ``out`` and write a probe file into it before any training, so that a read-only or
     missing folder is an :class:`lfsim.errors.EnvironmentFailure` naming it at once, not after
-    the first epoch; and refuse (the same, with the figures) a disk without room for the
+    the first epoch; and refuse (:class:`FitError`, with the figures) a disk without room for the
     checkpoints: last.pt, best.pt and the next last.pt while it is written, each ~12 bytes per
     parameter (float32 weights and Adam's two moments) plus ~64 kB of record and RNG state."""
     import tempfile
 
-    from lfsim.errors import EnvironmentFailure, environment_failure
+    from lfsim.errors import environment_failure
     from lfsim.sysinfo import free_disk_bytes
 
     try:
@@ -474,10 +476,11 @@ def _check_writable(out: Path, parameters: int) -> None:
     except OSError as exc:
         raise environment_failure(exc, out) from None
     need = 3 * (12 * parameters + (1 << 16))
-    if free < need:
-        raise EnvironmentFailure(
-            out, f"no room for the checkpoints: they need about {need / 1e6:.3g} MB, and "
-            f"{free / 1e6:.3g} MB is free"
+    if space_check and free < need:  # refused up front like lfsim render's estimate: exit 2
+        raise FitError(
+            f"--out {out}: no room for the checkpoints: they need about {need / 1e6:.3g} MB, and "
+            f"{free / 1e6:.3g} MB is free there: free space or use another --out (or add "
+            "--no-space-check)"
         )  # fmt: skip
 
 

@@ -31,7 +31,7 @@ def add_parser(sub) -> None:
         "epoch), and --workers and micro_batch; any other changed setting is refused, naming it. "
         "Without validation samples best.pt is the last epoch. One fit at a time trains into a RUN "
         "folder (a lock; a second is refused naming the first's pid); the checkpoints' room on "
-        "disk is checked before training. Multi-GPU: torchrun --nproc_per_node N -m lftrain fit ...",
+        "disk is checked before training (--no-space-check skips it). Multi-GPU: torchrun --nproc_per_node N -m lftrain fit ...",
     )
     p.add_argument(
         "--config",
@@ -67,6 +67,12 @@ def add_parser(sub) -> None:
         default="raise",
         choices=["raise", "skip"],
         help="a corrupt sample stops the run (default) or is skipped with a warning",
+    )
+    p.add_argument(
+        "--no-space-check",
+        action="store_true",
+        help="train even when the free space of --out is below what the checkpoints need "
+        "(by default refused before training, with both figures)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -203,6 +209,7 @@ def run(args: argparse.Namespace) -> int:
             device=args.device,
             progress=not args.quiet,
             side_files=side,
+            space_check=not args.no_space_check,
         )
     except FitError as exc:
         raise BadInput(str(exc)) from None

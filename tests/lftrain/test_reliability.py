@@ -521,8 +521,6 @@ def test_a_full_disk_exits_1_naming_the_file_and_leaves_nothing(data, trained, f
         (["decode", "--input", shard, "--sample", 2, "--out", full_disk / "views.h5"], "views.h5"),
         (["split", "--data", data, "--out", full_disk / "split.json"], "split.json"),
         (["export", "--run", trained, "--out", full_disk / "model"], "model/best.pt"),
-        (["fit", "--config", FIT_TINY, "--data", data, "--out", full_disk / "run", "--epochs", 1,
-          "--quiet"], "run: no room for the checkpoints"),
     ]  # fmt: skip
     for argv, named in cases:
         assert run(argv) == 1, argv
@@ -541,12 +539,14 @@ def test_evaluate_on_a_full_disk_exits_1_and_leaves_no_report(data, trained, ful
     assert "Traceback" not in err and listing(full_disk) == ["fill"]
 
 
-def test_a_fit_that_fills_the_disk_leaves_no_run_folder(data, full_disk, monkeypatch, capsys):
-    import lfsim.sysinfo
-
-    monkeypatch.setattr(lfsim.sysinfo, "free_disk_bytes", lambda path: 1 << 40)  # pass the estimate
-    assert run(["fit", "--config", FIT_TINY, "--data", data, "--out", full_disk / "run",
-                "--epochs", 1, "--quiet"]) == 1  # fmt: skip
+def test_a_fit_that_fills_the_disk_leaves_no_run_folder(data, full_disk, capsys):
+    base = ["fit", "--config", FIT_TINY, "--data", data, "--out", full_disk / "run", "--epochs", 1,
+            "--quiet"]  # fmt: skip
+    assert run(base) == 2  # refused up front, with the figures (as lfsim render's estimate)
+    err = capsys.readouterr().err
+    assert f"--out {full_disk}/run: no room for the checkpoints: they need about" in err
+    assert "--no-space-check" in err and listing(full_disk) == ["fill"]
+    assert run([*base, "--no-space-check"]) == 1  # trains, then the disk is full
     err = capsys.readouterr().err
     assert f"{full_disk}/run/last.pt: No space left on device" in err and "Traceback" not in err
     assert listing(full_disk) == ["fill"]  # no split.json, fit.json or run folder
