@@ -8,7 +8,9 @@ deformation has a bias of ~0.1 voxel at such shifts, so a broken deformation fai
 
 from __future__ import annotations
 
+import base64
 import re
+import struct
 
 import h5py
 import numpy as np
@@ -236,6 +238,15 @@ def test_cli_writes_the_field_vti_and_png(volumes, tmp_path, capsys):
     assert re.findall(r'Name="(\w+)" NumberOfComponents="(\d)"', text) == [
         ("velocity_mm_s", "3"), ("displacement_vox", "3"), ("peak_ratio", "1"), ("flags", "1")
     ]  # fmt: skip
+    # the vectors read back: point order x fastest, the 3 components interleaved
+    blob = re.search(
+        r'Name="displacement_vox" NumberOfComponents="3" format="binary">([^<]+)<', text
+    )
+    raw = base64.b64decode(blob.group(1))
+    (n,) = struct.unpack("<I", raw[:4])
+    vec = np.frombuffer(raw[4 : 4 + n], dtype="<f4").reshape(3, 5, 5, 3)  # [iz, iy, ix, comp]
+    for c, name in enumerate("uvw"):
+        np.testing.assert_array_equal(vec[..., c], f[f"{name}_vox"])
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert _leftovers(out.parent) == []
 
