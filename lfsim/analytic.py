@@ -72,21 +72,22 @@ class _Segments:
     w_hi: np.ndarray
 
 
-def _axis_segments(cam: Camera, axis: int, u0, z, half_size) -> _Segments:
+def _lens_pieces(cam: Camera, axis: int, A, m0, w):
+    """Pieces of the aperture (one axis of the MLA's own frame) that pass one lens.
+
+    ``A`` and ``m0``: the MLA position along the axis of the lens lattice is ``A a + m0`` (mm,
+    ``A`` already 0-guarded); ``w``: half-width of the particle's image on the MLA. Returns
+    (pid, c, lo, hi, w_lo, w_hi): the particle, the lens's lattice centre (mm, no offset), the
+    piece [lo, hi] in aperture coordinates (clipped to [-R, R]) and the lens fraction at its ends.
+    """
     R = cam.aperture_radius
     p = cam.mla_pitch
     n = cam.lenses[axis]
-    am = cam.axis_map(u0, z)
-    # exact focus: x_mla is constant over the aperture; a vanishing slope of either sign gives the
-    # same pieces (all of them outside [-R, R] but the one holding m0)
-    A = np.where(am.mla_slope == 0.0, 1e-300, am.mla_slope)
-    m0 = am.mla_offset
-    w = np.abs(am.mla_per_object) * half_size  # half-width of the particle's image on the MLA
     # (+ a hair, so that a lens whose edge the light only touches, e.g. a point exactly on an
     # edge at exact focus, is still visited; pieces of zero length are dropped below)
     reach = np.abs(A) * R + w + 1e-9 * p
-    k_lo_raw = cam.lens_index(m0 - reach, axis)
-    k_hi_raw = cam.lens_index(m0 + reach, axis)
+    k_lo_raw = np.floor((m0 - reach) / p + n / 2).astype(np.int64)
+    k_hi_raw = np.floor((m0 + reach) / p + n / 2).astype(np.int64)
     k_lo = np.clip(k_lo_raw, 0, n - 1)
     k_hi = np.clip(k_hi_raw, 0, n - 1)
     count = np.where((k_hi_raw < 0) | (k_lo_raw > n - 1), 0, k_hi - k_lo + 1)
@@ -116,9 +117,22 @@ def _axis_segments(cam: Camera, axis: int, u0, z, half_size) -> _Segments:
         val = np.where(piece == 0, up, np.where(piece == 2, down, 1.0))
         return np.clip(val, 0.0, 1.0)
 
-    w_lo, w_hi = phi(lo), phi(hi)
-    seg_pid = pid[rows]
-    c_s = c[rows]
+    return pid[rows], c[rows], lo, hi, phi(lo), phi(hi)
+
+
+def _axis_segments(cam: Camera, axis: int, u0, z, half_size) -> _Segments:
+    """Pieces of the aperture along one axis of an unrotated MLA, split by lens and pixel."""
+    am = cam.axis_map(u0, z)
+    # exact focus: x_mla is constant over the aperture; a vanishing slope of either sign gives the
+    # same pieces (all of them outside [-R, R] but the one holding m0)
+    A = np.where(am.mla_slope == 0.0, 1e-300, am.mla_slope)
+    off = cam.mla_offset[axis]
+    # the lattice of a shifted MLA: positions relative to its centre lens
+    m0 = am.mla_offset - off if off != 0.0 else am.mla_offset
+    w = np.abs(am.mla_per_object) * half_size  # half-width of the particle's image on the MLA
+    seg_pid, c_s, lo, hi, w_lo, w_hi = _lens_pieces(cam, axis, A, m0, w)
+    if off != 0.0:
+        c_s = c_s + off
 
     # split each piece by pixel
     beta = am.sensor_slope[seg_pid]
@@ -190,6 +204,8 @@ def contributions(cam: Camera, particles: np.ndarray) -> Contributions:
         raise ValueError(f"particle table must have 5 columns, got shape {P.shape}")
     R = cam.aperture_radius
     half = 0.5 * particle_square_side(P[:, DIAMETER])
+    if cam.mla_rotation != 0.0:
+        return _rotated_contributions(cam, P, half)
     sx = _axis_segments(cam, 0, P[:, X], P[:, Z], half)
     sy = _axis_segments(cam, 1, P[:, Y], P[:, Z], half)
 
@@ -234,6 +250,187 @@ def contributions(cam: Camera, particles: np.ndarray) -> Contributions:
     value = np.maximum(value, 0.0) * (P[:, INTENSITY] / (math.pi * R2))[pid]
     return Contributions(
         pid=pid, row=sy.pix[iy], col=sx.pix[ix], value=value, evaluations=int(ix.size)
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# a rotated MLA (docs/analytic.md, "A rotated MLA")
+#
+# In the MLA's own frame (coordinates u, v: the lattice axes) the lens cells are axis-aligned
+# and the aperture is the same disc (it is round), so the pieces of the aperture that pass one
+# lens are rectangles in rotated aperture coordinates (u_a, v_a) = R(-theta) (a, b), exactly as
+# in the aligned case (:func:`_lens_pieces`, per lattice axis). The pixels, axis-aligned on the
+# sensor, are *rotated* rectangles there. A pixel's value is the integral over
+# disc ∩ lens piece ∩ pixel of the lens fraction, a bilinear polynomial in (u_a, v_a); the
+# region is a disc ∩ a convex polygon (two rectangles), integrated exactly by Green's theorem as
+# a sum over the polygon's edges of (disc ∩ triangle(origin, edge)) (:func:`_fan_integral`).
+
+
+def _clip_to_box(P, Q, lo, hi):
+    """Liang-Barsky: the part [t0, t1] of segments P -> Q (..., 2) inside boxes [lo, hi] (..., 2);
+    returns the clipped end points (a zero-length segment where none is inside)."""
+    d = Q - P
+    t0 = np.zeros(P.shape[:-1])
+    t1 = np.ones(P.shape[:-1])
+    for ax in (0, 1):
+        dd, pp = d[..., ax], P[..., ax]
+        flat = dd == 0.0
+        safe = np.where(flat, 1.0, dd)
+        ta = (lo[..., ax] - pp) / safe
+        tb = (hi[..., ax] - pp) / safe
+        enter = np.where(flat, np.where((pp >= lo[..., ax]) & (pp <= hi[..., ax]), 0.0, 2.0),
+                         np.minimum(ta, tb))
+        leave = np.where(flat, np.where((pp >= lo[..., ax]) & (pp <= hi[..., ax]), 1.0, -1.0),
+                         np.maximum(ta, tb))
+        t0 = np.maximum(t0, enter)
+        t1 = np.minimum(t1, leave)
+    t1 = np.maximum(t1, t0)  # empty -> zero length
+    t0 = np.minimum(t0, 1.0)
+    t1 = np.minimum(t1, 1.0)
+    return P + t0[..., None] * d, P + t1[..., None] * d
+
+
+def _poly(c, u, v):
+    return c[..., 0] + c[..., 1] * u + c[..., 2] * v + c[..., 3] * u * v
+
+
+def _fan_integral(P, Q, R, c):
+    """∫ of c0 + c1 u + c2 v + c3 u v over disc(R) ∩ triangle(0, P, Q), signed by the
+    triangle's orientation; P, Q (..., 2), c (..., 4) broadcast against P[..., 0]."""
+    d = Q - P
+    qa = (d * d).sum(-1)
+    qb = 2.0 * (P * d).sum(-1)
+    qc = (P * P).sum(-1) - R * R
+    disc = qb * qb - 4.0 * qa * qc
+    has = (disc > 0.0) & (qa > 0.0)
+    sq = np.sqrt(np.where(has, disc, 0.0))
+    den = np.where(has, 2.0 * qa, 1.0)
+    t1 = np.clip(np.where(has, (-qb - sq) / den, 1.0), 0.0, 1.0)
+    t2 = np.clip(np.where(has, (-qb + sq) / den, 1.0), 0.0, 1.0)
+    # the ends exactly where a piece is empty: a sector between two rounded copies of a point
+    # near the origin would open an arbitrary angle
+    X1 = np.where((t1 <= 0.0)[..., None], P, P + t1[..., None] * d)
+    X2 = np.where((t2 >= 1.0)[..., None], Q, P + t2[..., None] * d)
+
+    def sector(A, B):  # outside the disc: the disc's sector between the rays to A and B
+        ax, ay, bx, by = A[..., 0], A[..., 1], B[..., 0], B[..., 1]
+        delta = np.arctan2(ax * by - ay * bx, ax * bx + ay * by)
+        ra = np.hypot(ax, ay)
+        rb = np.hypot(bx, by)
+        ra = np.where(ra > 0, ra, 1.0)
+        rb = np.where(rb > 0, rb, 1.0)
+        ca, sa, cb, sb = ax / ra, ay / ra, bx / rb, by / rb
+        return (
+            c[..., 0] * (R * R / 2) * delta
+            + c[..., 1] * (R**3 / 3) * (sb - sa)
+            + c[..., 2] * (R**3 / 3) * (ca - cb)
+            + c[..., 3] * (R**4 / 8) * (sb * sb - sa * sa)
+        )
+
+    def triangle(A, B):  # inside the disc: the edge-midpoint rule is exact for degree 2
+        area = 0.5 * (A[..., 0] * B[..., 1] - A[..., 1] * B[..., 0])
+        M = 0.5 * (A + B)
+        f = _poly(c, 0.5 * A[..., 0], 0.5 * A[..., 1]) + _poly(c, 0.5 * B[..., 0], 0.5 * B[..., 1])
+        return area / 3.0 * (f + _poly(c, M[..., 0], M[..., 1]))
+
+    return sector(P, X1) + triangle(X1, X2) + sector(X2, Q)
+
+
+def _rotated_contributions(cam: Camera, P: np.ndarray, half: np.ndarray) -> Contributions:
+    R = cam.aperture_radius
+    th = cam.mla_rotation
+    cs, sn = math.cos(th), math.sin(th)
+    amx = cam.axis_map(P[:, X], P[:, Z])
+    amy = cam.axis_map(P[:, Y], P[:, Z])
+    # A, beta and mla_per_object depend on z only: the same along x and y
+    A = np.where(amx.mla_slope == 0.0, 1e-300, amx.mla_slope)
+    m0u, m0v = cam.mla_frame(amx.mla_offset, amy.mla_offset)
+    # the analytic tracer's particle: a square of the disc's area, here aligned with the lenses
+    w = np.abs(amx.mla_per_object) * half
+    pu, cu, ulo, uhi, uw0, uw1 = _lens_pieces(cam, 0, A, m0u, w)
+    pv, cv, vlo, vhi, vw0, vw1 = _lens_pieces(cam, 1, A, m0v, w)
+
+    # pair every u-piece with every v-piece of the same particle
+    n_particles = P.shape[0]
+    nv = np.bincount(pv, minlength=n_particles)
+    v_start = np.cumsum(nv) - nv
+    iu, loc = _ragged(nv[pu])
+    iv = v_start[pu[iu]] + loc
+    near = np.maximum(0.0, np.maximum(ulo, -uhi))[iu] ** 2
+    near = near + np.maximum(0.0, np.maximum(vlo, -vhi))[iv] ** 2
+    live = near < R * R
+    iu, iv = iu[live], iv[live]
+    pid = pu[iu]
+    u0, u1, v0, v1 = ulo[iu], uhi[iu], vlo[iv], vhi[iv]
+    # lens fraction (wu_m + qu (u - u_m)) (wv_m + qv (v - v_m)) -> c0 + c1 u + c2 v + c3 u v
+    qu = (uw1[iu] - uw0[iu]) / (u1 - u0)
+    qv = (vw1[iv] - vw0[iv]) / (v1 - v0)
+    au = 0.5 * (uw0[iu] + uw1[iu]) - qu * 0.5 * (u0 + u1)
+    av = 0.5 * (vw0[iv] + vw1[iv]) - qv * 0.5 * (v0 + v1)
+    coef = np.stack([au * av, qu * av, au * qv, qu * qv], axis=-1)
+
+    # the lens's centre on the MLA (rotated, shifted) and the piece's image on the sensor
+    kx = np.rint(cu[iu] / cam.mla_pitch + (cam.lenses[0] - 1) / 2)
+    ky = np.rint(cv[iv] / cam.mla_pitch + (cam.lenses[1] - 1) / 2)
+    ckx, cky = cam.lens_centre_xy(kx, ky)
+    beta = amx.sensor_slope[pid]
+    if np.any(beta == 0.0):
+        raise ValueError("a particle on the main lens's front focal plane (no real image)")
+    sig_x = amx.sensor_offset[pid] + amx.sensor_per_lens * ckx
+    sig_y = amy.sensor_offset[pid] + amy.sensor_per_lens * cky
+    # the rectangle's corners in aperture coordinates (a, b) = R(theta) (u, v)
+    cu4 = np.stack([u0, u1, u1, u0], axis=-1)
+    cv4 = np.stack([v0, v0, v1, v1], axis=-1)
+    ca4 = cs * cu4 - sn * cv4
+    cb4 = sn * cu4 + cs * cv4
+    sx4 = beta[:, None] * ca4 + sig_x[:, None]
+    sy4 = beta[:, None] * cb4 + sig_y[:, None]
+    c_lo = cam.pixel_index(sx4.min(-1), 0)
+    c_hi = cam.pixel_index(sx4.max(-1), 0)
+    r_lo = cam.pixel_index(sy4.min(-1), 1)
+    r_hi = cam.pixel_index(sy4.max(-1), 1)
+    ncol = c_hi - c_lo + 1
+    par, loc = _ragged(ncol * (r_hi - r_lo + 1))
+    col = c_lo[par] + loc % ncol[par]
+    row = r_lo[par] + loc // ncol[par]
+
+    # the pixel in aperture coordinates (a, b): an axis-aligned box (beta is a scalar)
+    ex = (col - cam.pixels[0] / 2) * cam.pixel
+    ey = (row - cam.pixels[1] / 2) * cam.pixel
+    b_par = beta[par]
+    ta, tb = (ex - sig_x[par]) / b_par, (ex + cam.pixel - sig_x[par]) / b_par
+    sa, sb = (ey - sig_y[par]) / b_par, (ey + cam.pixel - sig_y[par]) / b_par
+    box_lo = np.stack([np.minimum(ta, tb), np.minimum(sa, sb)], axis=-1)
+    box_hi = np.stack([np.maximum(ta, tb), np.maximum(sa, sb)], axis=-1)
+    # edges of the pixel box (counter-clockwise in (a, b), and so in (u, v)) clipped to the
+    # rectangle, and the rectangle's edges clipped to the pixel box
+    bx4 = np.stack([box_lo[:, 0], box_hi[:, 0], box_hi[:, 0], box_lo[:, 0]], axis=-1)
+    by4 = np.stack([box_lo[:, 1], box_lo[:, 1], box_hi[:, 1], box_hi[:, 1]], axis=-1)
+    bu4 = cs * bx4 + sn * by4
+    bv4 = -sn * bx4 + cs * by4
+    Pb = np.stack([bu4, bv4], axis=-1)  # (n, 4, 2) in (u, v)
+    Qb = np.roll(Pb, -1, axis=1)
+    rect_lo = np.stack([u0[par], v0[par]], axis=-1)[:, None, :]
+    rect_hi = np.stack([u1[par], v1[par]], axis=-1)[:, None, :]
+    Pb, Qb = _clip_to_box(Pb, Qb, np.broadcast_to(rect_lo, Pb.shape),
+                          np.broadcast_to(rect_hi, Pb.shape))
+    Pr = np.stack([ca4[par], cb4[par]], axis=-1)  # (n, 4, 2) in (a, b)
+    Qr = np.roll(Pr, -1, axis=1)
+    Pr, Qr = _clip_to_box(Pr, Qr, np.broadcast_to(box_lo[:, None, :], Pr.shape),
+                          np.broadcast_to(box_hi[:, None, :], Pr.shape))
+
+    def to_uv(E):
+        return np.stack([cs * E[..., 0] + sn * E[..., 1], -sn * E[..., 0] + cs * E[..., 1]], -1)
+
+    Pr, Qr = to_uv(Pr), to_uv(Qr)
+    cf = coef[par][:, None, :]
+    value = _fan_integral(Pb, Qb, R, cf).sum(-1) + _fan_integral(Pr, Qr, R, cf).sum(-1)
+    pid = pid[par]
+    value = np.maximum(value, 0.0) * (P[:, INTENSITY] / (math.pi * R * R))[pid]
+    keep = value > 0.0
+    return Contributions(
+        pid=pid[keep], row=row[keep], col=col[keep], value=value[keep],
+        evaluations=int(par.size),
     )
 
 

@@ -61,12 +61,28 @@ class MainLens:
 
 @dataclass(frozen=True)
 class MLA:
-    """Square microlenses on a square grid, centred on the optical axis."""
+    """Square microlenses on a square grid; by default centred on the optical axis and aligned
+    with the sensor's pixel grid.
+
+    A real MLA sits rotated against the sensor and shifted (docs/conventions.md, "Misaligned
+    MLA"): the lens centres are rotated about the optical axis by ``rotation_deg``
+    (counter-clockwise seen from the object side, in the x-y axes of the conventions), then
+    shifted by ``offset_um`` (x, y); each lens's square aperture turns with the array.
+    """
 
     pitch_um: float = positive()
     focal_length_um: float = positive()
     #: number of lenses along x (columns) and y (rows); odd, so a lens sits on the axis
     lenses: tuple[int, int] = positive()
+    #: rotation of the array about the optical axis, degrees, |rotation| <= 5
+    rotation_deg: float = 0.0
+    #: shift of the array's centre lens off the optical axis (x, y), um, each |.| <= one pitch
+    offset_um: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def aligned(self) -> bool:
+        """No rotation and no offset (the camera of every shipped config)."""
+        return self.rotation_deg == 0.0 and tuple(self.offset_um) == (0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -120,6 +136,16 @@ class Config:
     source: str = internal(default="")
 
 
+#: the largest MLA rotation a config may give (a real array is off by tenths of a degree; the
+#: analytic tracer and the white image assume no edge of a lens is parallel to a pixel edge
+#: unless the rotation is exactly 0)
+MAX_MLA_ROTATION_DEG = 5.0
+
+#: fields written by :func:`to_toml` only when they differ from their default, so that the
+#: resolved config of an aligned camera (and every shard and golden file holding it) reads
+#: byte for byte as before the fields existed
+_OMITTED_AT_DEFAULT = {("mla", "rotation_deg"), ("mla", "offset_um")}
+
 #: the longest camera name (it names folders, shards and plots)
 MAX_NAME_LENGTH = 200
 
@@ -145,6 +171,20 @@ def _check_fields(cfg: Config, src: str) -> None:
                 src,
                 f"mla.lenses[{i}]",
                 f"must be odd so that a lens is centred on the axis (got {n})",
+            )
+    mla = cfg.mla
+    if not abs(mla.rotation_deg) <= MAX_MLA_ROTATION_DEG:
+        raise ConfigError(
+            src,
+            "mla.rotation_deg",
+            f"must be within +-{MAX_MLA_ROTATION_DEG} degrees (got {mla.rotation_deg})",
+        )
+    for i, v in enumerate(mla.offset_um):
+        if not abs(v) <= mla.pitch_um:
+            raise ConfigError(
+                src,
+                f"mla.offset_um[{i}]",
+                f"must be within one lens pitch, +-{mla.pitch_um} um (got {v})",
             )
     p = cfg.particles
     if p.diameter_um < 0:
@@ -204,5 +244,8 @@ def to_toml(cfg: Config) -> str:
             continue
         lines.append(f"\n[{f.name}]")
         for sub in dataclasses.fields(value):
-            lines.append(f"{sub.name} = {toml_value(getattr(value, sub.name))}")
+            v = getattr(value, sub.name)
+            if (f.name, sub.name) in _OMITTED_AT_DEFAULT and v == sub.default:
+                continue
+            lines.append(f"{sub.name} = {toml_value(v)}")
     return "\n".join(lines).lstrip("\n") + "\n"

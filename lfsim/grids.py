@@ -25,7 +25,7 @@ from lfsim.units import um_to_mm
 if TYPE_CHECKING:  # pragma: no cover
     from lfsim.config import Config
 
-__all__ = ["sensor_shape", "lens_grid", "voxel_grid", "VoxelGrid"]
+__all__ = ["sensor_shape", "lens_grid", "lens_centres_px", "voxel_grid", "VoxelGrid"]
 
 
 def sensor_shape(cfg_or_pixels: Config | tuple[int, int]) -> tuple[int, int]:
@@ -40,6 +40,37 @@ def lens_grid(cfg: Config) -> tuple[int, int]:
     pitch = um_to_mm(cfg.mla.pitch_um)
     m = abs(cfg.main_lens.magnification)
     return tuple(int(math.ceil(cfg.volume.size_mm[i] * m / pitch - 1e-6)) for i in (0, 1))  # type: ignore[return-value]
+
+
+def lens_centres_px(cfg: Config) -> np.ndarray:
+    """The true sub-image centre of every lens, in continuous pixel coordinates: the truth a
+    calibration is checked against and a decoder can sample at.
+
+    Returns:
+        (ny, nx, 2) float64: ``[ky, kx] = (col, row)`` of lens (kx, ky)'s sub-image centre, i.e.
+        ``[..., 0]`` along x (columns) and ``[..., 1]`` along y (rows), in pixels with pixel
+        ``i``'s centre at ``i`` (docs/conventions.md, "Grids and pixel centres"). For a
+        misaligned MLA (``mla.rotation_deg``, ``mla.offset_um``) the centres are the rotated,
+        shifted lattice's, ``(offset + R(rotation) q) (s_i + s_mu) / s_i`` ("Misaligned MLA").
+        Centres of lenses whose sub-image falls (partly) off the sensor are included as they are.
+    """
+    # the Camera's formulas (lfsim.optics imports this module, so not the Camera itself):
+    # s_i = F_m (1 - M), s_mu = f_m; a test checks them against Camera.subimage_centre(_xy)
+    m = cfg.mla
+    s_i = cfg.main_lens.focal_length_mm * (1.0 - cfg.main_lens.magnification)
+    g = (s_i + um_to_mm(m.focal_length_um)) / s_i
+    pitch = um_to_mm(m.pitch_um)
+    nx, ny = m.lenses
+    kx, ky = np.meshgrid(np.arange(nx), np.arange(ny))
+    qx = (kx - (nx - 1) / 2) * pitch
+    qy = (ky - (ny - 1) / 2) * pitch
+    th = math.radians(m.rotation_deg)
+    c, s = (1.0, 0.0) if th == 0.0 else (math.cos(th), math.sin(th))
+    cx = um_to_mm(m.offset_um[0]) + c * qx - s * qy
+    cy = um_to_mm(m.offset_um[1]) + s * qx + c * qy
+    px = um_to_mm(cfg.sensor.pixel_um)
+    cols, rows = cfg.sensor.pixels
+    return np.stack([cx * g / px + (cols - 1) / 2, cy * g / px + (rows - 1) / 2], axis=-1)
 
 
 @dataclass(frozen=True)

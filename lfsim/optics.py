@@ -72,6 +72,10 @@ class Camera:
     lenses: tuple[int, int]  # (along x, along y)
     pixel: float  # p_x
     pixels: tuple[int, int]  # (cols, rows)
+    # misaligned MLA (docs/conventions.md, "Misaligned MLA"): lens centres rotated about the
+    # optical axis by mla_rotation (radians, +x towards +y), then shifted by mla_offset (x, y)
+    mla_rotation: float = 0.0
+    mla_offset: tuple[float, float] = (0.0, 0.0)
 
     @classmethod
     def from_config(cls, cfg: Config) -> Camera:
@@ -85,7 +89,14 @@ class Camera:
             lenses=cfg.mla.lenses,
             pixel=um_to_mm(cfg.sensor.pixel_um),
             pixels=cfg.sensor.pixels,
+            mla_rotation=math.radians(cfg.mla.rotation_deg),
+            mla_offset=(um_to_mm(cfg.mla.offset_um[0]), um_to_mm(cfg.mla.offset_um[1])),
         )
+
+    @property
+    def mla_aligned(self) -> bool:
+        """No rotation and no offset: the lens grid is the axis-aligned grid of the conventions."""
+        return self.mla_rotation == 0.0 and tuple(self.mla_offset) == (0.0, 0.0)
 
     # ---- first-order optics -----------------------------------------------------------------
     @property
@@ -150,14 +161,65 @@ class Camera:
         return self.aperture_diameter * np.abs(self.image_distance - si2) / si2
 
     # ---- grids ------------------------------------------------------------------------------
+    def _per_axis(self, what: str) -> None:
+        if self.mla_rotation != 0.0:
+            raise ValueError(
+                f"Camera.{what}: a rotated MLA has no per-axis lens grid; use "
+                "Camera.lens_centre_xy / lens_of / subimage_centre_xy (or "
+                "lfsim.grids.lens_centres_px)"
+            )
+
     def lens_centres(self, axis: int) -> np.ndarray:
-        """Centres c_k of the lenses along ``axis`` (0 = x, 1 = y), shape (lenses[axis],), mm."""
+        """Centres c_k of the lenses along ``axis`` (0 = x, 1 = y), shape (lenses[axis],), mm.
+
+        Per-axis: only for an unrotated MLA (ValueError otherwise); the offset is included."""
+        self._per_axis("lens_centres")
         n = self.lenses[axis]
-        return (np.arange(n) - (n - 1) / 2) * self.mla_pitch
+        return (np.arange(n) - (n - 1) / 2) * self.mla_pitch + self.mla_offset[axis]
 
     def lens_index(self, pos: Any, axis: int) -> np.ndarray:
-        """Index of the lens whose cell contains MLA position ``pos`` (may be out of range)."""
-        return np.floor(np.asarray(pos) / self.mla_pitch + self.lenses[axis] / 2).astype(np.int64)
+        """Index of the lens whose cell contains MLA position ``pos`` (may be out of range).
+
+        Per-axis: only for an unrotated MLA (ValueError otherwise); the offset is included."""
+        self._per_axis("lens_index")
+        pos = np.asarray(pos)
+        if self.mla_offset[axis] != 0.0:
+            pos = pos - self.mla_offset[axis]
+        return np.floor(pos / self.mla_pitch + self.lenses[axis] / 2).astype(np.int64)
+
+    def mla_frame(self, x: Any, y: Any) -> tuple[np.ndarray, np.ndarray]:
+        """MLA-plane positions (mm) in the array's own frame: ``R(-rotation) (p - offset)``, so
+        that lens (kx, ky) has its cell at ``[(k - n/2) p_m, (k + 1 - n/2) p_m)`` per axis."""
+        x = np.asarray(x, dtype=np.float64) - self.mla_offset[0]
+        y = np.asarray(y, dtype=np.float64) - self.mla_offset[1]
+        if self.mla_rotation == 0.0:
+            return x, y
+        c, s = math.cos(self.mla_rotation), math.sin(self.mla_rotation)
+        return c * x + s * y, -s * x + c * y
+
+    def lens_of(self, x: Any, y: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Lens (kx, ky) whose (rotated, shifted) cell holds MLA position (x, y) mm; may be out
+        of range (the ray misses the array)."""
+        u, v = self.mla_frame(x, y)
+        kx = np.floor(u / self.mla_pitch + self.lenses[0] / 2).astype(np.int64)
+        ky = np.floor(v / self.mla_pitch + self.lenses[1] / 2).astype(np.int64)
+        return kx, ky
+
+    def lens_centre_xy(self, kx: Any, ky: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Centre (x, y) mm of lens (kx, ky): ``offset + R(rotation) q``, q the aligned centre."""
+        qx = (np.asarray(kx, dtype=np.float64) - (self.lenses[0] - 1) / 2) * self.mla_pitch
+        qy = (np.asarray(ky, dtype=np.float64) - (self.lenses[1] - 1) / 2) * self.mla_pitch
+        c, s = math.cos(self.mla_rotation), math.sin(self.mla_rotation)
+        if self.mla_rotation == 0.0:
+            c, s = 1.0, 0.0
+        return self.mla_offset[0] + c * qx - s * qy, self.mla_offset[1] + s * qx + c * qy
+
+    def subimage_centre_xy(self, kx: Any, ky: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Sensor position (x, y) mm of lens (kx, ky)'s sub-image centre: the chief ray through
+        the main-lens centre and the lens centre lands at ``c (s_i + s_mu) / s_i``."""
+        g = (self.image_distance + self.mla_distance) / self.image_distance
+        cx, cy = self.lens_centre_xy(kx, ky)
+        return cx * g, cy * g
 
     def pixel_index(self, pos: Any, axis: int) -> np.ndarray:
         """Column (axis 0) or row (axis 1) of sensor position ``pos`` (may be out of range)."""
@@ -168,8 +230,13 @@ class Camera:
         return (np.asarray(index) - (self.pixels[axis] - 1) / 2) * self.pixel
 
     def subimage_centre(self, lens_index: Any, axis: int) -> np.ndarray:
-        """Sensor position of lens k's sub-image centre, c_k (s_i + s_mu) / s_i (mm)."""
+        """Sensor position of lens k's sub-image centre, c_k (s_i + s_mu) / s_i (mm).
+
+        Per-axis: only for an unrotated MLA (ValueError otherwise; use
+        :meth:`subimage_centre_xy`); the offset is included."""
+        self._per_axis("subimage_centre")
         c = (np.asarray(lens_index) - (self.lenses[axis] - 1) / 2) * self.mla_pitch
+        c = c + self.mla_offset[axis]
         return c * (self.image_distance + self.mla_distance) / self.image_distance
 
     # ---- affine per-axis maps ---------------------------------------------------------------
@@ -246,21 +313,24 @@ def trace_rays(cam: Camera, x0: Any, y0: Any, z: Any, a: Any, b: Any) -> dict[st
     )
     L = cam.object_distance + z
     to_mla = propagation(cam.image_distance) @ thin_lens(cam.focal_length)
-    out_mla, out_sensor, out_lens, out_pixel = [], [], [], []
-    for axis, (u0, ap) in enumerate(((x0, a), (y0, b))):
+    out_mla, out_sensor, out_pixel = [], [], []
+    rays = []
+    for u0, ap in ((x0, a), (y0, b)):
         theta0 = (ap - u0) / L  # aims the ray from the object point at the aperture point
         # object -> main lens is propagation over L, which lands exactly on ``ap``
         ray = np.stack([u0 + L * theta0, theta0, np.ones_like(u0)])
-        ray = np.einsum("ij,j...->i...", to_mla, ray)
-        k = cam.lens_index(ray[0], axis)
-        c = (k - (cam.lenses[axis] - 1) / 2) * cam.mla_pitch
+        rays.append(np.einsum("ij,j...->i...", to_mla, ray))
+    # the lens is picked in 2-D: the cells of a rotated, shifted array (docs/conventions.md)
+    kx, ky = cam.lens_of(rays[0][0], rays[1][0])
+    centre = cam.lens_centre_xy(kx, ky)
+    for axis, ray in enumerate(rays):
         # thin microlens centred at c_k, then propagate s_mu (matrix entries depend on c_k)
+        c = centre[axis]
         x_s = ray[0] + cam.mla_distance * (ray[1] - (ray[0] - c) / cam.mla_focal_length)
         out_mla.append(ray[0])
-        out_lens.append(k)
         out_sensor.append(x_s)
         out_pixel.append(cam.pixel_index(x_s, axis))
-    lens = np.stack(out_lens, axis=-1)
+    lens = np.stack([kx, ky], axis=-1)
     on_mla = np.all((lens >= 0) & (lens < np.array(cam.lenses)), axis=-1)
     return {
         "mla": np.stack(out_mla, axis=-1),
@@ -313,6 +383,7 @@ def check_consistency(cfg: Config) -> None:
         )
 
     # the volume's image, blur included, must stay on the MLA
+    extents = []
     for axis, name in enumerate("xy"):
         half = 0.5 * vol.size_mm[axis]
         worst = 0.0
@@ -320,6 +391,7 @@ def check_consistency(cfg: Config) -> None:
             L = cam.object_distance + z
             extent = half * cam.image_distance / L + 0.5 * float(cam.blur_diameter(z))
             worst = max(worst, extent)
+        extents.append(worst)
         limit = 0.5 * cam.mla_size[axis]
         if worst > limit * (1 + _REL_TOL):
             raise ConfigError(
@@ -327,6 +399,24 @@ def check_consistency(cfg: Config) -> None:
                 f"volume.size_mm[{axis}]",
                 f"the volume's defocused image reaches {worst:.4f} mm off axis along {name} "
                 f"but the MLA ends at {limit:.4f} mm: shrink the volume or add lenses",
+            )
+
+    if not cam.mla_aligned:
+        # a rotated, shifted array: the corners of that image, in the array's own frame
+        ex, ey = extents
+        u, v = cam.mla_frame(np.array([ex, ex, -ex, -ex]), np.array([ey, -ey, ey, -ey]))
+        reach = max(
+            float(np.abs(u).max()) / cam.mla_size[0], float(np.abs(v).max()) / cam.mla_size[1]
+        )
+        if reach > 0.5 * (1 + _REL_TOL):
+            field = "mla.rotation_deg" if cam.mla_rotation != 0.0 else "mla.offset_um"
+            raise ConfigError(
+                src,
+                field,
+                f"the rotated, shifted MLA (rotation {cfg.mla.rotation_deg} deg, offset "
+                f"{list(cfg.mla.offset_um)} um) no longer covers the volume's defocused image "
+                f"({ex:.4f} x {ey:.4f} mm half-extent): reduce the misalignment, shrink the "
+                "volume or add lenses",
             )
 
     d_img = um_to_mm(cfg.particles.diameter_um) * abs(cam.magnification)
@@ -395,10 +485,39 @@ def derived_quantities(cfg: Config) -> dict[str, Any]:
         "mla_mm": list(cam.mla_size),
         "lens_grid (volume, x y)": list(lens_grid(cfg)),
         "voxel_grid (x y z)": list(voxel_grid(cfg)),
+        **_misalignment(cam),
         "particles_per_ppm": particles_per_ppm(cfg),
         "depth_range_mm": [-zmax, zmax],
         "defocus_blur_lenses (near, far)": [
             float(cam.blur_diameter(-zmax)) / cam.mla_pitch,
             float(cam.blur_diameter(zmax)) / cam.mla_pitch,
         ],
+    }
+
+
+def _misalignment(cam: Camera) -> dict[str, Any]:
+    """What a misaligned MLA does on the sensor, in pixels (``lfsim config``); nothing when
+    the MLA is aligned (so an aligned config prints as before)."""
+    if cam.mla_aligned:
+        return {}
+    g = (cam.image_distance + cam.mla_distance) / cam.image_distance
+    nx, ny = cam.lenses
+    cx, cy = cam.subimage_centre_xy((nx - 1) / 2, (ny - 1) / 2)
+    # the corner lens (+x, +y): how far rotation and offset move its sub-image centre
+    ax = (nx - 1) / 2 * cam.mla_pitch * g
+    ay = (ny - 1) / 2 * cam.mla_pitch * g
+    kx, ky = cam.subimage_centre_xy(nx - 1, ny - 1)
+    return {
+        "mla_rotation_deg": math.degrees(cam.mla_rotation),
+        "mla_offset_px (sub-image shift of the centre lens, x y)": [
+            float(cx) / cam.pixel,
+            float(cy) / cam.pixel,
+        ],
+        "mla_corner_shift_px (lens +x +y corner, x y)": [
+            float(kx - ax) / cam.pixel,
+            float(ky - ay) / cam.pixel,
+        ],
+        "mla_rotation_shift_px_per_lens": cam.subimage_pitch
+        * math.sin(cam.mla_rotation)
+        / cam.pixel,
     }

@@ -11,7 +11,9 @@ ray transfer of paper Eq. 1 (the same affine maps as :mod:`lfsim.optics`).
 * ``lfsim_plenoptic`` takes the camera as properties, every length in mm (the fields of
   :class:`lfsim.optics.Camera`, see :data:`CAMERA_PROPERTIES`): ``focal_length_mm``, ``f_number``,
   ``magnification``, ``mla_pitch_mm``, ``mla_focal_length_mm``, ``mla_distance_mm``, ``pixel_mm``
-  and the integers ``lenses_x``, ``lenses_y``, ``pixels_x``, ``pixels_y``. :func:`camera_properties`
+  and the integers ``lenses_x``, ``lenses_y``, ``pixels_x``, ``pixels_y``; a misaligned MLA adds
+  ``mla_rotation_rad`` and ``mla_offset_x_mm``, ``mla_offset_y_mm`` (0 when absent, written only
+  when not 0, docs/conventions.md "Misaligned MLA"). :func:`camera_properties`
   writes them from a camera, so a scene is built from the in-memory config
   (:func:`lfsim.scene.scene_dict`) with no file in between; it builds its own film from them.
   ``sample_direction`` samples the aperture uniformly and returns the film position of the ray
@@ -26,6 +28,7 @@ ray transfer of paper Eq. 1 (the same affine maps as :mod:`lfsim.optics`).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import drjit as dr
@@ -55,6 +58,12 @@ CAMERA_PAIRS: dict[str, tuple[str, str]] = {
     "lenses": ("lenses_x", "lenses_y"),
     "pixels": ("pixels_x", "pixels_y"),
 }
+#: the misaligned MLA (docs/conventions.md, "Misaligned MLA"): optional properties, 0 when
+#: absent, written only for a misaligned camera (so an aligned camera's scene is as before):
+#: the rotation in radians (the Camera's own value, so it round-trips exactly) and the offset
+#: (x, y) in mm
+MLA_ROTATION = "mla_rotation_rad"
+MLA_OFFSET = ("mla_offset_x_mm", "mla_offset_y_mm")
 
 
 def camera_properties(cam: Camera) -> dict[str, Any]:
@@ -63,6 +72,9 @@ def camera_properties(cam: Camera) -> dict[str, Any]:
     props: dict[str, Any] = {name: float(getattr(cam, f)) for name, f in CAMERA_PROPERTIES.items()}
     for f, (nx, ny) in CAMERA_PAIRS.items():
         props[nx], props[ny] = (int(v) for v in getattr(cam, f))
+    if not cam.mla_aligned:
+        props[MLA_ROTATION] = float(cam.mla_rotation)
+        props[MLA_OFFSET[0]], props[MLA_OFFSET[1]] = (float(v) for v in cam.mla_offset)
     return props
 
 
@@ -80,6 +92,9 @@ def camera_from_properties(props: Any) -> Camera:
     values: dict[str, Any] = {f: float(props[name]) for name, f in CAMERA_PROPERTIES.items()}
     for f, (nx, ny) in CAMERA_PAIRS.items():
         values[f] = (int(props[nx]), int(props[ny]))
+    if MLA_ROTATION in props:
+        values["mla_rotation"] = float(props[MLA_ROTATION])
+    values["mla_offset"] = tuple(float(props[n]) if n in props else 0.0 for n in MLA_OFFSET)
     return Camera(**values)
 
 
@@ -123,9 +138,42 @@ def _classes():
             """Film position (col, row as continuous pixel coordinates) of the ray from world point
             ``p`` through aperture point (a, b), and whether it reaches the sensor through a lens."""
             cam = self.camera
+            if not cam.mla_aligned:
+                return self._transfer_misaligned(p, a, b)
             col, ok_x = self._axis(p.x, p.z, a, cam.lenses[0], cam.pixels[0])
             row, ok_y = self._axis(p.y, p.z, b, cam.lenses[1], cam.pixels[1])
             return mi.Point2f(col, row), ok_x & ok_y
+
+        def _transfer_misaligned(self, p: mi.Point3f, a: mi.Float, b: mi.Float):
+            """:meth:`transfer` for a rotated, shifted MLA: the lens is looked up in the array's
+            own frame, ``R(-rotation) (x_mla - offset)`` (lfsim.optics.Camera.lens_of), and the
+            microlens is centred at ``offset + R(rotation) q`` (Camera.lens_centre_xy)."""
+            cam = self.camera
+            import math
+
+            cs, sn = math.cos(cam.mla_rotation), math.sin(cam.mla_rotation)
+            ox, oy = cam.mla_offset
+            nx, ny = cam.lenses
+            tx = (a - p.x) / p.z - a * (1.0 / cam.focal_length)
+            ty = (b - p.y) / p.z - b * (1.0 / cam.focal_length)
+            xm = a + cam.image_distance * tx
+            ym = b + cam.image_distance * ty
+            du, dv = xm - ox, ym - oy
+            u = cs * du + sn * dv
+            v = -sn * du + cs * dv
+            kx = dr.floor(u * (1.0 / cam.mla_pitch) + 0.5 * nx)
+            ky = dr.floor(v * (1.0 / cam.mla_pitch) + 0.5 * ny)
+            on_mla = (kx >= 0) & (kx < nx) & (ky >= 0) & (ky < ny)
+            qx = (kx - 0.5 * (nx - 1)) * cam.mla_pitch
+            qy = (ky - 0.5 * (ny - 1)) * cam.mla_pitch
+            cx = ox + cs * qx - sn * qy
+            cy = oy + sn * qx + cs * qy
+            xs = xm + cam.mla_distance * (tx - (xm - cx) * (1.0 / cam.mla_focal_length))
+            ys = ym + cam.mla_distance * (ty - (ym - cy) * (1.0 / cam.mla_focal_length))
+            col = xs * (1.0 / cam.pixel) + 0.5 * cam.pixels[0]
+            row = ys * (1.0 / cam.pixel) + 0.5 * cam.pixels[1]
+            ok = on_mla & (col >= 0) & (col < cam.pixels[0]) & (row >= 0) & (row < cam.pixels[1])
+            return mi.Point2f(col, row), ok
 
         def aperture_point(self, sample: mi.Point2f):
             d = mi.warp.square_to_uniform_disk_concentric(sample) * self.camera.aperture_radius
@@ -166,6 +214,10 @@ def _classes():
 
     class ParticleEmitter(mi.Emitter):
         def __init__(self, props: mi.Properties):
+            # a rotated MLA's particle squares turn with the lenses (lfsim.scene.scene_dict)
+            self.square_rotation = (
+                float(props["square_rotation_rad"]) if "square_rotation_rad" in props else 0.0
+            )
             super().__init__(props)
             self.m_flags = mi.EmitterFlags.SpatiallyVarying
             self.x = mi.Float(0.0)
@@ -196,9 +248,13 @@ def _classes():
             idx, u = self.distr.sample_reuse(sample.x, active)
             hs = dr.gather(mi.Float, self.half_size, idx, active)
             ps = dr.zeros(mi.PositionSample3f)
+            du, dv = (2.0 * u - 1.0) * hs, (2.0 * sample.y - 1.0) * hs
+            if self.square_rotation != 0.0:  # the square turns with a rotated MLA's lenses
+                cs, sn = math.cos(self.square_rotation), math.sin(self.square_rotation)
+                du, dv = cs * du - sn * dv, sn * du + cs * dv
             ps.p = mi.Point3f(
-                dr.gather(mi.Float, self.x, idx, active) + (2.0 * u - 1.0) * hs,
-                dr.gather(mi.Float, self.y, idx, active) + (2.0 * sample.y - 1.0) * hs,
+                dr.gather(mi.Float, self.x, idx, active) + du,
+                dr.gather(mi.Float, self.y, idx, active) + dv,
                 dr.gather(mi.Float, self.z, idx, active),
             )
             ps.n = mi.Normal3f(0.0, 0.0, -1.0)  # faces the camera (ptracer culls the back side)

@@ -16,6 +16,7 @@ image (:func:`lfsim.analytic.render_image`), with shot noise ~ 1/sqrt(rays per p
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Literal
@@ -148,6 +149,7 @@ def render_mitsuba(
     k0_all, k1_all = mi.sample_tea_32(dr.arange(mi.UInt32, max(P, 1)), mi.UInt32(s_lo))
     k0_all, k1_all = mi.sample_tea_32(k0_all ^ mi.UInt32(s_hi), k1_all)
     dr.eval(k0_all, k1_all)
+    rot_c, rot_s = math.cos(cam.mla_rotation), math.sin(cam.mla_rotation)
     for p0 in range(0, P, per_batch):
         p1 = min(P, p0 + per_batch)
         np_ = p1 - p0
@@ -191,11 +193,20 @@ def render_mitsuba(
             v0 = (mi.Float(q % ld_grid) + v0) * (1.0 / ld_grid)
             v1 = (mi.Float(q // ld_grid) + v1) * (1.0 / ld_grid)
         hs = dr.gather(mi.Float, emitter.half_size, pid)
-        p = mi.Point3f(
-            dr.gather(mi.Float, emitter.x, pid) + (2.0 * v0 - 1.0) * hs,
-            dr.gather(mi.Float, emitter.y, pid) + (2.0 * v1 - 1.0) * hs,
-            dr.gather(mi.Float, emitter.z, pid),
-        )
+        if cam.mla_rotation == 0.0:
+            p = mi.Point3f(
+                dr.gather(mi.Float, emitter.x, pid) + (2.0 * v0 - 1.0) * hs,
+                dr.gather(mi.Float, emitter.y, pid) + (2.0 * v1 - 1.0) * hs,
+                dr.gather(mi.Float, emitter.z, pid),
+            )
+        else:
+            # the particle's square turns with the lenses, as in lfsim.analytic (docs/analytic.md)
+            du, dv = (2.0 * v0 - 1.0) * hs, (2.0 * v1 - 1.0) * hs
+            p = mi.Point3f(
+                dr.gather(mi.Float, emitter.x, pid) + rot_c * du - rot_s * dv,
+                dr.gather(mi.Float, emitter.y, pid) + rot_s * du + rot_c * dv,
+                dr.gather(mi.Float, emitter.z, pid),
+            )
         uv, ok = sensor.transfer(p, a, b)
         if crop is None:
             flat = mi.UInt32(uv.y) * cols + mi.UInt32(uv.x)

@@ -42,8 +42,14 @@ def scene_dict(cfg: Config) -> dict[str, Any]:
             # the forward kernel draws its own samples (lfsim.render); ptracer uses this one
             "sampler": {"type": "independent", "sample_count": 1},
         },
-        "particles": {"type": "lfsim_particles"},
+        "particles": {"type": "lfsim_particles", **_emitter_properties(cfg)},
     }
+
+
+def _emitter_properties(cfg: Config) -> dict[str, Any]:
+    """A rotated MLA turns the particles' squares with its lenses (docs/analytic.md)."""
+    rot = Camera.from_config(cfg).mla_rotation
+    return {"square_rotation_rad": float(rot)} if rot != 0.0 else {}
 
 
 def scene_xml(cfg: Config, source: str = "") -> str:
@@ -67,10 +73,16 @@ def scene_xml(cfg: Config, source: str = "") -> str:
         '            <integer name="sample_count" value="1"/>',
         "        </sampler>",
         "    </sensor>",
-        '    <emitter type="lfsim_particles" id="particles"/>',
-        "</scene>",
-        "",
     ]
+    emitter = _emitter_properties(cfg)
+    if emitter:
+        lines.append('    <emitter type="lfsim_particles" id="particles">')
+        for name, value in emitter.items():
+            lines.append(f'        <float name="{name}" value="{value!r}"/>')
+        lines.append("    </emitter>")
+    else:
+        lines.append('    <emitter type="lfsim_particles" id="particles"/>')
+    lines += ["</scene>", ""]
     return "\n".join(lines)
 
 

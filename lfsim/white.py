@@ -23,6 +23,14 @@ through that lens (paraxial, thin lenses; ``docs/conventions.md``):
   edge (165 x 18.25 px = 3012 px > 3001 px on the paper camera: 5.5 px of each edge lens are
   lost), and where the MLA is smaller than the sensor the border stays dark.
 
+* A misaligned MLA (docs/conventions.md "Misaligned MLA"): each disc sits at its lens's own
+  sub-image centre (:meth:`lfsim.optics.Camera.subimage_centre_xy`), exact for the sharp disc.
+  The lens-cell smear is then taken aligned with the pixels rather than turned with the lens:
+  against a 24 x 24-point average of exact sharp-disc images over the turned cell, the image of
+  ``configs/tiny-misaligned.toml`` differs by at most 7.3e-6 of a pixel's value (quadrature
+  included); the smear is centrally symmetric either way, so every sub-image's centre is
+  unchanged.
+
 When sub-images overlap (image-side f-number below the microlens one) the overlaps add and the
 image is divided by its maximum; the factor is returned (``raw = flux / scale``).
 
@@ -112,6 +120,11 @@ def white_image(cam: Camera, *, lens_cell: bool = True) -> tuple[np.ndarray, flo
     g = 1.0 - smu / fm + smu / si
     h = cam.mla_pitch * abs(g) / cam.pixel if lens_cell else 0.0  # side of the smear, px
     reach = rho + h / 2
+    if not cam.mla_aligned:
+        image = _misaligned_image(cam, rho, h, reach)
+        peak = float(image.max())
+        scale = peak if peak > 1.0 + 1e-6 else 1.0
+        return np.clip(image / scale, 0.0, 1.0).astype(np.float32), scale
     ix, xlo, xok = _axis_windows(cam, 0, reach)
     iy, ylo, yok = _axis_windows(cam, 1, reach)
     xs, xe, xw0, xw1 = _trapezoid_pieces(xlo, h)  # (Kx, Wx, 3)
@@ -148,6 +161,42 @@ def white_image(cam: Camera, *, lens_cell: bool = True) -> tuple[np.ndarray, flo
     # a pixel's value is a lit fraction, so it exceeds 1 only where sub-images overlap
     scale = peak if peak > 1.0 + 1e-6 else 1.0
     return np.clip(image / scale, 0.0, 1.0).astype(np.float32), scale
+
+
+def _misaligned_image(cam: Camera, rho: float, h: float, reach: float) -> np.ndarray:
+    """:func:`white_image` of a rotated, shifted MLA (float64 flux image, rows x cols).
+
+    Each lens's disc sits at its own sub-image centre (:meth:`Camera.subimage_centre_xy`), so
+    the windows are per lens in x and y. The lens-cell smear is taken as the square of side h
+    aligned with the pixels, not turned with the lens (module docstring, "misaligned MLA")."""
+    cols, rows = cam.pixels
+    nx, ny = cam.lenses
+    kx, ky = np.meshgrid(np.arange(nx), np.arange(ny))  # (ny, nx)
+    sx, sy = cam.subimage_centre_xy(kx, ky)
+    cx = sx / cam.pixel + (cols - 1) / 2  # px, (ny, nx)
+    cy = sy / cam.pixel + (rows - 1) / 2
+    width = int(math.ceil(2 * reach)) + 2
+    image = np.zeros((rows, cols))
+    for j in range(ny):
+        xi = np.ceil(cx[j] - reach - 0.5).astype(np.int64)[:, None] + np.arange(width)  # (nx, W)
+        yi = np.ceil(cy[j] - reach - 0.5).astype(np.int64)[:, None] + np.arange(width)
+        xlo = xi - 0.5 - cx[j][:, None]
+        ylo = yi - 0.5 - cy[j][:, None]
+        xs, xe, xw0, xw1 = _trapezoid_pieces(xlo, h)  # (nx, W, 3)
+        ys, ye, yw0, yw1 = _trapezoid_pieces(ylo, h)
+        shape = (nx, width, width)  # (lens, y window, x window)
+        acc = np.zeros(shape)
+        for py in range(3):
+            for px in range(3):
+                args = [
+                    np.broadcast_to(v[:, None, :, px], shape).ravel() for v in (xs, xe, xw0, xw1)
+                ] + [np.broadcast_to(v[:, :, None, py], shape).ravel() for v in (ys, ye, yw0, yw1)]
+                acc += _linear_rect_integral(*args[:4], *args[4:], rho).reshape(shape)
+        r = np.broadcast_to(yi[:, :, None], shape)
+        c = np.broadcast_to(xi[:, None, :], shape)
+        ok = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
+        np.add.at(image, (r[ok], c[ok]), acc[ok])
+    return image
 
 
 def white_memory_bytes(cam: Camera) -> float:

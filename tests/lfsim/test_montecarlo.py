@@ -39,6 +39,7 @@ The seeds are fixed, so every run gives the same numbers; the bounds say the see
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -82,6 +83,20 @@ class Geometry:
     px: float  # pixel size
     lenses: tuple[int, int]  # (along x, along y)
     pixels: tuple[int, int]  # (cols, rows)
+    # a misaligned MLA, from the config's [mla] rotation_deg and offset_um (docs/conventions.md):
+    # lens centres offset + R(rot) q, R(rot) turning +x towards +y; the cells turn with them
+    rot: float = 0.0  # radians
+    offset: tuple[float, float] = (0.0, 0.0)  # mm
+
+    @classmethod
+    def of_config(cls, cfg) -> Geometry:
+        """:meth:`of` plus the MLA's misalignment, read from the config's primary fields."""
+        g = cls.of(Camera.from_config(cfg))
+        return dataclasses.replace(
+            g,
+            rot=math.radians(cfg.mla.rotation_deg),
+            offset=(cfg.mla.offset_um[0] / 1000.0, cfg.mla.offset_um[1] / 1000.0),
+        )
 
     @classmethod
     def of(cls, cam: Camera) -> Geometry:
@@ -174,23 +189,42 @@ def mc_trace(
         done += m
         r = g.R * np.sqrt(rng.random(m))
         phi = 2.0 * np.pi * rng.random(m)
-        on_mla = np.ones(m, dtype=bool)
-        index = []
-        for axis, (u0, ap) in enumerate(((x0, r * np.cos(phi)), (y0, r * np.sin(phi)))):
-            u = u0 + side * (rng.random(m) - 0.5) if side > 0 else np.full(m, u0)
+        aps = (r * np.cos(phi), r * np.sin(phi))
+        # where in the particle's square each ray starts (the square turns with the lenses)
+        start = [side * (rng.random(m) - 0.5) if side > 0 else 0.0 for _ in range(2)]
+        if g.rot != 0.0 and side > 0:
+            cr, sr = math.cos(g.rot), math.sin(g.rot)
+            start = [cr * start[0] - sr * start[1], sr * start[0] + cr * start[1]]
+        thetas, mlas = [], []
+        for axis, (u0, ap) in enumerate(((x0, aps[0]), (y0, aps[1]))):
+            u = u0 + start[axis] if side > 0 else np.full(m, u0)
             theta0 = (ap - u) / L
             theta1 = theta0 - ap / g.F
-            x_mla = ap + g.s_i * theta1
+            thetas.append(theta1)
+            mlas.append(ap + g.s_i * theta1)
+        # the lens: its cell in the array's own frame, R(-rot) (x_mla - offset)
+        qx, qy = mlas[0] - g.offset[0], mlas[1] - g.offset[1]
+        if g.rot != 0.0:
+            cr, sr = math.cos(g.rot), math.sin(g.rot)
+            qx, qy = cr * qx + sr * qy, -sr * qx + cr * qy
+        ks = [
+            np.floor(q / g.p + g.lenses[axis] / 2).astype(np.int64)
+            for axis, q in enumerate((qx, qy))
+        ]
+        lat = [(k - (g.lenses[axis] - 1) / 2) * g.p for axis, k in enumerate(ks)]
+        if g.rot != 0.0:
+            lat = [cr * lat[0] - sr * lat[1], sr * lat[0] + cr * lat[1]]
+        on_mla = np.ones(m, dtype=bool)
+        index = []
+        for axis in (0, 1):
             n_lens = g.lenses[axis]
-            k = np.floor(x_mla / g.p + n_lens / 2).astype(np.int64)
-            hit = (k >= 0) & (k < n_lens)
-            on_mla &= hit
-            c = (k - (n_lens - 1) / 2) * g.p
-            theta2 = theta1 - (x_mla - c) / g.f_m
-            x_s = x_mla + g.s_mu * theta2
+            k = ks[axis]
+            on_mla &= (k >= 0) & (k < n_lens)
+            c = g.offset[axis] + lat[axis]
+            theta2 = thetas[axis] - (mlas[axis] - c) / g.f_m
+            x_s = mlas[axis] + g.s_mu * theta2
             index.append(np.floor(x_s / g.px + g.pixels[axis] / 2).astype(np.int64))
-            if axis == 0:
-                kx = k
+        kx = ks[0]
         col, row = index
         t.lens_x += np.bincount(kx[on_mla], minlength=g.lenses[0])
         on_sensor = on_mla & (col >= 0) & (col < g.pixels[0]) & (row >= 0) & (row < g.pixels[1])
@@ -306,9 +340,12 @@ def _dark_allowance(g: Geometry, z: float, diameter: float, peak: float, n: int)
     return int(math.ceil(n * peak * g.sensor_shift_px(z, diameter)))
 
 
-def psf_verdict(cam: Camera, x, y, z, d, *, seed: int, n: int = N_RAYS, mc_diameter=None):
-    """(analytic Psf, MC Tally, Verdict) for one particle of unit flux."""
-    g = Geometry.of(cam)
+def psf_verdict(
+    cam: Camera, x, y, z, d, *, seed: int, n: int = N_RAYS, mc_diameter=None, geometry=None
+):
+    """(analytic Psf, MC Tally, Verdict) for one particle of unit flux (``geometry``: the MC's
+    own camera, by default :meth:`Geometry.of` ``cam``, an aligned MLA)."""
+    g = Geometry.of(cam) if geometry is None else geometry
     psf = render_psf(cam, x, y, z, d, flux=1.0)
     h, w = psf.image.shape
     rng = np.random.default_rng(seed)
@@ -560,3 +597,71 @@ def test_helper_message_names_the_worst_pixel():
     assert not v.ok
     assert "pixel (row 1, col 3)" in v.message and "z = +9.05" in v.message
     assert "dark pixels: 3 (allowed 0), most in pixel (row 9, col 9): 3 rays" in v.message
+
+
+# --------------------------------------------------------------------------------------------
+# a misaligned MLA (configs/tiny-misaligned.toml: rotated 0.7 deg, shifted (13, -7) um)
+#
+# The same test, the same bounds: the Monte Carlo re-derives the rotated, shifted lattice from
+# the config's rotation_deg and offset_um (Geometry.of_config) and looks the lens up in 2-D;
+# the analytic tracer takes its other path (lfsim.analytic, "a rotated MLA"). Positions given
+# as "lat" are points of the MLA in the array's own frame (lattice coordinates, lens centres at
+# multiples of the pitch), so that the cases sit on the rotated lenses' centres, edges, corners.
+
+MISALIGNED = {
+    "focus-lens-centre-point": ("lat", 0.1, -0.2, 0.0, 0.0),
+    "focus-lens-centre-10um": ("lat", 0.1, -0.2, 0.0, D_PARTICLE),
+    # 2 um inside the (rotated) edge between two lenses: the particle splits its light
+    "focus-2um-from-edge-10um": ("lat", 0.05 - 0.002, 0.1, 0.0, D_PARTICLE),
+    "corner-z1e-3-point": ("lat", 0.05, -0.15, 1e-3, 0.0),
+    "corner-z1e-3-10um": ("lat", 0.05, -0.15, 1e-3, D_PARTICLE),
+    "z+1.7-10um": ("obj", 0.137, -0.234, 1.7, D_PARTICLE),
+    "z-1.7-point": ("obj", -0.113, 0.141, -1.7, 0.0),
+    "z-3.55-10um": ("obj", -0.077, -0.12, -3.55, D_PARTICLE),
+    "z+3.55-point": ("obj", 0.0234, 0.0432, 3.55, 0.0),
+    # near the array's edge: light misses the (rotated) MLA
+    "edge-z-2-10um": ("lat", 0.53, -0.21, -2.0, D_PARTICLE),
+}
+
+
+@pytest.fixture(scope="module")
+def misaligned_cfg():
+    return load_config(CONFIGS / "tiny-misaligned.toml")
+
+
+def _misaligned_position(g: Geometry, kind, a, b, z):
+    if kind == "obj":
+        return a, b
+    cr, sr = math.cos(g.rot), math.sin(g.rot)
+    m_x = g.offset[0] + cr * a - sr * b
+    m_y = g.offset[1] + sr * a + cr * b
+    return g.object_for_mla(m_x, z), g.object_for_mla(m_y, z)
+
+
+@pytest.mark.parametrize("name", list(MISALIGNED))
+def test_misaligned_psf_matches_monte_carlo(misaligned_cfg, name):
+    cam = Camera.from_config(misaligned_cfg)
+    g = Geometry.of_config(misaligned_cfg)
+    assert g.rot == pytest.approx(math.radians(0.7))
+    assert g.offset == pytest.approx((0.013, -0.007), rel=1e-15)
+    kind, a, b, z, d = MISALIGNED[name]
+    x, y = _misaligned_position(g, kind, a, b, z)
+    psf, t, v = psf_verdict(
+        cam, x, y, z, d, seed=5000 + list(MISALIGNED).index(name), n=N_RAYS // 2, geometry=g
+    )
+    _check_bookkeeping(psf)
+    assert v.ok, f"{name}: {v.message}"
+    if name.startswith("edge"):
+        assert psf.stats.flux_off_mla > 0.05 and "off the MLA" in v.z
+        assert abs(v.z["off the MLA"]) < 5
+    else:
+        assert psf.stats.flux_off_mla < 1e-12 and t.off_mla == 0
+
+
+def test_misaligned_criterion_rejects_the_aligned_camera(misaligned_cfg, tiny):
+    """The test has the power to see the misalignment: the aligned camera's exact PSF fails
+    against the misaligned camera's Monte Carlo (and the misaligned camera's passes)."""
+    g = Geometry.of_config(misaligned_cfg)
+    x, y = 0.137, -0.234
+    _, _, v = psf_verdict(tiny, x, y, 1.7, D_PARTICLE, seed=5100, n=N_RAYS // 2, geometry=g)
+    assert not v.ok, v.message
