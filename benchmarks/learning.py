@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from benchmarks.curve import scores
 from lfsim.config import load_config
 from lfsim.resources import config_path
 from lfsim.sysinfo import machine_name
@@ -33,8 +34,6 @@ from lftrain.metrics import quality
 from lftrain.model import LFDNN, ModelSpec
 from lftrain.synthetic import VALIDATION, FieldStream
 from lftrain.targets import TargetSettings, voxelize
-
-from benchmarks.curve import scores
 
 #: the position metrics of benchmarks.curve logged beside Q
 POSITION_KEYS = ("recall_1vox", "recall_2vox_pooled", "ghost_rate", "axial_rms_vox", "lateral_rms_vox")
