@@ -107,7 +107,9 @@ def scores(vols, grid, tables, truths) -> dict[str, float]:
         tp = true_positions(parts, grid.size, grid.voxel)
         matches.append(match_sample(found, tp, RADII))
     pe = position_errors(matches, grid.voxel, grid.shape[0])
-    per_image_r1 = [float(m.true_hit[1.0].mean()) if m.true_hit[1.0].size else np.nan for m in matches]
+    per_image_r1 = [
+        float(m.true_hit[1.0].mean()) if m.true_hit[1.0].size else np.nan for m in matches
+    ]
     return {
         "q_g075": float(np.mean([r["q"] for r in rows])),
         "recall_eq10": float(np.nanmean([r["recall_eq10"] for r in rows])),
@@ -220,7 +222,9 @@ def plot(rows: list[dict], path: Path) -> None:
                 ax.plot(*zip(*pts, strict=True), "o-" if j == 0 else "s--", ms=3, color=colour,
                         alpha=1.0 if j == 0 else 0.6, label=f"{name} ({run})")  # fmt: skip
             if truth is not None:
-                ax.axhline(truth[key], color=colour, ls=":", lw=1, label=f"{name} of the truth volume")
+                ax.axhline(
+                    truth[key], color=colour, ls=":", lw=1, label=f"{name} of the truth volume"
+                )
         ax.set_xlabel("training samples seen")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)

@@ -36,7 +36,13 @@ from lftrain.synthetic import VALIDATION, FieldStream
 from lftrain.targets import TargetSettings, voxelize
 
 #: the position metrics of benchmarks.curve logged beside Q
-POSITION_KEYS = ("recall_1vox", "recall_2vox_pooled", "ghost_rate", "axial_rms_vox", "lateral_rms_vox")
+POSITION_KEYS = (
+    "recall_1vox",
+    "recall_2vox_pooled",
+    "ghost_rate",
+    "axial_rms_vox",
+    "lateral_rms_vox",
+)
 
 #: name -> (target, symmetries, width, enc, dec, nonzero_threshold, nonzero_weight)
 VARIANTS = {
