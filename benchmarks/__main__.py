@@ -5,7 +5,7 @@
 import importlib
 import sys
 
-NAMES = ("analytic", "render", "particle_model", "left_out", "decode", "train", "data", "mart")
+NAMES = ("analytic", "render", "particle_model", "left_out", "decode", "train", "data", "mart", "piv")
 
 for name in NAMES:
     try:
