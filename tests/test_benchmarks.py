@@ -23,7 +23,7 @@ def test_curve_scores_truth_and_checkpoint(tmp_path):
     # isolated Gaussians of sigma 0.75 voxel are localised far inside a voxel
     assert float(truth["axial_rms_vox"]) < 0.3 and float(truth["lateral_rms_vox"]) < 0.3
     assert 0.3 < float(model["q_g075"]) < 1.0
-    assert int(model["seen"]) == 120_000  # 12 epochs x 10,000 (models/small's card)
+    assert int(model["seen"]) == 300_000  # 30 epochs x 10,000 (models/small's card)
     by_c = list(csv.DictReader(open(out / "curve_by_c.csv")))
     assert {r["run"] for r in by_c} == {"truth", "shipped"}
     assert sum(int(r["fields"]) for r in by_c if r["run"] == "truth") == 10
