@@ -248,6 +248,12 @@ class ShardDataset(torch.utils.data.Dataset):
                 log.warning("skipping corrupt shard: %s", exc)
                 self.skipped_shards.append(str(f))
                 continue
+            if r.is_pairs:  # frames A and B of one pair would fall on both sides of the split
+                raise InputError(
+                    f, "flow", f"a shard of image pairs ({r.flow}, dt {r.dt_s} s): training "
+                    "takes single-frame renders (lfsim render without --flow); lftrain piv "
+                    "--input reads pairs"
+                )
             if config_toml is None:
                 config_toml, config_file = r.config_toml, f
             elif r.config_toml != config_toml:

@@ -306,3 +306,17 @@ def test_mixed_configs_and_duplicate_ids_are_refused(tmp_path, h5_data):
     wrong = SubimageGrid.from_camera(Camera.from_config(cfg))  # tiny's grid on small's shards
     with pytest.raises(InputError, match="calibration: the calibration is for a 201 x 201"):
         ShardDataset(h5_data, calibration=wrong)
+
+
+def test_pair_shards_are_refused_for_training(tmp_path):
+    """Frames A and B of one pair must not fall on both sides of the split: fit refuses pairs."""
+    from lfsim.cli import main as lfsim_main
+    from lftrain.dataset import ShardDataset
+    from lftrain.shards import InputError
+
+    out = tmp_path / "pairs"
+    rc = lfsim_main(["render", "--config", "tiny", "--renderer", "analytic", "--count", "1",
+                     "--flow", "uniform:u_mm_s=50", "--dt", "0.001", "--out", str(out), "--quiet"])  # fmt: skip
+    assert rc == 0
+    with pytest.raises(InputError, match="image pairs"):
+        ShardDataset(out, split="train")
