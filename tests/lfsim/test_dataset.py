@@ -15,7 +15,7 @@ from lfsim.analytic import render_image
 from lfsim.cli import main
 from lfsim.dataset import RunSettings, render_dataset
 from lfsim.particles import generate_particles
-from tests.helpers import CONFIGS, ROOT
+from tests.helpers import CONFIGS, ROOT, restore_sigint
 from tests.helpers import run_cli as _run_cli
 
 TINY = str(CONFIGS / "tiny.toml")
@@ -262,7 +262,9 @@ def test_sigterm_mid_run_leaves_only_whole_shards_and_resumes(tmp_path):
         str(out),
         "--quiet",
     ]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        preexec_fn=restore_sigint, args=cmd, cwd=ROOT, stderr=subprocess.PIPE, text=True
+    )
     deadline = time.time() + 120
     while time.time() < deadline and not list(out.glob("shard-*.h5")):
         time.sleep(0.05)
@@ -424,7 +426,10 @@ def test_run_toml_reads_back_with_the_settings_loader(tmp_path):
     assert render(out, "--renderer", "analytic", count=2, k=2) == 0
     cfg, run = load_run(out)
     assert run == RunSettings(
-        count=2, renderer="analytic", rays_per_particle=0, sampling="independent",
+        count=2,
+        renderer="analytic",
+        rays_per_particle=0,
+        sampling="independent",
         samples_per_shard=2,
     )
     assert cfg.name == "tiny"

@@ -26,7 +26,7 @@ from lfsim.errors import (
 )
 from lfsim.io import check_output, hdf5_bytes, output_file, write_bytes
 from lfsim.settings import ConfigError
-from tests.helpers import ROOT
+from tests.helpers import ROOT, restore_sigint
 
 
 def test_exit_codes():
@@ -145,7 +145,7 @@ SCRIPT = textwrap.dedent(
 
 @pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_signals_stop_a_command_at_once(sig, status):
-    proc = subprocess.Popen(
+    proc = subprocess.Popen(preexec_fn=restore_sigint, args=
         [sys.executable, "-c", SCRIPT], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         text=True,
     )  # fmt: skip

@@ -25,7 +25,7 @@ import pytest
 from lfsim import shards
 from lfsim.cli import main
 from lfsim.io import hold_lock
-from tests.helpers import CONFIGS, ROOT
+from tests.helpers import CONFIGS, ROOT, restore_sigint
 from tests.helpers import run_cli as _run_cli
 
 TINY = str(CONFIGS / "tiny.toml")
@@ -103,7 +103,12 @@ def _interrupt(out, sig, *, k, workers=1, group=False, when="first shard", progr
     if progress:
         cmd.remove("--quiet")
     proc = subprocess.Popen(
-        cmd, cwd=ROOT, stderr=subprocess.PIPE, text=True, start_new_session=group
+        preexec_fn=restore_sigint,
+        args=cmd,
+        cwd=ROOT,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=group,
     )
     err = _Stderr(proc)
     deadline = time.time() + 120
@@ -177,7 +182,9 @@ def test_a_worker_killed_from_outside_stops_the_render_instead_of_hanging(tmp_pa
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "lfsim",
            *render_args(out, *SIG_VARIANT, count=40, k=2, rays=SIG_RAYS), "--workers", "2"]  # fmt: skip
-    proc = subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        preexec_fn=restore_sigint, args=cmd, cwd=ROOT, stderr=subprocess.PIPE, text=True
+    )
     deadline = time.time() + 120
     while time.time() < deadline and not list(out.glob("shard-*.h5")):
         time.sleep(0.01)
@@ -216,7 +223,8 @@ def test_two_renders_started_together_never_mix(tmp_path):
     out = tmp_path / "run"
     procs = [
         subprocess.Popen(
-            [
+            preexec_fn=restore_sigint,
+            args=[
                 sys.executable,
                 "-m",
                 "lfsim",
