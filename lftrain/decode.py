@@ -178,7 +178,19 @@ class SubimageGrid:
 
     @classmethod
     def from_camera(cls, cam: Camera) -> SubimageGrid:
-        """The grid the optics predict (``docs/conventions.md``, "Grids and pixel centres")."""
+        """The grid the optics predict (``docs/conventions.md``, "Grids and pixel centres").
+        A rotated MLA has no axis-aligned grid: refused (``ConfigError``, exit 2) until the
+        decoder samples per-lens centres (issue 13)."""
+        if getattr(cam, "mla_rotation", 0.0):
+            from lfsim.settings import ConfigError
+
+            raise ConfigError(
+                "the camera config",
+                "mla.rotation_deg",
+                f"{math.degrees(cam.mla_rotation):g} deg: decoding, calibration and MART of a "
+                "rotated microlens array are not supported yet (the decoder samples an "
+                "axis-aligned sub-image grid; lfsim renders such cameras exactly)",
+            )
         centre = [float(cam.subimage_centre((n - 1) / 2, a)) for a, n in enumerate(cam.lenses)]
         return cls(
             pitch_px=(cam.subimage_pitch / cam.pixel,) * 2,
