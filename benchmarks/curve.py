@@ -123,6 +123,14 @@ def scores(vols, grid, tables, truths) -> dict[str, float]:
     }
 
 
+def write_csv(path: Path, rows: list[dict]) -> None:
+    """Rows of equal keys as a CSV file with a header (the keys of the first row)."""
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
 def per_concentration(label, name, vols, stream, items) -> list[dict]:
     """:func:`metrics` of the fields of each concentration apart."""
     out = []
@@ -187,14 +195,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(r), flush=True)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "curve.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    with open(out / "curve_by_c.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(by_c[0]))
-        w.writeheader()
-        w.writerows(by_c)
+    write_csv(out / "curve.csv", rows)
+    write_csv(out / "curve_by_c.csv", by_c)
     plot(rows, out / "curve.png")
     print(f"wrote {out / 'curve.csv'}, {out / 'curve_by_c.csv'} and {out / 'curve.png'}")
     return 0

@@ -16,7 +16,6 @@ point every minute of wall time.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import time
 from pathlib import Path
@@ -25,7 +24,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from benchmarks.curve import scores
+from benchmarks.curve import scores, write_csv
 from lfsim.config import load_config
 from lfsim.resources import config_path
 from lfsim.sysinfo import machine_name
@@ -129,10 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = [r for v in names for r in run_variant(v, cfg, a.minutes, a.val, a.seed)]
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "learning.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(out / "learning.csv", rows)
     from lfsim.plots import pyplot
 
     plt = pyplot()
