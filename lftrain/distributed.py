@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["Dist", "init_dist", "close_dist", "rank_batches"]
+__all__ = ["Dist", "init_dist", "close_dist", "rank_batches", "DeviceError", "torch_device"]
 
 
 @dataclass
@@ -61,3 +61,28 @@ def rank_batches(
     order = torch.randperm(n, generator=generator).tolist()
     order = order[: len(order) - len(order) % dist.world][dist.rank :: dist.world]
     return [order[i : i + batch] for i in range(0, len(order), batch)]
+
+
+class DeviceError(ValueError):
+    """A device option this machine cannot give (the message names the option)."""
+
+
+def torch_device(text: str | None, what: str = "--device", training: bool = False) -> torch.device:
+    """The torch device ``text`` names (None: cuda when available, else cpu), checked against
+    this machine; ``training``: also refuse device types lftrain does not train on."""
+    if text is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(text)
+    except (RuntimeError, ValueError, TypeError):
+        raise DeviceError(f"{what} {text}: not a torch device (cpu, cuda, cuda:1 ...)") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise DeviceError(f"{what} {text}: no CUDA device is available here")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise DeviceError(
+                f"{what} {text}: there are {torch.cuda.device_count()} CUDA devices here"
+            )
+    elif training and dev.type not in ("cpu", "mps"):
+        raise DeviceError(f"{what} {text}: lftrain trains on cpu or cuda (got {dev.type})")
+    return dev

@@ -48,7 +48,7 @@ import numpy as np
 import torch
 
 from lftrain.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from lftrain.distributed import close_dist, init_dist, rank_batches
+from lftrain.distributed import DeviceError, close_dist, init_dist, rank_batches, torch_device
 from lftrain.loss import hybrid_loss, quality
 from lftrain.model import LFDNN, model_size_mb, parameter_count
 from lftrain.plots import save_training_curve
@@ -76,22 +76,10 @@ def cosine_lr(cfg: FitConfig, epoch: int, epochs: int | None = None) -> float:
 
 
 def _device(device: str | None) -> torch.device:
-    if device is None:
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
-        dev = torch.device(device)
-    except (RuntimeError, ValueError, TypeError):
-        raise FitError(f"--device {device}: not a torch device (cpu, cuda, cuda:1 ...)") from None
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise FitError(f"--device {device}: no CUDA device is available here")
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise FitError(
-                f"--device {device}: there are {torch.cuda.device_count()} CUDA devices here"
-            )
-    elif dev.type not in ("cpu", "mps"):
-        raise FitError(f"--device {device}: lftrain trains on cpu or cuda (got {dev.type})")
-    return dev
+        return torch_device(device, training=True)
+    except DeviceError as exc:
+        raise FitError(str(exc)) from None
 
 
 def _changed_settings(path: Path, old, new) -> list[str]:
@@ -108,7 +96,9 @@ def _changed_settings(path: Path, old, new) -> list[str]:
         if getattr(old, k) != getattr(new, k):
             out.append(f"{k}: {getattr(old, k)} -> {getattr(new, k)}")
     if old.config != new.config:
-        out.append(f"camera: {old.config.name or '?'!r} -> {new.config.name or '?'!r} (camera_toml differs)")
+        out.append(
+            f"camera: {old.config.name or '?'!r} -> {new.config.name or '?'!r} (camera_toml differs)"
+        )
     return out
 
 
@@ -328,7 +318,9 @@ def fit(
         micro = cfg.micro_batch or cfg.batch_size
         loss_fn = loss_of(cfg)
         n_train = (
-            len(train_ds) if not cfg.max_train_samples else min(len(train_ds), cfg.max_train_samples)
+            len(train_ds)
+            if not cfg.max_train_samples
+            else min(len(train_ds), cfg.max_train_samples)
         )
         bar = None
         if progress and dist.main:

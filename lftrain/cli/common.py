@@ -6,7 +6,14 @@ from pathlib import Path
 
 from lfsim.errors import EXIT_BAD_INPUT, BadInput
 
-__all__ = ["EXIT_BAD_INPUT", "BadInput", "load_config", "config_from_text", "check_out", "parse_device"]
+__all__ = [
+    "EXIT_BAD_INPUT",
+    "BadInput",
+    "load_config",
+    "config_from_text",
+    "check_out",
+    "parse_device",
+]
 
 
 def load_config(path: str):
@@ -44,16 +51,9 @@ def check_out(path: str, *, what: str = "--out", inputs=(), outputs=()) -> Path:
 
 def parse_device(text: str | None, what: str = "--device"):
     """A torch device the machine has (None: cuda when available, else cpu), else BadInput."""
-    import torch
+    from lftrain.distributed import DeviceError, torch_device
 
-    if text is None:
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
-        dev = torch.device(text)
-    except (RuntimeError, ValueError, TypeError):
-        raise BadInput(f"{what} {text}: not a torch device (cpu, cuda, cuda:1 ...)") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise BadInput(f"{what} {text}: no CUDA device is available here")
-    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
-        raise BadInput(f"{what} {text}: there are {torch.cuda.device_count()} CUDA devices here")
-    return dev
+        return torch_device(text, what)
+    except DeviceError as exc:
+        raise BadInput(str(exc)) from None
