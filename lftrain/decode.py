@@ -8,7 +8,9 @@ views). Conventions (``docs/conventions.md``; the decoder's own in ``docs/decode
 
 * **Pixel-index coordinates** (px): pixel (row, col) has its centre at (x, y) = (col, row); a
   sensor position s (mm) along an axis of N pixels is at ``s / p_x + (N - 1) / 2`` px.
-* **Sub-image centres**: lens k (0-based, k = (n - 1)/2 on the axis) has its sub-image centre at
+* **Sub-image centres** (:class:`SubimageGrid`): lens (kx, ky) (0-based, (n - 1)/2 on the
+  axis) has its sub-image centre at ``centre_px + R(rotation_deg) @ (pitch_px * (k - (n - 1) /
+  2)) + residual_px[ky, kx]``; for an aligned MLA (no rotation, no residual) that is
   ``centre_px + pitch_px * (k - (n - 1) / 2)`` per axis. From the geometry (:meth:`SubimageGrid.
   from_camera`): ``c_k (s_i + s_mu) / s_i`` mm, pitch 18.2545 px and centre 1500 px on the paper
   camera; from a white image: :mod:`lftrain.calibrate`.
@@ -109,18 +111,39 @@ def _choice(value: str, allowed: tuple[str, ...], name: str) -> str:
     return value
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SubimageGrid:
-    """Where the sub-images lie on the sensor: an axis-aligned grid, per axis (x, y).
+    """Where the sub-images lie on the sensor: a rotated lattice plus an optional per-lens
+    residual (the shared centre model of the decoder and :mod:`lftrain.calibrate`).
+
+    Lens (kx, ky) (0-based, kx along x; n = ``lenses``) has its sub-image centre at
+
+        c(kx, ky) = centre_px + R(rotation_deg) @ (pitch_px[0] (kx - (nx - 1)/2),
+                                                   pitch_px[1] (ky - (ny - 1)/2))
+                    + residual_px[ky, kx]
+
+    in pixel-index coordinates (x, y) = (col, row) px, pixel (row, col) centred at (col, row);
+    ``R(t) = [[cos t, -sin t], [sin t, cos t]]`` acts on (x, y), turning +x towards +y: the
+    convention of ``[mla] rotation_deg`` and :func:`lfsim.grids.lens_centres_px`
+    (``docs/conventions.md``, "Misaligned MLA"). :meth:`lens_centres_px` evaluates it.
 
     Attributes:
-        pitch_px: sub-image pitch along x and y (px); p_m (s_i + s_mu) / s_i / p_x from the optics.
-        centre_px: pixel-index position (x, y) of the centre of the sub-image of the central lens
-            k = (n - 1)/2 (px; pixel (row, col) is centred at (col, row)).
-        lenses: lenses along x and y.
+        pitch_px: sub-image pitch along the lattice's two axes (px); p_m (s_i + s_mu) / s_i / p_x
+            from the optics.
+        centre_px: (x, y) position of the sub-image centre of the central lens
+            ((nx - 1)/2, (ny - 1)/2) of the lattice (px). An MLA offset is included: the offset
+            (mm) times (s_i + s_mu) / s_i / p_x.
+        lenses: lenses along x and y (nx, ny).
         pixels: sensor pixels (cols, rows).
         diameter_px: sub-image diameter (px); D s_mu / s_i / p_x from the optics.
         views_per_axis: n_p, views per axis (paper Eq. 8); ``floor(diameter_px)`` by default.
+        rotation_deg: the lattice's rotation against the sensor (degrees, +x towards +y).
+        residual_px: None, or (ny, nx, 2) float64 per-lens corrections (col, row) px, e.g. a
+            calibration's lens-distortion field; stored as a read-only copy.
+
+    The grid is frozen, compared by value and hashable (:func:`decoder_for` caches on it; the
+    residual enters by its bytes). :attr:`is_axis_aligned` grids (no rotation, no residual) are
+    separable per axis (:meth:`centres_px`) and decode on the separable fast path.
     """
 
     pitch_px: tuple[float, float]
@@ -129,17 +152,23 @@ class SubimageGrid:
     pixels: tuple[int, int]
     diameter_px: float
     views_per_axis: int = 0
+    rotation_deg: float = 0.0
+    residual_px: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
+        for name in ("pitch_px", "centre_px", "lenses", "pixels"):
+            try:
+                if len(getattr(self, name)) != 2:
+                    raise TypeError
+            except TypeError:
+                raise ValueError(f"{name} must have two values (x, y)") from None
         set_(self, "pitch_px", tuple(float(v) for v in self.pitch_px))
         set_(self, "centre_px", tuple(float(v) for v in self.centre_px))
         set_(self, "lenses", tuple(int(v) for v in self.lenses))
         set_(self, "pixels", tuple(int(v) for v in self.pixels))
         set_(self, "diameter_px", float(self.diameter_px))
-        for name in ("pitch_px", "centre_px", "lenses", "pixels"):
-            if len(getattr(self, name)) != 2:
-                raise ValueError(f"{name} must have two values (x, y)")
+        set_(self, "rotation_deg", float(self.rotation_deg) + 0.0)  # -0.0 -> 0.0
         if not all(math.isfinite(v) and v > 0 for v in self.pitch_px):
             raise ValueError(f"pitch_px must be finite and > 0 (got {self.pitch_px})")
         if not all(math.isfinite(v) for v in self.centre_px):
@@ -148,6 +177,31 @@ class SubimageGrid:
             raise ValueError(f"lenses and pixels must be >= 1 (got {self.lenses}, {self.pixels})")
         if not (math.isfinite(self.diameter_px) and self.diameter_px >= 1):
             raise ValueError(f"diameter_px must be finite and >= 1 (got {self.diameter_px})")
+        if not (math.isfinite(self.rotation_deg) and abs(self.rotation_deg) <= 45.0):
+            raise ValueError(
+                f"rotation_deg must be finite and within +-45 degrees (got {self.rotation_deg})"
+            )
+        if self.residual_px is not None:
+            nx, ny = self.lenses
+            try:
+                res = np.array(self.residual_px, dtype=np.float64)  # a copy, never a view
+            except (TypeError, ValueError) as e:
+                raise ValueError(
+                    f"residual_px must be an (ny, nx, 2) array of numbers: {e}"
+                ) from None
+            if res.shape != (ny, nx, 2):
+                raise ValueError(
+                    f"residual_px must have shape (ny, nx, 2) = ({ny}, {nx}, 2) for "
+                    f"{nx} x {ny} lenses (got {res.shape})"
+                )
+            if not np.isfinite(res).all():
+                bad = np.argwhere(~np.isfinite(res))[0]
+                raise ValueError(
+                    f"residual_px must be finite (lens kx={bad[1]}, ky={bad[0]} is "
+                    f"{res[tuple(bad)]})"
+                )
+            res.setflags(write=False)
+            set_(self, "residual_px", res)
         n_p = self.views_per_axis or int(math.floor(self.diameter_px + 1e-9))
         if not 1 <= n_p <= math.ceil(max(self.pitch_px)):
             raise ValueError(
@@ -155,43 +209,112 @@ class SubimageGrid:
             )
         set_(self, "views_per_axis", int(n_p))
 
+    # value semantics (the residual is an array): compared and hashed by value
+    def _key(self) -> tuple[Any, ...]:
+        res = None if self.residual_px is None else self.residual_px.tobytes()
+        return (
+            self.pitch_px,
+            self.centre_px,
+            self.lenses,
+            self.pixels,
+            self.diameter_px,
+            self.views_per_axis,
+            self.rotation_deg,
+            res,
+        )
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, SubimageGrid):
+            return NotImplemented
+        return self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
+
+    @property
+    def is_axis_aligned(self) -> bool:
+        """True when the grid is separable per axis: ``rotation_deg == 0`` and no residual."""
+        return self.rotation_deg == 0.0 and self.residual_px is None
+
+    def lens_centres_px(self) -> np.ndarray:
+        """Sub-image centre of every lens, (ny, nx, 2) float64, ``[ky, kx] = (col, row)`` px
+        (the class docstring's model; the layout of :func:`lfsim.grids.lens_centres_px`)."""
+        nx, ny = self.lenses
+        if self.is_axis_aligned:  # the per-axis formula, bit for bit
+            cx, cy = self.centres_px(0), self.centres_px(1)
+            out = np.empty((ny, nx, 2))
+            out[..., 0] = cx[None, :]
+            out[..., 1] = cy[:, None]
+            return out
+        qx = self.pitch_px[0] * (np.arange(nx) - (nx - 1) / 2)
+        qy = self.pitch_px[1] * (np.arange(ny) - (ny - 1) / 2)
+        t = math.radians(self.rotation_deg)
+        c, s = (1.0, 0.0) if t == 0.0 else (math.cos(t), math.sin(t))
+        out = np.empty((ny, nx, 2))
+        out[..., 0] = self.centre_px[0] + (c * qx[None, :] - s * qy[:, None])
+        out[..., 1] = self.centre_px[1] + (s * qx[None, :] + c * qy[:, None])
+        if self.residual_px is not None:
+            out += self.residual_px
+        return out
+
+    def rotation_matrix(self) -> np.ndarray:
+        """R(rotation_deg), (2, 2) float64, acting on (x, y) column vectors."""
+        t = math.radians(self.rotation_deg)
+        c, s = (1.0, 0.0) if t == 0.0 else (math.cos(t), math.sin(t))
+        return np.array([[c, -s], [s, c]])
+
     def off_sensor(self, crop: Crop | None = None) -> str | None:
         """Why the sub-image centres of the lenses of ``crop`` (default: every lens) are not
         all on the sensor (-0.5 ... pixels - 0.5 px per axis), or None when they are. A grid
         used to decode must pass (its views would read zeros); a nominal grid that only starts
         a calibration need not."""
+        if self.is_axis_aligned:
+            for axis in (0, 1):
+                c = self.centres_px(axis)
+                if crop is not None:
+                    start, count = crop[axis]
+                    c = c[start : start + count]
+                lo, hi = float(c[0]), float(c[-1])
+                n = self.pixels[axis]
+                if lo < -0.5 or hi > n - 0.5:
+                    return (
+                        f"the sub-image centres along {'xy'[axis]} run from {lo:.2f} to {hi:.2f} px, "
+                        f"off the sensor's {n} pixels (-0.5 ... {n - 0.5}): centre_px "
+                        f"{self.centre_px[axis]:g}, pitch_px {self.pitch_px[axis]:g} and "
+                        f"{self.lenses[axis]} lenses do not describe this sensor"
+                    )
+            return None
+        c = self.lens_centres_px()
+        if crop is not None:
+            (x0, nx), (y0, ny) = crop
+            c = c[y0 : y0 + ny, x0 : x0 + nx]
         for axis in (0, 1):
-            c = self.centres_px(axis)
-            if crop is not None:
-                start, count = crop[axis]
-                c = c[start : start + count]
-            lo, hi = float(c[0]), float(c[-1])
+            lo, hi = float(c[..., axis].min()), float(c[..., axis].max())
             n = self.pixels[axis]
             if lo < -0.5 or hi > n - 0.5:
                 return (
                     f"the sub-image centres along {'xy'[axis]} run from {lo:.2f} to {hi:.2f} px, "
                     f"off the sensor's {n} pixels (-0.5 ... {n - 0.5}): centre_px "
-                    f"{self.centre_px[axis]:g}, pitch_px {self.pitch_px[axis]:g} and "
-                    f"{self.lenses[axis]} lenses do not describe this sensor"
+                    f"{self.centre_px[axis]:g}, pitch_px {self.pitch_px[axis]:g}, rotation_deg "
+                    f"{self.rotation_deg:g} and {self.lenses[axis]} lenses do not describe this "
+                    "sensor"
                 )
         return None
 
     @classmethod
     def from_camera(cls, cam: Camera) -> SubimageGrid:
-        """The grid the optics predict (``docs/conventions.md``, "Grids and pixel centres").
-        A rotated MLA has no axis-aligned grid: refused (``ConfigError``, exit 2) until the
-        decoder samples per-lens centres (issue 13)."""
-        if getattr(cam, "mla_rotation", 0.0):
-            from lfsim.settings import ConfigError
-
-            raise ConfigError(
-                "the camera config",
-                "mla.rotation_deg",
-                f"{math.degrees(cam.mla_rotation):g} deg: decoding, calibration and MART of a "
-                "rotated microlens array are not supported yet (the decoder samples an "
-                "axis-aligned sub-image grid; lfsim renders such cameras exactly)",
-            )
-        centre = [float(cam.subimage_centre((n - 1) / 2, a)) for a, n in enumerate(cam.lenses)]
+        """The grid the optics predict (``docs/conventions.md``, "Grids and pixel centres",
+        "Misaligned MLA"): pitch p_m (s_i + s_mu) / s_i / p_x, ``rotation_deg`` the MLA's,
+        ``centre_px`` the central lens's sub-image centre (the MLA offset included), no
+        residual. ``lens_centres_px()`` equals :func:`lfsim.grids.lens_centres_px` of the
+        camera's config (to 1e-9 px, tested)."""
+        if cam.mla_rotation == 0.0:  # per axis, as before (aligned grids stay bit-identical)
+            centre = [float(cam.subimage_centre((n - 1) / 2, a)) for a, n in enumerate(cam.lenses)]
+            rotation_deg = 0.0
+        else:
+            nx, ny = cam.lenses
+            centre = [float(v) for v in cam.subimage_centre_xy((nx - 1) / 2, (ny - 1) / 2)]
+            rotation_deg = math.degrees(cam.mla_rotation)
         return cls(
             pitch_px=(cam.subimage_pitch / cam.pixel,) * 2,
             centre_px=tuple(
@@ -201,10 +324,20 @@ class SubimageGrid:
             pixels=cam.pixels,
             diameter_px=cam.subimage_diameter / cam.pixel,
             views_per_axis=cam.views_per_axis,
+            rotation_deg=rotation_deg,
         )
 
     def centres_px(self, axis: int) -> np.ndarray:
-        """Sub-image centres of every lens along ``axis`` (0 = x, 1 = y), (lenses[axis],) px."""
+        """Sub-image centres of every lens along ``axis`` (0 = x, 1 = y), (lenses[axis],) px.
+
+        Per axis: only for an :attr:`is_axis_aligned` grid (ValueError otherwise; use
+        :meth:`lens_centres_px`)."""
+        if not self.is_axis_aligned:
+            raise ValueError(
+                "SubimageGrid.centres_px: a grid with a rotation "
+                f"({self.rotation_deg:g} deg) or a per-lens residual has no per-axis centres; "
+                "use SubimageGrid.lens_centres_px()"
+            )
         n = self.lenses[axis]
         return self.centre_px[axis] + self.pitch_px[axis] * (np.arange(n) - (n - 1) / 2)
 
@@ -396,6 +529,11 @@ class Decoder:
             k = np.arange(start, start + count)
             lens.append(k[::-1] if self.orientation == "object" else k)
         self.lens_x, self.lens_y = lens
+        if not grid.is_axis_aligned:
+            raise ValueError(
+                "the decoder does not sample rotated grids yet (issue 13 item 3): "
+                f"rotation_deg {grid.rotation_deg:g}"
+            )
         self._ax = [
             _axis_taps(grid.centres_px(a)[lens[a]], offsets, grid.pixels[a], self.interpolation)
             for a in (0, 1)
@@ -449,7 +587,9 @@ class Decoder:
         block = raw[ay.lo : ay.hi + 1, ax.lo : ax.hi + 1].astype(np.float32, copy=False)
         if not np.isfinite(block).all():  # ~2.5 ms at paper scale: NaN views would pass silently
             n = int((~np.isfinite(block)).sum())
-            raise ValueError(f"the raw image has {n} NaN or infinite pixels where the decoder reads")
+            raise ValueError(
+                f"the raw image has {n} NaN or infinite pixels where the decoder reads"
+            )
         bilinear = self.interpolation == "bilinear"
         # columns first, (rows used, n_p * nx) view-major (jx, kx), in blocks of rows that stay
         # in cache (np.take with out= and mode="clip" writes in place; the indices are in range)

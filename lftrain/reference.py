@@ -40,7 +40,7 @@ def _axis_intervals(cam: Camera, axis: int, u0: float, z: float, lenses: np.ndar
     S = S[:, :, None]  # (J, K, 1)
     kk = lenses[None, :, None] + np.array([-1, 0, 1])[None, None, :]  # (1, K, 3)
     on_mla = (kk >= 0) & (kk < n)
-    c = (kk - (n - 1) / 2) * p
+    c = (kk - (n - 1) / 2) * p + cam.mla_offset[axis]  # lens centres, the MLA offset included
     # passes lens k': c - p/2 <= A a + m0 < c + p/2
     if A == 0.0:
         hit = (m0 >= c - p / 2) & (m0 < c + p / 2)
@@ -63,7 +63,8 @@ def exact_views(cam: Camera, particles: np.ndarray, decoder: Decoder) -> np.ndar
 
     Args:
         cam: the camera; the decoder's grid must be its geometry
-            (:meth:`SubimageGrid.from_camera`).
+            (:meth:`SubimageGrid.from_camera`). An MLA offset is handled exactly; a rotated MLA
+            is refused (ValueError): the closed form is per axis.
         particles: (P, 5) table with diameter 0 (ideal points): x_mm, y_mm, z_mm, 0, flux.
         decoder: defines the views, crop and orientation.
 
@@ -71,6 +72,12 @@ def exact_views(cam: Camera, particles: np.ndarray, decoder: Decoder) -> np.ndar
         (V, ny, nx) float64 in the raw image's units (flux per pixel area, as
         :func:`lfsim.analytic.render_image` gives before normalisation).
     """
+    if cam.mla_rotation != 0.0:
+        raise ValueError(
+            "exact_views: the closed form is per axis and a rotated MLA (mla.rotation_deg "
+            f"{math.degrees(cam.mla_rotation):g}) is not separable; it handles aligned and "
+            "shifted arrays only"
+        )
     if decoder.grid != SubimageGrid.from_camera(cam):
         raise ValueError("exact_views needs a decoder on the camera's own (geometric) grid")
     P = np.atleast_2d(np.asarray(particles, dtype=np.float64))

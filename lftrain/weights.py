@@ -68,11 +68,16 @@ def pixel_views(cam: Camera) -> np.ndarray:
     """Sub-aperture view of every pixel: (rows, cols) int64 ``(oy + H) * (2H + 1) + (ox + H)``,
     with (ox, oy) the pixel's offset from the nearest sub-image centre rounded to whole pixels
     and H = ceil(pitch_px / 2). Pixels of one view in different lenses look along parallel
-    lines of sight (``docs/decode.md``)."""
+    lines of sight (``docs/decode.md``). For a rotated MLA (``mla.rotation_deg``) the nearest
+    lens and the offset are taken along the lattice's rotated axes, as the decoder samples its
+    views (``R(-rotation) (pixel - centre)``); the grouping only orders MART's sweeps, the
+    weights themselves are the exact images of :func:`lfsim.analytic.contributions`."""
     from lftrain.decode import SubimageGrid
 
     grid = SubimageGrid.from_camera(cam)
     half = int(math.ceil(max(grid.pitch_px) / 2))
+    if not grid.is_axis_aligned:
+        return _pixel_views_rotated(grid, half)
     offs = []
     for axis in (0, 1):
         pos = np.arange(grid.pixels[axis], dtype=np.float64)
@@ -83,6 +88,25 @@ def pixel_views(cam: Camera) -> np.ndarray:
         offs.append(np.clip(np.rint(pos - centre).astype(np.int64), -half, half) + half)
     ox, oy = offs
     return oy[:, None] * (2 * half + 1) + ox[None, :]
+
+
+def _pixel_views_rotated(grid, half: int) -> np.ndarray:
+    """:func:`pixel_views` on a rotated lattice: per pixel, the lens whose lattice cell holds
+    it (``R(-t) (p - centre_px) / pitch + (n - 1)/2``, rounded and clipped) and the offset from
+    that lens's centre along the lattice axes (``R(-t) (p - c_k)``), rounded."""
+    cols, rows = grid.pixels
+    nx, ny = grid.lenses
+    c, s = grid.rotation_matrix()[:, 0]  # cos t, sin t
+    x = np.arange(cols, dtype=np.float64)[None, :] - grid.centre_px[0]
+    y = np.arange(rows, dtype=np.float64)[:, None] - grid.centre_px[1]
+    u, v = c * x + s * y, -s * x + c * y  # R(-t) (p - centre), (rows, cols)
+    kx = np.clip(np.rint(u / grid.pitch_px[0] + (nx - 1) / 2), 0, nx - 1)
+    ky = np.clip(np.rint(v / grid.pitch_px[1] + (ny - 1) / 2), 0, ny - 1)
+    ox = u - grid.pitch_px[0] * (kx - (nx - 1) / 2)
+    oy = v - grid.pitch_px[1] * (ky - (ny - 1) / 2)
+    ox = np.clip(np.rint(ox).astype(np.int64), -half, half) + half
+    oy = np.clip(np.rint(oy).astype(np.int64), -half, half) + half
+    return oy * (2 * half + 1) + ox
 
 
 @dataclass
@@ -242,8 +266,14 @@ def _checked(w: WeightMatrix, path: Path) -> WeightMatrix:
     """A loaded matrix whose arrays are consistent and whose weights are finite and >= 0 (MART
     would turn one NaN weight into an all-NaN volume), else ValueError naming the file."""
     n_rows = w.pixel.size
-    if w.indptr.size != n_rows + 1 or int(w.indptr[-1]) != w.data.size or w.indices.size != w.data.size:
-        raise ValueError(f"{path}: not a consistent weight matrix (row offsets, indices and values disagree)")
+    if (
+        w.indptr.size != n_rows + 1
+        or int(w.indptr[-1]) != w.data.size
+        or w.indices.size != w.data.size
+    ):
+        raise ValueError(
+            f"{path}: not a consistent weight matrix (row offsets, indices and values disagree)"
+        )
     if w.data.size and not (np.isfinite(w.data).all() and float(w.data.min()) >= 0):
         raise ValueError(f"{path}: data: the weights must be finite and >= 0 (a damaged file)")
     if w.indices.size and (int(w.indices.min()) < 0 or int(w.indices.max()) >= w.n_voxels):

@@ -432,17 +432,3 @@ def test_lftrain_never_imports_mitsuba_or_drjit():
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT, timeout=120)
-
-
-def test_a_rotated_mla_is_refused_by_the_decoder_not_decoded_wrongly():
-    """The decoder samples an axis-aligned grid: a rotated MLA (issue 13) is refused, naming
-    the field, instead of a traceback or views decoded from the wrong pixels."""
-    from lfsim.config import load_config
-    from lfsim.optics import Camera
-    from lfsim.resources import config_path
-    from lfsim.settings import ConfigError
-    from lftrain.decode import SubimageGrid
-
-    cam = Camera.from_config(load_config(config_path("configs/tiny-misaligned.toml")))
-    with pytest.raises(ConfigError, match="mla.rotation_deg"):
-        SubimageGrid.from_camera(cam)
