@@ -245,26 +245,37 @@ def correlate_windows(
 
     axes = (1, 2, 3)
     shape = a.shape[1:]
+    size = float(np.prod(shape))
     a = np.asarray(a, dtype=np.float32)
     b = np.asarray(b, dtype=np.float32)
-    a = a - a.mean(axis=axes, keepdims=True)
-    b = b - b.mean(axis=axes, keepdims=True)
+    part = np.empty(0, dtype=np.intp)
     if mask is not None:
         part = np.flatnonzero(~mask.reshape(len(mask), -1).all(axis=1))  # the windows it cuts
+    if part.size:
+        # the windows the mask cuts: zero-mean over the voxels both frames have, the others 0
+        # (in real space, on copies of those windows only)
+        a, b = a.copy(), b.copy()
         m = np.asarray(mask[part], dtype=np.float32)
         count = np.maximum(m.sum(axis=axes, keepdims=True), 1.0)
         for x in (a, b):
             x[part] -= (x[part] * m).sum(axis=axes, keepdims=True) / count
             x[part] *= m
-    ea = np.einsum("nijk,nijk->n", a, a, dtype=np.float64)
-    eb = np.einsum("nijk,nijk->n", b, b, dtype=np.float64)
-    size = float(np.prod(shape))
+    # sum a'^2 = sum a^2 - (sum a)^2 / N for a' = a - mean(a): no zero-mean copy of the windows
+    sa = a.sum(axis=axes, dtype=np.float64)
+    sb = b.sum(axis=axes, dtype=np.float64)
+    ea = np.maximum(np.einsum("nijk,nijk->n", a, a, dtype=np.float64) - sa * sa / size, 0.0)
+    eb = np.maximum(np.einsum("nijk,nijk->n", b, b, dtype=np.float64) - sb * sb / size, 0.0)
     energy = np.sqrt(ea * eb)
     ok = (energy > _TINY) & (ea > size * floor[0] ** 2) & (eb > size * floor[1] ** 2)
     fa = sfft.rfftn(a, axes=axes, workers=workers)
     fb = sfft.rfftn(b, axes=axes, workers=workers)
     del a, b
+    # the zero-mean windows' transforms are these with the DC term 0: the circular correlation
+    # of a' and b' is sum a b(x + s) - N mean(a) mean(b) at every s, exactly
+    fa[:, 0, 0, 0] = 0.0
+    fb[:, 0, 0, 0] = 0.0
     fb *= np.conj(fa)
+    del fa
     r = sfft.irfftn(fb, s=shape, axes=axes, workers=workers)
     r /= np.where(ok, energy, 1.0).astype(np.float32)[:, None, None, None]
     r[~ok] = 0.0
@@ -446,50 +457,67 @@ def dense_field(values: np.ndarray, grid: WindowGrid, points: tuple[np.ndarray, 
 
 
 def spline_coefficients(volume: np.ndarray, order: int) -> np.ndarray:
-    """The B-spline coefficients :func:`deform` interpolates (the volume itself for order 1),
-    computed once per volume and reused by every pass."""
+    """The B-spline coefficients :func:`deform` interpolates, computed once per volume and
+    reused by every pass: the volume padded with ``_SPLINE_PAD`` zeros on every side (no
+    particles outside), then, for orders above 1, prefiltered (``scipy.ndimage.spline_filter``)
+    with the mirror boundary far enough out in the zeros not to reach the volume. This is what
+    ``map_coordinates(prefilter=True, mode="grid-constant")`` does inside the volume, done once."""
     from scipy import ndimage
 
-    if order == 1:
-        return np.asarray(volume, dtype=np.float32)
-    # zeros around the volume (no particles outside), far enough that the mirror boundary of
-    # the filter does not reach it: what map_coordinates(prefilter=True, mode="grid-constant")
-    # does inside, done once here
     padded = np.pad(np.asarray(volume, dtype=np.float32), _SPLINE_PAD)
+    if order == 1:
+        return padded
     return ndimage.spline_filter(padded, order=order, mode="mirror", output=np.float32)
 
 
 def deform(
-    coefficients: np.ndarray, disp_zyx: np.ndarray, sign: float, order: int
+    coefficients: np.ndarray,
+    disp_zyx: np.ndarray,
+    sign: float,
+    order: int,
+    lo_zyx: tuple[int, int, int] = (0, 0, 0),
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The volume sampled at ``x + sign * disp(x)``: ((nz, ny, nx) float32, (nz, ny, nx) bool
-    where the sample point lies inside the volume, within half a voxel of the outer voxel
-    centres). ``coefficients`` from :func:`spline_coefficients`; ``disp_zyx`` (3, nz, ny, nx)
-    in array order and voxels; outside the volume is 0 (no particles). ``order`` 1 (trilinear)
-    or 3 (cubic B-spline). scipy.ndimage releases the GIL: the two frames deform in parallel
-    threads."""
+    """The volume sampled at ``x + sign * disp(x)`` over a box of voxels: ((rz, ry, rx) float32,
+    (rz, ry, rx) bool where the sample point lies inside the volume, within half a voxel of the
+    outer voxel centres).
+
+    ``coefficients`` from :func:`spline_coefficients` (the volume (nz, ny, nx) padded);
+    ``disp_zyx`` (3, rz, ry, rx) in array order and voxels, on the box of voxels that starts at
+    voxel ``lo_zyx`` (the whole volume by default: a pass deforms only the voxels its windows
+    cover). Outside the volume is 0 (no particles). ``order`` 1 (trilinear), 2 or 3 (cubic
+    B-spline). scipy.ndimage releases the GIL: the two frames deform in parallel threads.
+
+    The sampling uses ``mode="nearest"``: every spline tap of a point inside the volume lies in
+    the padded coefficients, where all modes agree, and ``"nearest"`` skips the per-tap bounds
+    test of ``"grid-constant"`` (40 % of the cubic call's time on a 141 x 141 x 71 volume).
+    Points outside get some value there, which does not matter: they are masked (``inside``)."""
     from scipy import ndimage
 
-    pad = 0 if order == 1 else _SPLINE_PAD
-    nz, ny, nx = (n - 2 * pad for n in coefficients.shape)
+    pad = _SPLINE_PAD
+    full = tuple(n - 2 * pad for n in coefficients.shape)
+    region = disp_zyx.shape[1:]
     coords = np.multiply(disp_zyx, sign, dtype=np.float64)
-    coords[0] += np.arange(nz)[:, None, None]
-    coords[1] += np.arange(ny)[None, :, None]
-    coords[2] += np.arange(nx)[None, None, :]
-    inside = np.ones((nz, ny, nx), dtype=bool)
-    for ax, n in enumerate((nz, ny, nx)):
+    for ax in range(3):
+        shape = [1, 1, 1]
+        shape[ax] = region[ax]
+        coords[ax] += (lo_zyx[ax] + np.arange(region[ax])).reshape(shape)
+    inside = np.ones(region, dtype=bool)
+    for ax, n in enumerate(full):
         # only voxels within the largest displacement of a face can sample outside
-        reach = min(n, int(math.ceil(float(np.max(np.abs(disp_zyx[ax]))))) + 1)
-        for part in (slice(0, reach), slice(n - reach, n)):
+        reach = int(math.ceil(float(np.max(np.abs(disp_zyx[ax]))))) + 1
+        first = max(0, reach - lo_zyx[ax])  # box voxels [0, first) lie within reach of face 0
+        last = min(region[ax], max(0, n - reach - lo_zyx[ax]))  # [last, r) within reach of n
+        for part in (slice(0, min(first, region[ax])), slice(last, region[ax])):
+            if part.stop <= part.start:
+                continue
             sl = [slice(None)] * 3
             sl[ax] = part
             c = coords[ax][tuple(sl)]
             inside[tuple(sl)] &= (c >= -0.5) & (c <= n - 0.5)
     coords += pad
     out = ndimage.map_coordinates(
-        coefficients, coords, order=order, mode="grid-constant", cval=0.0, output=np.float32,
-        prefilter=False,
-    )  # fmt: skip
+        coefficients, coords, order=order, mode="nearest", output=np.float32, prefilter=False
+    )
     return out, inside
 
 
@@ -506,6 +534,12 @@ class PassResult:
     ratio: np.ndarray
     seconds: float = 0.0
     stats: dict = field(default_factory=dict)
+
+
+def _shifted(grid: WindowGrid, lo_zyx) -> WindowGrid:
+    """``grid`` with its window starts counted from voxel ``lo_zyx`` (a box of the volume)."""
+    starts = tuple(st - int(o) for st, o in zip(grid.starts, lo_zyx, strict=True))
+    return WindowGrid(grid.win_zyx, grid.step_zyx, starts)  # type: ignore[arg-type]
 
 
 def _correlate_pass(a, b, valid, grid: WindowGrid, workers: int, floor, with_ratio: bool):
@@ -575,22 +609,27 @@ def correlate_volumes(
             ad, bd, valid = a, b, None
         else:
             known = np.where(np.isfinite(prev.disp_zyx), prev.disp_zyx, 0.0)
-            voxels = tuple(np.arange(n, dtype=np.float64) for n in a.shape)
+            # only the box the windows cover is deformed (the set is centred: up to a window's
+            # step of voxels at the faces belongs to no window)
+            lo = tuple(int(st[0]) for st in grid.starts)
+            hi = tuple(int(st[-1]) + w for st, w in zip(grid.starts, grid.win_zyx, strict=True))
+            voxels = tuple(np.arange(i, j, dtype=np.float64) for i, j in zip(lo, hi, strict=True))
             dense = dense_field(known, prev.grid, voxels)
             if coef is None:
                 coef = (spline_coefficients(a, order), spline_coefficients(b, order))
             if pool is not None:
-                fa = pool.submit(deform, coef[0], dense, -0.5, order)
-                bd, inb = deform(coef[1], dense, +0.5, order)
+                fa = pool.submit(deform, coef[0], dense, -0.5, order, lo)
+                bd, inb = deform(coef[1], dense, +0.5, order, lo)
                 ad, ina = fa.result()
             else:
-                ad, ina = deform(coef[0], dense, -0.5, order)
-                bd, inb = deform(coef[1], dense, +0.5, order)
+                ad, ina = deform(coef[0], dense, -0.5, order, lo)
+                bd, inb = deform(coef[1], dense, +0.5, order, lo)
             valid = ina & inb
             del dense
             pred = dense_field(known, prev.grid, tuple(grid.centres(ax) for ax in range(3)))
         last = p == len(schedule) - 1
-        resid, peak, ratio = _correlate_pass(ad, bd, valid, grid, workers, floor, last)
+        box = grid if prev is None else _shifted(grid, lo)
+        resid, peak, ratio = _correlate_pass(ad, bd, valid, box, workers, floor, last)
         disp = pred + resid
         flags = np.zeros(grid.shape, dtype=np.uint8)
         no_peak = ~np.all(np.isfinite(disp), axis=0)
