@@ -57,3 +57,117 @@ def parse_device(text: str | None, what: str = "--device"):
         return torch_device(text, what)
     except DeviceError as exc:
         raise BadInput(str(exc)) from None
+
+
+# --------------------------------------------------------------------------------------------
+# raw images as cameras write them, and series (lftrain.images, lftrain.series, docs/images.md)
+
+INPUT_HELP = (
+    "a raw image: TIFF or PNG (8/16-bit grey, as camera software writes them), an HDF5 file "
+    "with a 2-D dataset 'raw' at its root, or a shard (pick the sample with --sample); or a "
+    "series: a folder (its *.tif, *.tiff, *.png, *.h5, *.hdf5) or a quoted glob ('frames/*.tif'), "
+    "processed in natural order (frame2 before frame10)"
+)
+
+
+def add_image_options(p) -> None:
+    """--bit-depth, --dark, --white, --white-floor (the normalisation of docs/images.md)."""
+    from lftrain.images import DEFAULT_WHITE_FLOOR, LIT_PERCENTILE
+
+    g = p.add_argument_group(
+        "raw image normalisation (docs/images.md)",
+        "An integer TIFF/PNG is divided by its container's full scale (255, 65535) or by "
+        "2^N - 1 with --bit-depth N; float TIFF and HDF5 images are taken as stored. Then "
+        "out = max(raw - dark, 0) / w, w = max(white - dark, 0) / L (L: the white image's "
+        f"{LIT_PERCENTILE:g}th percentile); pixels with w < the floor are set to 0.",
+    )
+    g.add_argument(
+        "--bit-depth",
+        type=int,
+        metavar="N",
+        help="the camera's bits per pixel when fewer than the file's (12-bit data in 16-bit "
+        "TIFF/PNG: 12); a value above 2^N - 1 is refused",
+    )
+    g.add_argument(
+        "--dark",
+        metavar="FRAME",
+        help="a dark frame (lens cap on, same exposure and size; TIFF, PNG or HDF5 'raw') "
+        "subtracted from every image (and from --white)",
+    )
+    g.add_argument(
+        "--white",
+        metavar="WHITE",
+        help="a white image of the camera (a diffuser; TIFF, PNG or HDF5 'raw') that every "
+        "image is divided by, normalised to its lit level: flat-fields the vignetting",
+    )
+    g.add_argument(
+        "--white-floor",
+        type=float,
+        default=DEFAULT_WHITE_FLOOR,
+        metavar="F",
+        help=f"white pixels below F of the lit level count as unlit and give 0 (default "
+        f"{DEFAULT_WHITE_FLOOR:g})",
+    )
+
+
+def normalisation_from_args(args):
+    """The :class:`lftrain.images.Normalisation` of the options, the frames read and checked
+    (BadInput / InputError naming the option and the file)."""
+    from lftrain.images import Normalisation, load_frame
+
+    if args.bit_depth is not None and not 1 <= args.bit_depth <= 32:
+        raise BadInput(f"--bit-depth must lie in 1 ... 32 (got {args.bit_depth})")
+    if not 0 < args.white_floor < 1:
+        raise BadInput(f"--white-floor must lie in (0, 1) (got {args.white_floor:g})")
+    if args.white is None and args.white_floor != _default_floor():
+        raise BadInput("--white-floor applies with --white only")
+    dark = load_frame(args.dark, "--dark", args.bit_depth) if args.dark else None
+    white = load_frame(args.white, "--white", args.bit_depth) if args.white else None
+    try:
+        return Normalisation(
+            bit_depth=args.bit_depth,
+            dark=dark,
+            white=white,
+            white_floor=args.white_floor,
+            dark_source=str(args.dark or ""),
+            white_source=str(args.white or ""),
+        )
+    except ValueError as exc:
+        raise BadInput(f"--dark/--white: {exc}") from None
+
+
+def _default_floor() -> float:
+    from lftrain.images import DEFAULT_WHITE_FLOOR
+
+    return DEFAULT_WHITE_FLOOR
+
+
+def file_sha256(path) -> str:
+    """SHA-256 of a file's bytes ('' for None): an input a series' outputs record."""
+    import hashlib
+
+    if not path:
+        return ""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def side_path(value, out, suffix: str, what: str, series: bool):
+    """The path of a side output (--png, --vti) given as ``value`` (None: not asked; "": the
+    bare flag). One image: the path given, or ``out`` with ``suffix`` for the bare flag. A
+    series: only the bare flag (one side file per image, ``<stem><suffix>``): returns True."""
+    from pathlib import Path
+
+    if value is None:
+        return None
+    if series:
+        if value:
+            raise BadInput(
+                f"{what} {value}: with a series, give {what} without a file name (each image's "
+                f"goes beside its output as <name>{suffix})"
+            )
+        return True
+    return value or str(Path(out).with_suffix(suffix))

@@ -1,11 +1,22 @@
-"""``python -m lftrain reconstruct``: a particle volume from a raw image with a trained run (:mod:`lftrain.reconstruct`)."""
+"""``python -m lftrain reconstruct``: a particle volume from a raw image with a trained run (:mod:`lftrain.reconstruct`);
+a series of raw images (a folder, a glob) with the model loaded once (:mod:`lftrain.series`,
+docs/images.md)."""
 
 from __future__ import annotations
 
 import argparse
 import contextlib
 
-from lftrain.cli.common import BadInput, check_out, parse_device
+from lftrain.cli.common import (
+    INPUT_HELP,
+    BadInput,
+    add_image_options,
+    check_out,
+    file_sha256,
+    normalisation_from_args,
+    parse_device,
+    side_path,
+)
 
 
 def _run_camera(ck: dict, run: str):
@@ -27,22 +38,35 @@ def add_parser(sub) -> None:
         description="Decode a raw light-field image (a shard sample, an EXR shard, or any HDF5 file "
         "with a 2-D 'raw' dataset, e.g. a real camera image normalised to [0, 1]) with the run's "
         "camera, reconstruct it with the run's LF-DNN and write VOLUME.h5 (dataset 'volume' "
-        "[iz, iy, ix], origin_mm, spacing_mm) and, with --vti, a VTK image for ParaView.",
+        "[iz, iy, ix], origin_mm, spacing_mm) and, with --vti, a VTK image for ParaView. "
+        "TIFF/PNG camera images are read too (normalised as docs/images.md says; the "
+        "reconstructor then divides each image by its maximum, as the training images were). "
+        "A series (--input a folder or a glob) loads the model once and writes --out "
+        "DIR/<name>.h5 per image, or one --out ALL.h5 (a name ending in .h5) with volume[i] "
+        "of sources[i]; a rerun keeps the outputs of unchanged images and options.",
     )
     p.add_argument("--run", required=True, metavar="RUN", help="a run folder (or a checkpoint .pt)")
     p.add_argument("--checkpoint", default="best", choices=["best", "last"])
-    p.add_argument(
-        "--input",
-        required=True,
-        metavar="RAW",
-        help="a shard (with --sample ID) or an HDF5 file with a 2-D raw dataset",
-    )
-    p.add_argument("--sample", type=int, help="sample id in a shard")
+    p.add_argument("--input", required=True, metavar="RAW", help=INPUT_HELP)
+    p.add_argument("--sample", type=int, help="sample id in a shard (one image only)")
     p.add_argument(
         "--calibration", metavar="CAL.json", help="sub-image grid from lftrain calibrate"
     )
-    p.add_argument("--out", required=True, metavar="VOLUME.h5")
-    p.add_argument("--vti", metavar="VOLUME.vti", help="also write a VTK ImageData file")
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="VOLUME.h5",
+        help="output HDF5 file; for a series a folder (one <name>.h5 per image) or a file "
+        "ending in .h5 holding all",
+    )
+    p.add_argument(
+        "--vti",
+        nargs="?",
+        const="",
+        metavar="VOLUME.vti",
+        help="also write a VTK ImageData file (bare --vti: beside --out as .vti; a series: "
+        "<name>.vti per image)",
+    )
     p.add_argument("--device", help="cpu, cuda ... (default: cuda when available)")
     p.add_argument(
         "--amp",
@@ -50,62 +74,138 @@ def add_parser(sub) -> None:
         choices=["off", "bf16"],
         help="bf16 autocast (faster on recent CPUs; docs/model.md measures the Q it costs)",
     )
+    add_image_options(p)
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
+def _check_camera(ck, args, inp) -> None:
+    """An input that says its camera (a shard, lfsim's HDF5) must be the run's, unless a
+    calibration gives the grid."""
+    if inp.config_toml is None or args.calibration is not None:
+        return
+    from lfsim.optics import Camera
+    from lftrain.cli.common import config_from_text
+
+    theirs = config_from_text(inp.config_toml, f"{inp.description}: config_toml")
+    ours = ck["run"].config
+    if Camera.from_config(theirs) != _run_camera(ck, args.run):
+        raise BadInput(
+            f"{inp.description}: made with the camera {theirs.name or '?'!r}, the run "
+            f"{args.run} was trained on the camera {ours.name or '?'!r}: use a run of that camera"
+        )
+
+
+def _reconstruct(rec, inp):
     import numpy as np
 
+    try:
+        return rec(np.asarray(inp.raw, dtype=np.float32))
+    except ValueError as exc:
+        raise BadInput(f"{inp.description}: {exc}") from None
+
+
+def _write(out, vti, result, meta) -> None:
     from lfsim.io import output_file
+    from lftrain.reconstruct import write_volume
+
+    with contextlib.ExitStack() as stack:
+        if vti:  # written first, renamed into place after VOLUME.h5: both or none
+            from lftrain.vtk import vti_bytes
+
+            tmp = stack.enter_context(output_file(vti, what="--vti"))
+            tmp.write_bytes(vti_bytes(result.volume, result.origin_mm, result.spacing_mm))
+        write_volume(out, result, meta)
+
+
+def run(args: argparse.Namespace) -> int:
     from lfsim.units import mm_to_um
     from lftrain.calibrate import load_calibration
     from lftrain.checkpoint import load_run_checkpoint
-    from lftrain.reconstruct import reconstruct, write_volume
-    from lftrain.shards import read_raw
+    from lftrain.images import expand_inputs, load_raw
+    from lftrain.reconstruct import LFDNNReconstructor
 
-    inputs = (args.input, args.run, args.calibration)
-    check_out(args.out, inputs=inputs)
-    if args.vti:
-        check_out(args.vti, what="--vti", inputs=inputs, outputs=(args.out,))
+    series = expand_inputs(args.input)
+    inputs = (args.input, args.run, args.calibration, args.dark, args.white)
+    vti = side_path(args.vti, args.out, ".vti", "--vti", series is not None)
+    if series is None:
+        check_out(args.out, inputs=inputs)
+        if vti:
+            check_out(vti, what="--vti", inputs=inputs, outputs=(args.out,))
+    elif args.sample is not None:
+        raise BadInput(f"--sample applies to one shard, not to a series ({args.input})")
     device = parse_device(args.device)
+    norm = normalisation_from_args(args)
     ck = load_run_checkpoint(args.run, args.checkpoint)
-    inp = read_raw(args.input, args.sample)
-    if inp.config_toml is not None and args.calibration is None:
-        from lfsim.optics import Camera
-        from lftrain.cli.common import config_from_text
-
-        theirs = config_from_text(inp.config_toml, f"{inp.description}: config_toml")
-        ours = ck["run"].config
-        if Camera.from_config(theirs) != _run_camera(ck, args.run):
-            raise BadInput(
-                f"{inp.description}: made with the camera {theirs.name or '?'!r}, the run "
-                f"{args.run} was trained on the camera {ours.name or '?'!r}: use a run of that camera"
-            )
+    if series is not None:
+        return _run_series(args, series, ck, norm, device)
+    inp = load_raw(args.input, args.sample, norm)
+    _check_camera(ck, args, inp)
     cal = load_calibration(args.calibration) if args.calibration else None
     _run_camera(ck, args.run)  # a bad camera in the checkpoint is the checkpoint's fault
-    try:
-        rec = reconstruct(
-            ck, np.asarray(inp.raw, dtype=np.float32), cal, device=str(device), amp=args.amp
-        )
-    except ValueError as exc:
-        raise BadInput(f"{inp.description}: {exc}") from None
+    rec = _reconstruct(LFDNNReconstructor(ck, cal, device=str(device), amp=args.amp), inp)
     meta = {
         "input": inp.description,
         "run": str(args.run),
         "checkpoint_epoch": int(ck["epoch"]),
         "camera_toml": ck["run"].camera_toml,
     }
-    with contextlib.ExitStack() as stack:
-        if args.vti:  # written first, renamed into place after VOLUME.h5: both or none
-            from lftrain.vtk import vti_bytes
-
-            vti = stack.enter_context(output_file(args.vti, what="--vti"))
-            vti.write_bytes(vti_bytes(rec.volume, rec.origin_mm, rec.spacing_mm))
-        write_volume(args.out, rec, meta)
+    _write(args.out, vti, rec, meta)
     nz, ny, nx = rec.volume.shape
     print(
         f"lftrain reconstruct: {inp.description} -> volume {nx} x {ny} x {nz} voxels of "
         f"{mm_to_um(rec.spacing_mm[0]):g} um in {rec.seconds:.2f} s -> {args.out}"
-        + (f", {args.vti}" if args.vti else "")
+        + (f", {vti}" if vti else "")
     )
+    return 0
+
+
+def _checkpoint_path(args):
+    from pathlib import Path
+
+    run = Path(args.run)
+    return run / f"{args.checkpoint}.pt" if run.is_dir() else run
+
+
+def _run_series(args, sources, ck, norm, device) -> int:
+    from lfsim.grids import sensor_shape
+    from lftrain.calibrate import load_calibration
+    from lftrain.images import load_raw, probe_image
+    from lftrain.reconstruct import LFDNNReconstructor
+    from lftrain.series import SeriesJob, plan_series, run_series
+
+    plan = plan_series(sources, args.out, (args.run, args.calibration, args.dark, args.white))
+    _run_camera(ck, args.run)
+    cal = load_calibration(args.calibration) if args.calibration else None
+    want = sensor_shape(cal.pixels) if cal else sensor_shape(ck["run"].config.sensor.pixels)
+    for src in sources:  # every header before the first output: format, channels, size
+        shape = probe_image(src)
+        if shape is not None and shape != want:
+            raise BadInput(
+                f"{src}: the raw image is {shape[0]} x {shape[1]}, the run's camera "
+                f"{want[0]} x {want[1]}"
+            )
+    rec = LFDNNReconstructor(ck, cal, device=str(device), amp=args.amp)  # the model, once
+    options = {
+        "command": "lftrain reconstruct",
+        "checkpoint_sha256": file_sha256(_checkpoint_path(args)),
+        "checkpoint_epoch": int(ck["epoch"]),
+        "calibration_sha256": file_sha256(args.calibration),
+        "amp": args.amp,
+        "normalisation": norm.record(),
+    }
+    meta = {
+        "run": str(args.run),
+        "checkpoint_epoch": int(ck["epoch"]),
+        "camera_toml": ck["run"].camera_toml,
+    }
+
+    def work(src, data, attrs, out, sides) -> str:
+        inp = load_raw(src, None, norm, data)
+        _check_camera(ck, args, inp)
+        result = _reconstruct(rec, inp)
+        _write(out, sides.get(".vti"), result, {"input": inp.description, **meta, **attrs})
+        return f"{src.name}: {result.seconds:.2f} s"
+
+    sides = (".vti",) if args.vti is not None else ()
+    print(run_series(plan, SeriesJob("lftrain reconstruct", options, work, "volume", sides)))
     return 0
