@@ -16,8 +16,14 @@ views). Conventions (``docs/conventions.md``; the decoder's own in ``docs/decode
   camera; from a white image: :mod:`lftrain.calibrate`.
 * **Views**: ``n_p`` per axis (``floor(sub-image diameter / pixel)``, 18 on the paper camera).
   View ``v = jy * n_p + jx`` has the offset ``uv[v] = (jx - (n_p - 1) / 2, jy - (n_p - 1) / 2)`` px
-  (x then y) from the sub-image centre: -8.5 ... 8.5 px in steps of one pixel. ``views = "aperture"``
-  keeps the views whose sample point lies inside the sub-image disc (``|uv| <= diameter / 2``).
+  (x then y) from the sub-image centre: -8.5 ... 8.5 px in steps of one pixel, along the lattice's
+  axes: the sample point of view v in lens k is ``c(k) + R(rotation_deg) uv[v]``. ``views =
+  "aperture"`` keeps the views whose sample point lies inside the sub-image disc (``|uv| <=
+  diameter / 2``). With the views taken along the rotated axes, the decoded light field of a
+  rotated, shifted MLA is the aligned camera's light field of the world turned by -rotation
+  about the optical axis and shifted (the aperture is a disc): a model trained on the aligned
+  camera applies, and its volume is in the MLA's frame (``docs/conventions.md``, "Misaligned
+  MLA"; :func:`lftrain.reconstruct.volume_to_world`).
 * **Sign**: view offset (u, v) px sees the main-lens aperture point
   ``(a, b) = -(u, v) p_x s_i / s_mu`` mm (:func:`view_aperture_points`): the image is inverted
   twice, so a view at +x on the sensor looks through the -x side of the main lens. A point at
@@ -34,9 +40,11 @@ bilinear sample is exact for light fields linear in (u, v) between pixel centres
 centre positions (a calibration error of 0.01 px moves a value by at most 1 % of a pixel-to-pixel
 step) and costs two taps per axis. Its error on exact particle images is measured in
 ``docs/decode.md``. The taps and weights are computed once per (grid, crop, views, orientation,
-interpolation) and cached (:func:`decoder_for`); the gather is separable (columns, then rows), so
-a 3001^2 image decodes in ~30 ms on 2 CPU cores (numpy) and a batch decodes on any torch device
-(:meth:`Decoder.torch`).
+interpolation) and cached (:func:`decoder_for`). On an axis-aligned grid the gather is separable
+(columns, then rows), so a 3001^2 image decodes in ~30 ms on 2 CPU cores (numpy); a rotated grid
+(or one with a per-lens residual) takes a 2-D gather of 4 taps per sample (1 for nearest) with the
+same per-axis weights, ~3x slower (``python -m benchmarks.decode``). A batch decodes on any torch
+device (:meth:`Decoder.torch`).
 """
 
 from __future__ import annotations
@@ -473,6 +481,104 @@ def _axis_taps(
     )
 
 
+@dataclass(frozen=True)
+class _Taps2D:
+    """2-D taps of a non-separable grid (rotated, or with a per-lens residual): output sample s
+    (view-major over the selected views, then lens row, lens col) reads the flat footprint
+    pixels ``base[s] + offsets[t]`` with weight ``w[t, s]``, t = 0..3 for (row, col) +
+    (0, 0), (0, 1), (1, 0), (1, 1); nearest has the one tap t = 0."""
+
+    base: np.ndarray  # (S,) int32: flat index (row - rows[0]) * width + (col - cols[0])
+    w: np.ndarray  # (4, S) float32 (nearest: (1, S))
+    rows: tuple[int, int]  # first and last raw row of the footprint (inclusive)
+    cols: tuple[int, int]  # first and last raw col of the footprint (inclusive)
+
+    @property
+    def width(self) -> int:
+        return self.cols[1] - self.cols[0] + 1
+
+    @property
+    def offsets(self) -> tuple[int, ...]:
+        """Flat offsets of the taps from ``base``."""
+        w = self.width
+        return (0,) if self.w.shape[0] == 1 else (0, 1, w, w + 1)
+
+
+def _tap_pair(pos: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bilinear taps of 1-D positions ``pos`` (px) on ``n >= 2`` pixels: (i0, w0, w1) for the
+    pixels i0 and i0 + 1, both on the sensor. The weights are :func:`_axis_taps`'s (1 - f, f;
+    a tap off the sensor weighs 0); where one of the two taps is off the sensor the pair is
+    moved inwards by one pixel and the weight of the tap that stays moves with it."""
+    i0 = np.floor(pos).astype(np.int64)
+    f = pos - i0
+    w0 = np.where((i0 >= 0) & (i0 < n), 1.0 - f, 0.0)
+    w1 = np.where((i0 + 1 >= 0) & (i0 + 1 < n) & (f > 0), f, 0.0)
+    left = i0 == -1  # pixel i0 off, pixel 0 on: read (0, 1) with weights (w1, 0)
+    right = i0 == n - 1  # pixel n off: read (n - 2, n - 1) with weights (0, w0)
+    w0, w1 = (
+        np.where(left, w1, np.where(right, 0.0, w0)),
+        np.where(left, 0.0, np.where(right, w0, w1)),
+    )
+    i0 = np.where(left, 0, np.where(right, n - 2, i0))
+    off = (i0 < 0) | (i0 > n - 2)  # both pixels off the sensor: weight 0, any index
+    return np.where(off, 0, i0), np.where(off, 0.0, w0), np.where(off, 0.0, w1)
+
+
+def _taps_2d(
+    centres_px: np.ndarray, offsets_px: np.ndarray, pixels: tuple[int, int], interpolation: str
+) -> _Taps2D:
+    """Taps of the sample points ``centres_px[None] + offsets_px[:, None]`` (sample s = view
+    j, then lens: ``centres_px`` (K, 2), ``offsets_px`` (J, 2), (col, row) px) on a sensor of
+    ``pixels`` (cols, rows): bilinear (4 taps: per axis the weights of the separable path, so
+    an aligned grid decodes to the same values) or nearest (1 tap); taps off the sensor weigh 0.
+    Built a few views at a time (the paper camera's 6.4 M samples would otherwise need ~1 GB of
+    float64 temporaries)."""
+    cols, rows = pixels
+    nearest = interpolation == "nearest"
+    if not nearest and min(cols, rows) < 2:
+        raise ValueError("bilinear decoding of a non-aligned grid needs >= 2 pixels per axis")
+    K, J = centres_px.shape[0], offsets_px.shape[0]
+    ix = np.empty(J * K, dtype=np.int32)
+    iy = np.empty(J * K, dtype=np.int32)
+    w = np.empty((1 if nearest else 4, J * K), dtype=np.float32)
+    on = np.empty(J * K, dtype=bool)
+    step = max(1, _GATHER_CHUNK * 8 // K)  # views per pass
+    for j0 in range(0, J, step):
+        sl = slice(j0 * K, min(J, j0 + step) * K)
+        pts = (offsets_px[j0 : j0 + step, None, :] + centres_px[None, :, :]).reshape(-1, 2)
+        x, y = pts[:, 0], pts[:, 1]
+        if nearest:
+            cx, cy = np.floor(x + 0.5), np.floor(y + 0.5)
+            ok = (cx >= 0) & (cx < cols) & (cy >= 0) & (cy < rows)
+            w[0, sl] = ok
+            on[sl] = ok
+        else:
+            cx, wx0, wx1 = _tap_pair(x, cols)
+            cy, wy0, wy1 = _tap_pair(y, rows)
+            w[0, sl], w[1, sl], w[2, sl], w[3, sl] = wy0 * wx0, wy0 * wx1, wy1 * wx0, wy1 * wx1
+            on[sl] = ((wx0 > 0) | (wx1 > 0)) & ((wy0 > 0) | (wy1 > 0))
+        ix[sl] = np.clip(cx, -1, cols)  # weight-0 taps may lie anywhere: clipped below
+        iy[sl] = np.clip(cy, -1, rows)
+    span = 0 if nearest else 1  # the footprint holds each tap (and the pixel after it)
+    if on.any():
+        r_lo, r_hi = int(iy[on].min()), int(iy[on].max()) + span
+        c_lo, c_hi = int(ix[on].min()), int(ix[on].max()) + span
+    else:
+        r_lo, r_hi, c_lo, c_hi = 0, min(span, rows - 1), 0, min(span, cols - 1)
+    np.clip(ix, c_lo, c_hi - span, out=ix)  # taps of weight 0: any index inside the footprint
+    np.clip(iy, r_lo, r_hi - span, out=iy)
+    width = c_hi - c_lo + 1
+    iy -= r_lo
+    iy *= width
+    ix -= c_lo
+    iy += ix
+    return _Taps2D(base=iy, w=w, rows=(r_lo, r_hi), cols=(c_lo, c_hi))
+
+
+#: samples per chunk of the 2-D gather (4 taps x 8192 samples x 4 bytes = 128 kB: stays in L2)
+_GATHER_CHUNK = 8192
+
+
 class Decoder:
     """Decodes raw images of one sub-image grid into sub-aperture stacks (paper Eq. 7-8).
 
@@ -529,21 +635,32 @@ class Decoder:
             k = np.arange(start, start + count)
             lens.append(k[::-1] if self.orientation == "object" else k)
         self.lens_x, self.lens_y = lens
-        if not grid.is_axis_aligned:
-            raise ValueError(
-                "the decoder does not sample rotated grids yet (issue 13 item 3): "
-                f"rotation_deg {grid.rotation_deg:g}"
-            )
-        self._ax = [
-            _axis_taps(grid.centres_px(a)[lens[a]], offsets, grid.pixels[a], self.interpolation)
-            for a in (0, 1)
-        ]
+        self._ax: list[_Axis] | None = None
+        self._taps: _Taps2D | None = None
+        if grid.is_axis_aligned:  # separable: columns, then rows
+            self._ax = [
+                _axis_taps(grid.centres_px(a)[lens[a]], offsets, grid.pixels[a], self.interpolation)
+                for a in (0, 1)
+            ]
+        else:  # sample point = c(kx, ky) + R(rotation) (u, v): a 2-D gather of the chosen views
+            c = grid.lens_centres_px()[np.ix_(self.lens_y, self.lens_x)].reshape(-1, 2)
+            duv = self.uv @ grid.rotation_matrix().T  # (V, 2): R (u, v)
+            self._taps = _taps_2d(c, duv, grid.pixels, self.interpolation)
         self.shape = (len(sel), len(self.lens_y), len(self.lens_x))
         self._torch_cache: dict[Any, tuple[Any, ...]] = {}
 
     @property
+    def separable(self) -> bool:
+        """True on the separable fast path (an :attr:`SubimageGrid.is_axis_aligned` grid); a
+        rotated grid or one with a residual decodes by a 2-D gather (4 taps per sample)."""
+        return self._ax is not None
+
+    @property
     def footprint(self) -> tuple[slice, slice]:
         """(rows, cols) slices of the raw image the decoder reads: nothing outside matters."""
+        if self._ax is None:
+            t = self._taps
+            return slice(t.rows[0], t.rows[1] + 1), slice(t.cols[0], t.cols[1] + 1)
         ax, ay = self._ax
         return slice(ay.lo, ay.hi + 1), slice(ax.lo, ax.hi + 1)
 
@@ -581,15 +698,17 @@ class Decoder:
         if raw.ndim != 2:
             raise ValueError(f"raw must be a 2-D (rows, cols) image (got shape {raw.shape})")
         self._check_shape(raw.shape)
-        ax, ay = self._ax
-        n_p = self.grid.views_per_axis
-        ny, nx = len(self.lens_y), len(self.lens_x)
-        block = raw[ay.lo : ay.hi + 1, ax.lo : ax.hi + 1].astype(np.float32, copy=False)
+        block = raw[self.footprint].astype(np.float32, copy=False)
         if not np.isfinite(block).all():  # ~2.5 ms at paper scale: NaN views would pass silently
             n = int((~np.isfinite(block)).sum())
             raise ValueError(
                 f"the raw image has {n} NaN or infinite pixels where the decoder reads"
             )
+        if self._ax is None:
+            return self._gather(block)
+        ax, ay = self._ax
+        n_p = self.grid.views_per_axis
+        ny, nx = len(self.lens_y), len(self.lens_x)
         bilinear = self.interpolation == "bilinear"
         # columns first, (rows used, n_p * nx) view-major (jx, kx), in blocks of rows that stay
         # in cache (np.take with out= and mode="clip" writes in place; the indices are in range)
@@ -623,12 +742,42 @@ class Decoder:
         out = out.reshape(n_p * n_p, ny, nx)
         return out if self._select is None else out[self._select]
 
+    def _gather(self, block: np.ndarray) -> np.ndarray:
+        """The 2-D path: ``out[s] = sum_t w[t, s] block.flat[base[s] + offsets[t]]``, in chunks
+        that stay in cache (np.take of each tap into a buffer, then a multiply-add)."""
+        t = self._taps
+        flat = np.ascontiguousarray(block).reshape(-1)
+        n = t.base.size
+        out = np.empty(n, dtype=np.float32)
+        m = min(n, _GATHER_CHUNK)
+        tmp = np.empty(m, dtype=np.float32)
+        idx = np.empty(m, dtype=np.intp)
+        for a in range(0, n, _GATHER_CHUNK):
+            b = min(n, a + _GATHER_CHUNK)
+            dst, buf, ii = out[a:b], tmp[: b - a], idx[: b - a]
+            for k, off in enumerate(t.offsets):
+                np.add(t.base[a:b], off, out=ii, casting="unsafe")
+                if k == 0:
+                    np.take(flat, ii, out=dst, mode="clip")
+                    dst *= t.w[0, a:b]
+                else:
+                    np.take(flat, ii, out=buf, mode="clip")
+                    buf *= t.w[k, a:b]
+                    dst += buf
+        return out.reshape(self.shape)
+
     # -- torch ------------------------------------------------------------------------------
 
     def _torch_taps(self, device: Any, dtype: Any) -> tuple[Any, ...]:
         import torch
 
         key = (str(device), dtype)
+        if key not in self._torch_cache and self._ax is None:
+            tp = self._taps
+            base = torch.as_tensor(tp.base.astype(np.int64), device=device)
+            idx = torch.cat([base + off for off in tp.offsets])  # (T * S,)
+            w = torch.as_tensor(tp.w, device=device).to(dtype)  # (T, S)
+            self._torch_cache[key] = (idx, w)
         if key not in self._torch_cache:
             t = []
             for a in self._ax:
@@ -661,6 +810,12 @@ class Decoder:
         if raw.ndim < 2:
             raise ValueError(f"raw must be (..., rows, cols) (got shape {tuple(raw.shape)})")
         self._check_shape(tuple(raw.shape))
+        if self._ax is None:  # the 2-D gather: one index_select of every tap, weighted, summed
+            idx, w = self._torch_taps(raw.device, raw.dtype)
+            block = raw[(..., *self.footprint)]
+            lead = block.shape[:-2]
+            taps = block.reshape(*lead, -1).index_select(-1, idx).reshape(*lead, *w.shape)
+            return (taps * w).sum(dim=-2).reshape(*lead, *self.shape)
         xi0, xi1, xw0, xw1, yi0, yi1, yw0, yw1, sel = self._torch_taps(raw.device, raw.dtype)
         ax, ay = self._ax
         n_p = self.grid.views_per_axis
@@ -696,7 +851,8 @@ def decoder_for(
 #: the layout of a views file, stored in its ``layout`` attribute
 VIEWS_LAYOUT = (
     "views[v, row, col]; v = jy * n_p + jx; uv[v] = (jx, jy) - (n_p - 1) / 2 "
-    "px (x, y) from the sub-image centre; aperture_mm = -uv * p_x * s_i / s_mu; "
+    "px (x, y) from the sub-image centre, along the MLA lattice's axes (turned by "
+    "rotation_deg from the sensor's); aperture_mm = -uv * p_x * s_i / s_mu in the same axes; "
     "lens_x[col], lens_y[row] = MLA lens indices (docs/decode.md)"
 )
 
@@ -705,8 +861,9 @@ def save_views(
     path: str | os.PathLike[str], views: np.ndarray, decoder: Decoder, cam: Camera, **attrs: Any
 ) -> None:
     """Write a views file (HDF5, atomically): datasets ``views`` (float32, V x rows x cols),
-    ``uv`` (V x 2, px), ``aperture_mm`` (:func:`view_aperture_points`), ``lens_x``, ``lens_y``;
-    attributes: the decoder's grid (``pitch_px``, ``centre_px``, ``views_per_axis``), its
+    ``uv`` (V x 2, px), ``aperture_mm`` (:func:`view_aperture_points`), ``lens_x``, ``lens_y``
+    (and ``residual_px``, (ny, nx, 2) px, when the grid has one); attributes: the decoder's grid
+    (``pitch_px``, ``centre_px``, ``rotation_deg``, ``views_per_axis``), its
     settings (``views_selection``, ``orientation``, ``interpolation``), ``layout`` and ``attrs``
     (e.g. ``input``, ``config_toml``, ``grid``, ``calibration``). Built in memory, then
     written atomically (:func:`lfsim.io.write_bytes`): a full disk is an
@@ -724,11 +881,14 @@ def save_views(
         f.create_dataset("aperture_mm", data=view_aperture_points(cam, decoder.uv))
         f.create_dataset("lens_x", data=decoder.lens_x)
         f.create_dataset("lens_y", data=decoder.lens_y)
+        if g.residual_px is not None:
+            f.create_dataset("residual_px", data=g.residual_px)
         f.attrs.update(
             {
                 **attrs,
                 "pitch_px": list(g.pitch_px),
                 "centre_px": list(g.centre_px),
+                "rotation_deg": g.rotation_deg,
                 "views_per_axis": g.views_per_axis,
                 "views_selection": decoder.views,
                 "orientation": decoder.orientation,
@@ -813,6 +973,8 @@ def encode_views(views: np.ndarray, decoder: Decoder) -> np.ndarray:
     """
     if decoder.views != "all":
         raise ValueError("encode_views needs a decoder with views='all'")
+    if not decoder.grid.is_axis_aligned:
+        raise ValueError("encode_views needs an axis-aligned grid (no rotation, no residual)")
     views = np.asarray(views, dtype=np.float64)
     if views.shape != decoder.shape:
         raise ValueError(f"views must have shape {decoder.shape} (got {views.shape})")
