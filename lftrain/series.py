@@ -217,7 +217,10 @@ def run_series(plan: SeriesPlan, job: SeriesJob, *, progress: bool | None = None
             if why in ("source", "options"):
                 job.counts["redone"] += 1
                 what = "the image" if why == "source" else "the options"
-                bar.write(f"{job.prog}: {src}: redone ({what} changed since {was} was written)")
+                bar.write(
+                    f"{job.prog}: {src}: redone ({what} changed since {was} was written)",
+                    file=sys.stderr,
+                )
             else:
                 job.counts["done"] += 1
             if line and not bar.disable:

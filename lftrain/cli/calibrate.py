@@ -18,7 +18,11 @@ def add_parser(sub) -> None:
         "--calibration'. The config gives the lens count and the nominal grid to start from.",
     )
     p.add_argument(
-        "--input", required=True, metavar="WHITE.h5", help="HDF5 with a root 'raw' (or a shard)"
+        "--input",
+        required=True,
+        metavar="WHITE.h5",
+        help="HDF5 with a root 'raw' (or a shard), or an 8/16-bit grey TIFF/PNG as the camera "
+        "wrote it (docs/images.md)",
     )
     p.add_argument("--sample", type=int, metavar="ID", help="sample id, when the input is a shard")
     p.add_argument("--config", required=True, metavar="FILE", help="TOML config of the camera")
@@ -32,12 +36,12 @@ def run(args: argparse.Namespace) -> int:
     from lfsim.optics import Camera
     from lftrain.calibrate import calibrate_white
     from lftrain.decode import SubimageGrid
-    from lftrain.shards import read_raw
+    from lftrain.images import load_raw
 
     out = check_out(args.out, inputs=(args.input, args.config))
     cfg = load_config(args.config)
     cam = Camera.from_config(cfg)
-    inp = read_raw(args.input, args.sample)
+    inp = load_raw(args.input, args.sample)  # TIFF/PNG too
     nominal = SubimageGrid.from_camera(cam)
     cal = calibrate_white(inp.raw, nominal, source=inp.description)
     g = cal.grid
