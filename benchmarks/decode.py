@@ -4,7 +4,8 @@ Prints (medians after a warm-up, pinned seeds):
 
 1. decode time per 3001^2 image (paper camera, 324 views x 141 x 141): numpy path (all views,
    aperture views, nearest), torch path on the CPU (and on CUDA when present, synchronised),
-   and the one-off cost of building a decoder;
+   and the one-off cost of building a decoder; then (1b) a rotated MLA's 2-D gather beside the
+   aligned separable path, interleaved, on the paper and the small camera, with the load average;
 2. the interpolation's error: decoded exact raw images (``lfsim.analytic``, ideal points) against
    the exact sub-aperture values (``lftrain.reference``), bilinear and nearest, by depth;
 3. calibration from the paper camera's white image: centre, pitch and diameter errors;
@@ -21,6 +22,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import statistics
 import tempfile
 import time
@@ -30,6 +32,7 @@ import numpy as np
 
 from lfsim.analytic import render_image
 from lfsim.config import load_config
+from lfsim.grids import sensor_shape
 from lfsim.optics import Camera
 from lfsim.sysinfo import machine_name
 from lftrain.decode import SubimageGrid, decoder_for, volume_crop
@@ -88,6 +91,53 @@ def decode_speed(repeats: int) -> list[dict]:
         tb = tc.expand(16, -1, -1).contiguous()
         ms = 1e3 * _median_time(lambda: dec.torch(tb), repeats, torch.cuda.synchronize) / 16
         rows.append({"what": "torch CUDA, batch of 16, per image", "ms": ms})
+    return rows
+
+
+def misaligned_decode_speed(repeats: int) -> list[dict]:
+    """A rotated MLA's 2-D gather against the aligned separable path, interleaved in one
+    process (so the ratio holds under the machine's load): paper camera (3001^2, 324 views x
+    141 x 141) and small camera (601^2, 324 x 25 x 25), numpy and torch CPU, and the one-off
+    cost of building each decoder."""
+    import torch
+
+    rows = []
+    for name in ("paper", "small"):
+        cfg = load_config(ROOT / "configs" / f"{name}.toml")
+        grid = SubimageGrid.from_camera(Camera.from_config(cfg))
+        rotated = dataclasses.replace(grid, rotation_deg=0.5)
+        crop = volume_crop(cfg)
+        built = {}
+        for label, g in (("aligned", grid), ("rotated", rotated)):
+            t0 = time.perf_counter()
+            built[label] = decoder_for.__wrapped__(g, crop)  # not the cache: built here
+            built[label + "_build_ms"] = 1e3 * (time.perf_counter() - t0)
+        raw = np.random.default_rng(0).random(sensor_shape(grid.pixels), dtype=np.float32)
+        t = torch.from_numpy(raw)
+        for path, call in (
+            ("numpy", lambda d, raw=raw: d(raw)),
+            ("torch CPU", lambda d, t=t: d.torch(t)),
+        ):
+            times = {"aligned": [], "rotated": []}
+            for d in (built["aligned"], built["rotated"]):
+                call(d)  # warm-up
+            for _ in range(repeats):  # interleaved
+                for label in ("aligned", "rotated"):
+                    t0 = time.perf_counter()
+                    call(built[label])
+                    times[label].append(time.perf_counter() - t0)
+            a, r = (statistics.median(times[k]) for k in ("aligned", "rotated"))
+            rows.append(
+                {
+                    "camera": name,
+                    "path": path,
+                    "aligned_ms": 1e3 * a,
+                    "rotated_ms": 1e3 * r,
+                    "ratio": r / a,
+                    "aligned_build_ms": built["aligned_build_ms"],
+                    "rotated_build_ms": built["rotated_build_ms"],
+                }
+            )
     return rows
 
 
@@ -161,14 +211,13 @@ def calibration_error() -> dict:
     t_cal = time.perf_counter() - t0
     (x0, nx), (y0, ny) = volume_crop(cfg)
     g = cal.grid
-    err = [np.abs(g.centres_px(a) - truth.centres_px(a)) for a in (0, 1)]
+    # per lens, both axes (2-D centres: a calibration may give a rotated grid)
+    err = np.abs(g.lens_centres_px() - truth.lens_centres_px()).max(axis=-1)
     return {
         "white_image_s": t_white,
         "calibrate_s": t_cal,
-        "max_centre_error_px": float(max(e.max() for e in err)),
-        "max_centre_error_in_crop_px": float(
-            max(err[0][x0 : x0 + nx].max(), err[1][y0 : y0 + ny].max())
-        ),
+        "max_centre_error_px": float(err.max()),
+        "max_centre_error_in_crop_px": float(err[y0 : y0 + ny, x0 : x0 + nx].max()),
         "pitch_error_px": float(max(abs(g.pitch_px[a] - truth.pitch_px[a]) for a in (0, 1))),
         "diameter_error_px": float(g.diameter_px - truth.diameter_px),
         "per_lens_residual_rms_px": cal.residual_rms_px,
@@ -294,6 +343,21 @@ def main(argv=None) -> int:
     print(f"\n1. decode, paper camera (3001^2 -> views x 141 x 141), median of {args.repeats}")
     for r in report["decode"]:
         print(f"   {r['what']:<44} {r['ms']:8.1f} ms")
+    load0 = os.getloadavg()
+    report["decode_misaligned"] = misaligned_decode_speed(args.repeats)
+    load1 = os.getloadavg()
+    report["decode_misaligned_load"] = [load0, load1]
+    print(
+        f"\n1b. decode of a rotated MLA (0.5 deg: 2-D gather) beside the aligned grid (separable), "
+        f"interleaved, median of {args.repeats}; load average {load0[0]:.2f} -> {load1[0]:.2f} "
+        f"on {os.cpu_count()} CPUs"
+    )
+    for r in report["decode_misaligned"]:
+        print(
+            f"   {r['camera']:<6} {r['path']:<10} aligned {r['aligned_ms']:8.1f} ms   rotated "
+            f"{r['rotated_ms']:8.1f} ms   ratio {r['ratio']:4.2f}   (build {r['aligned_build_ms']:.1f} "
+            f"/ {r['rotated_build_ms']:.0f} ms)"
+        )
 
     report["interpolation"] = interpolation_error(60 if args.quick else 300)
     print("\n2. interpolation error vs exact sub-aperture values (small camera, ideal points)")
