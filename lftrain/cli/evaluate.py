@@ -27,28 +27,72 @@ def add_parser(sub) -> None:
         "report.md (with a Table 3 of costs), fig11.png, slices.png, quality_time.png and "
         "positions_depth.png.",
     )
-    p.add_argument("--run", required=True, metavar="RUN", help="a run folder from lftrain fit")
+    p.add_argument(
+        "--run",
+        metavar="RUN",
+        help="a run folder from lftrain fit (required), or with --flows the LF-DNN's run or model "
+        "folder (e.g. models/small)",
+    )
     p.add_argument(
         "--data",
-        required=True,
         metavar="DIR",
         help="shards of the run's camera: its own data (the test split is used) or any other "
         "(a run trained on the fly: every sample)",
     )
     p.add_argument("--out", required=True, metavar="REPORT", help="report folder")
+    f = p.add_argument_group(
+        "velocimetry (--flows)",
+        "With --flows instead of --data: image pairs of known flows (lfsim render --flow SPEC "
+        "--dt S) through every method (truth volumes, LF-DNN, MART, PR-MART) and the 3-D "
+        "correlator; the errors of u, v, w (bias, RMS, voxels) against the analytic flow at the "
+        "vector positions (the centred displacement over dt), flagged and outlier shares, the "
+        "paper's eps (Eq. 12, streamwise, as a mean), per concentration and noise level, and "
+        "the mean field over each input's pairs (the cylinder wake of Fig. 14-16). Writes "
+        "REPORT/report.json, report.md, pairs.csv, summary.csv, mean_fields.h5 and figures "
+        "(docs/piv.md). Applies there: --run, --out, --methods (default "
+        "truth,lf-dnn,mart,pr-mart), --noise (default none), --noise-c, --noise-samples (pairs "
+        "per noise level), --iterations, --weights, --device.",
+    )
+    f.add_argument(
+        "--flows",
+        action="append",
+        metavar="PAIRS",
+        help="a pair shard or folder of lfsim render --flow (repeat for several inputs: "
+        "flows, speeds, concentrations; one camera)",
+    )
+    f.add_argument(
+        "--pairs", type=int, metavar="N", help="at most N pairs of each input (default all)"
+    )
+    f.add_argument("--window", default="8,8,16", metavar="X,Y,Z",
+                   help="the final window in voxels (default 8,8,16: sized for the small camera's "
+                   "25 x 25 x 71 voxels, longer in depth against the elongation; 16 is the paper's)")  # fmt: skip
+    f.add_argument("--first-window", metavar="X,Y,Z",
+                   help="the first pass's window (default twice --window where it fits)")  # fmt: skip
+    f.add_argument("--overlap", type=float, default=0.5, help="window overlap (default 0.5)")
+    f.add_argument("--passes", type=int, default=3, help="correlator passes (default 3)")
+    f.add_argument("--torch-threads", type=int, default=1,
+                   help="torch CPU threads for the reconstructions (default 1: on a loaded "
+                   "2-core machine MART's many small products were 4-20x slower with 2)")  # fmt: skip
+    f.add_argument("--outlier-vox", type=float, default=1.0,
+                   help="a vector further than this from the truth is an outlier (default 1 voxel)")  # fmt: skip
     p.add_argument("--split", default="test", choices=["train", "val", "test"])
     p.add_argument("--per-c", type=int, default=2, help="samples per concentration (default 2)")
     p.add_argument(
         "--noise",
-        default=",".join(f"{mu:g}" for mu in PAPER_MU_LEVELS),
         metavar="MU,...",
-        help="noise levels mu (the paper's, default); '' for none",
+        help="noise levels mu (default the paper's, "
+        + ",".join(f"{mu:g}" for mu in PAPER_MU_LEVELS)
+        + "; with --flows none); '' for none",
     )
     p.add_argument("--noise-c", type=float, default=0.5, help="C of the noise study (default 0.5)")
     p.add_argument(
         "--noise-samples", type=int, default=2, help="samples per noise level (default 2)"
     )
-    p.add_argument("--methods", default="lfdnn,mart,pr-mart", help="any of lfdnn,mart,pr-mart")
+    p.add_argument(
+        "--methods",
+        help="any of lfdnn,mart,pr-mart (default all three); with --flows any of "
+        "truth,lf-dnn,mart,pr-mart (default all four)",
+    )
     p.add_argument(
         "--iterations", type=int, default=5, help="MART iterations (default 5, as the paper)"
     )
@@ -131,9 +175,19 @@ def _floats(text: str, flag: str) -> tuple[float, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from lfsim.noise import PAPER_MU_LEVELS
     from lftrain.cli.common import parse_device
-    from lftrain.evaluate import EvalSettings, evaluate
     from lftrain.mart import MartSettings
+
+    if args.flows:
+        return _run_flows(args)
+    if not args.run or not args.data:
+        raise BadInput("give --run RUN and --data DIR (or --flows PAIRS for the velocimetry)")
+    if args.methods is None:
+        args.methods = "lfdnn,mart,pr-mart"
+    if args.noise is None:
+        args.noise = ",".join(f"{mu:g}" for mu in PAPER_MU_LEVELS)
+    from lftrain.evaluate import EvalSettings, evaluate
 
     if Path(args.out).exists() and not Path(args.out).is_dir():
         raise BadInput(f"--out {args.out} is a file, not a folder")
@@ -172,4 +226,61 @@ def run(args: argparse.Namespace) -> int:
         if is_environment_error(exc):
             raise
         raise BadInput(str(exc)) from None
+    return 0
+
+
+#: FlowEvalSettings / PIVSettings fields -> the options that set them (for messages)
+_FLOW_FLAGS = {
+    "methods": "--methods", "noise_levels": "--noise", "noise_c": "--noise-c",
+    "noise_pairs": "--noise-samples", "max_pairs": "--pairs", "outlier_vox": "--outlier-vox",
+    "iterations": "--iterations", "window": "--window", "first_window": "--first-window",
+    "overlap": "--overlap", "passes": "--passes", "torch_threads": "--torch-threads",
+}  # fmt: skip
+
+
+def _run_flows(args: argparse.Namespace) -> int:
+    """``lftrain evaluate --flows PAIRS ...`` (:func:`lftrain.piv.evaluate.evaluate_flows`)."""
+    from lfsim.settings import ConfigError
+    from lftrain.cli.common import parse_device
+    from lftrain.cli.piv import _window
+    from lftrain.piv.core import PIVSettings
+    from lftrain.piv.evaluate import FlowEvalSettings, evaluate_flows
+
+    if args.data:
+        raise BadInput("--data and --flows: give particle shards or image pairs, not both")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise BadInput(f"--out {args.out} is a file, not a folder")
+    for what, given in [("--flows", f) for f in args.flows] + [("--run", args.run),
+                                                               ("--weights", args.weights)]:  # fmt: skip
+        if given and out.exists() and Path(given).exists() and out.samefile(given):
+            raise BadInput(f"--out {args.out} is the command's own input ({what}): write elsewhere")
+    device = str(parse_device(args.device))
+    methods = tuple(
+        {"lfdnn": "lf-dnn"}.get(m.strip(), m.strip())
+        for m in (args.methods or "truth,lf-dnn,mart,pr-mart").split(",")
+        if m.strip()
+    )
+    noise = _floats(args.noise or "", "--noise")
+    try:
+        piv = PIVSettings(
+            window=_window(args.window, "--window"),
+            first_window=_window(args.first_window, "--first-window"),
+            overlap=args.overlap,
+            passes=args.passes,
+        )
+        s = FlowEvalSettings(
+            methods=methods, piv=piv, noise_levels=noise, noise_c=args.noise_c,
+            noise_pairs=args.noise_samples if noise else 0, max_pairs=args.pairs,
+            outlier_vox=args.outlier_vox, iterations=args.iterations, run=args.run,
+            weights=args.weights, device=device, torch_threads=args.torch_threads,
+        )  # fmt: skip
+    except ConfigError as exc:  # name the option, not the settings field
+        raise BadInput(f"{_FLOW_FLAGS.get(exc.field, exc.field)}: {exc.message}") from None
+    if "lf-dnn" in methods and not args.run:
+        raise BadInput("--methods lf-dnn needs --run RUN (e.g. models/small)")
+    report = evaluate_flows(args.flows, out, s)
+    print(f"lftrain evaluate --flows: {sum(i['pairs'] for i in report['inputs'])} pairs of "
+          f"{len(report['inputs'])} input(s), {len(methods)} method(s), in "
+          f"{report['seconds']:.0f} s -> {out}/report.md")  # fmt: skip
     return 0

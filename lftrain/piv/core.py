@@ -534,6 +534,8 @@ class PassResult:
     ratio: np.ndarray
     seconds: float = 0.0
     stats: dict = field(default_factory=dict)
+    #: (3, gz, gy, gx) the pass's vectors before the outlier replacement (NaN: no correlation)
+    raw_disp_zyx: np.ndarray | None = None
 
 
 def _shifted(grid: WindowGrid, lo_zyx) -> WindowGrid:
@@ -634,6 +636,7 @@ def correlate_volumes(
         flags = np.zeros(grid.shape, dtype=np.uint8)
         no_peak = ~np.all(np.isfinite(disp), axis=0)
         flags[no_peak] |= FLAG_NO_PEAK
+        raw = disp.copy()
         if settings.outlier_detection:
             out = normalised_median_test(disp, settings.median_threshold, settings.median_eps_vox)
             flags[out] |= FLAG_OUTLIER
@@ -641,7 +644,10 @@ def correlate_volumes(
             disp = replace_outliers(disp, bad)
         left = ~np.all(np.isfinite(disp), axis=0)
         flags[left] |= FLAG_UNREPLACED
-        prev = PassResult(grid, tuple(win_xyz), disp, flags, peak, ratio, time.perf_counter() - t0)
+        prev = PassResult(
+            grid, tuple(win_xyz), disp, flags, peak, ratio, time.perf_counter() - t0,
+            raw_disp_zyx=raw,
+        )  # fmt: skip
         results.append(prev)
     if pool is not None:
         pool.shutdown()

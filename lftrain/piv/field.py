@@ -146,6 +146,8 @@ class VectorField:
     dt_s: float | None = None
     seconds: float = 0.0
     meta: dict = field(default_factory=dict)
+    #: (3, gz, gy, gx) (u, v, w) voxels of the last pass before the outlier replacement
+    raw_disp_vox: np.ndarray | None = None
 
     @property
     def velocity_mm_s(self) -> np.ndarray | None:
@@ -196,6 +198,7 @@ def piv(
         dt_s=dt_s,
         seconds=time.perf_counter() - t0,
         meta={"source_a": a.source, "source_b": b.source},
+        raw_disp_vox=None if last.raw_disp_zyx is None else last.raw_disp_zyx[::-1].copy(),
     )
 
 
