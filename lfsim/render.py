@@ -25,20 +25,27 @@ import numpy as np
 
 Renderer = Literal["mitsuba", "ptracer", "analytic"]
 Sampling = Literal["independent", "stratified", "lowdiscrepancy"]
+Kernel = Literal["fast", "reference"]
 RENDERERS: tuple[str, ...] = ("mitsuba", "ptracer", "analytic")
 SAMPLINGS: tuple[str, ...] = ("independent", "stratified", "lowdiscrepancy")
+KERNELS: tuple[str, ...] = ("fast", "reference")
 
 #: fixed-point scale of a ray's weight: intensity 1 -> 2^24 (float32's resolution)
 WEIGHT_ONE = 1 << 24
-#: rays per kernel launch (DESIGN.md §3: ~1e7 per launch runs fastest on 2 cores)
-BATCH_RAYS = 1 << 23
+#: rays per kernel launch: ~0.1-0.3 s of work on 2 cores, so Ctrl-C is seen within a second
+#: (the result never depends on it)
+BATCH_RAYS = 1 << 24
+#: SIMD lanes per particle in the fast kernel: 16 packets, each looping over n / 256 rays
+#: (2^14 rays: 64 iterations), so a launch has enough work items for every thread
+LANES_PER_PARTICLE = 256
 #: default rays per particle and aperture sampling, chosen from the measured speed/error curve
 #: (docs/psf.md): 2^14 low-discrepancy rays give 2.6 % relative L1 against the exact image at
 #: C = 0.5 on the paper camera in 0.94 s, below the mildest augmentation noise (mu = 0.002:
 #: 4.9 %); 2^16 independent rays took 7.3 s for 4.9 %
 DEFAULT_RAYS = 1 << 14
 DEFAULT_SAMPLING = "lowdiscrepancy"
-#: rays of one particle per block of the interleaved ray order (see render_mitsuba)
+#: rays of one particle per block of the interleaved ray order (see _reference_kernel), and the
+#: block the fast kernel's ray order permutes (see ld_ray_order)
 INTERLEAVE_BLOCK = 1 << 14
 # 2^32 / golden ratio: the Weyl increment of the per-ray counter
 _GOLDEN = 0x9E3779B9
@@ -73,6 +80,129 @@ def _seed_words(seed: int) -> tuple[int, int]:
     return seed & 0xFFFFFFFF, seed >> 32
 
 
+def sobol_2(index, scramble):
+    """Mitsuba's ``sobol_2`` (the second dimension of the (0, 2)-sequence of its ``ldsampler``) in
+    closed form, the same float32 bits for every 32-bit index and scramble (tested).
+
+    Mitsuba evaluates it as a symbolic loop over the index's bits (``v ^= v >> 1`` per bit).
+    The generator is the Pascal matrix mod 2: output bit j (from the top) is the XOR of the
+    index bits k with C(k, j) odd, i.e. (Lucas) with j a submask of k. That is a superset XOR
+    transform, five shift-and-mask steps, then a bit reversal."""
+    import mitsuba as mi
+
+    y = index
+    for shift, mask in ((1, 0x55555555), (2, 0x33333333), (4, 0x0F0F0F0F), (8, 0x00FF00FF)):
+        y = y ^ ((y >> shift) & mi.UInt32(mask))
+    y = y ^ (y >> 16)
+    return mi.Float(reverse_bits32(y) ^ scramble) / mi.Float(2.0**32)
+
+
+def reverse_bits32(x):
+    """The 32 bits of ``x`` (Dr.Jit or numpy uint32) in reverse order."""
+    x = (x << 16) | (x >> 16)
+    for shift, mask in ((8, 0x00FF00FF), (4, 0x0F0F0F0F), (2, 0x33333333), (1, 0x55555555)):
+        x = ((x & mask) << shift) | ((x >> shift) & mask)
+    return x
+
+
+def _spread16(v: np.ndarray) -> np.ndarray:
+    """The 16 low bits of ``v`` moved to the even bit positions (a Morton code's half)."""
+    v = v.astype(np.uint64) & 0xFFFF
+    for shift, mask in ((8, 0x00FF00FF), (4, 0x0F0F0F0F), (2, 0x33333333), (1, 0x55555555)):
+        v = (v | (v << shift)) & mask
+    return v
+
+
+def ld_ray_order(m: int) -> np.ndarray:
+    """The order in which the fast kernel traces rays 0 .. m-1 of a particle (low-discrepancy
+    sampling): sorted along the Morton (Z) curve of their unscrambled aperture samples.
+
+    Returns (m,) uint32, a permutation of 0 .. m-1. Why: both coordinates of the (0, 2)-sequence
+    are linear in the ray index over GF(2), and a particle's XOR scramble maps dyadic cells of
+    the unit square onto dyadic cells, so rays next to each other in this order lie in the same
+    small cell of the aperture *for every particle*: the 16 lanes of a SIMD packet hit ~2.5
+    distinct pixels instead of 16 (paper camera, 2^14 rays), and their atomic adds fall on the
+    same cache lines. For m = 2^k blocks of a longer sequence (ray s = B m + r) the same order
+    holds, the high index bits adding a constant XOR to both coordinates."""
+    s = np.arange(m, dtype=np.uint32)
+    y = s.copy()
+    for shift, mask in ((1, 0x55555555), (2, 0x33333333), (4, 0x0F0F0F0F), (8, 0x00FF00FF)):
+        y ^= (y >> np.uint32(shift)) & np.uint32(mask)
+    y ^= y >> np.uint32(16)
+    u0 = reverse_bits32(s) >> np.uint32(16)
+    u1 = reverse_bits32(y) >> np.uint32(16)
+    code = _spread16(u0) | (_spread16(u1) << np.uint64(1))
+    return np.argsort(code, kind="stable").astype(np.uint32)
+
+
+@dataclass(frozen=True)
+class _RaySpec:
+    """What a ray's computation depends on besides its particle and index (module constants of
+    one render)."""
+
+    n: int  # rays per particle
+    sampling: str
+    m: int  # stratified: the m x m grid (0 otherwise)
+    ld_grid: int  # low-discrepancy: g x g strata of the particle's square
+    ld_block: int  # low-discrepancy: rays per stratum block
+    cols: int  # sensor columns
+    crop: tuple[int, int, int, int] | None  # (row0, col0, rows, cols)
+    rotation: float  # MLA rotation (rad)
+
+
+def _ray_target(sensor, spec: _RaySpec, s, key, sc0, sc1, x, y, z, hs, sobol):
+    """Ray ``s`` of the particles (key, scrambles, position, half size): its flat pixel index in
+    the (cropped) accumulator and whether it lands there. One definition for both kernels, so
+    they trace the same rays (the same float32 operations in the same order)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    # four 32-bit random words per ray: a Weyl sequence over the ray index, offset by the
+    # particle's key, through the murmur3 finaliser (counter-based, batch independent)
+    base = key + s * mi.UInt32((4 * _GOLDEN) & 0xFFFFFFFF)
+    inv = 2.0**-24
+    if spec.sampling == "lowdiscrepancy":
+        # one scrambled (0, 2)-sequence per particle for the aperture, and its aligned
+        # blocks of n / g^2 indices (each a (0, m, 2)-net itself) tied to the g x g strata
+        # of the particle's square: a lens edge through the particle thins only the strata
+        # it crosses, and every other stratum keeps a whole net on either side
+        q = s // spec.ld_block
+        u0 = mi.radical_inverse_2(s, sc0)
+        u1 = sobol(s, sc1)
+    else:
+        u0 = mi.Float(fmix32(base) >> 8) * inv
+        u1 = mi.Float(fmix32(base + mi.UInt32(_GOLDEN)) >> 8) * inv
+    m = spec.m
+    if m > 0:
+        strat = s < m * m
+        cx = mi.Float(s % m)
+        cy = mi.Float(s // m)
+        u0 = dr.select(strat, (cx + u0) * (1.0 / m), u0)
+        u1 = dr.select(strat, (cy + u1) * (1.0 / m), u1)
+    a, b = sensor.aperture_point(mi.Point2f(u0, u1))
+    v0 = mi.Float(fmix32(base + mi.UInt32(2 * _GOLDEN & 0xFFFFFFFF)) >> 8) * inv
+    v1 = mi.Float(fmix32(base + mi.UInt32(3 * _GOLDEN & 0xFFFFFFFF)) >> 8) * inv
+    g = spec.ld_grid
+    if spec.sampling == "lowdiscrepancy" and g > 1:
+        v0 = (mi.Float(q % g) + v0) * (1.0 / g)
+        v1 = (mi.Float(q // g) + v1) * (1.0 / g)
+    if spec.rotation == 0.0:
+        p = mi.Point3f(x + (2.0 * v0 - 1.0) * hs, y + (2.0 * v1 - 1.0) * hs, z)
+    else:
+        # the particle's square turns with the lenses, as in lfsim.analytic (docs/analytic.md)
+        rot_c, rot_s = math.cos(spec.rotation), math.sin(spec.rotation)
+        du, dv = (2.0 * v0 - 1.0) * hs, (2.0 * v1 - 1.0) * hs
+        p = mi.Point3f(x + rot_c * du - rot_s * dv, y + rot_s * du + rot_c * dv, z)
+    uv, ok = sensor.transfer(p, a, b)
+    if spec.crop is None:
+        return mi.UInt32(uv.y) * spec.cols + mi.UInt32(uv.x), ok
+    row0, col0, rows_c, cols_c = spec.crop
+    r = mi.Int32(dr.floor(uv.y)) - row0
+    c = mi.Int32(dr.floor(uv.x)) - col0
+    ok &= (r >= 0) & (r < rows_c) & (c >= 0) & (c < cols_c)
+    return mi.UInt32(r * cols_c + c), ok
+
+
 def render_mitsuba(
     scene,
     table: np.ndarray,
@@ -81,6 +211,7 @@ def render_mitsuba(
     sampling: Sampling = DEFAULT_SAMPLING,
     batch_rays: int = BATCH_RAYS,
     crop: tuple[int, int, int, int] | None = None,
+    kernel: Kernel = "fast",
 ) -> RenderResult:
     """Forward-trace ``rays_per_particle`` rays from every particle through the scene's sensor.
 
@@ -97,6 +228,11 @@ def render_mitsuba(
         batch_rays: rays per kernel launch (changes speed, never the result).
         crop: (row0, col0, height, width): accumulate only this window of the sensor (a PSF
             study needs no 3001^2 buffer); light outside it counts as off the sensor.
+        kernel: ``fast`` (default: a symbolic loop over each particle's rays in an order that
+            keeps neighbouring SIMD lanes on neighbouring pixels, see :func:`ld_ray_order`) or
+            ``reference`` (the plain kernel it replaced: one lane per ray, the particle's data
+            gathered per ray, Mitsuba's own ``sobol_2``). Both trace the same rays and give
+            the same bytes (tested); ``reference`` is there to check ``fast`` against.
 
     Returns:
         :class:`RenderResult`; ``image`` in flux units.
@@ -110,15 +246,17 @@ def render_mitsuba(
         raise ValueError(f"rays_per_particle must be >= 1 (got {rays_per_particle})")
     if sampling not in SAMPLINGS:
         raise ValueError(f"sampling must be one of {SAMPLINGS} (got {sampling!r})")
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {KERNELS} (got {kernel!r})")
     t0 = time.perf_counter()
     table = np.asarray(table, dtype=np.float64).reshape(-1, 5)
     set_particles(scene, table)
     sensor = sensor_of(scene)
     cam = sensor.camera
     cols, rows = cam.pixels
-    row0, col0 = 0, 0
     if crop is not None:
-        row0, col0, rows_c, cols_c = (int(v) for v in crop)
+        crop = tuple(int(v) for v in crop)
+        rows_c, cols_c = crop[2], crop[3]
         if rows_c <= 0 or cols_c <= 0:
             raise ValueError(f"crop must have a positive size (got {crop})")
     else:
@@ -130,13 +268,107 @@ def render_mitsuba(
         raise ValueError(
             "too many rays x intensity for the uint64 accumulator: lower the ray count"
         )
-    image = dr.zeros(mi.UInt64, rows_c * cols_c)
-    emitter = scene.emitters()[0]
-    s_lo, s_hi = _seed_words(seed)
-    m = int(np.floor(np.sqrt(n))) if sampling == "stratified" else 0
     # particle strata of the low-discrepancy sampler: 8 x 8 once each keeps >= 64 rays
     ld_grid = 8 if n >= 4096 else (4 if n >= 256 else 1)
-    ld_block = max(1, n // (ld_grid * ld_grid))
+    spec = _RaySpec(
+        n=n,
+        sampling=sampling,
+        m=int(np.floor(np.sqrt(n))) if sampling == "stratified" else 0,
+        ld_grid=ld_grid,
+        ld_block=max(1, n // (ld_grid * ld_grid)),
+        cols=cols,
+        crop=crop,
+        rotation=cam.mla_rotation,
+    )
+    image = dr.zeros(mi.UInt64, rows_c * cols_c)
+    if P:
+        emitter = scene.emitters()[0]
+        s_lo, s_hi = _seed_words(seed)
+        # per-particle keys from the seed, once: (k0, k1) = TEA(TEA(pid, seed_lo) ^ seed_hi)
+        k0_all, k1_all = mi.sample_tea_32(dr.arange(mi.UInt32, P), mi.UInt32(s_lo))
+        k0_all, k1_all = mi.sample_tea_32(k0_all ^ mi.UInt32(s_hi), k1_all)
+        parts = (k0_all, k1_all, emitter, mi.UInt64(weights))
+        run = _fast_kernel if kernel == "fast" else _reference_kernel
+        run(sensor, spec, image, parts, P, batch_rays)
+    counts = np.asarray(image, dtype=np.uint64).reshape(rows_c, cols_c)
+    flux = counts.astype(np.float64)
+    flux /= float(WEIGHT_ONE) * n  # in place: the same quotient, one 72 MB buffer fewer
+    total = float(weights.sum()) / WEIGHT_ONE
+    return RenderResult(flux, total, float(flux.sum()), P * n, time.perf_counter() - t0)
+
+
+def _fast_kernel(sensor, spec: _RaySpec, image, parts, P: int, batch_rays: int) -> None:
+    """Scatter every ray into ``image``: each particle gets ``lanes`` SIMD lanes that loop
+    (``dr.while_loop``, one compiled loop) over its rays in the order of :func:`ld_ray_order`,
+    16 consecutive rays per packet per iteration. The particle's data is loaded once per lane,
+    not once per ray; the launch size and its first particle are opaque, so one kernel serves
+    every image of a run."""
+    import drjit as dr
+    import mitsuba as mi
+
+    k0_all, k1_all, emitter, w_all = parts
+    n = spec.n
+    # the order is a permutation of each aligned block of min(n, 2^14) rays
+    block = n if n < INTERLEAVE_BLOCK else INTERLEAVE_BLOCK
+    if spec.sampling == "lowdiscrepancy":
+        order = mi.UInt32(ld_ray_order(block))
+        n_pad = -(-n // block) * block
+    else:
+        order, n_pad = None, n
+    lanes = min(LANES_PER_PARTICLE, 16 * -(-n_pad // 16))
+    iters = -(-n_pad // lanes)
+    sc0_all = fmix32(k1_all)  # the per-particle scrambles, once (integers: exact)
+    sc1_all = fmix32(k1_all + mi.UInt32(_GOLDEN))
+    dr.eval(k0_all, sc0_all, sc1_all, w_all)
+    per_batch = max(1, batch_rays // (iters * lanes))
+    for p0 in range(0, P, per_batch):
+        count = min(P, p0 + per_batch) - p0
+        lane = dr.arange(mi.UInt32, count * lanes)
+        # opaque: a Python int would be baked into the kernel and recompile it every image
+        pid = lane // lanes + dr.opaque(mi.UInt32, p0)
+        within = lane % lanes
+        # packet-sized chunks: lane (chunk c, slot t) traces positions (c iters + i) 16 + t
+        first = (within // 16) * (iters * 16) + within % 16
+        args = [
+            dr.gather(mi.UInt32, k0_all, pid),
+            dr.gather(mi.UInt32, sc0_all, pid),
+            dr.gather(mi.UInt32, sc1_all, pid),
+            dr.gather(mi.Float, emitter.x, pid),
+            dr.gather(mi.Float, emitter.y, pid),
+            dr.gather(mi.Float, emitter.z, pid),
+            dr.gather(mi.Float, emitter.half_size, pid),
+        ]
+        w = dr.gather(mi.UInt64, w_all, pid)
+
+        def body(i, first=first, args=args, w=w):
+            pos = first + i * 16
+            live = pos < n_pad
+            if order is None:
+                s = pos
+            else:
+                b = pos // block
+                s = b * block + dr.gather(mi.UInt32, order, pos - b * block, live)
+            flat, ok = _ray_target(sensor, spec, s, *args, sobol=sobol_2)
+            # Direct: one atomic per lane; in this order they fall on a few cache lines per
+            # packet (Local, which adds up equal targets first, measured no faster)
+            dr.scatter_reduce(
+                dr.ReduceOp.Add, image, w, flat, ok & live & (s < n), mode=dr.ReduceMode.Direct
+            )
+            return (i + 1,)
+
+        dr.while_loop(state=(mi.UInt32(0),), cond=lambda i: i < iters, body=body)
+        dr.eval(image)
+
+
+def _reference_kernel(sensor, spec: _RaySpec, image, parts, P: int, batch_rays: int) -> None:
+    """The plain kernel (lfsim before issue 15): one lane per ray, ray s of a particle in order,
+    its data gathered per ray, Mitsuba's ``sobol_2``. Kept to test the fast one against."""
+    import drjit as dr
+    import mitsuba as mi
+
+    k0_all, k1_all, emitter, w_all = parts
+    n = spec.n
+    dr.eval(k0_all, k1_all)
     # Rays go out in blocks of B: consecutive blocks belong to different particles, so the two
     # (or more) threads, which take consecutive blocks, scatter into different parts of the
     # image. One particle's rays in a row made the threads fight over the same cache lines:
@@ -144,86 +376,31 @@ def render_mitsuba(
     block = min(n, INTERLEAVE_BLOCK)
     blocks_per_particle = -(-n // block)
     per_batch = max(1, batch_rays // (blocks_per_particle * block))
-    w_all = mi.UInt64(weights) if P else None
-    # per-particle keys from the seed, once: (k0, k1) = TEA(TEA(pid, seed_lo) ^ seed_hi)
-    k0_all, k1_all = mi.sample_tea_32(dr.arange(mi.UInt32, max(P, 1)), mi.UInt32(s_lo))
-    k0_all, k1_all = mi.sample_tea_32(k0_all ^ mi.UInt32(s_hi), k1_all)
-    dr.eval(k0_all, k1_all)
-    rot_c, rot_s = math.cos(cam.mla_rotation), math.sin(cam.mla_rotation)
     for p0 in range(0, P, per_batch):
-        p1 = min(P, p0 + per_batch)
-        np_ = p1 - p0
+        np_ = min(P, p0 + per_batch) - p0
         j = dr.arange(mi.UInt32, np_ * blocks_per_particle * block)
         blk = j // block
         local = blk % np_
         s = (blk // np_) * block + (j - blk * block)
         live = s < n  # the last block of a particle may be partly empty
-        # opaque: a Python int would be baked into the kernel and recompile it every batch
         pid = local + dr.opaque(mi.UInt32, p0)
-        # four 32-bit random words per ray: a Weyl sequence over the ray index, offset by the
-        # particle's key, through the murmur3 finaliser (counter-based, batch independent)
-        key = dr.gather(mi.UInt32, k0_all, pid)
-        base = key + s * mi.UInt32((4 * _GOLDEN) & 0xFFFFFFFF)
-        r0 = fmix32(base)
-        r1 = fmix32(base + mi.UInt32(_GOLDEN))
-        r2 = fmix32(base + mi.UInt32(2 * _GOLDEN & 0xFFFFFFFF))
-        r3 = fmix32(base + mi.UInt32(3 * _GOLDEN & 0xFFFFFFFF))
-        inv = 2.0**-24
-        u0 = mi.Float(r0 >> 8) * inv
-        u1 = mi.Float(r1 >> 8) * inv
-        if sampling == "lowdiscrepancy":
-            # one scrambled (0, 2)-sequence per particle for the aperture, and its aligned
-            # blocks of n / g^2 indices (each a (0, m, 2)-net itself) tied to the g x g strata
-            # of the particle's square: a lens edge through the particle thins only the strata
-            # it crosses, and every other stratum keeps a whole net on either side
-            q = s // ld_block
-            k1 = dr.gather(mi.UInt32, k1_all, pid)
-            u0 = mi.radical_inverse_2(s, fmix32(k1))
-            u1 = mi.sobol_2(s, fmix32(k1 + mi.UInt32(_GOLDEN)))
-        if m > 0:
-            strat = s < m * m
-            cx = mi.Float(s % m)
-            cy = mi.Float(s // m)
-            u0 = dr.select(strat, (cx + u0) * (1.0 / m), u0)
-            u1 = dr.select(strat, (cy + u1) * (1.0 / m), u1)
-        a, b = sensor.aperture_point(mi.Point2f(u0, u1))
-        v0 = mi.Float(r2 >> 8) * inv
-        v1 = mi.Float(r3 >> 8) * inv
-        if sampling == "lowdiscrepancy" and ld_grid > 1:
-            v0 = (mi.Float(q % ld_grid) + v0) * (1.0 / ld_grid)
-            v1 = (mi.Float(q // ld_grid) + v1) * (1.0 / ld_grid)
-        hs = dr.gather(mi.Float, emitter.half_size, pid)
-        if cam.mla_rotation == 0.0:
-            p = mi.Point3f(
-                dr.gather(mi.Float, emitter.x, pid) + (2.0 * v0 - 1.0) * hs,
-                dr.gather(mi.Float, emitter.y, pid) + (2.0 * v1 - 1.0) * hs,
-                dr.gather(mi.Float, emitter.z, pid),
-            )
-        else:
-            # the particle's square turns with the lenses, as in lfsim.analytic (docs/analytic.md)
-            du, dv = (2.0 * v0 - 1.0) * hs, (2.0 * v1 - 1.0) * hs
-            p = mi.Point3f(
-                dr.gather(mi.Float, emitter.x, pid) + rot_c * du - rot_s * dv,
-                dr.gather(mi.Float, emitter.y, pid) + rot_s * du + rot_c * dv,
-                dr.gather(mi.Float, emitter.z, pid),
-            )
-        uv, ok = sensor.transfer(p, a, b)
-        if crop is None:
-            flat = mi.UInt32(uv.y) * cols + mi.UInt32(uv.x)
-        else:
-            r = mi.Int32(dr.floor(uv.y)) - row0
-            c = mi.Int32(dr.floor(uv.x)) - col0
-            ok &= (r >= 0) & (r < rows_c) & (c >= 0) & (c < cols_c)
-            flat = mi.UInt32(r * cols_c + c)
+        k1 = dr.gather(mi.UInt32, k1_all, pid)
+        flat, ok = _ray_target(
+            sensor,
+            spec,
+            s,
+            dr.gather(mi.UInt32, k0_all, pid),
+            fmix32(k1),
+            fmix32(k1 + mi.UInt32(_GOLDEN)),
+            dr.gather(mi.Float, emitter.x, pid),
+            dr.gather(mi.Float, emitter.y, pid),
+            dr.gather(mi.Float, emitter.z, pid),
+            dr.gather(mi.Float, emitter.half_size, pid),
+            sobol=mi.sobol_2,
+        )
         w = dr.gather(mi.UInt64, w_all, pid)
-        # Direct: one atomic per lane, measured fastest here (Auto 95, Local 100, Expand 68,
-        # Direct 117 M rays/s on 2 cores, paper camera)
         dr.scatter_reduce(dr.ReduceOp.Add, image, w, flat, ok & live, mode=dr.ReduceMode.Direct)
         dr.eval(image)
-    counts = np.asarray(image, dtype=np.uint64).reshape(rows_c, cols_c)
-    flux = counts.astype(np.float64) / (float(WEIGHT_ONE) * n)
-    total = float(weights.sum()) / WEIGHT_ONE
-    return RenderResult(flux, total, float(flux.sum()), P * n, time.perf_counter() - t0)
 
 
 def render_ptracer(
