@@ -280,6 +280,8 @@ def to_unit(image: ImageFile, bit_depth: int | None = None) -> np.ndarray:
             image.path, "--bit-depth", f"the image holds {peak} (row {r}, col {c}), above the "
             f"{depth}-bit full scale {int(full)}: give the camera's real bit depth"
         )  # fmt: skip
+    if depth <= 24:  # q and 2^N - 1 are exact in float32, and so is the rounded quotient
+        return px.astype(np.float32) / np.float32(full)
     return (px.astype(np.float64) / full).astype(np.float32)
 
 
@@ -367,14 +369,14 @@ class Normalisation:
         return out
 
     def record(self) -> dict[str, Any]:
-        """What an output records of the normalisation (part of the options digest)."""
+        """What makes the normalisation what it is (part of a series' options digest): the bit
+        depth, the SHA-256 of the dark and white frames' pixels as read, the floor. Not their
+        paths: a frame moved elsewhere is the same frame."""
         return {
             "bit_depth": self.bit_depth,
             "dark_sha256": _array_digest(self.dark),
             "white_sha256": _array_digest(self.white),
             "white_floor": self.white_floor if self.white is not None else None,
-            "dark": self.dark_source,
-            "white": self.white_source,
         }
 
 

@@ -136,6 +136,15 @@ def normalisation_from_args(args):
         raise BadInput(f"--dark/--white: {exc}") from None
 
 
+def normalisation_attrs(norm) -> dict:
+    """The normalisation as attributes of an output (``normalisation_bit_depth``, ``_dark``,
+    ``_white``, their ``_sha256``, ``_white_floor``); none when nothing was asked."""
+    if norm.identity and norm.bit_depth is None:
+        return {}
+    rec = {**norm.record(), "dark": norm.dark_source, "white": norm.white_source}
+    return {f"normalisation_{k}": ("" if v is None else v) for k, v in rec.items()}
+
+
 def _default_floor() -> float:
     from lftrain.images import DEFAULT_WHITE_FLOOR
 

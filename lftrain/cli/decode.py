@@ -15,6 +15,7 @@ from lftrain.cli.common import (
     config_from_text,
     file_sha256,
     load_config,
+    normalisation_attrs,
     normalisation_from_args,
     side_path,
 )
@@ -157,20 +158,12 @@ def run(args: argparse.Namespace) -> int:
         return _run_series(args, series, norm, cfg, grid)
     inp = load_raw(args.input, args.sample, norm)
     views, dec, cam, cfg, grid = _decode(args, inp, cfg, grid)
-    _write(args, out, png, inp, views, dec, cam, cfg, grid, **_norm_attrs(norm))
+    _write(args, out, png, inp, views, dec, cam, cfg, grid, **normalisation_attrs(norm))
     print(
         f"lftrain decode: {inp.description} -> {views.shape[0]} views of {views.shape[1]} x "
         f"{views.shape[2]} lenses ({args.interpolation}, {args.orientation} orientation) -> {out}"
     )
     return 0
-
-
-def _norm_attrs(norm) -> dict:
-    """The normalisation as attributes of the views file (none when nothing was asked)."""
-    if norm.identity and norm.bit_depth is None:
-        return {}
-    rec = norm.record()
-    return {f"normalisation_{k}": ("" if v is None else v) for k, v in rec.items()}
 
 
 def _run_series(args, sources, norm, cfg, grid) -> int:
@@ -205,7 +198,7 @@ def _run_series(args, sources, norm, cfg, grid) -> int:
         inp = load_raw(src, None, norm, data)
         views, dec, cam, cfg_i, grid_i = _decode(args, inp, cfg, grid)
         _write(args, out, sides.get(".png"), inp, views, dec, cam, cfg_i, grid_i,
-               **_norm_attrs(norm), **attrs)  # fmt: skip
+               **normalisation_attrs(norm), **attrs)  # fmt: skip
         return f"{src.name}: {views.shape[0]} views"
 
     job = SeriesJob(

@@ -13,6 +13,7 @@ from lftrain.cli.common import (
     add_image_options,
     check_out,
     file_sha256,
+    normalisation_attrs,
     normalisation_from_args,
     parse_device,
     side_path,
@@ -148,6 +149,7 @@ def run(args: argparse.Namespace) -> int:
         "run": str(args.run),
         "checkpoint_epoch": int(ck["epoch"]),
         "camera_toml": ck["run"].camera_toml,
+        **normalisation_attrs(norm),
     }
     _write(args.out, vti, rec, meta)
     nz, ny, nx = rec.volume.shape
@@ -197,6 +199,7 @@ def _run_series(args, sources, ck, norm, device) -> int:
         "run": str(args.run),
         "checkpoint_epoch": int(ck["epoch"]),
         "camera_toml": ck["run"].camera_toml,
+        **normalisation_attrs(norm),
     }
 
     def work(src, data, attrs, out, sides) -> str:

@@ -332,3 +332,29 @@ def test_reconstruct_refuses_a_colour_image_too(tmp_path, capsys, tiny_model):
     rc = run_cli(main, ["reconstruct", "--run", str(tiny_model), "--input", str(rgb),
                         "--out", str(out), "--device", "cpu"])  # fmt: skip
     assert rc == 2 and "rgb.png" in capsys.readouterr().err and not out.exists()
+
+
+def test_calibrate_takes_a_16_bit_tiff_white_image(tmp_path):
+    """The white image as a camera would write it gives the calibration of the float image:
+    each pixel is off by at most half a count, 0.5 / 65535 = 7.6e-6 of the lit level, which
+    moves an intensity-weighted centre by at most 7.6e-6 x the sub-image radius (9.1 px) / the
+    mean lit share (0.78) = 9e-5 px; 1e-3 px leaves room for the fit's non-linearity."""
+    from lfsim.cli import main as lfsim_main
+    from lftrain.calibrate import load_calibration
+
+    white = tmp_path / "white.h5"
+    assert run_cli(lfsim_main, ["white", "--config", TINY, "--out", str(white)]) == 0
+    with h5py.File(white) as f:
+        w = f["raw"][()]
+    tifffile.imwrite(
+        tmp_path / "white.tif", np.round(w.astype(np.float64) * 65535).astype(np.uint16)
+    )
+    grids = []
+    for src in (white, tmp_path / "white.tif"):
+        cal = tmp_path / f"{src.suffix[1:]}.json"
+        argv = ["calibrate", "--input", str(src), "--config", TINY, "--out", str(cal)]
+        assert run_cli(main, argv) == 0, src
+        grids.append(load_calibration(cal))
+    a, b = grids
+    assert abs(a.pitch_px[0] - b.pitch_px[0]) < 1e-3 and abs(a.pitch_px[1] - b.pitch_px[1]) < 1e-3
+    assert max(abs(x - y) for x, y in zip(a.centre_px, b.centre_px, strict=True)) < 1e-3

@@ -1,0 +1,120 @@
+"""``python -m benchmarks.images``: what reading raw images as cameras write them costs, at paper
+scale (3001^2), beside lfsim's HDF5 and the decode itself (docs/images.md).
+
+One synthetic 16-bit image (a white image's sub-image pattern times sparse particle blobs, plus
+2 counts of read noise, so the compressors see camera-like data) is written as HDF5 float32
+(gzip, as ``lfsim white`` does), 16-bit TIFF (none, LZW, zlib) and 16-bit PNG. Each is read
+through :func:`lftrain.images.load_raw` (decoded and normalised to [0, 1]), interleaved in every
+repeat so that load changes hit all alike; medians and the ratio to the HDF5 read of the same
+repeat are printed. Also: the SHA-256 a series records per source, the dark + white correction
+(:class:`lftrain.images.Normalisation`), and one numpy decode of the image.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def _image(rows: int = 3001):
+    import numpy as np
+
+    from lfsim.config import load_config
+    from lfsim.resources import config_path
+    from lfsim.white import white_image
+
+    cfg = load_config(config_path("paper"))
+    from lfsim.optics import Camera
+
+    white, _ = white_image(Camera.from_config(cfg))
+    rng = np.random.default_rng(0)
+    blobs = np.zeros_like(white)
+    for r, c in rng.integers(0, rows, (20000, 2)):  # ~1 ppm worth of particle images
+        blobs[max(r - 2, 0) : r + 3, max(c - 2, 0) : c + 3] += rng.random()
+    img = np.clip(white * blobs / max(blobs.max(), 1e-9) * 8, 0, 1)
+    q = np.clip(np.round(img * 65535 + rng.normal(0, 2, img.shape)), 0, 65535).astype(np.uint16)
+    return cfg, white.astype(np.float32), q
+
+
+def main(argv: list[str] | None = None) -> int:
+    import hashlib
+
+    import h5py
+    import numpy as np
+    import tifffile
+    from PIL import Image
+
+    from lfsim.optics import Camera
+    from lfsim.sysinfo import machine_name
+    from lftrain.decode import SubimageGrid, decoder_for, volume_crop
+    from lftrain.images import Normalisation, load_raw
+
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--repeats", type=int, default=5, help="timed repeats (default 5)")
+    args = ap.parse_args(argv)
+    load0 = os.getloadavg()
+    cfg, white, q = _image()
+    tmp = Path(tempfile.mkdtemp(prefix="lftrain-images-bench-"))
+    files = {}
+    files["HDF5 float32 (gzip 4)"] = tmp / "raw.h5"
+    with h5py.File(files["HDF5 float32 (gzip 4)"], "w") as f:
+        f.create_dataset("raw", data=q / np.float32(65535), compression="gzip", compression_opts=4)
+    for name, kw in (
+        ("none", {}),
+        ("LZW", {"compression": "lzw"}),
+        ("zlib", {"compression": "zlib"}),
+    ):
+        files[f"TIFF 16-bit, {name}"] = tmp / f"raw-{name}.tif"
+        tifffile.imwrite(files[f"TIFF 16-bit, {name}"], q, **kw)
+    files["PNG 16-bit"] = tmp / "raw.png"
+    Image.fromarray(q).save(files["PNG 16-bit"])
+    dark = np.full(q.shape, 2 / 65535, np.float32)
+    norm = Normalisation(dark=dark, white=white, dark_source="dark", white_source="white")
+    grid = SubimageGrid.from_camera(Camera.from_config(cfg))
+    dec = decoder_for(grid, volume_crop(cfg))
+    raw0 = load_raw(files["TIFF 16-bit, none"]).raw
+    dec(raw0)  # warm-up: the taps are built once
+    times: dict[str, list[float]] = {k: [] for k in files}
+    extra: dict[str, list[float]] = {"sha256 of the LZW TIFF's bytes": [], "dark + white": [],
+                                     "decode (numpy)": []}  # fmt: skip
+    for _ in range(args.repeats + 1):  # the first round is a warm-up
+        for k, path in files.items():
+            t0 = time.perf_counter()
+            load_raw(path)
+            times[k].append(time.perf_counter() - t0)
+        data = files["TIFF 16-bit, LZW"].read_bytes()
+        t0 = time.perf_counter()
+        hashlib.sha256(data).hexdigest()
+        extra["sha256 of the LZW TIFF's bytes"].append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        norm.apply(raw0, "bench")
+        extra["dark + white"].append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        dec(raw0)
+        extra["decode (numpy)"].append(time.perf_counter() - t0)
+    load1 = os.getloadavg()
+    base = [t for t in times["HDF5 float32 (gzip 4)"][1:]]
+    print(f"lftrain raw-image reading, paper scale {q.shape[0]}^2, {machine_name()}")
+    print(f"median of {args.repeats} (interleaved, after one warm-up round); load average "
+          f"{load0[0]:.2f} -> {load1[0]:.2f} on {os.cpu_count()} CPUs")  # fmt: skip
+    print(f"   {'read + normalise':<34} {'MB':>6} {'ms':>8} {'vs HDF5 (same repeat)':>22}")
+    for k, path in files.items():
+        t = times[k][1:]
+        ratio = statistics.median(a / b for a, b in zip(t, base, strict=True))
+        print(f"   {k:<34} {path.stat().st_size / 1e6:6.1f} {1e3 * statistics.median(t):8.1f} "
+              f"{ratio:22.2f}")  # fmt: skip
+    for k, t in extra.items():
+        print(f"   {k:<34} {'':>6} {1e3 * statistics.median(t[1:]):8.1f}")
+    for p in files.values():
+        p.unlink()
+    tmp.rmdir()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
