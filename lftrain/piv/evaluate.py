@@ -681,12 +681,17 @@ def _mean_png(e, tv, keep, axis, centres_mm, pi, flow) -> bytes:
     fig, axes = plt.subplots(len(fields), len(ks), figsize=(2.3 * len(ks) + 1.4, 2.3 * len(fields)),
                              squeeze=False)  # fmt: skip
     X, Y = np.meshgrid(x, y)
+
+    def half(c: np.ndarray) -> float:  # half the vector spacing (one vector: a quarter mm)
+        return 0.5 * float(c[1] - c[0]) if len(c) > 1 else 0.25
+
+    ext = [x[0] - half(x), x[-1] + half(x), y[0] - half(y), y[-1] + half(y)]
     im = None
     for row, (name, v) in enumerate(fields.items()):
         for col, k in enumerate(ks):
             ax = axes[row][col]
             sc = np.where(keep[k], v[axis, k], np.nan)
-            im = ax.imshow(sc, origin="lower", extent=[x[0], x[-1], y[0], y[-1]], vmin=lo,
+            im = ax.imshow(sc, origin="lower", extent=ext, vmin=lo,
                            vmax=hi, cmap="viridis", interpolation="bilinear", aspect="equal")  # fmt: skip
             ax.quiver(X, Y, np.where(keep[k], v[0, k], np.nan), np.where(keep[k], v[1, k], np.nan),
                       color="white", pivot="mid", width=0.008)  # fmt: skip
