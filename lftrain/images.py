@@ -58,6 +58,7 @@ __all__ = [
     "is_glob",
     "natural_key",
     "expand_inputs",
+    "expand_input_args",
     "source_record",
     "options_digest",
 ]
@@ -123,11 +124,15 @@ def _check_png_header(path: Path, depth: int, colour: int) -> None:
         raise InputError(path, "<image>", f"a {depth}-bit PNG: 8 or 16 bits per pixel are read")
 
 
-def _tiff_pixels(path: Path, data: bytes, decode: bool) -> tuple[tuple[int, int], np.dtype, Any]:
+def _tiff_pixels(
+    path: Path, data: bytes | None, decode: bool
+) -> tuple[tuple[int, int], np.dtype, Any]:
+    """(shape, dtype, pixels or None) of a one-page grey TIFF; ``data``: its bytes, or None to
+    read only what the header needs from ``path``."""
     import tifffile
 
     try:
-        with tifffile.TiffFile(io.BytesIO(data)) as tf:
+        with tifffile.TiffFile(io.BytesIO(data) if data is not None else path) as tf:
             pages = len(tf.pages)
             page = tf.pages[0]
             shape = tuple(tf.series[0].shape) if tf.series else tuple(page.shape)
@@ -231,7 +236,7 @@ def probe_image(path: str | os.PathLike[str]) -> tuple[int, int] | None:
         _check_png_header(path, depth, colour)
         return rows, cols
     if fmt == "tiff":
-        shape, _, _ = _tiff_pixels(path, _read_file(path), decode=False)
+        shape, _, _ = _tiff_pixels(path, None, decode=False)
         return int(shape[0]), int(shape[1])
     return None
 
@@ -421,7 +426,14 @@ def load_raw(
             raise InputError(
                 path, "--bit-depth", "applies to TIFF and PNG images (HDF5 raw is taken as stored)"
             )
-        inp = read_raw(path, sample)
+        try:
+            inp = read_raw(path, sample)
+        except InputError as exc:
+            if exc.what == "<file>" and "neither" in str(exc):
+                raise InputError(
+                    path, "<file>", "neither an HDF5 file, an OpenEXR shard, a TIFF nor a PNG image"
+                ) from None
+            raise
     if norm.identity:
         return inp
     return dataclasses.replace(inp, raw=norm.apply(inp.raw, inp.description))
@@ -453,6 +465,27 @@ def natural_key(path: str | os.PathLike[str]) -> tuple:
     text = str(path)
     parts = re.split(r"(\d+)", text)
     return (tuple((0, int(p), "") if p.isdigit() else (1, 0, p.lower()) for p in parts), text)
+
+
+def expand_input_args(texts: list[str] | str, what: str = "--input") -> list[Path] | None:
+    """:func:`expand_inputs` of ``--input``'s values: one value as there; several (a glob the
+    shell expanded, or files named one by one) are a series of those files, naturally sorted,
+    each of which must exist."""
+    from lfsim.errors import BadInput
+
+    if isinstance(texts, str) or len(texts) == 1:
+        return expand_inputs(texts if isinstance(texts, str) else texts[0], what)
+    files = []
+    for t in texts:
+        p = Path(t)
+        if p.is_dir() or is_glob(t) and not p.exists():
+            raise BadInput(
+                f"{what} {t}: several --input values must be files (got a folder or glob)"
+            )
+        if not p.is_file():
+            raise BadInput(f"{what} {t}: no such file")
+        files.append(p)
+    return sorted(files, key=natural_key)
 
 
 def expand_inputs(text: str, what: str = "--input") -> list[Path] | None:

@@ -65,8 +65,8 @@ def parse_device(text: str | None, what: str = "--device"):
 INPUT_HELP = (
     "a raw image: TIFF or PNG (8/16-bit grey, as camera software writes them), an HDF5 file "
     "with a 2-D dataset 'raw' at its root, or a shard (pick the sample with --sample); or a "
-    "series: a folder (its *.tif, *.tiff, *.png, *.h5, *.hdf5) or a quoted glob ('frames/*.tif'), "
-    "processed in natural order (frame2 before frame10)"
+    "series: a folder (its *.tif, *.tiff, *.png, *.h5, *.hdf5), a quoted glob ('frames/*.tif') "
+    "or several files (the shell's glob), processed in natural order (frame2 before frame10)"
 )
 
 

@@ -37,13 +37,15 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--config",
         metavar="FILE",
-        help="TOML config (default: the one embedded in the input shard)",
+        help="TOML config (default: the one embedded in the input shard or HDF5; TIFF/PNG "
+        "images carry none: give it)",
     )
     p.add_argument(
         "--input",
         required=True,
+        nargs="+",
         metavar="RAW",
-        help=INPUT_HELP + " (an EXR shard too)",
+        help=INPUT_HELP + "; an EXR shard too",
     )
     p.add_argument("--sample", type=int, metavar="ID", help="sample id in a shard (one image only)")
     p.add_argument(
@@ -138,9 +140,10 @@ def _write(args, out, png, inp, views, dec, cam, cfg, grid, **extra) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from lftrain.calibrate import load_calibration
-    from lftrain.images import expand_inputs, load_raw
+    from lftrain.images import expand_input_args, load_raw
 
-    series = expand_inputs(args.input)
+    series = expand_input_args(args.input)
+    args.input = args.input[0] if len(args.input) == 1 else " ".join(args.input)
     inputs = (args.input, args.calibration, args.config, args.dark, args.white)
     png = side_path(args.png, args.out, ".png", "--png", series is not None)
     if series is None:

@@ -48,7 +48,7 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--run", required=True, metavar="RUN", help="a run folder (or a checkpoint .pt)")
     p.add_argument("--checkpoint", default="best", choices=["best", "last"])
-    p.add_argument("--input", required=True, metavar="RAW", help=INPUT_HELP)
+    p.add_argument("--input", required=True, nargs="+", metavar="RAW", help=INPUT_HELP)
     p.add_argument("--sample", type=int, help="sample id in a shard (one image only)")
     p.add_argument(
         "--calibration", metavar="CAL.json", help="sub-image grid from lftrain calibrate"
@@ -122,10 +122,11 @@ def run(args: argparse.Namespace) -> int:
     from lfsim.units import mm_to_um
     from lftrain.calibrate import load_calibration
     from lftrain.checkpoint import load_run_checkpoint
-    from lftrain.images import expand_inputs, load_raw
+    from lftrain.images import expand_input_args, load_raw
     from lftrain.reconstruct import LFDNNReconstructor
 
-    series = expand_inputs(args.input)
+    series = expand_input_args(args.input)
+    args.input = args.input[0] if len(args.input) == 1 else " ".join(args.input)
     inputs = (args.input, args.run, args.calibration, args.dark, args.white)
     vti = side_path(args.vti, args.out, ".vti", "--vti", series is not None)
     if series is None:

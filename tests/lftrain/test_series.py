@@ -224,3 +224,17 @@ def test_reconstruct_a_series_loads_the_model_once(tmp_path, tiny_model, monkeyp
         np.testing.assert_allclose(f.attrs["spacing_mm"], [0.1, 0.1, 0.1])
     assert cli(*base, "--input", tmp_path / "frames", "--out", tmp_path / "v2.h5", "--vti") == 2
     assert "--vti" in capsys.readouterr().err and not (tmp_path / "v2.h5").exists()
+
+
+def test_several_files_are_a_series_as_the_shell_expands_a_glob(tmp_path, capsys):
+    src = frames(tmp_path / "frames")
+    out = tmp_path / "views"
+    assert (
+        cli("decode", "--input", src["frame10"], src["frame2"], "--config", TINY, "--out", out) == 0
+    )
+    assert "2 images: 2 done now" in capsys.readouterr().out
+    assert sorted(p.name for p in out.glob("*.h5")) == ["frame10.h5", "frame2.h5"]
+    assert cli("decode", "--input", src["frame1"], tmp_path / "no.tif", "--config", TINY,
+               "--out", out) == 2  # fmt: skip
+    assert "no.tif: no such file" in capsys.readouterr().err
+    assert not (out / "frame1.h5").exists()
