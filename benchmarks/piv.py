@@ -18,7 +18,11 @@ Prints (pinned seeds; synthetic Gaussian particles integrated over voxels, lftra
    RSS), the load average before and after (this machine is shared: figures under load are not
    its speed).
 
-Run: ``.venv/bin/python -m benchmarks.piv [--quick] [--only shifts,locking,flows,speed]
+5. small: the small camera's grid (25 x 25 x 71 voxels): uniform shifts for windows 8^3,
+   8 x 8 x 16, 12 x 12 x 24 and 16^3, sigma 0.75 and 1 voxel, C = 0.1 ... 1 ppm (the window of
+   ``lftrain evaluate --flows``).
+
+Run: ``.venv/bin/python -m benchmarks.piv [--quick] [--only shifts,locking,flows,speed,small]
 [--repeats N] [--json FILE]``.
 """
 
@@ -231,6 +235,59 @@ def flows(quick: bool) -> list[dict]:
     return rows
 
 
+# ---- 5. the small camera's windows -----------------------------------------------------------
+
+#: the small camera: 25 x 25 x 71 voxels (x y z), 625 particles per ppm (configs/small.toml)
+SMALL_SHAPE = (71, 25, 25)
+SMALL_PARTICLES_PER_PPM = 625
+
+
+def small_windows(quick: bool) -> list[dict]:
+    """The correlator alone on the small camera's grid: uniform shifts (2 + f)(1, -1, 1)
+    voxels, f = -0.4 ... 0.4, for several windows, particle sizes and concentrations (C sets
+    the particles per window: 625 per ppm in the 44,375 voxels): which window
+    ``lftrain evaluate --flows`` should use there (docs/piv.md)."""
+    windows = [(8, 8, 8), (8, 8, 16), (12, 12, 24), (16, 16, 16)]
+    sigmas = (0.75,) if quick else (0.75, 1.0)
+    cs = (0.5,) if quick else (0.1, 0.3, 0.5, 1.0)
+    fracs = np.linspace(-0.4, 0.4, 3 if quick else 5)
+    volume = float(np.prod(SMALL_SHAPE))
+    direction = np.array([1.0, -1.0, 1.0])
+    rows = []
+    print("\n5. the small camera's grid, 25 x 25 x 71 voxels: uniform shifts (2 + f)(1, -1, 1),")
+    print(f"   f = {', '.join(f'{f:+.1f}' for f in fracs)}; 3 passes (first window twice the last"
+          " where it fits), 50 % overlap; RMS over all f (voxels)")  # fmt: skip
+    print(f"   {'window':>10} {'vectors':>7} {'sigma':>5} {'C':>4} {'per win':>7} | "
+          f"{'rms u':>6} {'rms v':>6} {'rms w':>6} | {'max|bias|':>9} | flagged")  # fmt: skip
+    for win in windows:
+        for sigma in sigmas:
+            for c in cs:
+                per_window = c * SMALL_PARTICLES_PER_PPM * float(np.prod(win)) / volume
+                errs, biases, flagged, n = [], [], 0, 0
+                for i, f in enumerate(fracs):
+                    shift = (2 + f) * direction
+                    pair = synthetic_pair(SMALL_SHAPE, uniform(shift), sigma_vox=sigma,
+                                          per_window=per_window, window_voxels=int(np.prod(win)),
+                                          seed=700 + i)  # fmt: skip
+                    res = correlate_volumes(pair.a, pair.b, PIVSettings(window=win))[-1]
+                    e = (_measured(res) - shift[:, None, None, None]).reshape(3, -1)
+                    errs.append(e)
+                    biases.append(np.nanmean(e, axis=1))
+                    flagged += int(np.count_nonzero(res.flags))
+                    n += res.flags.size
+                e = np.concatenate(errs, axis=1)
+                rms = np.sqrt(np.nanmean(e**2, axis=1))
+                mb = float(np.max(np.abs(biases)))
+                vec = res.flags.size
+                rows.append({"window_xyz": list(win), "sigma_vox": sigma, "c_ppm": c,
+                             "per_window": per_window, "vectors": vec, "rms": rms.tolist(),
+                             "max_abs_bias": mb, "flagged": flagged, "of": n})  # fmt: skip
+                print(f"   {','.join(map(str, win)):>10} {vec:>7} {sigma:5.2f} {c:4.1f} "
+                      f"{per_window:7.1f} | {rms[0]:6.3f} {rms[1]:6.3f} {rms[2]:6.3f} | "
+                      f"{mb:9.3f} | {flagged}/{n}")  # fmt: skip
+    return rows
+
+
 # ---- 4. speed --------------------------------------------------------------------------------
 
 
@@ -304,7 +361,7 @@ def speed(repeats: int) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.piv", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="fewer and smaller cases")
-    p.add_argument("--only", default="shifts,locking,flows,speed")
+    p.add_argument("--only", default="shifts,locking,flows,speed,small")
     p.add_argument("--repeats", type=int, default=5, help="timed runs of the speed benchmark")
     p.add_argument("--json", metavar="FILE", help="also the figures as JSON")
     args = p.parse_args(argv)
@@ -320,6 +377,8 @@ def main(argv=None) -> int:
         out["flows"] = flows(args.quick)
     if "speed" in only:
         out["speed"] = speed(args.repeats)
+    if "small" in only:
+        out["small_windows"] = small_windows(args.quick)
     if args.json:
         from lfsim.io import write_bytes
 
