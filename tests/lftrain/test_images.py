@@ -163,6 +163,12 @@ def test_dark_and_white_give_the_known_answer():
     want[0, 0] = 0.0  # 0.25 - 0.3 < 0 -> 0
     # float32 inputs: relative rounding ~1e-7 of values <= 1, divided by w >= 0.5
     np.testing.assert_allclose(out, want, rtol=0, atol=2e-6)
+    # a lower floor lets the barely lit pixels (g = 0.05) through, divided by their light share
+    w_only = (white - dark).astype(np.float32)
+    low = Normalisation(white=w_only, white_floor=0.01, white_source="w")
+    got = low.apply((raw - dark).astype(np.float32), "raw")
+    np.testing.assert_allclose(got[60:70], scene[60:70], rtol=0, atol=2e-5)  # 1/w = 20: 20x
+    assert not got[70:80].any()
     # dark only: a plain difference, clipped at 0
     only_dark = Normalisation(dark=dark.astype(np.float32), dark_source="d").apply(raw, "raw")
     np.testing.assert_allclose(only_dark, np.maximum(raw - dark, 0), atol=1e-7)
@@ -323,6 +329,20 @@ def test_bad_images_exit_2_naming_the_file_and_write_nothing(tmp_path, capsys):
             assert w in err, (src, extra, w, err)
         assert "Traceback" not in err
         assert not out.exists() and not out.parent.exists()
+
+
+def test_bare_png_and_vti_go_beside_the_output(tmp_path, tiny_model):
+    q = np.round(raw_image(6).astype(np.float64) * 65535).astype(np.uint16)
+    tifffile.imwrite(tmp_path / "raw.tif", q)
+    rc, out = decode(tmp_path, tmp_path / "raw.tif", "--png")
+    assert rc == 0 and (tmp_path / "v.png").stat().st_size > 1000
+    vol = tmp_path / "vol.h5"
+    argv = ["reconstruct", "--run", tiny_model, "--input", tmp_path / "raw.tif", "--out", vol,
+            "--vti", "--device", "cpu"]  # fmt: skip
+    assert run_cli(main, [str(a) for a in argv]) == 0
+    assert (tmp_path / "vol.vti").stat().st_size > 0
+    with h5py.File(vol) as f:
+        assert f["volume"].shape == (71, 5, 5) and f.attrs["input"] == str(tmp_path / "raw.tif")
 
 
 def test_reconstruct_refuses_a_colour_image_too(tmp_path, capsys, tiny_model):

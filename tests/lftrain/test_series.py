@@ -111,6 +111,18 @@ def test_a_glob_in_natural_order_into_one_hdf5_with_the_names(tmp_path, capsys):
         cli("decode", "--input", src["frame10"], "--config", TINY, "--out", tmp_path / "o.h5") == 0
     )
     np.testing.assert_array_equal(views(out, 2), views(tmp_path / "o.h5"))
+    # a new frame joins in its natural place; the others are taken from the previous all.h5
+    new = frames(tmp_path / "new", ["frame3"])["frame3"]
+    new.rename(tmp_path / "frames" / "frame3.tif")
+    capsys.readouterr()
+    assert cli("decode", "--input", glob, "--config", TINY, "--out", out) == 0
+    assert "1 done now, 3 kept" in capsys.readouterr().out
+    with h5py.File(out) as f:
+        assert [s.decode() for s in f["sources"][()]] == [
+            "frame1.tif", "frame2.tif", "frame3.tif", "frame10.tif"
+        ]  # fmt: skip
+        assert f["views"].shape == (4, 324, 5, 5)
+    np.testing.assert_array_equal(views(out, 3), views(tmp_path / "o.h5"))
 
 
 def test_series_refusals_exit_2_and_write_nothing(tmp_path, capsys):
