@@ -1,82 +1,219 @@
-"""Analytic tracer: full paper-scale images (3001^2) at C = 0.1, 0.5 and 1 ppm.
+"""Analytic tracer: full paper-scale images (3001^2) at C = 0.1, 0.5 and 1 ppm, today's tracer
+against the one before issue 15 (``lfsim/analytic.py`` at commit 3573a47, loaded from git
+history), timed in the same run.
 
-Prints, per concentration, the median seconds per image over the repeats (after one warm-up),
-rectangle integrals ("area evaluations") per second and particles per second.
-Run: ``.venv/bin/python -m benchmarks.analytic [--repeats N] [--threads T]``.
+Per repeat, every concentration is rendered by both, in alternating order (old first on even
+repeats, new first on odd ones), after one warm-up of each that also checks that they agree
+(largest pixel difference over the largest pixel). Prints, per concentration, the median wall
+seconds per image of each, their ratio, the median of the per-repeat ratios (the robust figure
+on a shared machine: both sides of a ratio ran within seconds of each other), images per second,
+area evaluations per second and the projected wall time of 20,000 images
+(``lfsim render --count 20000 --renderer analytic`` or ``lftrain fit`` on fields rendered on
+the fly), with the CPU model and the load average before and after. The load average says how
+far the wall times are the machine's speed: on a shared machine they are not, ratios are.
+
+Run: ``.venv/bin/python -m benchmarks.analytic [--repeats N] [--threads T] [--config NAME]
+[--json FILE]``; ``--threads 1`` is how ``lftrain.synthetic`` renders. Without git or without
+the baseline commit it times today's tracer alone and says so.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
+import os
 import statistics
+import subprocess
+import sys
 import time
+import types
 from pathlib import Path
 
-from lfsim.analytic import render_image
+import numpy as np
+
+from lfsim import analytic
 from lfsim.config import load_config
+from lfsim.io import write_bytes
 from lfsim.optics import Camera
 from lfsim.particles import generate_particles
-from lfsim.sysinfo import machine_name
+from lfsim.sysinfo import default_threads, machine_name
 
 ROOT = Path(__file__).resolve().parents[1]
 
+#: the last commit with the tracer as issue 15 measured it (0.78 s per image at C = 0.5)
+BASELINE_COMMIT = "3573a47"
+CONCENTRATIONS_PPM = (0.1, 0.5, 1.0)
+#: the dataset size the projection is for (``lfsim render --count 20000``)
+PROJECTED_IMAGES = 20_000
 
-def run(repeats: int = 5, threads: int | None = None, config: str = "paper") -> list[dict]:
+
+def load_baseline(commit: str = BASELINE_COMMIT) -> types.ModuleType | str:
+    """``lfsim/analytic.py`` as of ``commit``, as a module of its own (it imports today's
+    ``lfsim.optics``, ``lfsim.geometry`` ...: the helpers it uses are unchanged), or a sentence
+    saying why not (no git, not a checkout, commit unknown)."""
+    try:
+        src = subprocess.run(
+            ["git", "-C", str(ROOT), "show", f"{commit}:lfsim/analytic.py"],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=60,
+        ).stdout
+    except FileNotFoundError:
+        return "git is not installed"
+    except subprocess.CalledProcessError as exc:
+        return f"git show {commit}:lfsim/analytic.py failed: {exc.stderr.strip() or exc}"
+    except (OSError, subprocess.SubprocessError) as exc:
+        return f"git show {commit}:lfsim/analytic.py failed: {exc}"
+    name = f"lfsim_analytic_{commit}"
+    mod = types.ModuleType(name)
+    mod.__file__ = f"lfsim/analytic.py@{commit}"
+    sys.modules[name] = mod  # dataclasses look their module up there
+    exec(compile(src, mod.__file__, "exec"), mod.__dict__)
+    return mod
+
+
+def _timed(module, cam, table, threads):
+    t0 = time.perf_counter()
+    image, stats = module.render_image(cam, table, threads=threads)
+    return time.perf_counter() - t0, image, stats
+
+
+def run(repeats: int = 5, threads: int | None = None, config: str = "paper") -> dict:
     cfg = load_config(ROOT / "configs" / f"{config}.toml")
     cam = Camera.from_config(cfg)
+    baseline = load_baseline()
+    impls = {"new": analytic}
+    note = None
+    if isinstance(baseline, str):
+        note = f"baseline {BASELINE_COMMIT} not loaded ({baseline}): today's tracer alone"
+    else:
+        impls["old"] = baseline
+    tables = {c: generate_particles(cfg, c, seed=1234) for c in CONCENTRATIONS_PPM}
+    times = {(c, k): [] for c in CONCENTRATIONS_PPM for k in impls}
+    evals, agreement = {}, {}
+    for c, table in tables.items():  # warm-up, and the two must agree
+        _, img_new, st = _timed(analytic, cam, table, threads)
+        evals[c] = st.evaluations
+        if "old" in impls:
+            _, img_old, _ = _timed(baseline, cam, table, threads)
+            agreement[c] = float(np.abs(img_new - img_old).max() / max(img_old.max(), 1e-300))
+    for r in range(repeats):
+        order = list(impls) if r % 2 else list(reversed(impls))
+        for c, table in tables.items():
+            for k in order:
+                times[(c, k)].append(_timed(impls[k], cam, table, threads)[0])
     rows = []
-    for c in (0.1, 0.5, 1.0):
-        table = generate_particles(cfg, c, seed=1234)
-        render_image(cam, table, threads=threads)  # warm-up
-        times, evals = [], 0
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            _, st = render_image(cam, table, threads=threads)
-            times.append(time.perf_counter() - t0)
-            evals = st.evaluations
-        med = statistics.median(times)
-        rows.append(
-            {
-                "config": config,
-                "concentration_ppm": c,
-                "particles": int(table.shape[0]),
-                "median_s": med,
-                "min_s": min(times),
-                "max_s": max(times),
-                "evaluations": evals,
-                "evaluations_per_s": evals / med,
-                "particles_per_s": table.shape[0] / med,
-            }
-        )
-    return rows
+    for c, table in tables.items():
+        new = statistics.median(times[(c, "new")])
+        row = {
+            "concentration_ppm": c,
+            "particles": int(table.shape[0]),
+            "evaluations": evals[c],
+            "new_median_s": new,
+            "new_times_s": times[(c, "new")],
+            "images_per_s": 1.0 / new,
+            "evaluations_per_s": evals[c] / new,
+            "projected_h": PROJECTED_IMAGES * new / 3600.0,
+        }
+        if "old" in impls:
+            old = statistics.median(times[(c, "old")])
+            pairs = zip(times[(c, "old")], times[(c, "new")], strict=True)
+            row.update(
+                old_median_s=old,
+                old_times_s=times[(c, "old")],
+                ratio_of_medians=old / new,
+                median_ratio=statistics.median(o / n for o, n in pairs),
+                old_projected_h=PROJECTED_IMAGES * old / 3600.0,
+                max_rel_difference=agreement[c],
+            )
+        rows.append(row)
+    return {"config": config, "threads": threads, "note": note, "rows": rows}
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number (got {text!r})") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1 (got {value})")
+    return value
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="python -m benchmarks.analytic",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--threads", type=int, default=None, help="default: all available CPUs")
+    ap.add_argument("--repeats", type=_positive_int, default=5, help="timed repeats (default 5)")
+    ap.add_argument(
+        "--threads",
+        type=_positive_int,
+        default=None,
+        help="render_image's threads (default: all available CPUs)",
+    )
     ap.add_argument("--config", default="paper", choices=["paper", "small", "tiny"])
-    ap.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
+    ap.add_argument("--json", metavar="FILE", help="also write the results as JSON (atomically)")
     args = ap.parse_args(argv)
-    rows = run(args.repeats, args.threads, args.config)
-    print(f"analytic tracer, {args.config} config, {machine_name()}, median of {args.repeats}")
-    print(
-        f"{'C (ppm)':>8} {'particles':>9} {'s/image':>8} {'[min, max]':>15} {'Meval/s':>8} {'kpart/s':>8}"
+    load_before = os.getloadavg()
+    started = datetime.datetime.now(datetime.UTC)
+    result = run(args.repeats, args.threads, args.config)
+    load_after = os.getloadavg()
+    threads = args.threads or default_threads()
+    result.update(
+        machine=machine_name(),
+        date_utc=started.strftime("%Y-%m-%d %H:%M"),
+        load_average_before=load_before,
+        load_average_after=load_after,
+        threads=threads,
+        repeats=args.repeats,
     )
-    for r in rows:
-        print(
-            f"{r['concentration_ppm']:>8.1f} {r['particles']:>9d} {r['median_s']:>8.3f} "
-            f"[{r['min_s']:.3f}, {r['max_s']:.3f}] {r['evaluations_per_s'] / 1e6:>8.2f} "
-            f"{r['particles_per_s'] / 1e3:>8.1f}"
+    print(
+        f"analytic tracer, {args.config} config, {threads} thread(s), median of {args.repeats}, "
+        f"{result['date_utc']} UTC\n{result['machine']}\n"
+        f"load average (1, 5, 15 min) before {_load(load_before)}, after {_load(load_after)}"
+    )
+    if result["note"]:
+        print(result["note"])
+    has_old = "old_median_s" in result["rows"][0]
+    head = (
+        f"{'C (ppm)':>7} {'particles':>9} {'Meval/s':>8} {'new s':>7} {'img/s':>6} {'20k imgs':>8}"
+    )
+    if has_old:
+        head += f" {'old s':>7} {'20k imgs':>8} {'ratio':>6} {'med. ratio':>10} {'max diff':>9}"
+    print(head)
+    for r in result["rows"]:
+        line = (
+            f"{r['concentration_ppm']:>7.1f} {r['particles']:>9d} "
+            f"{r['evaluations_per_s'] / 1e6:>8.1f} {r['new_median_s']:>7.3f} "
+            f"{r['images_per_s']:>6.2f} {r['projected_h']:>7.2f}h"
         )
-    base = rows[0]["median_s"]
-    print("ratio of s/image to C = 0.1: " + ", ".join(f"{r['median_s'] / base:.2f}" for r in rows))
+        if has_old:
+            line += (
+                f" {r['old_median_s']:>7.3f} {r['old_projected_h']:>7.2f}h "
+                f"{r['ratio_of_medians']:>6.2f} {r['median_ratio']:>10.2f} "
+                f"{r['max_rel_difference']:>9.1e}"
+            )
+        print(line)
+    if has_old:
+        print(
+            "ratio: old median / new median (> 1: today's is faster); med. ratio: median over "
+            "the repeats of old / new; max diff: largest |new - old| pixel / largest pixel"
+        )
+    print(
+        f"20k imgs: {PROJECTED_IMAGES:,} images at the median, one process; wall times under "
+        "load are not the machine's speed"
+    )
     if args.json:
-        Path(args.json).write_text(json.dumps({"machine": machine_name(), "rows": rows}, indent=2))
+        write_bytes(args.json, json.dumps(result, indent=2).encode(), what="--json")
     return 0
+
+
+def _load(avg) -> str:
+    return ", ".join(f"{v:.2f}" for v in avg)
 
 
 if __name__ == "__main__":

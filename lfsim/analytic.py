@@ -29,7 +29,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lfsim.geometry import disc_rect_area, disc_rect_bilinear, particle_square_side
+from lfsim.geometry import (
+    linear_corner_integral,
+    linear_corner_terms_x,
+    linear_corner_terms_y,
+    particle_square_side,
+)
 from lfsim.optics import Camera
 from lfsim.particles import DIAMETER, INTENSITY, X, Y, Z
 from lfsim.sysinfo import default_threads
@@ -42,7 +47,6 @@ __all__ = [
     "render_image",
     "render_psf",
 ]
-
 
 
 # --------------------------------------------------------------------------------------------
@@ -168,6 +172,153 @@ def _axis_segments(cam: Camera, axis: int, u0, z, half_size) -> _Segments:
 
 
 # --------------------------------------------------------------------------------------------
+# 2-D pairs of an aligned MLA
+#
+# Every (x-segment, y-segment) pair of one particle is a rectangle of the aperture that sends
+# its light through one lens into one pixel. Three kinds, told apart by the segments' nearest
+# and farthest squared distances to the optical axis (near, far; per segment):
+#   inside  far_x + far_y <= R^2: the rectangle lies in the aperture disc; its integral is the
+#           product of the two segments' own integrals (no per-pair test, no trigonometry);
+#   rim     near_x + near_y < R^2 < far_x + far_y: cut by the rim, the closed form of
+#           lfsim.geometry.linear_corner_integral (its roots and arcsines once per segment end);
+#   dead    near_x + near_y >= R^2: outside the aperture, no light.
+# The y-segments of each particle are sorted by far_y, so that for one x-segment the inside
+# y-segments are a prefix of that order: one searchsorted per x-segment finds it, and only the
+# pairs beyond it are tested (near) and evaluated. Segments and their per-end terms are computed
+# once for the whole particle table; the pairs, ~600 per particle at the paper's 10 um and
+# z within +-3.55 mm, in batches of particles small enough for the CPU's caches.
+
+
+@dataclass
+class _Pairs:
+    """The live pairs of a batch of particles, in two groups (inside, rim): ``ix[g]`` index
+    the x-segments, ``iy[g]`` the y-segments (both of the :class:`_AlignedField`, the y ones in
+    its sorted order), ``value[g]`` in the particle table's flux units (intensity / (pi R^2)
+    folded in, clamped at 0)."""
+
+    ix: tuple[np.ndarray, np.ndarray]
+    iy: tuple[np.ndarray, np.ndarray]
+    value: tuple[np.ndarray, np.ndarray]
+
+    @property
+    def evaluations(self) -> int:
+        return int(self.ix[0].size + self.ix[1].size)
+
+
+@dataclass
+class _Scatter:
+    """A batch's light for the image: ``parts`` of (flat pixel index, value) on the sensor, in
+    flux units; where the rest went; the rectangle integrals evaluated."""
+
+    parts: list[tuple[np.ndarray, np.ndarray]]
+    on_sensor: float
+    off_sensor: float
+    evaluations: int
+
+
+def _ranges(starts: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(parent, index) over the ragged ranges ``range(starts[i], starts[i] + counts[i])``."""
+    parent = np.repeat(np.arange(counts.size), counts)
+    first = np.cumsum(counts) - counts
+    return parent, np.arange(parent.size) + (starts - first)[parent]
+
+
+def _edge_terms(terms, R, lo, hi, w_lo, w_hi) -> np.ndarray:
+    """(12, segments): the corner terms of each segment's two ends (lo: rows 0-5, hi: 6-11) for
+    its lens fraction, linear from ``w_lo`` at ``lo`` to ``w_hi`` at ``hi``: alpha + q t."""
+    q = (w_hi - w_lo) / (hi - lo)
+    alpha = 0.5 * (w_lo + w_hi) - q * 0.5 * (lo + hi)
+    return np.concatenate([terms(lo, R, alpha, q), terms(hi, R, alpha, q)])
+
+
+class _AlignedField:
+    """A batch of particles on an aligned (unrotated) MLA: its per-axis segments and what
+    each pair of them needs, per segment. x-segments in particle order; y-segments in particle
+    order and by ``far`` within a particle (the key ``pid K + far``, see :meth:`pairs`)."""
+
+    def __init__(self, cam: Camera, P: np.ndarray):
+        R = cam.aperture_radius
+        R2 = R * R
+        self.R2 = R2
+        # K: a power of two > R^2 >= far: the particles' ranges of keys do not mix
+        self.K = 2.0 ** math.ceil(math.log2(2.0 * R2))
+        n = P.shape[0]
+        half = 0.5 * particle_square_side(P[:, DIAMETER])
+        sx = _axis_segments(cam, 0, P[:, X], P[:, Z], half)
+        sy = _axis_segments(cam, 1, P[:, Y], P[:, Z], half)
+
+        self.x_pid, self.x_pix = sx.pid, sx.pix
+        self.x_near = np.maximum(0.0, np.maximum(sx.lo, -sx.hi)) ** 2
+        self.x_far = np.maximum(np.abs(sx.lo), np.abs(sx.hi)) ** 2
+        self.x_scale = (P[:, INTENSITY] / (math.pi * R2))[sx.pid]
+        # a rectangle wholly inside the aperture integrates (wm + q (a - am)) (...) to
+        # wm_x span_x * wm_y span_y: the first moments about its centre vanish
+        self.x_value = 0.5 * (sx.w_lo + sx.w_hi) * (sx.hi - sx.lo) * self.x_scale
+        self.x_terms = _edge_terms(linear_corner_terms_x, R, sx.lo, sx.hi, sx.w_lo, sx.w_hi)
+
+        key = sy.pid * self.K + np.maximum(np.abs(sy.lo), np.abs(sy.hi)) ** 2
+        order = np.argsort(key, kind="stable")
+        self.y_key = key[order]
+        self.y_pix = sy.pix[order]
+        lo, hi, w_lo, w_hi = sy.lo[order], sy.hi[order], sy.w_lo[order], sy.w_hi[order]
+        self.y_near = np.maximum(0.0, np.maximum(lo, -hi)) ** 2
+        self.y_value = 0.5 * (w_lo + w_hi) * (hi - lo)
+        self.y_terms = _edge_terms(linear_corner_terms_y, R, lo, hi, w_lo, w_hi)
+        self.y_first = np.searchsorted(sy.pid[order], np.arange(n + 1))  # per particle
+
+    def pairs(self) -> _Pairs:
+        """The live pairs of the batch."""
+        R2 = self.R2
+        y_start = self.y_first[self.x_pid]
+        y_end = self.y_first[self.x_pid + 1]
+        # The end of each x-segment's inside prefix, far_y <= R^2 - far_x among its particle's
+        # y-segments: a search for pid K + (R^2 - far_x) among the keys pid K + far_y. The sums
+        # round at ~pid K 1e-16 (~1e-11 mm^2 in a batch of 256): a rectangle that close to the
+        # rim may fall on either side, where the product and the rim formula agree to ~1e-17
+        # mm^2 (a pixel's rectangle is ~1 mm^2). No pair is lost or counted twice either way.
+        y_in = np.searchsorted(self.y_key, self.x_pid * self.K + (R2 - self.x_far), side="right")
+        y_in = np.clip(y_in, y_start, y_end)
+        ix_in, iy_in = _ranges(y_start, y_in - y_start)
+        value_in = self.x_value[ix_in] * self.y_value[iy_in]
+
+        # the pairs beyond the prefix: dead or cut by the rim
+        ix, iy = _ranges(y_in, y_end - y_in)
+        live = self.x_near[ix] + self.y_near[iy] < R2
+        jx, jy = ix[live], iy[live]
+        tx = np.take(self.x_terms, jx, axis=1)  # (12, n): each row contiguous
+        ty = np.take(self.y_terms, jy, axis=1)
+        x0, x1, y0, y1 = tx[:6], tx[6:], ty[:6], ty[6:]
+        # G(x1, y1) - G(x0, y1) - G(x1, y0) + G(x0, y0)
+        rim = (
+            linear_corner_integral(x1, y1)
+            - linear_corner_integral(x0, y1)
+            - linear_corner_integral(x1, y0)
+            + linear_corner_integral(x0, y0)
+        )
+        value_rim = np.maximum(rim, 0.0) * self.x_scale[jx]
+        return _Pairs(ix=(ix_in, jx), iy=(iy_in, jy), value=(value_in, value_rim))
+
+    def scatter(self, rows: int, cols: int) -> _Scatter:
+        """The batch's light as flat pixel indices and values: a pair's index is its
+        y-segment's row offset plus its x-segment's column, and a batch that stays on the
+        sensor (the usual case) needs no mask."""
+        pr = self.pairs()
+        total = sum(float(v.sum()) for v in pr.value)
+        x_on = (self.x_pix >= 0) & (self.x_pix < cols)
+        y_on = (self.y_pix >= 0) & (self.y_pix < rows)
+        all_on = bool(x_on.all() and y_on.all())
+        y_off = self.y_pix * cols
+        parts = []
+        for ix, iy, value in zip(pr.ix, pr.iy, pr.value, strict=True):
+            if not all_on:
+                on = x_on[ix] & y_on[iy]
+                ix, iy, value = ix[on], iy[on], value[on]
+            parts.append((y_off[iy] + self.x_pix[ix], value))
+        on_sum = total if all_on else sum(float(v.sum()) for _, v in parts)
+        return _Scatter(parts, on_sum, total - on_sum, pr.evaluations)
+
+
+# --------------------------------------------------------------------------------------------
 # 2-D contributions
 
 
@@ -202,54 +353,18 @@ def contributions(cam: Camera, particles: np.ndarray) -> Contributions:
     P = np.atleast_2d(np.asarray(particles, dtype=np.float64))
     if P.shape[1] != 5:
         raise ValueError(f"particle table must have 5 columns, got shape {P.shape}")
-    R = cam.aperture_radius
     half = 0.5 * particle_square_side(P[:, DIAMETER])
     if cam.mla_rotation != 0.0:
         return _rotated_contributions(cam, P, half)
-    sx = _axis_segments(cam, 0, P[:, X], P[:, Z], half)
-    sy = _axis_segments(cam, 1, P[:, Y], P[:, Z], half)
-
-    # pair every x-segment with every y-segment of the same particle
-    n_particles = P.shape[0]
-    ny = np.bincount(sy.pid, minlength=n_particles)
-    y_start = np.cumsum(ny) - ny
-    ix, loc = _ragged(ny[sx.pid])
-    iy = y_start[sx.pid[ix]] + loc
-
-    # per-segment summaries, so that most pairs cost a few gathers
-    R2 = R * R
-    near_x = np.maximum(0.0, np.maximum(sx.lo, -sx.hi)) ** 2  # squared distance to the axis
-    near_y = np.maximum(0.0, np.maximum(sy.lo, -sy.hi)) ** 2
-    far_x = np.maximum(np.abs(sx.lo), np.abs(sx.hi)) ** 2
-    far_y = np.maximum(np.abs(sy.lo), np.abs(sy.hi)) ** 2
-    # rectangles entirely outside the aperture contribute nothing
-    live = near_x[ix] + near_y[iy] < R2
-    ix, iy = ix[live], iy[live]
-
-    # A rectangle wholly inside the aperture integrates (wm + q (a - am)) (...) to
-    # wm_x span_x * wm_y span_y: the first moments about its centre vanish.
-    wm_x, wm_y = 0.5 * (sx.w_lo + sx.w_hi), 0.5 * (sy.w_lo + sy.w_hi)
-    value = (wm_x * (sx.hi - sx.lo))[ix] * (wm_y * (sy.hi - sy.lo))[iy]
-
-    # rectangles cut by the aperture rim: closed-form area and first moments
-    rim = np.nonzero(far_x[ix] + far_y[iy] > R2)[0]
-    jx, jy = ix[rim], iy[rim]
-    a0, a1, b0, b1 = sx.lo[jx], sx.hi[jx], sy.lo[jy], sy.hi[jy]
-    wxm, wym = wm_x[jx], wm_y[jy]
-    qx = (sx.w_hi[jx] - sx.w_lo[jx]) / (a1 - a0)
-    qy = (sy.w_hi[jy] - sy.w_lo[jy]) / (b1 - b0)
-    flat = (qx == 0.0) & (qy == 0.0)
-    rim_value = np.empty(rim.size)
-    f = np.nonzero(flat)[0]
-    rim_value[f] = wxm[f] * wym[f] * disc_rect_area(a0[f], a1[f], b0[f], b1[f], R)
-    g = np.nonzero(~flat)[0]
-    # ∫ (wxm + qx (a - am)) (wym + qy (b - bm)) over disc ∩ rectangle
-    rim_value[g] = disc_rect_bilinear(a0[g], a1[g], b0[g], b1[g], R, wxm[g], qx[g], wym[g], qy[g])
-    value[rim] = rim_value
-    pid = sx.pid[ix]
-    value = np.maximum(value, 0.0) * (P[:, INTENSITY] / (math.pi * R2))[pid]
+    field = _AlignedField(cam, P)
+    pairs = field.pairs()
+    ix, iy = np.concatenate(pairs.ix), np.concatenate(pairs.iy)
     return Contributions(
-        pid=pid, row=sy.pix[iy], col=sx.pix[ix], value=value, evaluations=int(ix.size)
+        pid=field.x_pid[ix],
+        row=field.y_pix[iy],
+        col=field.x_pix[ix],
+        value=np.concatenate(pairs.value),
+        evaluations=pairs.evaluations,
     )
 
 
@@ -278,10 +393,12 @@ def _clip_to_box(P, Q, lo, hi):
         safe = np.where(flat, 1.0, dd)
         ta = (lo[..., ax] - pp) / safe
         tb = (hi[..., ax] - pp) / safe
-        enter = np.where(flat, np.where((pp >= lo[..., ax]) & (pp <= hi[..., ax]), 0.0, 2.0),
-                         np.minimum(ta, tb))
-        leave = np.where(flat, np.where((pp >= lo[..., ax]) & (pp <= hi[..., ax]), 1.0, -1.0),
-                         np.maximum(ta, tb))
+        enter = np.where(
+            flat, np.where((pp >= lo[..., ax]) & (pp <= hi[..., ax]), 0.0, 2.0), np.minimum(ta, tb)
+        )
+        leave = np.where(
+            flat, np.where((pp >= lo[..., ax]) & (pp <= hi[..., ax]), 1.0, -1.0), np.maximum(ta, tb)
+        )
         t0 = np.maximum(t0, enter)
         t1 = np.minimum(t1, leave)
     t1 = np.maximum(t1, t0)  # empty -> zero length
@@ -412,12 +529,17 @@ def _rotated_contributions(cam: Camera, P: np.ndarray, half: np.ndarray) -> Cont
     Qb = np.roll(Pb, -1, axis=1)
     rect_lo = np.stack([u0[par], v0[par]], axis=-1)[:, None, :]
     rect_hi = np.stack([u1[par], v1[par]], axis=-1)[:, None, :]
-    Pb, Qb = _clip_to_box(Pb, Qb, np.broadcast_to(rect_lo, Pb.shape),
-                          np.broadcast_to(rect_hi, Pb.shape))
+    Pb, Qb = _clip_to_box(
+        Pb, Qb, np.broadcast_to(rect_lo, Pb.shape), np.broadcast_to(rect_hi, Pb.shape)
+    )
     Pr = np.stack([ca4[par], cb4[par]], axis=-1)  # (n, 4, 2) in (a, b)
     Qr = np.roll(Pr, -1, axis=1)
-    Pr, Qr = _clip_to_box(Pr, Qr, np.broadcast_to(box_lo[:, None, :], Pr.shape),
-                          np.broadcast_to(box_hi[:, None, :], Pr.shape))
+    Pr, Qr = _clip_to_box(
+        Pr,
+        Qr,
+        np.broadcast_to(box_lo[:, None, :], Pr.shape),
+        np.broadcast_to(box_hi[:, None, :], Pr.shape),
+    )
 
     def to_uv(E):
         return np.stack([cs * E[..., 0] + sn * E[..., 1], -sn * E[..., 0] + cs * E[..., 1]], -1)
@@ -429,7 +551,10 @@ def _rotated_contributions(cam: Camera, P: np.ndarray, half: np.ndarray) -> Cont
     value = np.maximum(value, 0.0) * (P[:, INTENSITY] / (math.pi * R * R))[pid]
     keep = value > 0.0
     return Contributions(
-        pid=pid[keep], row=row[keep], col=col[keep], value=value[keep],
+        pid=pid[keep],
+        row=row[keep],
+        col=col[keep],
+        value=value[keep],
         evaluations=int(par.size),
     )
 
@@ -459,11 +584,20 @@ def _chunks(n: int, size: int) -> Iterator[slice]:
         yield slice(start, min(n, start + size))
 
 
+def _scatter_of_contributions(c: Contributions, rows: int, cols: int) -> _Scatter:
+    on = c.on((rows, cols))
+    value = c.value[on]
+    on_sum = float(value.sum())
+    return _Scatter(
+        [(c.row[on] * cols + c.col[on], value)], on_sum, float(c.value[~on].sum()), c.evaluations
+    )
+
+
 def render_image(
     cam: Camera,
     particles: np.ndarray,
     *,
-    chunk: int = 512,
+    chunk: int = 256,
     threads: int | None = None,
 ) -> tuple[np.ndarray, RenderStats]:
     """Exact raw image of a particle field.
@@ -482,31 +616,27 @@ def render_image(
     cols, rows = cam.pixels
     threads = threads or default_threads()
 
-    # Particles sorted by y: a chunk then lights a narrow band of rows, and its partial image
-    # is a short bincount instead of a full-sensor one.
+    # Particles sorted by y: a batch then lights a narrow band of rows, which stays in the
+    # CPU's caches while its light is added.
     P = P[np.argsort(P[:, Y], kind="stable")]
 
-    def work(sl: slice):
-        c = contributions(cam, P[sl])
-        on = c.on((rows, cols))
-        idx = c.row[on] * cols + c.col[on]
-        if idx.size == 0:
-            return 0, np.zeros(0), 0.0, float(c.value.sum()), c.evaluations
-        lo = int(idx.min())
-        band = np.bincount(idx - lo, weights=c.value[on])
-        return lo, band, float(band.sum()), float(c.value[~on].sum()), c.evaluations
+    def work(sl: slice) -> _Scatter:
+        if cam.mla_rotation != 0.0:
+            return _scatter_of_contributions(contributions(cam, P[sl]), rows, cols)
+        return _AlignedField(cam, P[sl]).scatter(rows, cols)
 
     image = np.zeros(rows * cols)
     on_sum = off_sum = 0.0
     evals = 0
-    slices = list(_chunks(P.shape[0], chunk))
     with ThreadPoolExecutor(max_workers=threads) as pool:
-        # results are added in chunk order, so the sums do not depend on ``threads``
-        for lo, band, on_s, off_s, ev in pool.map(work, slices):
-            image[lo : lo + band.size] += band
-            on_sum += on_s
-            off_sum += off_s
-            evals += ev
+        # the batches' light is added here, in batch order, so the sums do not depend on
+        # ``threads`` (np.add.at into the image: no per-batch partial image to allocate)
+        for sc in pool.map(work, _chunks(P.shape[0], chunk)):
+            for idx, value in sc.parts:
+                np.add.at(image, idx, value)
+            on_sum += sc.on_sensor
+            off_sum += sc.off_sensor
+            evals += sc.evaluations
     total = float(P[:, INTENSITY].sum())
     stats = RenderStats(
         particles=P.shape[0],

@@ -22,6 +22,9 @@ __all__ = [
     "disc_rect_area",
     "disc_rect_moments",
     "disc_rect_bilinear",
+    "linear_corner_terms_x",
+    "linear_corner_terms_y",
+    "linear_corner_integral",
     "disc_square_fraction",
 ]
 
@@ -100,6 +103,76 @@ def disc_rect_bilinear(a0, a1, b0, b1, R: float, wa, qa, wb, qb) -> np.ndarray:
     c01 = m01 - bm * m00
     c11 = m11 - am * m01 - bm * m10 + am * bm * m00
     return wa * wb * m00 + wa * qb * c01 + qa * wb * c10 + qa * qb * c11
+
+
+# --------------------------------------------------------------------------------------------
+# disc ∩ rectangle with a weight linear along each axis, from terms per rectangle edge
+#
+# The tracer integrates (alpha_x + q_x a) (alpha_y + q_y b) over disc ∩ rectangle for millions
+# of rectangles whose edges are shared: the x edges are the ends of one set of segments, the y
+# edges of another. The corner integral G(x, y) over the signed region {0 <= a <= x, 0 <= b <= y}
+# ∩ disc (the rectangle is G(x1, y1) - G(x0, y1) - G(x1, y0) + G(x0, y0)) splits into terms of
+# the x edge alone and of the y edge alone:
+#   * corner inside the disc (X <= h_Y, the test of _corner_moments): the region is the
+#     rectangle, G = Lx(x) Ly(y), L(t) = alpha t + q t^2 / 2 (t clamped to [-R, R]);
+#   * corner outside (u* = h_Y): each moment of _corner_moments is a sum of a function of X and
+#     a function of Y (F00 = sx sy (P0(X) + Q0(Y)), F10 = sy (P1 + Q1), F01 = sx (P2 + Q2),
+#     F11 = P3 + Q3), so G = A1 B1 + A2 B2 + C1 D1 + C2 D2 with
+#       A1 = alpha_x sx P0 + q_x P1, A2 = alpha_x sx P2 + q_x P3, C1 = alpha_x sx, C2 = q_x,
+#       B1 = alpha_y sy, B2 = q_y, D1 = alpha_y sy Q0 + q_y Q2, D2 = alpha_y sy Q1 + q_y Q3,
+#     where (u* = h_Y, sqrt(R^2 - u*^2) = g_Y = sqrt(R^2 - h_Y^2), asin(u*/R) = asin(h_Y/R)):
+#       P0 = (X h_X + R^2 asin(X/R)) / 2,  Q0 = Y h_Y - (h_Y g_Y + R^2 asin(h_Y/R)) / 2,
+#       P1 = -h_X^3 / 3,                    Q1 = Y h_Y^2 / 2 + g_Y^3 / 3,
+#       P2 = R^2 X / 2 - X^3 / 6,           Q2 = Y^2 h_Y / 2 - R^2 h_Y / 2 + h_Y^3 / 6,
+#       P3 = R^2 X^2 / 4 - X^4 / 8,         Q3 = Y^2 h_Y^2 / 4 - R^2 h_Y^2 / 4 + h_Y^4 / 8.
+# Per corner that is a test, a select and four products: the square roots and arcsines are
+# taken once per edge.
+
+
+def linear_corner_terms_x(x, R: float, alpha, q) -> np.ndarray:
+    """Terms of an x edge for :func:`linear_corner_integral`: (6, ...) rows
+    X, Lx, A1, A2, C1, C2 (see the comment above) for the weight ``alpha + q a``."""
+    x, alpha, q = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (x, alpha, q)))
+    R2 = R * R
+    sx = np.sign(x)
+    X = np.minimum(np.abs(x), R)
+    hX = np.sqrt(np.maximum(R2 - X * X, 0.0))
+    X2 = X * X
+    P0 = 0.5 * (X * hX + R2 * np.arcsin(np.minimum(X / R, 1.0)))
+    P1 = -(hX**3) / 3.0
+    P2 = 0.5 * R2 * X - X2 * X / 6.0
+    P3 = 0.25 * R2 * X2 - X2 * X2 / 8.0
+    xc = sx * X
+    C1 = alpha * sx
+    return np.stack([X, alpha * xc + 0.5 * q * xc * xc, C1 * P0 + q * P1, C1 * P2 + q * P3, C1, q])
+
+
+def linear_corner_terms_y(y, R: float, alpha, q) -> np.ndarray:
+    """Terms of a y edge for :func:`linear_corner_integral`: (6, ...) rows
+    h_Y, Ly, B1, B2, D1, D2 (see the comment above) for the weight ``alpha + q b``."""
+    y, alpha, q = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (y, alpha, q)))
+    R2 = R * R
+    sy = np.sign(y)
+    Y = np.minimum(np.abs(y), R)
+    hY = np.sqrt(np.maximum(R2 - Y * Y, 0.0))
+    gY = np.sqrt(np.maximum(R2 - hY * hY, 0.0))
+    hY2 = hY * hY
+    Q0 = Y * hY - 0.5 * (hY * gY + R2 * np.arcsin(np.minimum(hY / R, 1.0)))
+    Q1 = 0.5 * Y * hY2 + gY**3 / 3.0
+    Q2 = 0.5 * Y * Y * hY - 0.5 * R2 * hY + hY2 * hY / 6.0
+    Q3 = 0.25 * Y * Y * hY2 - 0.25 * R2 * hY2 + hY2 * hY2 / 8.0
+    yc = sy * Y
+    B1 = alpha * sy
+    return np.stack([hY, alpha * yc + 0.5 * q * yc * yc, B1, q, B1 * Q0 + q * Q2, B1 * Q1 + q * Q3])
+
+
+def linear_corner_integral(tx, ty) -> np.ndarray:
+    """G(x, y): ∫ (alpha_x + q_x a) (alpha_y + q_y b) over the signed corner region
+    {0 <= a <= x, 0 <= b <= y} ∩ disc, from :func:`linear_corner_terms_x` (``tx``) and
+    :func:`linear_corner_terms_y` (``ty``) of its edges (arrays broadcast)."""
+    X, Lx, A1, A2, C1, C2 = tx
+    hY, Ly, B1, B2, D1, D2 = ty
+    return np.where(X <= hY, Lx * Ly, A1 * B1 + A2 * B2 + C1 * D1 + C2 * D2)
 
 
 def disc_square_fraction(diameter: float, side: float) -> float:
