@@ -53,6 +53,7 @@ from lfsim.shards import CorruptShardError, ShardReader, open_shard
 from lftrain.decode import (
     DecoderSettings,
     Interpolation,
+    MlaFrame,
     Orientation,
     SubimageGrid,
     Views,
@@ -192,6 +193,9 @@ class ShardDataset(torch.utils.data.Dataset):
         views, orientation, interpolation: of the decoder (:class:`lftrain.decode.Decoder`).
         calibration: a :class:`~lftrain.decode.SubimageGrid` (e.g. from
             :func:`lftrain.calibrate.load_calibration`) instead of the grid from the optics.
+            A grid with a rotation or an offset (a misaligned MLA) decodes the views in the
+            MLA's frame, and the targets are voxelised in that frame too
+            (:class:`lftrain.decode.MlaFrame`, :attr:`mla_frame`).
         spread: the target's intensity model (:func:`lftrain.targets.voxelize`).
         target: the whole target model (spread and sigma); overrides ``spread`` when given.
         on_corrupt: ``"raise"`` or ``"skip"`` (module docstring).
@@ -275,6 +279,9 @@ class ShardDataset(torch.utils.data.Dataset):
             )
         self.crop = volume_crop(self.config, self.grid.lenses)
         self.voxels = VoxelGrid.from_config(self.config)
+        # the views of a rotated or shifted MLA are in the MLA's frame (lftrain.decode.MlaFrame):
+        # the targets are voxelised there too, so that views and targets agree
+        self.mla_frame = MlaFrame.from_grid(self.grid, self.camera)
         self.decoder_settings = DecoderSettings(views, orientation, interpolation)
         self._decoder_args = (self.grid, self.crop, views, orientation, interpolation)
         self.target_settings = target or TargetSettings(spread)
@@ -380,7 +387,10 @@ class ShardDataset(torch.utils.data.Dataset):
             raw = raw.copy()
             raw[rows, cols] = gaussian_noise(raw[rows, cols], mu, rng)
         views = decoder(raw)
-        target = self.target_settings.voxelize(sample.particles, self.voxels)
+        particles = sample.particles
+        if not self.mla_frame.is_identity:
+            particles = self.mla_frame.particles_to_mla(particles)
+        target = self.target_settings.voxelize(particles, self.voxels)
         return {
             "views": torch.from_numpy(views),
             "target": torch.from_numpy(target.volume),

@@ -68,6 +68,7 @@ if TYPE_CHECKING:  # pragma: no cover
 __all__ = [
     "DecoderSettings",
     "SubimageGrid",
+    "MlaFrame",
     "Decoder",
     "decoder_for",
     "volume_crop",
@@ -352,6 +353,99 @@ class SubimageGrid:
     @property
     def radius_px(self) -> float:
         return 0.5 * self.diameter_px
+
+
+@dataclass(frozen=True)
+class MlaFrame:
+    """The object-space frame a decoded light field is in: the MLA's (issue 13).
+
+    With the views sampled along the lattice's axes (:class:`Decoder`), a rotated, shifted MLA
+    records the light field that the aligned camera records of the world turned by
+    ``-rotation_deg`` about the optical axis and shifted (the main-lens aperture is a disc, so
+    turning it changes nothing). A world point p = (x, y, z) mm appears at
+
+        p' = (R(-t) ((x, y) - p0(z)), z),   p0(z) = offset_mm / M(z) = -offset_mm (s_o + z) / s_i,
+
+    where ``p0(z)`` is the object point at depth z that images onto the centre lens's centre
+    (M(z) = -s_i / (s_o + z) < 0: the image is inverted, which turns nothing, so the angle is the
+    same in object space). A network trained on the aligned camera therefore reconstructs the
+    volume in the primed coordinates, on the config's voxel grid; :meth:`to_world` takes its
+    positions back (``docs/conventions.md``, "Misaligned MLA"; derivation in ``docs/decode.md``).
+
+    Attributes:
+        rotation_deg: the lattice's rotation against the sensor (degrees, +x towards +y).
+        offset_mm: the centre lens's position (x, y) on the MLA plane (mm).
+        object_distance_mm, image_distance_mm: s_o and s_i of the main lens (mm).
+    """
+
+    rotation_deg: float
+    offset_mm: tuple[float, float]
+    object_distance_mm: float
+    image_distance_mm: float
+
+    @classmethod
+    def from_camera(cls, cam: Camera) -> MlaFrame:
+        """The frame of a camera's own (true) MLA: ``[mla] rotation_deg`` and ``offset_um``."""
+        return cls(
+            math.degrees(cam.mla_rotation),
+            (float(cam.mla_offset[0]), float(cam.mla_offset[1])),
+            float(cam.object_distance),
+            float(cam.image_distance),
+        )
+
+    @classmethod
+    def from_grid(cls, grid: SubimageGrid, cam: Camera) -> MlaFrame:
+        """The frame a decoder of ``grid`` (e.g. a calibration) puts its views in: the grid's
+        rotation, and the centre lens's MLA position from the grid's ``centre_px`` (the
+        sub-image centre of an MLA point c is ``c (s_i + s_mu) / s_i / p_x + (N - 1)/2`` px, so
+        ``c = (centre_px - (N - 1)/2) p_x s_i / (s_i + s_mu)``). ``cam`` gives the optics (a run
+        record's camera); ``from_grid(SubimageGrid.from_camera(cam), cam)`` is
+        ``from_camera(cam)``."""
+        g = (cam.image_distance + cam.mla_distance) / cam.image_distance
+        off = tuple(
+            float((grid.centre_px[a] - (grid.pixels[a] - 1) / 2) * cam.pixel / g) for a in (0, 1)
+        )
+        return cls(
+            grid.rotation_deg, off, float(cam.object_distance), float(cam.image_distance)
+        )  # fmt: skip
+
+    @property
+    def is_identity(self) -> bool:
+        """True when the MLA's frame is the world's (no rotation, no offset)."""
+        return self.rotation_deg == 0.0 and self.offset_mm == (0.0, 0.0)
+
+    def _rp0(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
+        xyz = np.asarray(xyz, dtype=np.float64)
+        if xyz.shape[-1] != 3:
+            raise ValueError(f"positions must be (..., 3) x, y, z mm (got shape {xyz.shape})")
+        scale = -(self.object_distance_mm + xyz[..., 2]) / self.image_distance_mm  # 1 / M(z)
+        p0 = np.stack([self.offset_mm[0] * scale, self.offset_mm[1] * scale], axis=-1)
+        t = math.radians(self.rotation_deg)
+        return xyz, p0, math.cos(t), math.sin(t)
+
+    def to_mla(self, xyz: np.ndarray) -> np.ndarray:
+        """World positions (..., 3) x, y, z mm -> the MLA's frame (same shape): p' above."""
+        xyz, p0, c, s = self._rp0(xyz)
+        d = xyz[..., :2] - p0
+        out = xyz.copy()
+        out[..., 0] = c * d[..., 0] + s * d[..., 1]
+        out[..., 1] = -s * d[..., 0] + c * d[..., 1]
+        return out
+
+    def to_world(self, xyz: np.ndarray) -> np.ndarray:
+        """Positions (..., 3) x, y, z mm in the MLA's frame -> the world's: ``R(t) p' + p0(z)``."""
+        xyz, p0, c, s = self._rp0(xyz)
+        out = xyz.copy()
+        out[..., 0] = c * xyz[..., 0] - s * xyz[..., 1] + p0[..., 0]
+        out[..., 1] = s * xyz[..., 0] + c * xyz[..., 1] + p0[..., 1]
+        return out
+
+    def particles_to_mla(self, particles: np.ndarray) -> np.ndarray:
+        """A particle table (P, 5) with its positions in the MLA's frame (the other columns as
+        they are): the truth a network trained on the aligned camera should reconstruct."""
+        P = np.array(particles, dtype=np.float64).reshape(-1, 5)
+        P[:, :3] = self.to_mla(P[:, :3])
+        return P
 
 
 # --------------------------------------------------------------------------------------------

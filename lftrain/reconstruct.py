@@ -4,6 +4,14 @@ raw (rows, cols) -> decode (the run record's camera and decoder settings,
 :class:`lftrain.run.RunRecord`; the grid from the optics or a calibration) -> views
 (V, ny, nx) -> LF-DNN -> volume [iz, iy, ix] on the config's voxel grid (lftrain.targets:
 object-space axes, voxel centres at -size/2 + (i + 1/2) h), written to HDF5 (and VTK .vti).
+
+**Frames.** The network sees the light field in the MLA's frame (:class:`lftrain.decode.
+MlaFrame`): for a grid with a rotation or a centre off the axis (a misaligned MLA, from a
+calibration) its volume is the world turned by -rotation about the optical axis and shifted.
+:class:`LFDNNReconstructor` gives the world's frame by default (``frame="world"``:
+:func:`volume_to_world`, linear interpolation per depth slice) or the network's own
+(``frame="mla"``); :attr:`Reconstruction.frame` says which. For an aligned grid the two are
+the same volume and nothing is resampled.
 """
 
 from __future__ import annotations
@@ -11,6 +19,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import torch
@@ -18,7 +27,22 @@ import torch
 from lftrain.checkpoint import load_run_checkpoint, model_from_checkpoint
 from lftrain.run import RECORD_KEY
 
-__all__ = ["Reconstruction", "LFDNNReconstructor", "reconstruct", "write_volume", "load_run_checkpoint"]
+if TYPE_CHECKING:  # pragma: no cover
+    from lfsim.grids import VoxelGrid
+    from lftrain.decode import MlaFrame
+
+__all__ = [
+    "Reconstruction",
+    "LFDNNReconstructor",
+    "reconstruct",
+    "write_volume",
+    "load_run_checkpoint",
+    "volume_to_world",
+    "Frame",
+]
+
+Frame = Literal["world", "mla"]
+_FRAMES = ("world", "mla")
 
 
 @dataclass
@@ -27,18 +51,73 @@ class Reconstruction:
     origin_mm: tuple[float, float, float]  # centre of voxel (0, 0, 0), (x, y, z)
     spacing_mm: tuple[float, float, float]
     seconds: float  # decode + network
+    frame: str = "world"  # "world", or "mla": the MLA's frame (module docstring)
+    mla_frame: MlaFrame | None = None  # the decoder's MLA frame (None: the world's)
+
+
+def volume_to_world(volume: np.ndarray, frame: MlaFrame, vox: VoxelGrid) -> np.ndarray:
+    """A volume reconstructed in the MLA's frame, resampled into the world's on the same grid.
+
+    World voxel centre p = (x, y, z) takes the MLA-frame volume's value at ``frame.to_mla(p)``
+    (same z, so per depth slice), by bilinear interpolation in (x, y); points outside the
+    MLA-frame grid read 0 (the camera's crop does not see there). Linear interpolation keeps
+    the volume non-negative and adds no ringing; it smooths a blob of sigma 0.75 voxel a little
+    (measured in ``docs/decode.md``: the truth volume resampled twice keeps Q 0.98).
+
+    Args:
+        volume: (nz, ny, nx) [iz, iy, ix] on ``vox`` (object-space axes), in the MLA's frame.
+        frame: :class:`lftrain.decode.MlaFrame` of the decoder (``MlaFrame.from_grid``).
+        vox: the voxel grid (:class:`lfsim.grids.VoxelGrid`).
+
+    Returns:
+        (nz, ny, nx) float32 in the world's frame (``volume`` itself when the frame is the
+        identity).
+    """
+    from scipy.ndimage import map_coordinates
+
+    volume = np.asarray(volume)
+    if volume.shape != vox.shape:
+        raise ValueError(f"the volume is {volume.shape}, the voxel grid {vox.shape}")
+    if frame.is_identity:
+        return volume
+    zc, yc, xc = (vox.centres(a) for a in (2, 1, 0))
+    Z, Y, X = np.meshgrid(zc, yc, xc, indexing="ij")
+    q = frame.to_mla(np.stack([X, Y, Z], axis=-1))  # (nz, ny, nx, 3) x', y', z mm
+    x0, y0, _ = vox.origin
+    coords = np.stack(
+        [
+            np.broadcast_to(np.arange(vox.shape[0])[:, None, None], vox.shape),
+            (q[..., 1] - y0) / vox.voxel,
+            (q[..., 0] - x0) / vox.voxel,
+        ]
+    )
+    out = map_coordinates(volume.astype(np.float64), coords, order=1, mode="constant", cval=0.0)
+    return out.astype(np.float32)
 
 
 class LFDNNReconstructor:
     """A checkpoint's decoder and network, set up once and applied to many raw images.
 
     Everything comes from the checkpoint's run record (``ck["run"]``): the camera, the decoder
-    settings (views, orientation, interpolation); a ``calibration`` replaces only the grid."""
+    settings (views, orientation, interpolation); a ``calibration`` replaces only the grid. A
+    calibrated grid with a rotation or an offset puts the network's volume in the MLA's frame
+    (:attr:`mla_frame`); ``frame="world"`` (the default) turns it into the world's frame
+    (:func:`volume_to_world`), ``frame="mla"`` keeps the network's own."""
 
-    def __init__(self, ck: dict, calibration=None, device: str | None = None, amp: str = "off"):
+    def __init__(
+        self,
+        ck: dict,
+        calibration=None,
+        device: str | None = None,
+        amp: str = "off",
+        frame: Frame = "world",
+    ):
         from lfsim.grids import VoxelGrid, sensor_shape
         from lfsim.optics import Camera
-        from lftrain.decode import SubimageGrid, decoder_for, volume_crop
+        from lftrain.decode import MlaFrame, SubimageGrid, decoder_for, volume_crop
+
+        if frame not in _FRAMES:
+            raise ValueError(f"frame must be one of {', '.join(_FRAMES)} (got {frame!r})")
 
         self.record = rec = ck[RECORD_KEY]
         self.cfg = cfg = rec.config
@@ -52,7 +131,11 @@ class LFDNNReconstructor:
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.model = model_from_checkpoint(ck, self.device)
         self.amp = amp
+        self.frame = frame
+        #: the frame the network's volume is in (the decoder's grid against the record's optics)
+        self.mla_frame = MlaFrame.from_grid(grid, cam)
         vox = VoxelGrid.from_config(cfg)
+        self.voxel_grid = vox
         self.shape = vox.shape
         self.origin = vox.origin
         self.spacing = (vox.voxel,) * 3
@@ -78,30 +161,47 @@ class LFDNNReconstructor:
         ):
             out = self.model(x)
         vol = out[0].float().cpu().numpy()
-        seconds = time.perf_counter() - t0
         if vol.shape != self.shape:
             raise ValueError(f"the network gives {vol.shape}, the voxel grid is {self.shape}")
-        return Reconstruction(vol.astype(np.float32), self.origin, self.spacing, seconds)
+        if self.frame == "world":
+            vol = volume_to_world(vol, self.mla_frame, self.voxel_grid)
+        seconds = time.perf_counter() - t0
+        mla = None if self.mla_frame.is_identity else self.mla_frame
+        return Reconstruction(
+            vol.astype(np.float32), self.origin, self.spacing, seconds, self.frame, mla
+        )
 
 
 def reconstruct(
-    ck: dict, raw: np.ndarray, calibration=None, device: str | None = None, amp: str = "off"
+    ck: dict,
+    raw: np.ndarray,
+    calibration=None,
+    device: str | None = None,
+    amp: str = "off",
+    frame: Frame = "world",
 ) -> Reconstruction:
     """Reconstruct one raw image with the checkpoint ``ck`` (:func:`lftrain.checkpoint.load_checkpoint`)."""
-    return LFDNNReconstructor(ck, calibration, device, amp)(raw)
+    return LFDNNReconstructor(ck, calibration, device, amp, frame)(raw)
 
 
 def write_volume(path: str | Path, rec: Reconstruction, meta: dict) -> None:
-    """Write VOLUME.h5 (dataset ``volume``, attributes ``origin_mm``, ``spacing_mm``, ...). The
+    """Write VOLUME.h5 (dataset ``volume``, attributes ``origin_mm``, ``spacing_mm``, ``frame``
+    ("world" or "mla"; with an MLA frame also ``mla_rotation_deg``, ``mla_offset_mm``), ...). The
     file is built in memory and written atomically (:func:`lfsim.io.write_bytes`): a full disk
     is an :class:`lfsim.errors.EnvironmentFailure` naming ``path``, nothing half-written (h5py
     writing straight to a full disk crashed the process)."""
     from lfsim.io import hdf5_bytes, write_bytes
 
+    frame = {"frame": rec.frame}
+    if rec.mla_frame is not None:  # the MLA's frame against the world's (docs/conventions.md)
+        frame["mla_rotation_deg"] = rec.mla_frame.rotation_deg
+        frame["mla_offset_mm"] = list(rec.mla_frame.offset_mm)
+
     def fill(f) -> None:
         f.create_dataset("volume", data=rec.volume, compression="gzip", compression_opts=4)
         f.attrs.update(
             {
+                **frame,
                 "layout": "volume[iz, iy, ix]: object space (x, y lateral, z depth from the focal plane, "
                 "positive away from the camera); voxel centres at origin + i * spacing",
                 "origin_mm": list(rec.origin_mm),

@@ -115,6 +115,19 @@ class FieldStream(torch.utils.data.Dataset):
         self._last: tuple[int, float, np.ndarray, np.ndarray, float] | None = None
         self.config = config
         self.camera = Camera.from_config(config)
+        if not self.camera.mla_aligned:  # mirroring a raw image is no symmetry of a rotated
+            # or shifted lattice, and the views would be in the MLA's frame: train on the
+            # aligned camera, whose model reconstructs a misaligned one too (docs/decode.md)
+            from lfsim.settings import ConfigError
+
+            field = "mla.rotation_deg" if self.camera.mla_rotation else "mla.offset_um"
+            raise ConfigError(
+                config.name or "the camera config",
+                field,
+                "on-the-fly training renders the aligned camera: a misaligned MLA is decoded "
+                "in its own frame, where a model of the aligned camera applies (train on the "
+                "config without rotation_deg/offset_um)",
+            )
         self.length = int(length)
         self.seed, self.stream = int(seed), int(stream)
         self.noise_mu = noise_mu

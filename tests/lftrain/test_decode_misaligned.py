@@ -12,7 +12,14 @@ from lfsim.analytic import render_image
 from lfsim.config import load_config
 from lfsim.grids import lens_centres_px, sensor_shape
 from lfsim.optics import Camera
-from lftrain.decode import Decoder, SubimageGrid, decoder_for, disparity_slope, volume_crop
+from lftrain.decode import (
+    Decoder,
+    MlaFrame,
+    SubimageGrid,
+    decoder_for,
+    disparity_slope,
+    volume_crop,
+)
 from tests.helpers import CONFIGS
 
 
@@ -374,6 +381,13 @@ def test_rotated_shifted_camera_shows_the_aligned_disparity(
         s = float(disparity_slope(cam, z))
         m0 = -np.array([x0, y0]) * cam.image_distance / (cam.object_distance + z)
         k0 = g.rotation_matrix().T @ (m0 - np.array(cam.mla_offset)) / cam.mla_pitch
+        # the same point through the MLA's frame: the aligned camera's crossing of p' = to_mla(p)
+        p_mla = MlaFrame.from_camera(cam).to_mla(np.array([x0, y0, z]))
+        np.testing.assert_allclose(
+            k0,
+            -p_mla[:2] * cam.image_distance / (cam.object_distance + z) / cam.mla_pitch,
+            atol=1e-12,
+        )
         fit = _fit(uv, cen)
         np.testing.assert_allclose(fit[:, 0], k0, atol=4e-3, err_msg=f"intercept at {(x0, y0)}")
         np.testing.assert_allclose(
@@ -393,3 +407,46 @@ def test_rotated_shifted_camera_shows_the_aligned_disparity(
         fit = _fit(uv, cen)
         np.testing.assert_allclose(fit[0, 2], s * math.sin(t), rtol=0.2)  # d k_x / dv
         assert abs(fit[0, 2]) > 3 * 1.5e-3
+
+
+# ---- the MLA's frame ------------------------------------------------------------------------
+
+
+def test_mla_frame_of_a_grid_is_the_cameras(small_cfg):
+    """MlaFrame.from_grid reads the rotation and the centre lens's MLA position off a grid (e.g.
+    a calibration) with the nominal optics; on the true grid it is the camera's own frame."""
+    from lftrain.decode import MlaFrame
+
+    mis = _with_mla(small_cfg, rotation_deg=-1.3, offset_um=(41.0, -27.5))
+    cam, nominal = Camera.from_config(mis), Camera.from_config(small_cfg)
+    a = MlaFrame.from_grid(SubimageGrid.from_camera(cam), nominal)
+    b = MlaFrame.from_camera(cam)
+    assert a.rotation_deg == pytest.approx(b.rotation_deg, abs=1e-12)
+    np.testing.assert_allclose(a.offset_mm, (0.041, -0.0275), atol=1e-12)
+    np.testing.assert_allclose(b.offset_mm, (0.041, -0.0275), atol=1e-15)
+    assert MlaFrame.from_camera(nominal).is_identity and not b.is_identity
+    assert MlaFrame.from_grid(SubimageGrid.from_camera(nominal), nominal).is_identity
+
+
+def test_mla_frame_round_trips_and_has_the_derived_signs():
+    """to_world(to_mla(p)) = p; the centre lens's chief-ray point p0(z) = -offset (s_o + z)/s_i
+    maps to the MLA frame's axis; a positive rotation turns world +x towards -y' in the MLA
+    frame (the frame is turned by +t, so points in it by -t)."""
+    from lftrain.decode import MlaFrame
+
+    f = MlaFrame(2.0, (0.03, -0.02), 200.0, 200.0)
+    p = np.random.default_rng(4).uniform(-1.5, 1.5, (50, 3))
+    np.testing.assert_allclose(f.to_world(f.to_mla(p)), p, atol=1e-14)
+    np.testing.assert_allclose(f.to_mla(f.to_world(p)), p, atol=1e-14)
+    for z in (-3.0, 0.0, 2.5):
+        p0 = [-0.03 * (200 + z) / 200, 0.02 * (200 + z) / 200, z]
+        np.testing.assert_allclose(f.to_mla(np.array(p0)), [0.0, 0.0, z], atol=1e-15)
+    g = MlaFrame(2.0, (0.0, 0.0), 200.0, 200.0)
+    t = math.radians(2.0)
+    np.testing.assert_allclose(
+        g.to_mla(np.array([1.0, 0.0, 0.7])), [math.cos(t), -math.sin(t), 0.7]
+    )
+    table = np.array([[0.5, -0.2, 1.0, 0.01, 0.7]])
+    np.testing.assert_allclose(f.particles_to_mla(table)[0, 3:], [0.01, 0.7])
+    with pytest.raises(ValueError, match=r"\(\.\.\., 3\)"):
+        f.to_mla(np.zeros((4, 2)))

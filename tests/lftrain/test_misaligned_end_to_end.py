@@ -1,0 +1,58 @@
+"""Issue 13 item 5, end to end: a small camera whose MLA is rotated (1 deg) and shifted
+(40, -30) um, reconstructed by the shipped model of the aligned camera (models/small) from the
+misaligned camera's grid, and turned into the world's frame; scored against the truth of the
+same particles beside the aligned camera's figures (benchmarks.misaligned, where each row and
+frame is defined; docs/decode.md has the 6-field measurement)."""
+
+import math
+
+import pytest
+
+from benchmarks.misaligned import measure
+
+
+def _check(res):
+    rows = res["rows"]
+    al, world, pos = rows["aligned"], rows["world"], rows["world positions"]
+    mla, raw_mla, old = rows["mla vs mla truth"], rows["mla, no conversion"], rows["aligned grid"]
+    # the network in the MLA's frame is as good as on the aligned camera: measured 0.833 vs
+    # 0.846 (6 fields) and 0.815 vs 0.826 (these 2); 0.05 is the field-to-field spread of Q
+    assert mla["q"] >= al["q"] - 0.05
+    # the world-frame volume: Q is the network's times what the resampling leaves (the truth
+    # resampled keeps 0.914-0.917): measured 0.770 vs 0.776 (6 fields), 0.752 vs 0.755 (2)
+    assert world["q"] >= al["q"] * rows["truth resampled"]["q"] - 0.05
+    # positions in the world's frame (MLA-frame detections converted exactly): recall and
+    # lateral RMS within 0.1 of the aligned camera's (measured: 0.78 vs 0.81 and 0.19 vs 0.17
+    # voxel over 6 fields), no lateral bias beyond 0.1 voxel (10 um)
+    assert pos["recall_2vox"] >= al["recall_2vox"] - 0.1
+    assert pos["lateral_rms_vox"] <= al["lateral_rms_vox"] + 0.1
+    assert abs(pos["bias_x_vox"]) <= 0.1 and abs(pos["bias_y_vox"]) <= 0.1
+    # the control: the MLA-frame volume read as if it were the world's is off by -p0(z), the
+    # centre lens's chief-ray point, = offset (s_o + z) / s_i = (+0.40, -0.30) voxel here (the
+    # signs derived in docs/conventions.md, "Misaligned MLA")
+    s = res["settings"]
+    want = [v * 1e-3 / 0.1 for v in s["offset_um"]]  # (s_o + z)/s_i = 1 +- 1.8 %, voxel 0.1 mm
+    assert raw_mla["bias_x_vox"] == pytest.approx(want[0], abs=0.1)
+    assert raw_mla["bias_y_vox"] == pytest.approx(want[1], abs=0.1)
+    assert math.hypot(raw_mla["bias_x_vox"], raw_mla["bias_y_vox"]) > 0.3
+    # the control: the aligned camera's grid on the misaligned image (the decoder before issue
+    # 13) reads the wrong pixels: Q collapses (measured 0.18-0.19)
+    assert old["q"] < 0.5 and old["q"] < al["q"] - 0.3
+
+
+def test_misaligned_camera_reconstructs_in_the_world_frame():
+    """The true grid (SubimageGrid.from_camera of the misaligned camera), 2 fields at 0.2 ppm
+    (~6 s of CPU)."""
+    res = measure(fields=2, grid="true")
+    assert res["grid"]["centre_error_max_px"] < 1e-9
+    _check(res)
+
+
+@pytest.mark.slow
+def test_misaligned_camera_calibrated_from_its_white_image():
+    """The whole chain: the exact white image of the misaligned camera calibrated
+    (lftrain.calibrate.calibrate_white from the aligned config's nominal grid), then as above."""
+    res = measure(fields=2, grid="calibrated")
+    assert abs(res["grid"]["rotation_deg"] - 1.0) < 1e-3
+    assert res["grid"]["centre_error_max_in_crop_px"] < 0.05  # issue 13's calibration target
+    _check(res)
