@@ -250,3 +250,44 @@ def test_several_files_are_a_series_as_the_shell_expands_a_glob(tmp_path, capsys
                "--out", out) == 2  # fmt: skip
     assert "no.tif: no such file" in capsys.readouterr().err
     assert not (out / "frame1.h5").exists()
+
+
+@pytest.mark.parametrize(
+    "sig, status",
+    [("SIGINT", 130), pytest.param("SIGTERM", 143, marks=pytest.mark.slow)],  # ~10 s each
+)
+def test_a_signal_mid_series_leaves_whole_outputs(tmp_path, sig, status):
+    """The real thing, in a subprocess: the signal arrives once the first output is there; the
+    command exits 130 / 143, every output left is whole (readable, with its record), no
+    temporary file stays, and a rerun keeps them and does the rest."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from tests.helpers import ROOT, restore_sigint
+
+    frames(tmp_path / "frames", [f"f{i}" for i in range(40)])
+    out = tmp_path / "views"
+    argv = [sys.executable, "-m", "lftrain", "decode", "--input", str(tmp_path / "frames"),
+            "--config", TINY, "--out", str(out), "--png"]  # fmt: skip
+    proc = subprocess.Popen(argv, cwd=ROOT, preexec_fn=restore_sigint, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    deadline = time.monotonic() + 60
+    while not list(out.glob("*.h5")) and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.01)
+    proc.send_signal(getattr(signal, sig))
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == status, err
+    assert "Traceback" not in err
+    done = sorted(out.glob("*.h5"))
+    assert 1 <= len(done) < 40  # stopped in the middle (40 montages take seconds)
+    for p in done:
+        with h5py.File(p) as f:
+            assert f["views"].shape == (324, 5, 5) and len(f.attrs["source_sha256"]) == 64
+    assert list(out.glob(".*.part")) == []
+    # the rest, without the (slow) montages: --png is not one of the options an output records
+    res = subprocess.run(argv[:-1], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert f"{40 - len(done)} done now, {len(done)} kept" in res.stdout
+    assert len(list(out.glob("*.h5"))) == 40
