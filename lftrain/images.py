@@ -70,7 +70,7 @@ IMAGE_SUFFIXES = {".tif": "tiff", ".tiff": "tiff", ".png": "png"}
 SERIES_SUFFIXES = (*IMAGE_SUFFIXES, ".h5", ".hdf5")
 #: the lit level of a white image: this percentile of its pixels. A sub-image disc covers
 #: pi/4 (d/p)^2 = 78 % of the sensor on the paper camera, so the 99th percentile is a lit
-#: pixel of the brightest (least vignetted) lenses; up to 1 % hot pixels do not move it.
+#: pixel of the brightest (least vignetted) lenses; hot pixels on < 1 % of it do not move it.
 LIT_PERCENTILE = 99.0
 #: white-image pixels below this share of the lit level count as unlit (set to 0)
 DEFAULT_WHITE_FLOOR = 0.1
@@ -88,11 +88,15 @@ class ImageFile:
     pixels: np.ndarray
     fmt: str
     path: Path
+    bits_per_sample: int = 0  # what the file says (a packed 12-bit TIFF: 12); 0: the dtype's
 
     @property
     def container_bits(self) -> int:
-        """Bits per sample of the file's integer dtype (8, 16, 32); 0 for float."""
-        return 8 * self.pixels.dtype.itemsize if self.pixels.dtype.kind == "u" else 0
+        """Bits per sample of an integer image (8, 16, 32, or a packed TIFF's 10, 12, 14: what
+        the file says, else the dtype's); 0 for float."""
+        if self.pixels.dtype.kind != "u":
+            return 0
+        return self.bits_per_sample or 8 * self.pixels.dtype.itemsize
 
 
 def _format_of(path: Path, head: bytes) -> str | None:
@@ -175,7 +179,7 @@ def _tiff_pixels(
         raise
     except Exception as exc:  # noqa: BLE001 - tifffile raises many kinds; the file is named
         raise InputError(path, "<file>", f"cannot read as TIFF: {exc}") from None
-    return shape, dtype, pixels
+    return shape, dtype, (pixels, int(page.bitspersample))
 
 
 def _read_file(path: Path) -> bytes:
@@ -196,11 +200,11 @@ def read_image(path: str | os.PathLike[str], data: bytes | None = None) -> Image
     data = _read_file(path) if data is None else data
     fmt = _format_of(path, data[:8])
     if fmt == "tiff":
-        _, _, pixels = _tiff_pixels(path, data, decode=True)
+        _, _, (pixels, bits) = _tiff_pixels(path, data, decode=True)
         pixels = np.asarray(pixels)
         if pixels.dtype.byteorder not in ("=", "|"):
             pixels = pixels.astype(pixels.dtype.newbyteorder("="))  # big-endian TIFF
-        return ImageFile(pixels, "tiff", path)
+        return ImageFile(pixels, "tiff", path, bits if pixels.dtype.kind == "u" else 0)
     if fmt == "png":
         from PIL import Image
 
@@ -215,7 +219,7 @@ def read_image(path: str | os.PathLike[str], data: bytes | None = None) -> Image
         if pixels.ndim != 2:
             raise InputError(path, "<image>", f"decoded to shape {pixels.shape}, not one channel")
         # 16-bit grey may come back as int32 ("I"): the values are 0 ... 65535 by the header
-        return ImageFile(pixels.astype(np.uint8 if depth == 8 else np.uint16), "png", path)
+        return ImageFile(pixels.astype(np.uint8 if depth == 8 else np.uint16), "png", path, depth)
     raise InputError(path, "<file>", "neither a TIFF nor a PNG image")
 
 
@@ -253,7 +257,8 @@ def is_image_file(path: str | os.PathLike[str]) -> bool:
 def to_unit(image: ImageFile, bit_depth: int | None = None) -> np.ndarray:
     """The image in [0, 1] as float32 (rows, cols).
 
-    Integers of a B-bit container (uint8, uint16, uint32) are divided by ``2^B - 1``, or by
+    Integers of B bits (uint8, uint16, uint32; a packed 10/12/14-bit TIFF says its B) are
+    divided by ``2^B - 1``, or by
     ``2^N - 1`` with ``bit_depth = N`` (1 <= N <= B): the camera's real depth, e.g. 12-bit data
     in 16-bit words, whose full scale 4095 then maps to 1. Floats are taken as they are.
     Quantisation: one count is ``1 / (2^N - 1)`` (1.5e-5 at 16 bits).
@@ -292,7 +297,7 @@ def to_unit(image: ImageFile, bit_depth: int | None = None) -> np.ndarray:
 
 def lit_level(white: np.ndarray) -> float:
     """The lit level L of a white image: its :data:`LIT_PERCENTILE` th percentile (the
-    brightest lenses' lit pixels; hot pixels up to 1 % of the sensor do not move it)."""
+    brightest lenses' lit pixels; hot pixels on fewer than 1 % of the sensor do not move it)."""
     return float(np.percentile(white, LIT_PERCENTILE))
 
 
@@ -446,7 +451,8 @@ def load_frame(path: str | os.PathLike[str], what: str, bit_depth: int | None) -
     try:
         inp = load_raw(path, None, Normalisation(bit_depth=bit_depth))
     except InputError as exc:
-        raise InputError(exc.path, f"{what}: {exc.what}", str(exc).split(": ", 2)[-1]) from None
+        message = str(exc)[len(f"{exc.path}: {exc.what}: ") :]
+        raise InputError(exc.path, f"{what}: {exc.what}", message) from None
     return np.asarray(inp.raw, dtype=np.float32)
 
 

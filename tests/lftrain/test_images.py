@@ -139,6 +139,14 @@ def test_bit_depth_divides_by_its_full_scale_and_refuses_values_above_it(tmp_pat
         to_unit(img, 17)
 
 
+def test_a_tiff_that_says_12_bits_per_sample_is_divided_by_4095(tmp_path):
+    q = np.array([[0, 100, 4095]], dtype=np.uint16)
+    tifffile.imwrite(tmp_path / "x.tif", q, bitspersample=12)
+    img = read_image(tmp_path / "x.tif")
+    assert img.container_bits == 12
+    np.testing.assert_allclose(to_unit(img), q / 4095, rtol=1e-7)
+
+
 def test_dark_and_white_give_the_known_answer():
     """raw = (scene * g + dark) with a white image L' g (g: the share of light a pixel gets:
     1 in the best lenses, 0.5 vignetted, 0.05 barely lit, 0 in the gaps): the corrected image is
