@@ -84,6 +84,17 @@ def plan_series(sources: list[Path], out: str, inputs: tuple = ()) -> SeriesPlan
             f"--out {out} is a file: a series writes one output per image into a folder "
             "(or give a name ending in .h5 for one file holding all)"
         )
+    if single and out_p.exists():  # a folder or glob that matches ALL.h5 itself: not an input
+        sources = [s for s in sources if not (s.exists() and os.path.samefile(s, out_p))]
+        if not sources:
+            raise BadInput(f"--input matches only --out {out} itself")
+    if not single and out_p.is_dir():
+        for src in sources:
+            if os.path.samefile(src.parent, out_p):
+                raise BadInput(
+                    f"--out {out} is the folder of the input {src}: its outputs would be read as "
+                    "inputs on the next run; write them into another folder"
+                )
     for src in [*sources, *(Path(i) for i in inputs if i)]:
         if src.exists() and out_p.exists() and os.path.samefile(src, out_p):
             raise BadInput(f"--out {out} is the command's own input {src}: write elsewhere")

@@ -101,6 +101,11 @@ def test_a_glob_in_natural_order_into_one_hdf5_with_the_names(tmp_path, capsys):
     before = out.stat().st_mtime_ns
     assert cli("decode", "--input", glob, "--config", TINY, "--out", out) == 0
     assert "3 kept" in capsys.readouterr().out and out.stat().st_mtime_ns == before
+    # ALL.h5 inside the folder it reads is not one of its own inputs on a rerun
+    inside = tmp_path / "frames" / "all.h5"
+    for _ in range(2):
+        assert cli("decode", "--input", tmp_path / "frames", "--config", TINY, "--out", inside) == 0
+    assert "4 kept" in capsys.readouterr().out  # frame1, 2, 10 and other; not all.h5
     q = tifffile.imread(src["frame10"])
     q[0, 0] ^= 1
     tifffile.imwrite(src["frame10"], q)
@@ -148,6 +153,9 @@ def test_series_refusals_exit_2_and_write_nothing(tmp_path, capsys):
         for w in words:
             assert w in err, (extra, w, err)
         assert not out.exists(), extra
+    # the outputs into the input folder itself: refused (they would be inputs next time)
+    assert cli(*base[:-1], tmp_path / "frames", "--input", tmp_path / "frames" / "*.tif") == 2
+    assert "another folder" in capsys.readouterr().err
     # a file at an output's name that no series wrote is refused, not overwritten
     out.mkdir()
     (out / "frame1.h5").write_bytes(b"mine")
