@@ -1,11 +1,11 @@
 """``python -m benchmarks``: every benchmark, one after the other (each also runs alone:
 ``python -m benchmarks.analytic``, ``.render``, ``.particle_model``, ``.left_out``, ``.decode``,
-``.misaligned``, ``.train``, ``.data``, ``.mart``)."""
+``.calibrate``, ``.misaligned``, ``.train``, ``.data``, ``.mart``)."""
 
 import importlib
 import sys
 
-NAMES = ("analytic", "render", "particle_model", "left_out", "decode", "misaligned", "train", "data", "mart", "piv")
+NAMES = ("analytic", "render", "particle_model", "left_out", "decode", "calibrate", "misaligned", "train", "data", "mart", "piv")
 
 for name in NAMES:
     try:

@@ -96,7 +96,9 @@ def _trapezoid_pieces(lo: np.ndarray, h: float):
     return start, end, w0, w1
 
 
-def white_image(cam: Camera, *, lens_cell: bool = True) -> tuple[np.ndarray, float]:
+def white_image(
+    cam: Camera, *, lens_cell: bool = True, centres_px: np.ndarray | None = None
+) -> tuple[np.ndarray, float]:
     """The exact white image of a camera (module docstring).
 
     A pixel's value is ``(1/h^2) ∫∫ [pixel] [lens-cell smear] [disc]``: with the smear a square of
@@ -109,6 +111,10 @@ def white_image(cam: Camera, *, lens_cell: bool = True) -> tuple[np.ndarray, flo
         lens_cell: average over the lens cell (True, exact for a uniformly lit object); False
             gives the sharp disc at the sub-image centre (the rim differs by up to ~6e-3 of a
             pixel's value on the paper camera).
+        centres_px: None (the camera's sub-image centres), or (ny, nx, 2) float64 centres
+            (col, row) px to put the discs at instead: a lattice distorted in ways the camera
+            model has not (a bowed MLA, manufacturing errors), for tests of
+            :mod:`lftrain.calibrate`'s residual field. Rendered by the misaligned path.
 
     Returns:
         (raw, scale): raw (rows, cols) float32 in [0, 1], ``raw[row, col]``, a pixel wholly inside
@@ -120,8 +126,8 @@ def white_image(cam: Camera, *, lens_cell: bool = True) -> tuple[np.ndarray, flo
     g = 1.0 - smu / fm + smu / si
     h = cam.mla_pitch * abs(g) / cam.pixel if lens_cell else 0.0  # side of the smear, px
     reach = rho + h / 2
-    if not cam.mla_aligned:
-        image = _misaligned_image(cam, rho, h, reach)
+    if not cam.mla_aligned or centres_px is not None:
+        image = _misaligned_image(cam, rho, h, reach, centres_px)
         peak = float(image.max())
         scale = peak if peak > 1.0 + 1e-6 else 1.0
         return np.clip(image / scale, 0.0, 1.0).astype(np.float32), scale
@@ -163,7 +169,9 @@ def white_image(cam: Camera, *, lens_cell: bool = True) -> tuple[np.ndarray, flo
     return np.clip(image / scale, 0.0, 1.0).astype(np.float32), scale
 
 
-def _misaligned_image(cam: Camera, rho: float, h: float, reach: float) -> np.ndarray:
+def _misaligned_image(
+    cam: Camera, rho: float, h: float, reach: float, centres_px: np.ndarray | None = None
+) -> np.ndarray:
     """:func:`white_image` of a rotated, shifted MLA (float64 flux image, rows x cols).
 
     Each lens's disc sits at its own sub-image centre (:meth:`Camera.subimage_centre_xy`), so
@@ -172,9 +180,15 @@ def _misaligned_image(cam: Camera, rho: float, h: float, reach: float) -> np.nda
     cols, rows = cam.pixels
     nx, ny = cam.lenses
     kx, ky = np.meshgrid(np.arange(nx), np.arange(ny))  # (ny, nx)
-    sx, sy = cam.subimage_centre_xy(kx, ky)
-    cx = sx / cam.pixel + (cols - 1) / 2  # px, (ny, nx)
-    cy = sy / cam.pixel + (rows - 1) / 2
+    if centres_px is None:
+        sx, sy = cam.subimage_centre_xy(kx, ky)
+        cx = sx / cam.pixel + (cols - 1) / 2  # px, (ny, nx)
+        cy = sy / cam.pixel + (rows - 1) / 2
+    else:
+        centres_px = np.asarray(centres_px, dtype=np.float64)
+        if centres_px.shape != (ny, nx, 2):
+            raise ValueError(f"centres_px must have shape ({ny}, {nx}, 2), got {centres_px.shape}")
+        cx, cy = centres_px[..., 0], centres_px[..., 1]
     width = int(math.ceil(2 * reach)) + 2
     image = np.zeros((rows, cols))
     for j in range(ny):

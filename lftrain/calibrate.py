@@ -1,36 +1,55 @@
-"""Sub-image centres from a white image: the grid's pitch and offset, as users of a real camera
-must measure them (their MLA is never exactly where the drawings say).
+"""Sub-image centres from a white image: the rotated, shifted lattice of a real microlens array
+(and, where measured to help, a smooth residual field), as a real camera's user must measure it.
 
-The model is the decoder's (:class:`lftrain.decode.SubimageGrid`): per axis, the sub-image of
-lens k is centred at ``centre_px + pitch_px (k - (n - 1)/2)`` in pixel-index coordinates
-(pixel (row, col) centred at (col, row)). Estimation, from a white (uniformly lit) image:
+The model is the decoder's (:class:`lftrain.decode.SubimageGrid`, ``docs/calibration.md``):
+lens (kx, ky)'s sub-image centre, in pixel-index coordinates (x, y) = (col, row) with pixel
+(row, col) centred at (col, row), is
 
-0. **Is it white?** The share of lit pixels (above 10 % of the 99.9th percentile) must be at
-   least half the share the sub-image discs cover (:func:`check_white`): a particle image,
-   which lights a few per cent of the sensor, is refused with both figures.
-1. **Coarse grid, per axis.** The column (row) sums of the image are periodic with the
-   sub-image pitch. The pitch is the period whose Fourier coefficient has the largest modulus,
-   searched within +-5 % of the nominal pitch (a scan fine enough that the phase drifts by less
-   than 1/20 cycle across the sensor, then golden-section refinement); the phase of that
-   coefficient gives the grid offset. The lens on the axis is the grid line nearest the nominal
-   centre, so the nominal centre must be right to within half a pitch (9 px).
-2. **Per-lens centroids.** Each sub-image's intensity centroid inside a window of one pitch
-   around the current grid position. Pixels cut by the window's edge count with the fraction of
-   their area inside it, so the windows of neighbouring lenses partition the image and a window
-   centred on a symmetric sub-image gives an unbiased centroid. Lenses whose window leaves the
-   sensor, or that hold less than half the median light (vignetted), are not used.
-3. **Fit.** Least squares of the centroids on the lens indices, per axis: ``x = centre_x +
-   pitch_x (kx - kc) + rot_x (ky - kc)`` and likewise for y, with outliers beyond 5 robust sigma
-   (and 0.5 px) dropped; the windows are re-centred on the fit and steps 2-3 repeated until the
-   grid moves by less than 1e-6 px. The decoder uses the axis-aligned part; the cross terms
-   (``rotation_px_per_lens``) report an MLA rotated against the sensor.
-4. **Diameter.** The mean light per lens over the used lenses, in units of fully lit pixels, is the
-   sub-image's area: ``d = 2 sqrt(mean / pi)``; ``n_p = floor(d)``.
+    c(kx, ky) = centre_px + R(rotation_deg) @ (pitch_px[0] (kx - (nx-1)/2),
+                                               pitch_px[1] (ky - (ny-1)/2)) + residual_px[ky, kx]
 
-On the paper camera's exact white image the centres come out within ~1e-3 px of the geometry
-(``tests/lftrain/test_calibrate.py`` requires 0.05 px; ``docs/decode.md``).
+with ``R(t) = [[cos t, -sin t], [sin t, cos t]]`` on (x, y) (+x turned towards +y: the sign of
+``[mla] rotation_deg``, ``docs/conventions.md`` "Misaligned MLA"). Estimation:
 
-A calibration is saved as JSON (:meth:`Calibration.save`) and read back by :func:`load_calibration`.
+0. **Is it white?** The image must have the config's sensor shape, be finite, and light at least
+   half the share of pixels that the sub-image discs cover (:func:`check_white`).
+1. **Coarse lattice, in 2-D.** The image (its central 1024 x 1024 px at most), divided by its
+   local mean over two pitches (which flattens vignetting) and Hann-windowed, has a 2-D Fourier
+   transform whose strongest peaks within +-8 % of the nominal pitch frequency and within
+   +-20 deg of the nominal lattice axes are the lattice's two reciprocal vectors k1, k2
+   (parabolic sub-bin interpolation of log |F|). Their phases give a lattice node; the lens on
+   the axis is the node nearest the nominal centre (so the nominal centre must be right to
+   within half a pitch). A peak under :data:`MIN_PEAK_RATIO` times the ring's median is "no
+   grid found".
+2. **Per-lens centres: a template fit.** Each sub-image is fitted by least squares (Gauss-Newton)
+   with ``background + (b0 + bx u + by v) * area(disc(c, R) ∩ pixel)``: the exact area of the
+   disc of radius R centred at c that each pixel sees (:func:`lfsim.geometry.disc_rect_area`;
+   its derivative in c is a difference of chord lengths, also exact), times a brightness that
+   may tilt linearly across the lens (vignetting; u, v = offsets / R), over a constant
+   background (a black level). Pixels within reach of a neighbour's disc are left out, so the
+   model is exact on every pixel used; pixels that deviate from it by more than
+   max(6 robust sigma, :data:`PIXEL_REJECT` x b0) (hot, dead) are dropped and the fit repeated.
+   The radius R is one for all lenses, the least-squares best over the central lenses
+   (golden-section search within +-10 % of the nominal).
+3. **Grow outward.** Steps 2 and a robust affine fit of the centres on the lens indices are done
+   on the lenses within 3, 8, 20, 50 lenses of the centre, then on all, each stage starting from
+   the previous stage's lattice: a coarse error of 0.1 deg never reaches the outer lenses.
+4. **The lattice.** Centres are fitted with the model above (centre, two pitches, rotation:
+   Gauss-Newton) over the lenses whose disc lies wholly on the sensor, not dark (brightness under
+   half the median of its 7 x 7 neighbours) and whose fit converged; lenses farther from the
+   model than max(6 x the median distance, :data:`OUTLIER_FLOOR_PX`) are dropped and the fit
+   repeated until none is.
+5. **Residual field** (``residual_field="auto"``): a smooth field, Legendre polynomials of degrees
+   2 ... :data:`FIELD_DEGREE` in the normalised lens indices per component, fitted jointly with
+   the lattice, is kept only when an F-test finds it significant (p < 1e-6) and it moves some
+   lens by at least :data:`FIELD_MIN_PX`. The analytic camera has none; ``docs/calibration.md``
+   has the measurements that chose this rule.
+6. **Diameter**: 2R; ``views_per_axis = floor(2R)``.
+
+A calibration is saved as JSON version 2 (:meth:`Calibration.save`; every field in
+``docs/calibration.md``); :func:`load_calibration` reads versions 1 (axis-aligned) and 2 and
+returns the :class:`SubimageGrid`; :func:`check_calibration` refuses the calibration of another
+camera, naming the field.
 """
 
 from __future__ import annotations
@@ -40,20 +59,65 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
+from lfsim.geometry import disc_rect_area
 from lfsim.grids import sensor_shape
 from lftrain.decode import SubimageGrid
 
-__all__ = ["Calibration", "CalibrationError", "calibrate_white", "load_calibration", "FORMAT"]
+__all__ = [
+    "Calibration",
+    "CalibrationError",
+    "calibrate_white",
+    "check_calibration",
+    "check_white",
+    "load_calibration",
+    "FORMAT",
+    "VERSION",
+]
 
 FORMAT = "lftrain-calibration"
-VERSION = 1
+VERSION = 2
+#: versions :func:`load_calibration` reads (1: the axis-aligned grid of earlier releases)
+READ_VERSIONS = (1, 2)
 
-#: relative half-width of the pitch search around the nominal pitch
-_PITCH_SEARCH = 0.05
+#: relative half-width of the ring of pitch frequencies searched in the 2-D spectrum
+_PITCH_SEARCH = 0.08
+#: half-width of the sectors about the nominal lattice axes searched for the peaks (deg)
+_ANGLE_SEARCH_DEG = 20.0
+#: side of the central crop whose spectrum gives the coarse lattice (px)
+_FFT_CROP = 1024
+#: the lattice's spectral peak must exceed the ring's median modulus by this factor
+MIN_PEAK_RATIO = 20.0
+#: a pixel deviating from the template by more than this fraction of the lens's brightness (and
+#: 6 robust sigma) is dropped as hot or dead
+PIXEL_REJECT = 0.1
+#: the template fits' median rms residual, as a fraction of the lenses' brightness, above which
+#: the image is not a white image of this camera (2 % noise and 8 bits give ~0.03)
+MAX_MISFIT = 0.2
+#: a lens darker than this fraction of its neighbours' median brightness is "dark"
+DARK_LEVEL = 0.5
+#: lenses farther from the fitted lattice than max(6 x median distance, this) are outliers (px)
+OUTLIER_FLOOR_PX = 0.02
+#: highest total degree of the residual field's Legendre polynomials
+FIELD_DEGREE = 4
+#: a residual field moving no lens by this much is not kept (px)
+FIELD_MIN_PX = 0.01
+#: p-value of the F-test that keeps a residual field
+FIELD_P_VALUE = 1e-6
+#: a fitted rotation moving no lens by this much is reported as exactly 0 (px): a quarter of the
+#: 0.002 px the aligned exact case must meet; the grid is then separable (the decoder's fast path)
+ROTATION_SNAP_PX = 5e-4
+#: stages of the outward growth (Chebyshev radius in lenses); the last is every lens
+_STAGES = (3, 10, 30)
+#: lenses fitted at once (memory: ~20 arrays of chunk x 23 x 23 float64)
+_CHUNK = 2048
+
+#: why a lens is not used in the lattice fit (Calibration.status codes)
+STATUS = ("used", "off_sensor", "dark", "failed", "outlier")
+USED, OFF_SENSOR, DARK, FAILED, OUTLIER = range(5)
 
 
 class CalibrationError(ValueError):
@@ -65,52 +129,147 @@ class CalibrationError(ValueError):
         super().__init__(f"{self.source}: {field_name}: {message}")
 
 
+# --------------------------------------------------------------------------------------------
+# the residual field: Legendre polynomials in the normalised lens indices
+
+
+def _field_terms(degree: int) -> list[tuple[int, int]]:
+    """(i, j) of P_i(s) P_j(t) with 2 <= i + j <= degree (degrees 0, 1 are the lattice's)."""
+    return [(i, d - i) for d in range(2, degree + 1) for i in range(d, -1, -1)]
+
+
+def _field_basis(lenses: tuple[int, int], terms: list[tuple[int, int]]) -> np.ndarray:
+    """(ny, nx, T): P_i(s) P_j(t), ``s = (kx - (nx-1)/2) / max((nx-1)/2, 1)``, t likewise."""
+    from numpy.polynomial import legendre
+
+    nx, ny = lenses
+    s = (np.arange(nx) - (nx - 1) / 2) / max((nx - 1) / 2, 1)
+    t = (np.arange(ny) - (ny - 1) / 2) / max((ny - 1) / 2, 1)
+    deg = max([0] + [max(i, j) for i, j in terms])
+    vs, vt = legendre.legvander(s, deg), legendre.legvander(t, deg)  # (nx, deg+1), (ny, deg+1)
+    out = np.empty((ny, nx, len(terms)))
+    for n, (i, j) in enumerate(terms):
+        out[:, :, n] = vt[:, j][:, None] * vs[:, i][None, :]
+    return out
+
+
+@dataclass(frozen=True)
+class ResidualField:
+    """A smooth per-lens correction: ``residual[ky, kx] = sum_n coefficients_px[n] P_i(s) P_j(t)``
+    for ``terms[n] = (i, j)`` (Legendre polynomials; s, t the lens indices scaled to [-1, 1])."""
+
+    terms: tuple[tuple[int, int], ...]
+    coefficients_px: np.ndarray  # (T, 2) px, (x, y)
+
+    def evaluate(self, lenses: tuple[int, int]) -> np.ndarray:
+        """(ny, nx, 2) float64 px."""
+        return _field_basis(lenses, list(self.terms)) @ self.coefficients_px
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "basis": "legendre",
+            "terms": [list(t) for t in self.terms],
+            "coefficients_px": self.coefficients_px.tolist(),
+        }
+
+
+# --------------------------------------------------------------------------------------------
+# the result
+
+
 @dataclass(frozen=True)
 class Calibration:
-    """A measured sub-image grid with its fit statistics."""
+    """A measured sub-image lattice with its fit statistics.
+
+    Attributes:
+        grid: the centre model (:class:`SubimageGrid`, rotation and residual field included).
+        measured_px: (ny, nx, 2) float64, each lens's template-fit centre (col, row) px; NaN where
+            none was measured (off the sensor, failed).
+        status: (ny, nx) int8, :data:`STATUS` index per lens (0 = used in the lattice fit).
+        residual_rms_px, residual_max_px: distance of the used lenses' measured centres from the
+            model (px).
+        iterations: of the final lattice fit's outlier rejection.
+        field_test: the residual field's decision (F statistic, threshold, its largest shift,
+            kept or not).
+        source: the white image's file.
+        extra: further JSON fields (provenance, comparisons with the geometry).
+    """
 
     grid: SubimageGrid
-    #: d centre_x / d ky and d centre_y / d kx (px per lens): 0 for an MLA aligned with the sensor
-    rotation_px_per_lens: tuple[float, float]
-    #: rms and max distance of the per-lens centroids from the axis-aligned grid (px)
+    measured_px: np.ndarray
+    status: np.ndarray
     residual_rms_px: float
     residual_max_px: float
-    lenses_used: int
     iterations: int
+    residual_field: ResidualField | None = None
+    field_test: dict[str, Any] = field(default_factory=dict)
+    coarse: dict[str, Any] = field(default_factory=dict)
     source: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
 
+    @property
+    def lenses_used(self) -> int:
+        return int(np.sum(self.status == USED))
+
+    def excluded(self) -> dict[str, int]:
+        """Lenses not used in the lattice fit, counted by reason."""
+        return {STATUS[k]: int(np.sum(self.status == k)) for k in range(1, len(STATUS))}
+
     def to_json(self) -> dict[str, Any]:
         g = self.grid
+        listed = [
+            [int(kx), int(ky), STATUS[int(self.status[ky, kx])]]
+            for ky, kx in np.argwhere((self.status != USED) & (self.status != OFF_SENSOR))
+        ]
         return {
             "format": FORMAT,
             "version": VERSION,
             "pixels": list(g.pixels),
             "lenses": list(g.lenses),
-            "pitch_px": list(g.pitch_px),
             "centre_px": list(g.centre_px),
+            "pitch_px": list(g.pitch_px),
+            "rotation_deg": g.rotation_deg,
             "subimage_diameter_px": g.diameter_px,
             "views_per_axis": g.views_per_axis,
-            "rotation_px_per_lens": list(self.rotation_px_per_lens),
-            "residual_rms_px": self.residual_rms_px,
-            "residual_max_px": self.residual_max_px,
-            "lenses_used": self.lenses_used,
-            "iterations": self.iterations,
+            "residual_field": None
+            if self.residual_field is None
+            else self.residual_field.to_json(),
+            "fit": {
+                "residual_rms_px": self.residual_rms_px,
+                "residual_max_px": self.residual_max_px,
+                "lenses_used": self.lenses_used,
+                "lenses_excluded": self.excluded(),
+                "excluded_lenses": listed,
+                "iterations": self.iterations,
+                "residual_field_test": self.field_test,
+                "coarse": self.coarse,
+            },
             "source": self.source,
             "conventions": "pixel-index coordinates: pixel (row, col) is centred at (x, y) = "
-            "(col, row); lens k's sub-image centre = centre_px + pitch_px * (k - (lenses - 1) / 2)",
+            "(col, row); lens (kx, ky)'s sub-image centre = centre_px + R(rotation_deg) @ "
+            "(pitch_px[0] (kx - (nx-1)/2), pitch_px[1] (ky - (ny-1)/2)) + residual field, "
+            "R(t) = [[cos t, -sin t], [sin t, cos t]] turning +x towards +y",
             **self.extra,
         }
 
     def save(self, path: str | os.PathLike[str]) -> None:
-        """Write the calibration as JSON, atomically."""
+        """Write the calibration as JSON, atomically (:func:`lfsim.io.write_bytes`)."""
         from lfsim.io import write_bytes
 
         write_bytes(path, (json.dumps(self.to_json(), indent=2) + "\n").encode("utf-8"))
 
 
+# --------------------------------------------------------------------------------------------
+# reading and checking
+
+
+def _number(v: Any) -> bool:
+    return not isinstance(v, bool) and isinstance(v, int | float) and math.isfinite(v)
+
+
 def load_calibration(path: str | os.PathLike[str]) -> SubimageGrid:
-    """The :class:`SubimageGrid` of a calibration file; :class:`CalibrationError` names the field."""
+    """The :class:`SubimageGrid` of a calibration file (version 1: axis-aligned, rotation 0;
+    version 2: rotation and residual field); :class:`CalibrationError` names the field."""
     path = Path(path)
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
@@ -126,29 +285,35 @@ def load_calibration(path: str | os.PathLike[str]) -> SubimageGrid:
         raise CalibrationError(path, "<json>", "must be a JSON object")
     if data.get("format") != FORMAT:
         raise CalibrationError(path, "format", f"must be {FORMAT!r} (got {data.get('format')!r})")
-    if data.get("version") != VERSION:
-        raise CalibrationError(path, "version", f"must be {VERSION} (got {data.get('version')!r})")
+    version = data.get("version")
+    if isinstance(version, bool) or version not in READ_VERSIONS:
+        raise CalibrationError(
+            path, "version", f"must be one of {list(READ_VERSIONS)} (got {version!r})"
+        )
 
     def pair(name: str, kind: type) -> tuple[Any, Any]:
         v = data.get(name)
         ok = isinstance(v, list) and len(v) == 2
-        ok = ok and all(
-            not isinstance(x, bool) and isinstance(x, int if kind is int else int | float)
-            for x in v
-        )
+        ok = ok and all(_number(x) and (kind is not int or isinstance(x, int)) for x in v)
         if not ok:
-            what = "integers" if kind is int else "numbers"
+            what = "integers" if kind is int else "finite numbers"
             raise CalibrationError(path, name, f"must be a list of two {what} (got {v!r})")
         return tuple(v)  # type: ignore[return-value]
 
     pitch, centre = pair("pitch_px", float), pair("centre_px", float)
     lenses, pixels = pair("lenses", int), pair("pixels", int)
     d = data.get("subimage_diameter_px")
-    if isinstance(d, bool) or not isinstance(d, int | float):
+    if not _number(d):
         raise CalibrationError(path, "subimage_diameter_px", f"must be a number (got {d!r})")
     n_p = data.get("views_per_axis", 0)
     if isinstance(n_p, bool) or not isinstance(n_p, int):
         raise CalibrationError(path, "views_per_axis", f"must be an integer (got {n_p!r})")
+    rotation, residual = 0.0, None
+    if version >= 2:
+        rotation = data.get("rotation_deg")
+        if not _number(rotation):
+            raise CalibrationError(path, "rotation_deg", f"must be a number (got {rotation!r})")
+        residual = _read_field(path, data.get("residual_field", None), lenses)
     try:
         grid = SubimageGrid(
             pitch_px=pitch,
@@ -157,14 +322,117 @@ def load_calibration(path: str | os.PathLike[str]) -> SubimageGrid:
             pixels=pixels,
             diameter_px=float(d),
             views_per_axis=n_p,
+            rotation_deg=float(rotation),
+            residual_px=residual,
         )
     except ValueError as exc:
         raise CalibrationError(path, "<grid>", str(exc)) from None
-    off = grid.off_sensor()
+    off = _mostly_off_sensor(grid)
     if off:
         raise CalibrationError(path, "centre_px", off)
     return grid
 
+
+def _read_field(path: Path, spec: Any, lenses: tuple[int, int]) -> np.ndarray | None:
+    if spec is None:
+        return None
+    name = "residual_field"
+    if not isinstance(spec, dict) or spec.get("basis") != "legendre":
+        raise CalibrationError(path, name, "must be null or an object with basis 'legendre'")
+    terms, coef = spec.get("terms"), spec.get("coefficients_px")
+    ok_terms = isinstance(terms, list) and all(
+        isinstance(t, list)
+        and len(t) == 2
+        and all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 12 for v in t)
+        for t in terms
+    )
+    if not ok_terms:
+        raise CalibrationError(path, f"{name}.terms", "must be a list of [i, j] degrees (0 ... 12)")
+    ok_coef = (
+        isinstance(coef, list)
+        and len(coef) == len(terms)
+        and all(isinstance(c, list) and len(c) == 2 and all(_number(v) for v in c) for c in coef)
+    )
+    if not ok_coef:
+        raise CalibrationError(
+            path, f"{name}.coefficients_px", f"must be {len(terms)} pairs of finite numbers (x, y)"
+        )
+    f = ResidualField(tuple(tuple(t) for t in terms), np.asarray(coef, dtype=np.float64))
+    return f.evaluate(lenses)
+
+
+def _mostly_off_sensor(grid: SubimageGrid) -> str | None:
+    """Why a grid cannot describe its sensor: the central lens's sub-image centre off the sensor,
+    or fewer than half the lenses' centres on it (a rotated array larger than the sensor has
+    some lenses off it: they are fine). None when it can."""
+    c = grid.lens_centres_px()
+    cols, rows = grid.pixels
+    on = (c[..., 0] >= -0.5) & (c[..., 0] <= cols - 0.5) & (c[..., 1] >= -0.5)
+    on &= c[..., 1] <= rows - 0.5
+    if on.mean() >= 0.5 and _on(grid.centre_px, grid.pixels):
+        return None
+    return (
+        f"only {100 * on.mean():.0f} % of the {on.size} sub-image centres lie on the sensor of "
+        f"{cols} x {rows} px (central lens at ({grid.centre_px[0]:.2f}, {grid.centre_px[1]:.2f}) "
+        f"px, pitch {grid.pitch_px[0]:g} x {grid.pitch_px[1]:g} px, rotation "
+        f"{grid.rotation_deg:g} deg): this grid does not describe this sensor"
+    )
+
+
+def _on(xy: tuple[float, float], pixels: tuple[int, int]) -> bool:
+    return -0.5 <= xy[0] <= pixels[0] - 0.5 and -0.5 <= xy[1] <= pixels[1] - 0.5
+
+
+#: a calibration's pitch and diameter may differ from the camera's by this fraction
+CAMERA_TOLERANCE = 0.1
+
+
+def check_calibration(grid: SubimageGrid, cfg_or_cam: Any, source: Any) -> None:
+    """Refuse a calibration (``grid``, read from ``source``) of another camera than
+    ``cfg_or_cam`` (a :class:`lfsim.config.Config` or :class:`lfsim.optics.Camera`): its
+    ``pixels`` and ``lenses`` must equal the camera's, its ``pitch_px`` and
+    ``subimage_diameter_px`` lie within :data:`CAMERA_TOLERANCE` of the optics' (a real MLA is
+    off by a fraction of a per cent; another camera's by more). Raises
+    :class:`CalibrationError` naming ``source`` and the field."""
+    from lfsim.optics import Camera
+
+    cam = cfg_or_cam if isinstance(cfg_or_cam, Camera) else Camera.from_config(cfg_or_cam)
+    ours = f"the camera's ({getattr(cam, 'name', '') or 'config'})"
+    if tuple(grid.pixels) != tuple(cam.pixels):
+        raise CalibrationError(
+            source,
+            "pixels",
+            f"{list(grid.pixels)}, but {ours} sensor has {list(cam.pixels)} pixels: a "
+            "calibration of another camera",
+        )
+    if tuple(grid.lenses) != tuple(cam.lenses):
+        raise CalibrationError(
+            source,
+            "lenses",
+            f"{list(grid.lenses)}, but {ours} MLA has {list(cam.lenses)} lenses: a calibration "
+            "of another camera",
+        )
+    pitch = cam.subimage_pitch / cam.pixel
+    for v in grid.pitch_px:
+        if abs(v / pitch - 1) > CAMERA_TOLERANCE:
+            raise CalibrationError(
+                source,
+                "pitch_px",
+                f"{list(grid.pitch_px)} px, but the camera's sub-image pitch is {pitch:.4f} px "
+                f"(more than {100 * CAMERA_TOLERANCE:g} % apart): a calibration of another camera",
+            )
+    d = cam.subimage_diameter / cam.pixel
+    if abs(grid.diameter_px / d - 1) > CAMERA_TOLERANCE:
+        raise CalibrationError(
+            source,
+            "subimage_diameter_px",
+            f"{grid.diameter_px:.4f} px, but the camera's sub-image diameter is {d:.4f} px "
+            f"(more than {100 * CAMERA_TOLERANCE:g} % apart): a calibration of another camera",
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# step 0: is it a white image?
 
 #: a pixel is lit above this fraction of the image's 99.9th percentile (robust to hot pixels)
 LIT_LEVEL = 0.1
@@ -206,97 +474,354 @@ def check_white(image: np.ndarray, nominal: SubimageGrid, source: str = "") -> f
 
 
 # --------------------------------------------------------------------------------------------
-# step 1: coarse pitch and phase from the profile
+# step 1: the coarse lattice from the 2-D spectrum
 
 
-def _fourier(profile: np.ndarray, x: np.ndarray, pitch: float) -> complex:
-    return complex(np.dot(profile, np.exp(-2j * np.pi * x / pitch)))
+def _peak_offset(lm: float, l0: float, lp: float) -> float:
+    """Sub-bin offset of a parabola's vertex through (-1, lm), (0, l0), (1, lp)."""
+    den = lm - 2 * l0 + lp
+    return 0.0 if den >= 0 else float(np.clip(0.5 * (lm - lp) / den, -0.5, 0.5))
 
 
-def _coarse_axis(
-    profile: np.ndarray, nominal_pitch: float, nominal_centre: float
-) -> tuple[float, float]:
-    """(pitch, centre of the grid line nearest ``nominal_centre``) from a periodic profile."""
-    n = profile.size
-    x = np.arange(n, dtype=np.float64)
-    prof = profile - profile.mean()
-    lo, hi = nominal_pitch * (1 - _PITCH_SEARCH), nominal_pitch * (1 + _PITCH_SEARCH)
-    # steps small enough that the phase across the sensor moves < 1/20 cycle: dP < P^2 / (20 n)
-    step = nominal_pitch**2 / (20 * n)
-    grid = np.arange(lo, hi + step, step)
-    phases = np.exp(-2j * np.pi * x[None, :] / grid[:, None])
-    power = np.abs(phases @ prof)
-    i = int(np.argmax(power))
-    a, b = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
+def _coarse_lattice(image: np.ndarray, nominal: SubimageGrid, source: str):
+    """(c0, A, info): the central lens's centre (x, y) px and the lattice matrix A (2 x 2, columns
+    the lattice vectors along kx and ky, px) from the 2-D spectrum of the central crop."""
+    from scipy.ndimage import uniform_filter
+
+    rows, cols = image.shape
+    pitch = float(np.mean(nominal.pitch_px))
+    n = min(rows, cols, _FFT_CROP)
+    r0, c0 = (rows - n) // 2, (cols - n) // 2
+    crop = image[r0 : r0 + n, c0 : c0 + n]
+    size = max(3, int(2 * pitch) | 1)
+    local = uniform_filter(crop, size=size, mode="reflect")
+    flat = crop / np.maximum(local, 1e-6 * max(float(local.max()), 1e-300)) - 1.0
+    hann = np.hanning(n)
+    flat = flat * hann[:, None] * hann[None, :]
+    spec = np.abs(np.fft.fft2(flat))
+    f1 = np.fft.fftfreq(n)
+    fy, fx = f1[:, None], f1[None, :]
+    f = np.hypot(fx, fy)
+    ang = np.arctan2(fy, fx)
+    ring = (f >= 1 / (pitch * (1 + _PITCH_SEARCH))) & (f <= 1 / (pitch * (1 - _PITCH_SEARCH)))
+    if not ring.any():
+        raise CalibrationError(source or None, "raw", "no sub-image grid found (image too small)")
+    theta = math.radians(nominal.rotation_deg)
+    floor = float(np.median(spec[ring]))
+    ks, ratios = [], []
+    for axis_angle in (theta, theta + math.pi / 2):
+        d = np.angle(np.exp(1j * (ang - axis_angle)))
+        sector = ring & (np.abs(d) <= math.radians(_ANGLE_SEARCH_DEG))
+        if not sector.any():
+            raise CalibrationError(source or None, "raw", "no sub-image grid found")
+        iy, ix = np.unravel_index(np.argmax(np.where(sector, spec, -1.0)), spec.shape)
+        ratios.append(float(spec[iy, ix]) / max(floor, 1e-300))
+        lg = np.log(np.maximum(spec, 1e-300))
+        dy = _peak_offset(lg[(iy - 1) % n, ix], lg[iy, ix], lg[(iy + 1) % n, ix])
+        dx = _peak_offset(lg[iy, (ix - 1) % n], lg[iy, ix], lg[iy, (ix + 1) % n])
+        ks.append((f1[ix] + dx / n, f1[iy] + dy / n))
+    info = {"peak_ratio": min(ratios), "crop_px": n}
+    if min(ratios) < MIN_PEAK_RATIO:
+        raise CalibrationError(
+            source or None,
+            "raw",
+            f"no sub-image grid found: the spectrum's peak near the nominal pitch "
+            f"({pitch:.3f} px) is only {min(ratios):.1f} x the median of its ring (a white image "
+            f"gives hundreds; under {MIN_PEAK_RATIO:g} is refused): is this a white image of this "
+            "camera?",
+        )
+    K = np.array(ks).T  # columns k1, k2 (cycles / px, (x, y))
+    A = np.linalg.inv(K.T)  # lattice vectors: K^T A = I
+    # phases at the peaks (direct sums at the interpolated frequencies, full-image coordinates)
+    yy, xx = np.mgrid[r0 : r0 + n, c0 : c0 + n]
+    t = np.empty(2)
+    for j in range(2):
+        ph = np.exp(-2j * np.pi * (K[0, j] * xx + K[1, j] * yy))
+        t[j] = -np.angle(np.sum(flat * ph)) / (2 * np.pi)
+    x0 = A @ t
+    cnom = np.array(nominal.centre_px)
+
+    def nearest(x0):
+        return x0 + A @ np.round(K.T @ (cnom - x0))
+
+    centre = nearest(x0)
+    # the discs are bright at the nodes, dark between them: if not, the phase is a half cell off
+    offs = np.array([(i, j) for i in range(-2, 3) for j in range(-2, 3)], dtype=float)
+
+    def mean_at(c):
+        p = c[None, :] + offs @ A.T
+        ci = np.clip(np.rint(p[:, 0]).astype(int), 0, cols - 1)
+        ri = np.clip(np.rint(p[:, 1]).astype(int), 0, rows - 1)
+        return float(np.mean(image[ri, ci]))
+
+    half = centre + A @ np.array([0.5, 0.5])
+    if mean_at(half) > mean_at(centre):
+        centre = nearest(half)
+    return centre, A, info
+
+
+# --------------------------------------------------------------------------------------------
+# step 2: the per-lens template fit
+
+
+def _chord(x: np.ndarray, lo: np.ndarray, hi: np.ndarray, R: float) -> np.ndarray:
+    """Length of the chord of the disc (radius R, origin) at abscissa x, within [lo, hi]."""
+    s = np.sqrt(np.maximum(R * R - x * x, 0.0))
+    return np.maximum(np.minimum(hi, s) - np.maximum(lo, -s), 0.0)
+
+
+def _pixel_areas(dx: np.ndarray, dy: np.ndarray, R: float):
+    """Area of disc(R) ∩ the unit pixel centred at (dx, dy) from the disc's centre, and its
+    derivatives in the disc centre's x and y (all of dx's broadcast shape, px^2 and px)."""
+    dx, dy = np.broadcast_arrays(dx, dy)
+    d = np.hypot(dx, dy)
+    area = (d <= R - 0.7072).astype(np.float64)
+    gx = np.zeros(d.shape)
+    gy = np.zeros(d.shape)
+    rim = np.nonzero((d > R - 0.7072) & (d < R + 0.7072))
+    if rim[0].size:
+        x, y = dx[rim], dy[rim]
+        a0, a1, b0, b1 = x - 0.5, x + 0.5, y - 0.5, y + 0.5
+        area[rim] = disc_rect_area(a0, a1, b0, b1, R)
+        # moving the disc by +h moves the pixel by -h relative to it: dA/dcx = L(a0) - L(a1)
+        gx[rim] = _chord(a0, b0, b1, R) - _chord(a1, b0, b1, R)
+        gy[rim] = _chord(b0, a0, a1, R) - _chord(b1, a0, a1, R)
+    return area, gx, gy
+
+
+@dataclass
+class _LensFit:
+    centre: np.ndarray  # (K, 2) px
+    brightness: np.ndarray  # (K,) b0
+    background: np.ndarray  # (K,)
+    ssr: np.ndarray  # (K,) sum of squared residuals over the pixels kept
+    kept: np.ndarray  # (K,) share of the window's pixels kept
+    ok: np.ndarray  # (K,) bool
+    rms: np.ndarray  # (K,) rms residual over the pixels kept (image units)
+
+
+def _fit_lenses(
+    image: np.ndarray,
+    start: np.ndarray,
+    neighbours: np.ndarray,
+    R: float,
+    *,
+    iterations: int = 6,
+    margin_px: float = 0.5,
+) -> _LensFit:
+    """Template fits (module docstring, step 2) of K lenses, chunked.
+
+    Args:
+        image: (rows, cols) float64 white image.
+        start: (K, 2) starting centres (x, y) px.
+        neighbours: (K, 4, 2) the predicted centres of each lens's four lattice neighbours (px);
+            pixels closer to one than R + 0.71 + ``margin_px`` are not used.
+        R: disc radius (px).
+    """
+    K = start.shape[0]
+    out = _LensFit(
+        np.full((K, 2), np.nan),
+        np.full(K, np.nan),
+        np.full(K, np.nan),
+        np.full(K, np.inf),
+        np.zeros(K),
+        np.zeros(K, dtype=bool),
+        np.full(K, np.nan),
+    )
+    for lo in range(0, K, _CHUNK):
+        sl = slice(lo, min(K, lo + _CHUNK))
+        res = _fit_chunk(image, start[sl], neighbours[sl], R, iterations, margin_px)
+        for name in ("centre", "brightness", "background", "ssr", "kept", "ok", "rms"):
+            getattr(out, name)[sl] = getattr(res, name)
+    return out
+
+
+def _fit_chunk(image, start, neighbours, R, iterations, margin_px) -> _LensFit:
+    """:func:`_fit_lenses` of one chunk. The pixels used are flattened into one list (lens-major),
+    and the normal equations summed per lens with ``np.bincount``."""
+    rows, cols = image.shape
+    Kn = start.shape[0]
+    h = int(math.ceil(R + 1.5))
+    oy, ox = (a.ravel() for a in np.mgrid[-h : h + 1, -h : h + 1])
+    near = np.hypot(ox, oy) <= R + 1.5 + 0.7072  # |start - ref| <= 0.71 px
+    ox, oy = ox[near], oy[near]
+    ref = np.rint(start).astype(np.int64)
+    C = ref[:, 0, None] + ox[None]  # (K, Q) columns
+    Rw = ref[:, 1, None] + oy[None]  # (K, Q) rows
+    valid = (C >= 0) & (C < cols) & (Rw >= 0) & (Rw < rows)
+    valid &= np.hypot(C - start[:, 0, None], Rw - start[:, 1, None]) <= R + 1.5
+    reach = R + 0.7072 + margin_px
+    for j in range(neighbours.shape[1]):
+        valid &= np.hypot(C - neighbours[:, j, 0, None], Rw - neighbours[:, j, 1, None]) >= reach
+    lens, q = np.nonzero(valid)  # lens-major: each lens's pixels are contiguous
+    X, Y = C[lens, q].astype(np.float64), Rw[lens, q].astype(np.float64)
+    data = image[Rw[lens, q], C[lens, q]]
+    u = (X - start[lens, 0]) / R
+    v = (Y - start[lens, 1]) / R
+    count = np.bincount(lens, minlength=Kn)
+    from scipy.sparse import csr_matrix
+
+    indptr = np.concatenate([[0], np.cumsum(count)])
+
+    def per_lens(w):
+        return np.bincount(lens, weights=w, minlength=Kn)
+
+    def sums(weights, M):
+        """(K, m): per-lens sums of weights * M[:, j] (M: (P, m))."""
+        S = csr_matrix((weights, np.arange(lens.size), indptr), shape=(Kn, lens.size))
+        return np.asarray(S @ M)
+
+    cx, cy = start[:, 0].copy(), start[:, 1].copy()
+    lin = np.zeros((Kn, 4))  # background, b0, bx, by
+    weight = np.ones(lens.size)
+
+    def model():
+        area, gx, gy = _pixel_areas(X - cx[lens], Y - cy[lens], R)
+        B = lin[lens, 1] + lin[lens, 2] * u + lin[lens, 3] * v
+        return area, gx, gy, B, data - lin[lens, 0] - B * area
+
+    # phase 0: the linear parameters at the start; 1: Gauss-Newton on every pixel kept;
+    # 2: hot and dead pixels dropped (judged at phase 1's optimum), Gauss-Newton again
+    for phase in (0, 1, 2):
+        if phase == 2:
+            *_, resid = model()
+            r = np.abs(resid)
+            order = np.lexsort((r, lens))
+            first = np.concatenate([[0], np.cumsum(count)[:-1]])
+            med = r[order][np.minimum(first + count // 2, max(lens.size - 1, 0))]
+            sigma = 1.4826 * np.where(count > 0, med, 0.0)
+            thresh = np.maximum(6 * sigma, PIXEL_REJECT * np.abs(lin[:, 1]))
+            weight = (r <= thresh[lens]).astype(np.float64)
+        for _ in range(1 if phase == 0 else iterations):
+            area, gx, gy, B, resid = model()
+            cols_ = [np.ones_like(area), area, u * area, v * area]
+            if phase:
+                cols_ = [B * gx, B * gy] + cols_
+            n = len(cols_)
+            J = np.stack(cols_, axis=1)  # (P, n)
+            JtJ = np.empty((Kn, n, n))
+            for i in range(n):
+                JtJ[:, i, :] = sums(weight * J[:, i], J)
+            Jtr = sums(weight * resid, J)
+            # a tiny ridge keeps lenses without rim pixels (dark, off the sensor) solvable
+            ridge = 1e-9 * (1 + np.trace(JtJ, axis1=1, axis2=2))
+            JtJ += ridge[:, None, None] * np.eye(n)[None]
+            step = np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
+            if phase == 0:
+                lin += step
+                break
+            dc = step[:, :2]
+            big = np.hypot(dc[:, 0], dc[:, 1])
+            scale = np.minimum(1.0, 1.0 / np.maximum(big, 1e-300))  # at most 1 px per step
+            cx += scale * dc[:, 0]
+            cy += scale * dc[:, 1]
+            lin += step[:, 2:] * scale[:, None]
+            if np.all(big < 1e-4):  # quadratic convergence: the next step is ~1e-7 px
+                break
+    *_, resid = model()
+    ssr = per_lens(weight * resid**2)
+    used = per_lens(weight)
+    kept = used / np.maximum(count, 1)
+    rms = np.sqrt(ssr / np.maximum(used, 1))
+    moved = np.hypot(cx - start[:, 0], cy - start[:, 1])
+    ok = np.isfinite(cx) & np.isfinite(cy) & (lin[:, 1] > 0) & (moved < R / 2) & (kept > 0.7)
+    centre = np.stack([cx, cy], axis=1)
+    return _LensFit(centre, lin[:, 1].copy(), lin[:, 0].copy(), ssr, kept, ok, rms)
+
+
+# --------------------------------------------------------------------------------------------
+# steps 3-5: lattice fits
+
+
+def _affine_fit(D: np.ndarray, Z: np.ndarray, use: np.ndarray):
+    """Robust least squares Z = c0 + D @ A^T over ``use``: (c0 (2,), A (2, 2), kept mask)."""
+    use = use.copy()
+    for _ in range(10):
+        M = np.column_stack([np.ones(use.sum()), D[use]])
+        coef, *_ = np.linalg.lstsq(M, Z[use], rcond=None)  # (3, 2)
+        res = np.hypot(*(Z - np.column_stack([np.ones(len(D)), D]) @ coef).T)
+        thr = max(6 * float(np.median(res[use])), 0.1)
+        new = use & (res <= thr)
+        if new.sum() == use.sum() or new.sum() < 4:
+            break
+        use = new
+    return coef[0], coef[1:].T, use
+
+
+def _lattice_design(D, params, basis):
+    """Model and Jacobian of centres = c0 + R(th) diag(px, py) D (+ basis @ beta)."""
+    cx, cy, th, px, py = params[:5]
+    c, s = math.cos(th), math.sin(th)
+    dx, dy = D[:, 0], D[:, 1]
+    N = len(D)
+    T = 0 if basis is None else basis.shape[1]
+    mx = cx + c * px * dx - s * py * dy
+    my = cy + s * px * dx + c * py * dy
+    J = np.zeros((2 * N, 5 + 2 * T))
+    J[:N, 0] = 1
+    J[N:, 1] = 1
+    J[:N, 2] = -s * px * dx - c * py * dy
+    J[N:, 2] = c * px * dx - s * py * dy
+    J[:N, 3] = c * dx
+    J[N:, 3] = s * dx
+    J[:N, 4] = -s * dy
+    J[N:, 4] = c * dy
+    if T:
+        beta = params[5:].reshape(T, 2)
+        mx = mx + basis @ beta[:, 0]
+        my = my + basis @ beta[:, 1]
+        J[:N, 5::2] = basis
+        J[N:, 6::2] = basis
+    return np.concatenate([mx, my]), J
+
+
+def _lattice_fit(D, Z, params0, basis=None, *, aligned=False):
+    """Gauss-Newton of the lattice model (+ field) on centres Z (N, 2): (params, residual (N, 2)).
+    ``aligned``: the rotation held at 0."""
+    T = 0 if basis is None else basis.shape[1]
+    p = np.concatenate([np.asarray(params0[:5], dtype=np.float64), np.zeros(2 * T)])
+    if aligned:
+        p[2] = 0.0
+    z = np.concatenate([Z[:, 0], Z[:, 1]])
+    for _ in range(20):
+        m, J = _lattice_design(D, p, basis)
+        if aligned:
+            J[:, 2] = 0.0
+        step, *_ = np.linalg.lstsq(J, z - m, rcond=None)
+        p = p + step
+        if np.max(np.abs(step[:5])) < 1e-12 * max(1.0, np.max(np.abs(p[:2]))):
+            break
+    m, _ = _lattice_design(D, p, basis)
+    N = len(D)
+    return p, np.column_stack([Z[:, 0] - m[:N], Z[:, 1] - m[N:]])
+
+
+def _params_from_affine(c0, A):
+    th = math.atan2(A[1, 0] - A[0, 1], A[0, 0] + A[1, 1])
+    return np.array([c0[0], c0[1], th, math.hypot(A[0, 0], A[1, 0]), math.hypot(A[0, 1], A[1, 1])])
+
+
+def _fit_radius(image, start, nbrs, R0):
+    """Step 2's radius: the R minimising the template fits' summed squared residuals."""
+
+    def cost(R):
+        f = _fit_lenses(image, start, nbrs, R, iterations=4)
+        return float(np.sum(f.ssr[f.ok])) / max(int(f.ok.sum()), 1) if f.ok.any() else np.inf
+
     gr = (math.sqrt(5) - 1) / 2
+    a, b = 0.9 * R0, 1.1 * R0
     c, d = b - gr * (b - a), a + gr * (b - a)
-    fc, fd = abs(_fourier(prof, x, c)), abs(_fourier(prof, x, d))
-    for _ in range(60):
-        if fc > fd:
+    fc, fd = cost(c), cost(d)
+    while b - a > 1e-4:
+        if fc < fd:
             b, d, fd = d, c, fc
             c = b - gr * (b - a)
-            fc = abs(_fourier(prof, x, c))
+            fc = cost(c)
         else:
             a, c, fc = c, d, fd
             d = a + gr * (b - a)
-            fd = abs(_fourier(prof, x, d))
-    pitch = 0.5 * (a + b)
-    # the profile peaks on the grid lines: F = |F| exp(-2 pi i x0 / P) for lines at x0 + m P
-    x0 = -np.angle(_fourier(prof, x, pitch)) * pitch / (2 * np.pi)
-    centre = x0 + pitch * round((nominal_centre - x0) / pitch)
-    return pitch, centre
-
-
-# --------------------------------------------------------------------------------------------
-# step 2: windowed centroids
-
-
-def _window_weights(centres: np.ndarray, half: float, n_pix: int):
-    """Per lens: pixel indices (K, W) and the fraction of each pixel inside [c - half, c + half]."""
-    first = np.floor(centres - half + 0.5).astype(np.int64)
-    width = int(math.ceil(2 * half)) + 2
-    idx = first[:, None] + np.arange(width)[None, :]
-    lo = np.maximum(idx - 0.5, (centres - half)[:, None])
-    hi = np.minimum(idx + 0.5, (centres + half)[:, None])
-    frac = np.clip(hi - lo, 0.0, 1.0)
-    inside = (idx.min(axis=1) >= 0) & (idx.max(axis=1) < n_pix)
-    return np.clip(idx, 0, n_pix - 1), frac, inside
-
-
-def _centroids(white: np.ndarray, cx: np.ndarray, cy: np.ndarray, px: float, py: float):
-    """Light (M0) and centroids of every lens (ky, kx), windows of one pitch around (cx, cy).
-
-    ``cx`` (Ky, Kx) and ``cy`` (Ky, Kx) are the current centre estimates; returns M0, X, Y
-    (Ky, Kx) and whether each window lies on the sensor.
-    """
-    rows, cols = white.shape
-    Ky, Kx = cx.shape
-    m0 = np.zeros((Ky, Kx))
-    mx = np.zeros((Ky, Kx))
-    my = np.zeros((Ky, Kx))
-    usable = np.zeros((Ky, Kx), dtype=bool)
-    for ky in range(Ky):
-        ix, fx, okx = _window_weights(cx[ky], px / 2, cols)  # (Kx, Wx)
-        iy, fy, oky = _window_weights(cy[ky], py / 2, rows)  # (Kx, Wy)
-        patch = white[iy[:, :, None], ix[:, None, :]]  # (Kx, Wy, Wx)
-        wpatch = patch * fy[:, :, None] * fx[:, None, :]
-        m0[ky] = wpatch.sum(axis=(1, 2))
-        mx[ky] = (wpatch * ix[:, None, :]).sum(axis=(1, 2))
-        my[ky] = (wpatch * iy[:, :, None]).sum(axis=(1, 2))
-        usable[ky] = okx & oky
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return m0, mx / m0, my / m0, usable
-
-
-# --------------------------------------------------------------------------------------------
-# step 3: the fit
-
-
-def _fit(values: np.ndarray, along: np.ndarray, cross: np.ndarray):
-    """Least squares of ``values`` on [1, along-index, cross-index]: (coefficients, residuals)."""
-    design = np.column_stack([np.ones_like(along), along, cross])
-    coef, *_ = np.linalg.lstsq(design, values, rcond=None)
-    return coef, values - design @ coef
+            fd = cost(d)
+    return 0.5 * (a + b)
 
 
 def calibrate_white(
@@ -304,106 +829,253 @@ def calibrate_white(
     nominal: SubimageGrid,
     *,
     source: str = "",
-    max_iterations: int = 20,
+    residual_field: Literal["auto", "on", "off"] = "auto",
+    progress: bool = False,
 ) -> Calibration:
-    """Estimate the sub-image grid from a white image (module docstring).
+    """Estimate the sub-image lattice from a white image (module docstring, steps 0-6).
 
     Args:
-        white: (rows, cols) white image, ``white[row, col]``, a fully lit pixel ~1 (any positive
-            scale works for the centres; the diameter assumes 1).
-        nominal: the grid expected from the drawings (lens counts, approximate pitch and centre,
-            diameter): :meth:`SubimageGrid.from_camera` of the config.
-        source: recorded in the result (the white image's file).
-        max_iterations: of steps 2-3.
+        white: (rows, cols) white image, ``white[row, col]``, any positive scale (an integer
+            camera image works as it is); the discs bright, the gaps dark.
+        nominal: the grid expected from the drawings (lens counts, approximate pitch within
+            +-8 %, centre within half a pitch, rotation within +-20 deg, diameter within
+            +-10 %): :meth:`SubimageGrid.from_camera` of the config.
+        source: recorded in the result (the white image's file) and named in errors.
+        residual_field: "auto" keeps a smooth residual field only where step 5's test finds it;
+            "on" always keeps it, "off" never.
+        progress: show a progress bar (tqdm) over the stages.
 
     Returns:
-        :class:`Calibration`. Raises :class:`CalibrationError` when the image does not fit the
-        nominal grid or too few lenses are usable.
+        :class:`Calibration`. Raises :class:`CalibrationError` (field ``raw``) when the image does
+        not fit the nominal grid, is not a white image, or too few lenses can be measured.
     """
-    white = np.asarray(white, dtype=np.float64)
+    if residual_field not in ("auto", "on", "off"):
+        raise ValueError(f"residual_field must be 'auto', 'on' or 'off' (got {residual_field!r})")
     rows, cols = sensor_shape(nominal.pixels)
-    if white.shape != (rows, cols):
+    white = np.asarray(white)
+    if white.ndim != 2 or white.shape != (rows, cols):
+        shape = " x ".join(str(s) for s in white.shape)
         raise CalibrationError(
             source or None,
             "raw",
-            f"white image is {white.shape[0]} x {white.shape[1]} but the config's sensor is {rows} x {cols}",
+            f"white image is {shape} but the config's sensor is {rows} x {cols}",
         )
+    white = white.astype(np.float64)
     if not np.all(np.isfinite(white)) or float(white.max()) <= 0:
         raise CalibrationError(source or None, "raw", "white image must be finite with some light")
     check_white(white, nominal, source)
-    # 1. coarse grid from the profiles (x from column sums, y from row sums)
-    pitch_x, centre_x = _coarse_axis(white.sum(axis=0), nominal.pitch_px[0], nominal.centre_px[0])
-    pitch_y, centre_y = _coarse_axis(white.sum(axis=1), nominal.pitch_px[1], nominal.centre_px[1])
+
+    from tqdm import tqdm
+
     nx, ny = nominal.lenses
-    kx = np.arange(nx) - (nx - 1) / 2
-    ky = np.arange(ny) - (ny - 1) / 2
-    KX, KY = np.meshgrid(kx, ky)  # (ny, nx)
-    coef_x = np.array([centre_x, pitch_x, 0.0])
-    coef_y = np.array([centre_y, pitch_y, 0.0])
-    keep = np.ones(KX.shape, dtype=bool)
-    iterations = 0
-    for _ in range(max_iterations):
-        iterations += 1
-        cx = coef_x[0] + coef_x[1] * KX + coef_x[2] * KY
-        cy = coef_y[0] + coef_y[1] * KY + coef_y[2] * KX
-        m0, X, Y, usable = _centroids(white, cx, cy, coef_x[1], coef_y[1])
-        good = usable & np.isfinite(X) & np.isfinite(Y) & (m0 > 0)
-        if good.sum() < 4:
-            break
-        good &= m0 >= 0.5 * np.median(m0[good])
-        good &= keep
-        if good.sum() < 4:
-            break
-        fx, rx = _fit(X[good], KX[good], KY[good])
-        fy, ry = _fit(Y[good], KY[good], KX[good])
-        resid = np.hypot(rx, ry)
-        mad = 1.4826 * np.median(np.abs(resid - np.median(resid)))
-        bad = resid > max(5 * mad, 0.5)
-        if bad.any():
-            idx = np.argwhere(good)[bad]
-            keep[idx[:, 0], idx[:, 1]] = False
-        moved = max(
-            float(np.max(np.abs((fx[0] + fx[1] * KX + fx[2] * KY) - cx))),
-            float(np.max(np.abs((fy[0] + fy[1] * KY + fy[2] * KX) - cy))),
-        )
-        coef_x, coef_y = fx, fy
-        if moved < 1e-6 and not bad.any():
-            break
-    cx = coef_x[0] + coef_x[1] * KX + coef_x[2] * KY
-    cy = coef_y[0] + coef_y[1] * KY + coef_y[2] * KX
-    m0, X, Y, usable = _centroids(white, cx, cy, coef_x[1], coef_y[1])
-    good = usable & np.isfinite(X) & np.isfinite(Y) & keep & (m0 > 0)
-    if good.sum() < 4:
+    KX, KY = np.meshgrid(np.arange(nx), np.arange(ny))
+    D = np.stack([KX - (nx - 1) / 2, KY - (ny - 1) / 2], axis=-1).reshape(-1, 2)  # (N, 2)
+    cheb = np.max(np.abs(D), axis=1)
+    c0, A, coarse = _coarse_lattice(white, nominal, source)
+    R = nominal.radius_px
+    stages = [r for r in _STAGES if r < cheb.max()] + [float(cheb.max())]
+    measured = np.full((len(D), 2), np.nan)
+    bright = np.full(len(D), np.nan)
+    fit_ok = np.zeros(len(D), dtype=bool)
+    bar = tqdm(total=len(stages), desc="calibrate", unit="stage", disable=not progress)
+    for n_stage, radius in enumerate(stages):
+        pred = c0 + D @ A.T
+        sel = (cheb <= radius) & _disc_on_sensor(pred, R, cols, rows)
+        if sel.sum() < 4:
+            raise CalibrationError(
+                source or None, "raw", "no sub-image grid found: too few lenses on the sensor"
+            )
+        idx = np.nonzero(sel)[0]
+        nbrs = _neighbours(pred[idx], A)
+        if n_stage == 0:
+            R = _fit_radius(white, pred[idx], nbrs, R)
+        f = _fit_lenses(white, pred[idx], nbrs, R, margin_px=0.5 if n_stage < 2 else 0.25)
+        measured[idx], bright[idx], fit_ok[idx] = f.centre, f.brightness, f.ok
+        misfit = float(np.median(f.rms[f.ok] / f.brightness[f.ok])) if f.ok.any() else np.inf
+        if misfit > MAX_MISFIT:
+            raise CalibrationError(
+                source or None,
+                "raw",
+                f"no sub-image grid found: the sub-images near the centre are not discs of "
+                f"{2 * R:.2f} px on the lattice found (the template misses them by "
+                f"{100 * misfit:.0f} % of their brightness, rms; a white image of this camera, "
+                f"even noisy, by a few %; over {100 * MAX_MISFIT:g} % is refused): is this a white "
+                "image of this camera?",
+            )
+        if f.ok.sum() < 4:
+            raise CalibrationError(
+                source or None,
+                "raw",
+                f"no sub-image grid found: {int(f.ok.sum())} of {idx.size} sub-images near the "
+                "centre could be fitted: is this a white image of this camera?",
+            )
+        c0, A, _ = _affine_fit(D[idx], measured[idx], f.ok)
+        bar.update()
+    bar.close()
+    # the last stage fitted every lens whose disc the lattice puts wholly on the sensor
+    on = sel
+    measured[~on] = np.nan
+
+    status = np.full(len(D), OFF_SENSOR, dtype=np.int8)
+    status[idx] = USED
+    status[idx[~f.ok]] = FAILED
+    dark = _dark(bright.reshape(ny, nx), (status == USED).reshape(ny, nx)).ravel()
+    status[(status == USED) & dark] = DARK
+    # a measured centre whose disc is not wholly on the sensor is measured, but not used
+    partly = (status == USED) & ~_disc_on_sensor(measured, R, cols, rows)
+    status[partly] = OFF_SENSOR
+    use = status == USED
+    if use.sum() < max(8, 0.25 * on.sum()):
         raise CalibrationError(
             source or None,
             "raw",
-            f"only {int(good.sum())} sub-images could be measured: is this a white image of this camera?",
+            f"no sub-image grid found: only {int(use.sum())} of {int(on.sum())} sub-images on the "
+            "sensor could be measured: is this a white image of this camera?",
         )
-    good &= m0 >= 0.5 * np.median(m0[good])
-    # axis-aligned grid through the same centroids (the decoder's model)
-    ax_x, *_ = np.linalg.lstsq(
-        np.column_stack([np.ones(good.sum()), KX[good]]), X[good], rcond=None
-    )
-    ax_y, *_ = np.linalg.lstsq(
-        np.column_stack([np.ones(good.sum()), KY[good]]), Y[good], rcond=None
-    )
-    res = np.hypot(
-        X[good] - (ax_x[0] + ax_x[1] * KX[good]), Y[good] - (ax_y[0] + ax_y[1] * KY[good])
-    )
-    diameter = 2.0 * math.sqrt(float(np.mean(m0[good])) / math.pi)
-    grid = SubimageGrid(
-        pitch_px=(float(ax_x[1]), float(ax_y[1])),
-        centre_px=(float(ax_x[0]), float(ax_y[0])),
-        lenses=nominal.lenses,
-        pixels=nominal.pixels,
-        diameter_px=diameter,
+
+    params0 = _params_from_affine(c0, A)
+    terms = _field_terms(FIELD_DEGREE)
+    basis_all = _field_basis(nominal.lenses, terms).reshape(len(D), -1)
+    # step 4 (and 5 with the field): robust lattice fits until no lens is rejected
+    iterations = 0
+    with_field = residual_field != "off" and use.sum() > 4 * (5 + 2 * len(terms))
+    for _ in range(20):
+        iterations += 1
+        p_aff, res_aff = _lattice_fit(D[use], measured[use], params0)
+        p_use, res_use = p_aff, res_aff
+        if with_field:
+            p_fld, res_fld = _lattice_fit(D[use], measured[use], p_aff, basis_all[use])
+            keep_field, test = _field_decision(res_aff, res_fld, len(terms), p_fld, basis_all)
+            if residual_field == "on" or keep_field:
+                p_use, res_use = p_fld, res_fld
+        dist = np.hypot(res_use[:, 0], res_use[:, 1])
+        thr = max(6 * float(np.median(dist)), OUTLIER_FLOOR_PX)
+        bad = dist > thr
+        if not bad.any():
+            break
+        where = np.nonzero(use)[0][bad]
+        status[where] = OUTLIER
+        use = status == USED
+    field_obj = None
+    field_test: dict[str, Any] = {"kept": False, "mode": residual_field}
+    if with_field:
+        field_test.update(test)
+        field_test["mode"] = residual_field
+        if p_use is p_fld:
+            coef = p_fld[5:].reshape(len(terms), 2)
+            field_obj = ResidualField(tuple(terms), coef)
+            field_test["kept"] = True
+    # a rotation that moves no lens by ROTATION_SNAP_PX is 0: the separable, aligned grid
+    reach = float(np.max(np.hypot(D[:, 0] * p_use[3], D[:, 1] * p_use[4])))
+    if abs(p_use[2]) * reach < ROTATION_SNAP_PX:
+        p_use, res_use = _lattice_fit(
+            D[use],
+            measured[use],
+            p_use,
+            None if field_obj is None else basis_all[use],
+            aligned=True,
+        )
+        if field_obj is not None:
+            field_obj = ResidualField(tuple(terms), p_use[5:].reshape(len(terms), 2))
+    cx, cy, th, px, py = (float(v) for v in p_use[:5])
+    d = 2.0 * R
+    for got, want in zip((px, py), nominal.pitch_px, strict=True):
+        if abs(got / want - 1) > _PITCH_SEARCH:
+            raise CalibrationError(
+                source or None,
+                "raw",
+                f"no sub-image grid found near the nominal pitch: the lattice fitted has a pitch "
+                f"of {px:.3f} x {py:.3f} px, the config's is {want:.3f} px (more than "
+                f"{100 * _PITCH_SEARCH:g} % apart): is this a white image of this camera?",
+            )
+    if abs(R / nominal.radius_px - 1) > 0.0999:
+        raise CalibrationError(
+            source or None,
+            "raw",
+            f"the sub-images are not {nominal.diameter_px:.2f} px across (the config's) to within "
+            "10 %: is this a white image of this camera?",
+        )
+    try:
+        grid = SubimageGrid(
+            pitch_px=(px, py),
+            centre_px=(cx, cy),
+            lenses=nominal.lenses,
+            pixels=nominal.pixels,
+            diameter_px=d,
+            rotation_deg=math.degrees(th),
+            residual_px=None if field_obj is None else field_obj.evaluate(nominal.lenses),
+        )
+    except ValueError as exc:
+        raise CalibrationError(
+            source or None, "raw", f"no usable sub-image grid found: {exc}"
+        ) from None
+    dist = np.hypot(res_use[:, 0], res_use[:, 1])
+    coarse.update(
+        {
+            "rotation_deg": math.degrees(_params_from_affine(c0, A)[2]),
+            "stages_lenses": [int(r) for r in stages],
+        }
     )
     return Calibration(
         grid=grid,
-        rotation_px_per_lens=(float(coef_x[2]), float(coef_y[2])),
-        residual_rms_px=float(np.sqrt(np.mean(res**2))),
-        residual_max_px=float(res.max()),
-        lenses_used=int(good.sum()),
+        measured_px=measured.reshape(ny, nx, 2),
+        status=status.reshape(ny, nx),
+        residual_rms_px=float(np.sqrt(np.mean(dist**2))),
+        residual_max_px=float(dist.max()),
         iterations=iterations,
+        residual_field=field_obj,
+        field_test=field_test,
+        coarse=coarse,
         source=source,
     )
+
+
+def _disc_on_sensor(c: np.ndarray, R: float, cols: int, rows: int) -> np.ndarray:
+    """Whether the disc of radius R about each centre (N, 2) lies wholly on the sensor."""
+    with np.errstate(invalid="ignore"):
+        return (
+            (c[:, 0] - R >= -0.5)
+            & (c[:, 0] + R <= cols - 0.5)
+            & (c[:, 1] - R >= -0.5)
+            & (c[:, 1] + R <= rows - 0.5)
+        )
+
+
+def _neighbours(centres: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """(K, 4, 2): each centre +- the two lattice vectors."""
+    steps = np.stack([A[:, 0], -A[:, 0], A[:, 1], -A[:, 1]])  # (4, 2)
+    return centres[:, None, :] + steps[None]
+
+
+def _dark(bright: np.ndarray, measured: np.ndarray) -> np.ndarray:
+    """Lenses darker than :data:`DARK_LEVEL` of the median of their 7 x 7 measured neighbours."""
+    from scipy.ndimage import generic_filter
+
+    b = np.where(measured, bright, np.nan)
+    with np.errstate(all="ignore"):
+        ref = generic_filter(b, np.nanmedian, size=7, mode="constant", cval=np.nan)
+        return measured & ~(bright >= DARK_LEVEL * ref)
+
+
+def _field_decision(res_aff, res_fld, n_terms, p_fld, basis_all):
+    """Step 5: keep the field when the F-test (p < FIELD_P_VALUE) finds it and it moves some
+    lens by at least FIELD_MIN_PX. Returns (keep, record)."""
+    from scipy.stats import f as f_dist
+
+    n = 2 * len(res_aff)
+    q = 2 * n_terms
+    ss0, ss1 = float(np.sum(res_aff**2)), float(np.sum(res_fld**2))
+    dof = n - 5 - q
+    F = ((ss0 - ss1) / q) / max(ss1 / dof, 1e-300)
+    crit = float(f_dist.isf(FIELD_P_VALUE, q, dof))
+    coef = p_fld[5:].reshape(n_terms, 2)
+    shift = float(np.max(np.hypot(*(basis_all @ coef).T)))
+    keep = F > crit and shift >= FIELD_MIN_PX
+    return keep, {
+        "f_statistic": F,
+        "f_critical": crit,
+        "p_value": FIELD_P_VALUE,
+        "max_shift_px": shift,
+        "min_shift_px": FIELD_MIN_PX,
+        "degree": FIELD_DEGREE,
+    }

@@ -1,23 +1,38 @@
-"""lfsim.white (exact white images) and lftrain.calibrate (sub-image grid from a white image)."""
+"""lfsim.white (exact white images) and lftrain.calibrate (the sub-image lattice from a white
+image: rotated, shifted MLAs, a real camera's faults, the JSON versions, bad input).
+
+Truths: :func:`lfsim.grids.lens_centres_px` (the camera's sub-image centres, exact). Tolerances:
+0.002 px on exact white images (issue 13's aligned target; the template is exact up to the lens
+cell's symmetric 0.07 px smear, measured 1e-5 px), 0.05 px on spoiled ones (issue 13's target
+at every fully lit lens; measured <= 0.002 px, benchmarks/calibrate.py)."""
 
 import dataclasses
 import json
 import math
 
+import h5py
 import numpy as np
 import pytest
 
+from benchmarks.calibrate import CASES, barrel_centres, case_image, faulty_white, fully_lit
 from lfsim.analytic import render_psf
+from lfsim.config import load_config
 from lfsim.geometry import disc_rect_area
+from lfsim.grids import lens_centres_px
 from lfsim.optics import Camera
 from lfsim.white import white_image
 from lftrain.calibrate import (
+    DARK,
+    USED,
     Calibration,
     CalibrationError,
     calibrate_white,
+    check_calibration,
     load_calibration,
 )
+from lftrain.cli import main as lftrain_main
 from lftrain.decode import SubimageGrid, volume_crop
+from tests.helpers import CONFIGS
 
 
 @pytest.fixture(scope="module")
@@ -115,12 +130,40 @@ def test_overlapping_subimages_add_and_are_normalised():
     assert scale > 1.0 and img.max() == 1.0
 
 
-# ---- calibration ----------------------------------------------------------------------------
+def _misaligned(cfg, rotation_deg, offset_um):
+    mla = dataclasses.replace(cfg.mla, rotation_deg=rotation_deg, offset_um=offset_um)
+    return dataclasses.replace(cfg, mla=mla)
 
 
+def _errors(cal, truth, lit):
+    """Distances (px) of the calibration's model centres from the truth at the lit lenses."""
+    return np.hypot(*(cal.grid.lens_centres_px() - truth)[lit].T)
+
+
+def _lit(cfg, truth=None):
+    cam = Camera.from_config(cfg)
+    truth = lens_centres_px(cfg) if truth is None else truth
+    return fully_lit(truth, cam.subimage_diameter / cam.pixel / 2, cam.pixels)
+
+
+@pytest.fixture(scope="module")
+def small_cfg():
+    return load_config(CONFIGS / "small.toml")
+
+
+@pytest.fixture(scope="module")
+def small_cam(small_cfg):
+    return Camera.from_config(small_cfg)
+
+
+# ---- calibration: exact images -----------------------------------------------------------
+
+
+@pytest.mark.slow
 def test_calibration_of_the_paper_camera_matches_the_geometry(paper_cam, paper_cfg, paper_white):
-    """From a nominal grid off by 2 % in pitch and 4 px in offset, the measured centres of every
-    lens (and of the 141 x 141 the decoder uses) match the optics to within 0.05 px."""
+    """From a nominal grid off by 2 % in pitch and 4 px in offset, the centres of every lens
+    (and of the 141 x 141 the decoder uses) match the optics within the aligned target,
+    0.002 px; the rotation comes out exactly 0 (snapped: it moves no lens by 5e-4 px)."""
     truth = SubimageGrid.from_camera(paper_cam)
     nominal = dataclasses.replace(
         truth,
@@ -131,17 +174,53 @@ def test_calibration_of_the_paper_camera_matches_the_geometry(paper_cam, paper_c
     )
     cal = calibrate_white(paper_white, nominal, source="white")
     g = cal.grid
+    assert g.rotation_deg == 0.0 and g.residual_px is None and g.is_axis_aligned
     for axis in (0, 1):
         err = np.abs(g.centres_px(axis) - truth.centres_px(axis))
-        assert err.max() <= 0.05, (axis, err.max())
-        (start, count), _ = volume_crop(paper_cfg)[axis], None
-        assert err[start : start + count].max() <= 0.05
+        assert err.max() <= 0.002, (axis, err.max())
+        (start, count) = volume_crop(paper_cfg)[axis]
+        assert err[start : start + count].max() <= 0.002
     assert g.diameter_px == pytest.approx(truth.diameter_px, abs=0.01)
     assert g.views_per_axis == 18
-    assert max(abs(r) for r in cal.rotation_px_per_lens) < 1e-6
-    # the per-lens centroids scatter by pixel locking (symmetric, so the fit is unbiased)
-    assert cal.residual_max_px < 0.05
+    assert cal.residual_max_px < 0.002
     assert cal.lenses_used >= 141 * 141
+
+
+def test_aligned_exact_small_camera_within_0002_px(small_cfg, small_cam):
+    white, _ = white_image(small_cam)
+    cal = calibrate_white(white, SubimageGrid.from_camera(small_cam))
+    err = _errors(cal, lens_centres_px(small_cfg), _lit(small_cfg))
+    assert err.max() <= 0.002, err.max()
+    assert cal.grid.is_axis_aligned and cal.residual_field is None
+    assert cal.grid.views_per_axis == small_cam.views_per_axis
+
+
+@pytest.mark.parametrize(
+    "rotation_deg, offset_um", [(0.7, (13.0, -7.0)), (-2.0, (-45.0, 48.0)), (2.0, (45.0, 45.0))]
+)
+def test_rotated_shifted_exact_images_within_0002_px(tiny_cfg, tiny_cam, rotation_deg, offset_um):
+    """Exact white images of rotated (up to 2 deg), shifted (0.45 pitch) MLAs, calibrated
+    from the aligned nominal grid (the drawings): the rotation, pitch and every fully lit lens's
+    centre are found; the lens named central is the lattice node nearest the nominal centre."""
+    cfg = _misaligned(tiny_cfg, rotation_deg, offset_um)
+    white, _ = white_image(Camera.from_config(cfg))
+    cal = calibrate_white(white, SubimageGrid.from_camera(tiny_cam))
+    err = _errors(cal, lens_centres_px(cfg), _lit(cfg))
+    assert err.max() <= 0.002, err.max()
+    assert cal.grid.rotation_deg == pytest.approx(rotation_deg, abs=1e-4)
+    for p in cal.grid.pitch_px:
+        assert p == pytest.approx(tiny_cam.subimage_pitch / tiny_cam.pixel, rel=1e-5)
+
+
+def test_nominal_grid_may_carry_the_rotation(tiny_cfg):
+    """A config that already says rotation_deg (item 1): its grid starts the calibration."""
+    cfg = load_config(CONFIGS / "tiny-misaligned.toml")
+    cam = Camera.from_config(cfg)
+    white, _ = white_image(cam)
+    nominal = SubimageGrid.from_camera(cam)
+    assert nominal.rotation_deg == pytest.approx(0.7)
+    cal = calibrate_white(white, nominal)
+    assert _errors(cal, lens_centres_px(cfg), _lit(cfg)).max() <= 0.002
 
 
 def test_calibration_recovers_a_grid_that_differs_from_the_nominal_one(small_cam):
@@ -154,13 +233,143 @@ def test_calibration_recovers_a_grid_that_differs_from_the_nominal_one(small_cam
     assert np.abs(truth.centres_px(0) - nominal.centres_px(0)).max() > 1.0
     cal = calibrate_white(white, nominal)
     for axis in (0, 1):
-        assert np.abs(cal.grid.centres_px(axis) - truth.centres_px(axis)).max() <= 0.05
+        assert np.abs(cal.grid.centres_px(axis) - truth.centres_px(axis)).max() <= 0.002
 
 
-def test_calibration_file_round_trip_and_errors(tmp_path, tiny_cam):
+# ---- calibration: a real camera's faults, one at a time (tiny camera) --------------------
+
+
+FAULTS = {
+    "50 % fall-off": {"falloff": 0.5},
+    "2 % Gaussian noise": {"noise": 0.02},
+    "shot noise, 500 e-": {"photons": 500},
+    "8-bit": {"bits": 8},
+    "16-bit, black level": {"bits": 16, "black_level": 0.02},
+    "0.1 % hot + 0.1 % dead pixels": {"hot": 1e-3, "dead": 1e-3},
+}
+
+
+@pytest.mark.parametrize("name", list(FAULTS))
+def test_each_fault_on_a_rotated_shifted_camera_within_005_px(tiny_cfg, tiny_cam, name):
+    """-1.5 deg and (30, -40) um of MLA offset (5.5, -7.3 px), plus one fault; every fully lit
+    lens within 0.05 px (issue 13's target)."""
+    cfg = _misaligned(tiny_cfg, -1.5, (30.0, -40.0))
+    cam = Camera.from_config(cfg)
+    raw, _ = white_image(cam)
+    img, _ = faulty_white(raw, seed=3, **FAULTS[name])
+    cal = calibrate_white(img, SubimageGrid.from_camera(tiny_cam))
+    err = _errors(cal, lens_centres_px(cfg), _lit(cfg))
+    assert err.max() <= 0.05, (name, err.max())
+
+
+def test_dark_lenses_are_found_and_left_out(small_cfg, small_cam):
+    """Five lenses dimmed to 2 %: exactly those are marked dark, the others are used."""
+    cfg = _misaligned(small_cfg, 0.3, (10.0, 5.0))
+    cam = Camera.from_config(cfg)
+    truth = lens_centres_px(cfg)
+    raw, _ = white_image(cam)
+    rho = cam.subimage_diameter / cam.pixel / 2
+    img, dark = faulty_white(raw, centres_px=truth, radius_px=rho, dark_lenses=5, seed=4)
+    cal = calibrate_white(img, SubimageGrid.from_camera(small_cam))
+    assert sorted(map(tuple, np.argwhere(cal.status == DARK)[:, ::-1])) == sorted(dark)
+    lit = _lit(cfg)
+    for kx, ky in dark:
+        lit[ky, kx] = False
+    assert np.all(cal.status[lit] == USED)
+    assert _errors(cal, truth, lit).max() <= 0.002  # the image is otherwise exact
+    assert cal.excluded()["dark"] == 5
+
+
+def test_the_worst_benchmark_case_on_the_small_camera(small_cfg, small_cam):
+    """benchmarks/calibrate.py's worst case: +2 deg, offsets of 0.45 pitch, 50 % fall-off,
+    2 % noise plus shot noise, 8-bit, hot and dead pixels, 5 dark lenses; the old (version 1)
+    method was 28 px off here."""
+    case = next(c for c in CASES if c[0].startswith("+2 deg"))
+    img, truth, lit, _ = case_image(small_cfg, case)
+    cal = calibrate_white(img, SubimageGrid.from_camera(small_cam))
+    assert _errors(cal, truth, lit).max() <= 0.05
+    assert cal.excluded()["dark"] == 5
+    assert cal.grid.rotation_deg == pytest.approx(2.0, abs=0.01)
+
+
+# ---- the residual field ------------------------------------------------------------------
+
+
+def test_residual_field_follows_a_distorted_lattice_and_stays_off_without(small_cfg, small_cam):
+    """A synthetic barrel distortion (0.5 px at the outermost fully lit lens) rendered exactly:
+    the rotated lattice alone misses it by ~0.25 px, the residual field (auto) is kept and the
+    centres come within 0.002 px. On the undistorted image the field is not kept."""
+    truth = lens_centres_px(small_cfg)
+    rho = small_cam.subimage_diameter / small_cam.pixel / 2
+    bent = barrel_centres(truth, 0.5, rho, small_cam.pixels)
+    white, _ = white_image(small_cam, centres_px=bent)
+    nominal = SubimageGrid.from_camera(small_cam)
+    lit = _lit(small_cfg, bent)
+    auto = calibrate_white(white, nominal)
+    off = calibrate_white(white, nominal, residual_field="off")
+    assert auto.residual_field is not None and auto.field_test["kept"]
+    assert _errors(auto, bent, lit).max() <= 0.002
+    assert _errors(off, bent, lit).max() > 0.1
+    plain, _ = white_image(small_cam)
+    cal = calibrate_white(plain, nominal)
+    assert cal.residual_field is None and not cal.field_test["kept"]
+
+
+# ---- the calibration file ----------------------------------------------------------------
+
+
+def test_calibration_file_round_trip_v2(tmp_path, tiny_cfg):
+    cfg = load_config(CONFIGS / "tiny-misaligned.toml")
+    cam = Camera.from_config(cfg)
+    white, _ = white_image(cam)
+    cal = calibrate_white(white, SubimageGrid.from_camera(cam), source="w.h5")
+    assert isinstance(cal, Calibration)
+    path = tmp_path / "cal.json"
+    cal.save(path)
+    data = json.loads(path.read_text())
+    assert data["version"] == 2 and data["rotation_deg"] == pytest.approx(0.7, abs=1e-4)
+    assert data["fit"]["lenses_used"] == cal.lenses_used
+    assert set(data["fit"]["lenses_excluded"]) == {"off_sensor", "dark", "failed", "outlier"}
+    grid = load_calibration(path)
+    assert grid == cal.grid
+    np.testing.assert_allclose(grid.lens_centres_px(), lens_centres_px(cfg), atol=0.002)
+
+
+def test_calibration_file_round_trip_with_a_residual_field(tmp_path, tiny_cam):
+    white, _ = white_image(tiny_cam)
+    cal = calibrate_white(white, SubimageGrid.from_camera(tiny_cam), residual_field="on")
+    assert cal.residual_field is not None
+    path = tmp_path / "cal.json"
+    cal.save(path)
+    grid = load_calibration(path)
+    assert grid.residual_px is not None and grid == cal.grid
+
+
+def test_version_1_files_are_still_read(tmp_path):
+    """A version-1 file (axis-aligned grid, as saved before issue 13) loads with rotation 0."""
+    v1 = {
+        "format": "lftrain-calibration",
+        "version": 1,
+        "pixels": [201, 201],
+        "lenses": [11, 11],
+        "pitch_px": [18.254545, 18.254545],
+        "centre_px": [100.0, 100.0],
+        "subimage_diameter_px": 18.18,
+        "views_per_axis": 18,
+        "rotation_px_per_lens": [1e-7, -1e-7],
+        "residual_rms_px": 0.02,
+    }
+    path = tmp_path / "v1.json"
+    path.write_text(json.dumps(v1))
+    g = load_calibration(path)
+    assert g.rotation_deg == 0.0 and g.residual_px is None
+    assert g.pitch_px == (18.254545, 18.254545) and g.centre_px == (100.0, 100.0)
+    np.testing.assert_allclose(g.centres_px(0), 100 + 18.254545 * (np.arange(11) - 5))
+
+
+def test_bad_calibration_files_name_the_field(tmp_path, tiny_cam):
     white, _ = white_image(tiny_cam)
     cal = calibrate_white(white, SubimageGrid.from_camera(tiny_cam), source="w.h5")
-    assert isinstance(cal, Calibration)
     path = tmp_path / "cal.json"
     cal.save(path)
     assert load_calibration(path) == cal.grid
@@ -169,7 +378,20 @@ def test_calibration_file_round_trip_and_errors(tmp_path, tiny_cam):
         ("pitch_px", [18.2], "pitch_px"),
         ("lenses", [11.0, 11], "lenses"),
         ("format", "other", "format"),
+        ("version", 3, "version"),
         ("subimage_diameter_px", "18", "subimage_diameter_px"),
+        ("rotation_deg", None, "rotation_deg"),
+        (
+            "residual_field",
+            {"basis": "legendre", "terms": [[2]], "coefficients_px": []},
+            "residual_field.terms",
+        ),
+        (
+            "residual_field",
+            {"basis": "legendre", "terms": [[2, 0]], "coefficients_px": [[1]]},
+            "residual_field.coefficients_px",
+        ),
+        ("centre_px", [5000.0, 100.0], "centre_px"),
     ):
         bad = dict(data, **{key: value})
         p = tmp_path / f"bad-{key}.json"
@@ -179,19 +401,103 @@ def test_calibration_file_round_trip_and_errors(tmp_path, tiny_cam):
     (tmp_path / "junk.json").write_text("{")
     with pytest.raises(CalibrationError, match="invalid JSON"):
         load_calibration(tmp_path / "junk.json")
-    with pytest.raises(CalibrationError, match="white image is 200 x 201"):
-        calibrate_white(white[:200], SubimageGrid.from_camera(tiny_cam), source="w.h5")
+
+
+def test_check_calibration_refuses_another_camera(tiny_cam, tiny_cfg, small_cfg):
+    white, _ = white_image(tiny_cam)
+    grid = calibrate_white(white, SubimageGrid.from_camera(tiny_cam)).grid
+    check_calibration(grid, tiny_cfg, "cal.json")  # its own camera: fine
+    check_calibration(grid, tiny_cam, "cal.json")
+    with pytest.raises(CalibrationError, match=r"cal.json: pixels: \[201, 201\], but"):
+        check_calibration(grid, small_cfg, "cal.json")
+    other = dataclasses.replace(grid, lenses=(9, 11))
+    with pytest.raises(CalibrationError, match="cal.json: lenses:"):
+        check_calibration(other, tiny_cfg, "cal.json")
+    other = dataclasses.replace(grid, pitch_px=(16.0, 16.0), views_per_axis=16)
+    with pytest.raises(CalibrationError, match="cal.json: pitch_px:"):
+        check_calibration(other, tiny_cfg, "cal.json")
+    other = dataclasses.replace(grid, diameter_px=12.0, views_per_axis=12)
+    with pytest.raises(CalibrationError, match="cal.json: subimage_diameter_px:"):
+        check_calibration(other, tiny_cfg, "cal.json")
+
+
+# ---- bad white images --------------------------------------------------------------------
+
+
+def test_bad_white_images_are_refused(tiny_cam):
+    white, _ = white_image(tiny_cam)
+    nominal = SubimageGrid.from_camera(tiny_cam)
+    with pytest.raises(CalibrationError, match="w.h5: raw: white image is 200 x 201"):
+        calibrate_white(white[:200], nominal, source="w.h5")
     # one lit column: refused by the lit-pixel test before any sub-image is measured
     with pytest.raises(CalibrationError, match="not a white image: 0.5 % of the pixels are lit"):
-        calibrate_white(
-            np.zeros_like(white) + 1e-3 * (np.arange(201) == 100),
-            SubimageGrid.from_camera(tiny_cam),
-        )
+        calibrate_white(np.zeros_like(white) + 1e-3 * (np.arange(201) == 100), nominal)
+    # lit everywhere, but no lattice: noise
+    noise = np.random.default_rng(0).uniform(0.5, 1.0, white.shape)
+    with pytest.raises(CalibrationError, match="n.h5: raw: no sub-image grid found"):
+        calibrate_white(noise, nominal, source="n.h5")
+    # the white image of another MLA pitch (15 % off): no peak in the searched ring
+    other = dataclasses.replace(tiny_cam, mla_pitch=0.085)
+    with pytest.raises(CalibrationError, match="no sub-image grid found"):
+        calibrate_white(white_image(other)[0], nominal)
 
 
-@pytest.fixture(scope="module")
-def small_cam():
-    from lfsim.config import load_config
-    from tests.helpers import CONFIGS
+def _run(argv):
+    try:
+        return lftrain_main([str(a) for a in argv])
+    except SystemExit as exc:
+        return exc.code
 
-    return Camera.from_config(load_config(CONFIGS / "small.toml"))
+
+def _write_raw(path, raw):
+    with h5py.File(path, "w") as f:
+        f["raw"] = raw
+
+
+def test_cli_prints_rotation_offset_and_writes_version_2(tmp_path, capsys):
+    cfg = CONFIGS / "tiny-misaligned.toml"
+    cam = Camera.from_config(load_config(cfg))
+    w = tmp_path / "w.h5"
+    _write_raw(w, white_image(cam)[0])
+    out = tmp_path / "cal.json"
+    assert _run(["calibrate", "--input", w, "--config", CONFIGS / "tiny.toml", "--out", out]) == 0
+    text = capsys.readouterr()
+    assert "rotation +0.7000 deg" in text.out and "offset (" in text.out
+    assert "differ from the geometry by up to" in text.out
+    assert "warning" not in text.err
+    data = json.loads(out.read_text())
+    assert data["version"] == 2 and data["rotation_deg"] == pytest.approx(0.7, abs=1e-4)
+    # the MLA offset of the config (13, -7) um, measured
+    assert data["mla_offset_um"] == pytest.approx([13.0, -7.0], abs=0.01)
+    assert data["max_distance_from_geometry_px"] > 2.0
+
+
+@pytest.mark.parametrize(
+    "image, config, message",
+    [
+        (
+            "small",
+            "tiny.toml",
+            "raw: white image is 601 x 601 but the config's sensor is 201 x 201",
+        ),
+        ("noise", "tiny.toml", "raw: no sub-image grid found"),
+        ("dots", "tiny.toml", "raw: not a white image"),
+    ],
+)
+def test_cli_bad_white_image_exits_2_naming_file_and_field(
+    tmp_path, capsys, image, config, message
+):
+    w = tmp_path / "w.h5"
+    if image == "small":
+        raw = white_image(Camera.from_config(load_config(CONFIGS / "small.toml")))[0]
+    elif image == "noise":
+        raw = np.random.default_rng(1).uniform(0.5, 1.0, (201, 201)).astype(np.float32)
+    else:
+        raw = np.zeros((201, 201), np.float32)
+        raw[::20, ::20] = 1.0
+    _write_raw(w, raw)
+    out = tmp_path / "cal.json"
+    assert _run(["calibrate", "--input", w, "--config", CONFIGS / config, "--out", out]) == 2
+    err = capsys.readouterr().err
+    assert str(w) in err and message in err
+    assert not out.exists() and list(tmp_path.iterdir()) == [w]
