@@ -41,6 +41,45 @@ def _image(rows: int = 3001):
     return cfg, white.astype(np.float32), q
 
 
+def tiff_against_hdf5_q(count: int = 2, bits: int = 12) -> list[dict]:
+    """The shipped small-camera model (``models/small``) on exact analytic renders, once from
+    the float32 image and once from that image quantised to ``bits`` in a 16-bit LZW TIFF
+    (``--bit-depth``): Q (paper Eq. 5) between the two volumes and their largest difference.
+    The quantisation is at most half a count, 0.5 / (2^bits - 1) of the brightest pixel."""
+    import numpy as np
+    import tifffile
+
+    from lfsim.analytic import render_image
+    from lfsim.config import load_config
+    from lfsim.optics import Camera
+    from lfsim.particles import generate_particles
+    from lfsim.render import normalise
+    from lfsim.resources import config_path
+    from lftrain.checkpoint import load_run_checkpoint
+    from lftrain.images import Normalisation, load_raw
+    from lftrain.metrics import quality
+    from lftrain.reconstruct import LFDNNReconstructor
+
+    root = Path(__file__).resolve().parents[1]
+    ck = load_run_checkpoint(root / "models" / "small")
+    cfg = load_config(config_path("small"))
+    cam = Camera.from_config(cfg)
+    rec = LFDNNReconstructor(ck, device="cpu")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(count):
+            table = generate_particles(cfg, 0.5, 100 + i)
+            raw, _ = normalise(render_image(cam, table)[0])
+            path = Path(tmp) / f"frame{i}.tif"
+            q = np.round(raw.astype(np.float64) * (2**bits - 1)).astype(np.uint16)
+            tifffile.imwrite(path, q, compression="lzw")
+            a = rec(raw).volume
+            b = rec(load_raw(path, norm=Normalisation(bit_depth=bits)).raw).volume
+            rows.append({"Q": quality(b, a), "max_abs_diff": float(np.abs(a - b).max()),
+                         "max": float(a.max())})  # fmt: skip
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     import hashlib
 
@@ -113,6 +152,11 @@ def main(argv: list[str] | None = None) -> int:
     for p in files.values():
         p.unlink()
     tmp.rmdir()
+    print("\nmodels/small on exact renders (C = 0.5 ppm): the float32 image against the same image"
+          " as a 12-bit LZW TIFF read with --bit-depth 12")  # fmt: skip
+    for i, r in enumerate(tiff_against_hdf5_q()):
+        print(f"   image {i}: Q = {r['Q']:.8f}, largest voxel difference {r['max_abs_diff']:.2e} "
+              f"(volume max {r['max']:.3f})")  # fmt: skip
     return 0
 
 
