@@ -18,7 +18,7 @@ For each field (``lfsim.particles.generate_particles`` of the small camera, seed
 
 Rows (frames named): ``aligned`` (the aligned camera; the reference), ``world`` (the misaligned
 camera's volume turned into the world's frame, against the world truth), ``world positions``
-(detections in the MLA-frame volume, positions converted exactly with ``MlaFrame.to_world``),
+(detections in the MLA-frame volume, positions converted exactly: ``positions_to_world``),
 ``mla vs mla truth`` (the MLA-frame volume against the truth voxelised in the MLA frame: the
 network alone), and two controls: ``mla, no conversion`` (the MLA-frame volume scored against
 the world truth) and ``aligned grid`` (the misaligned image decoded with the aligned camera's
@@ -99,7 +99,7 @@ def measure(
     from lftrain.decode import SubimageGrid
     from lftrain.metrics import detect, quality
     from lftrain.positions import localize
-    from lftrain.reconstruct import LFDNNReconstructor, volume_to_world
+    from lftrain.reconstruct import LFDNNReconstructor, positions_to_world, volume_to_world
     from lftrain.targets import voxelize
 
     cfg = load_config(ROOT / "configs" / "small.toml")
@@ -153,10 +153,7 @@ def measure(
         # the MLA-frame detections, their positions converted exactly (continuous voxel
         # indices (iz, iy, ix) -> mm -> world -> indices)
         peaks, labels, _ = detect(vol_mla)
-        f_mla = localize(vol_mla, peaks, "gauss3", labels)
-        o = np.array(vox.origin)
-        xyz = o[None, :] + f_mla[:, ::-1] * vox.voxel
-        f_world = ((frame.to_world(xyz) - o[None, :]) / vox.voxel)[:, ::-1]
+        f_world = positions_to_world(localize(vol_mla, peaks, "gauss3", labels), frame, vox)
         rows["world positions"].append(
             {"q": float("nan"), **_scores(None, None, table, vox, found=f_world)}
         )

@@ -38,6 +38,7 @@ __all__ = [
     "write_volume",
     "load_run_checkpoint",
     "volume_to_world",
+    "positions_to_world",
     "Frame",
 ]
 
@@ -55,14 +56,36 @@ class Reconstruction:
     mla_frame: MlaFrame | None = None  # the decoder's MLA frame (None: the world's)
 
 
+def positions_to_world(idx: np.ndarray, frame: MlaFrame, vox: VoxelGrid) -> np.ndarray:
+    """Particle positions found in an MLA-frame volume, in the world's frame (exact).
+
+    Args:
+        idx: (N, 3) continuous voxel indices (iz, iy, ix) on ``vox`` in the MLA's frame (as
+            :func:`lftrain.positions.localize` gives them; voxel i's centre at i).
+        frame: the decoder's :class:`lftrain.decode.MlaFrame`.
+        vox: the voxel grid.
+
+    Returns:
+        (N, 3) continuous voxel indices (iz, iy, ix) of the same points in the world's frame
+        (``MlaFrame.to_world`` of their positions in mm).
+    """
+    idx = np.asarray(idx, dtype=np.float64).reshape(-1, 3)
+    o = np.asarray(vox.origin)  # (x, y, z) of voxel (0, 0, 0)'s centre
+    xyz = o[None, :] + idx[:, ::-1] * vox.voxel
+    return ((frame.to_world(xyz) - o[None, :]) / vox.voxel)[:, ::-1]
+
+
 def volume_to_world(volume: np.ndarray, frame: MlaFrame, vox: VoxelGrid) -> np.ndarray:
     """A volume reconstructed in the MLA's frame, resampled into the world's on the same grid.
 
     World voxel centre p = (x, y, z) takes the MLA-frame volume's value at ``frame.to_mla(p)``
     (same z, so per depth slice), by bilinear interpolation in (x, y); points outside the
     MLA-frame grid read 0 (the camera's crop does not see there). Linear interpolation keeps
-    the volume non-negative and adds no ringing; it smooths a blob of sigma 0.75 voxel a little
-    (measured in ``docs/decode.md``: the truth volume resampled twice keeps Q 0.98).
+    the volume non-negative and adds no ringing, but it smooths blobs of sigma 0.75 voxel: the
+    truth voxelised in the MLA frame and resampled keeps Q 0.91-0.92 against the world truth
+    (``python -m benchmarks.misaligned``; cubic splines give 0.94, with negative lobes).
+    Particle positions are better converted exactly: detect in the MLA-frame volume and map
+    the positions with :func:`positions_to_world`.
 
     Args:
         volume: (nz, ny, nx) [iz, iy, ix] on ``vox`` (object-space axes), in the MLA's frame.

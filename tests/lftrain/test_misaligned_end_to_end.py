@@ -6,9 +6,25 @@ frame is defined; docs/decode.md has the 6-field measurement)."""
 
 import math
 
+import h5py
+import numpy as np
 import pytest
 
 from benchmarks.misaligned import measure
+from lfsim.config import load_config
+from lfsim.grids import VoxelGrid
+from lftrain.checkpoint import load_run_checkpoint
+from lftrain.decode import MlaFrame
+from lftrain.positions import true_positions
+from lftrain.reconstruct import (
+    LFDNNReconstructor,
+    Reconstruction,
+    positions_to_world,
+    volume_to_world,
+    write_volume,
+)
+from lftrain.targets import voxelize
+from tests.helpers import CONFIGS, ROOT
 
 
 def _check(res):
@@ -56,3 +72,40 @@ def test_misaligned_camera_calibrated_from_its_white_image():
     assert abs(res["grid"]["rotation_deg"] - 1.0) < 1e-3
     assert res["grid"]["centre_error_max_in_crop_px"] < 0.05  # issue 13's calibration target
     _check(res)
+
+
+def test_volume_and_positions_to_world_put_a_particle_where_it_is():
+    """A particle voxelised in the MLA's frame and turned back by volume_to_world peaks at its
+    world voxel; positions_to_world maps its MLA-frame position onto its world one exactly."""
+    vox = VoxelGrid.from_config(load_config(CONFIGS / "small.toml"))
+    frame = MlaFrame(3.0, (0.08, -0.05), 200.0, 200.0)
+    table = np.array([[0.9, -0.7, 1.23, 0.01, 1.0], [-0.3, 0.4, -2.0, 0.01, 1.0]])
+    mla = frame.particles_to_mla(table)
+    want = true_positions(table, vox.size, vox.voxel)
+    got = positions_to_world(true_positions(mla, vox.size, vox.voxel), frame, vox)
+    np.testing.assert_allclose(got, want, atol=1e-9)
+    v = voxelize(mla[:1], vox, spread="gaussian", sigma_vox=0.75).volume
+    w = volume_to_world(v, frame, vox)
+    peak = np.unravel_index(np.argmax(w), w.shape)
+    np.testing.assert_array_equal(peak, np.rint(want[0]).astype(int))
+    # the MLA-frame volume's peak is elsewhere: the frame moves this particle by ~1.6 voxels
+    assert np.abs(np.array(np.unravel_index(np.argmax(v), v.shape)) - peak).max() >= 1
+    assert volume_to_world(v, MlaFrame(0.0, (0.0, 0.0), 200.0, 200.0), vox) is v
+
+
+def test_reconstructor_frame_is_validated_and_written(tmp_path):
+
+    ck = load_run_checkpoint(ROOT / "models" / "small")
+    with pytest.raises(ValueError, match="frame must be one of world, mla"):
+        LFDNNReconstructor(ck, device="cpu", frame="sensor")
+    net = LFDNNReconstructor(ck, device="cpu")
+    assert net.mla_frame.is_identity and net.frame == "world"
+    vol = np.zeros(net.shape, dtype=np.float32)
+
+    rec = Reconstruction(
+        vol, net.origin, net.spacing, 0.0, "mla", MlaFrame(1.0, (0.04, -0.03), 200.0, 200.0)
+    )
+    write_volume(tmp_path / "v.h5", rec, {"input": "test"})
+    with h5py.File(tmp_path / "v.h5") as f:
+        assert f.attrs["frame"] == "mla" and f.attrs["mla_rotation_deg"] == 1.0
+        np.testing.assert_allclose(f.attrs["mla_offset_mm"], [0.04, -0.03])
