@@ -291,6 +291,59 @@ def small_windows(quick: bool) -> list[dict]:
 # ---- 4. speed --------------------------------------------------------------------------------
 
 
+def _core_at(rev: str):
+    """``lftrain/piv/core.py`` as it was at git revision ``rev``, imported as its own module
+    (the baseline of ``--against``)."""
+    import importlib.util
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    text = subprocess.run(["git", "show", f"{rev}:lftrain/piv/core.py"], cwd=root, check=True,
+                          capture_output=True, text=True).stdout  # fmt: skip
+    path = Path(tempfile.mkdtemp()) / "core_baseline.py"
+    path.write_text(text)
+    spec = importlib.util.spec_from_file_location("core_baseline", path)
+    mod = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
+    sys.modules["core_baseline"] = mod
+    spec.loader.exec_module(mod)  # type: ignore[union-attr]
+    return mod
+
+
+def against(rev: str, repeats: int) -> dict:
+    """The 3-pass paper-scale call of this tree against the one of git revision ``rev``, run
+    alternately in this process (the same load for both): medians and their ratio, wall and
+    CPU, and the largest difference between the two fields."""
+    base = _core_at(rev)
+    pair = synthetic_pair(PAPER_SHAPE, abc_flow(64.0, 1.0), sigma_vox=1.0, per_window=10, seed=1)
+    load0 = os.getloadavg()
+    new = correlate_volumes(pair.a, pair.b, PIVSettings())[-1]
+    old = base.correlate_volumes(pair.a, pair.b, base.PIVSettings())[-1]
+    diff = float(np.nanmax(np.abs(new.disp_zyx - old.disp_zyx)))
+    t: dict[str, list[float]] = {"this": [], "base": [], "this_cpu": [], "base_cpu": []}
+    for _ in range(repeats):
+        for key, fn, st in (("base", base.correlate_volumes, base.PIVSettings()),
+                            ("this", correlate_volumes, PIVSettings())):  # fmt: skip
+            w, c = time.perf_counter(), time.process_time()
+            fn(pair.a, pair.b, st)
+            t[key].append(time.perf_counter() - w)
+            t[f"{key}_cpu"].append(time.process_time() - c)
+    load1 = os.getloadavg()
+    med = {k: statistics.median(v) for k, v in t.items()}
+    out = {"rev": rev, "repeats": repeats, "median": med, "max_field_difference_vox": diff,
+           "wall_ratio": med["this"] / med["base"], "cpu_ratio": med["this_cpu"] / med["base_cpu"],
+           "load_before": list(load0), "load_after": list(load1)}  # fmt: skip
+    print(f"\n4b. this tree against {rev}, 3 passes on the paper-scale pair, alternating, "
+          f"median of {repeats}:")  # fmt: skip
+    print(f"   {rev}: {med['base']:.3f} s wall, {med['base_cpu']:.3f} s CPU; this tree: "
+          f"{med['this']:.3f} s wall, {med['this_cpu']:.3f} s CPU; ratio {out['wall_ratio']:.3f} "
+          f"wall, {out['cpu_ratio']:.3f} CPU; fields differ by at most {diff:.2g} voxel")  # fmt: skip
+    print(f"   load average {load0[0]:.2f} before, {load1[0]:.2f} after, on {os.cpu_count()} CPUs")
+    return out
+
+
 def speed(repeats: int) -> dict:
     t0 = time.perf_counter()
     fn = abc_flow(64.0, 1.0)  # up to 2 voxels
@@ -364,6 +417,9 @@ def main(argv=None) -> int:
     p.add_argument("--only", default="shifts,locking,flows,speed,small")
     p.add_argument("--repeats", type=int, default=5, help="timed runs of the speed benchmark")
     p.add_argument("--json", metavar="FILE", help="also the figures as JSON")
+    p.add_argument("--against", metavar="REV",
+                   help="with speed: also time lftrain/piv/core.py of git revision REV, "
+                   "alternating with this tree's, in this process")  # fmt: skip
     args = p.parse_args(argv)
     only = {s.strip() for s in args.only.split(",")}
     print(f"benchmarks.piv on {machine_name()}, {time.strftime('%Y-%m-%d %H:%M')}, "
@@ -377,6 +433,8 @@ def main(argv=None) -> int:
         out["flows"] = flows(args.quick)
     if "speed" in only:
         out["speed"] = speed(args.repeats)
+        if args.against:
+            out["against"] = against(args.against, args.repeats)
     if "small" in only:
         out["small_windows"] = small_windows(args.quick)
     if args.json:
