@@ -406,9 +406,9 @@ def load_raw(
 ) -> RawInput:
     """A raw image from any input ``lftrain decode --input`` takes, normalised.
 
-    TIFF / PNG (by their magic bytes) -> :func:`read_image`, :func:`to_unit` with
-    ``norm.bit_depth``; anything else -> :func:`lftrain.shards.read_raw` (HDF5 ``raw``, shard
-    samples: taken as stored). Then ``norm.apply`` (dark, white). ``config_toml`` is None for a
+    TIFF / PNG (by their magic bytes), and an HDF5 file whose root ``raw`` holds unsigned
+    integers (camera counts) -> :func:`to_unit` with ``norm.bit_depth``; anything else ->
+    :func:`lftrain.shards.read_raw` (HDF5 float ``raw``, shard samples: taken as stored). Then ``norm.apply`` (dark, white). ``config_toml`` is None for a
     camera image (give the config). ``data``: the file's bytes when already read.
     """
     norm = norm or Normalisation()
@@ -426,11 +426,15 @@ def load_raw(
         image = read_image(path, data)
         raw = norm.unit(image)
         inp = RawInput(raw, None, str(path), None)
+    elif (counts := _hdf5_unsigned_raw(path, head, sample)) is not None:
+        pixels, cfg = counts
+        inp = RawInput(norm.unit(ImageFile(pixels, "hdf5", path)), cfg, f"{path}:/raw", None)
     else:
         if norm.bit_depth is not None:
             raise InputError(
-                path, "--bit-depth", "applies to TIFF and PNG images (HDF5 raw is taken as stored)"
-            )
+                path, "--bit-depth", "applies to integer images (TIFF, PNG, an HDF5 'raw' of "
+                "unsigned integers); HDF5 float images and shards are taken as stored"
+            )  # fmt: skip
         try:
             inp = read_raw(path, sample)
         except InputError as exc:
@@ -442,6 +446,27 @@ def load_raw(
     if norm.identity:
         return inp
     return dataclasses.replace(inp, raw=norm.apply(inp.raw, inp.description))
+
+
+def _hdf5_unsigned_raw(path: Path, head: bytes, sample: int | None):
+    """(pixels, config_toml) of an HDF5 file (not a shard) whose root ``raw`` is a 2-D array of
+    unsigned integers (camera counts), or None for anything else (read_raw's business)."""
+    import h5py
+
+    if sample is not None or head[:8] != b"\x89HDF\r\n\x1a\n":
+        return None
+    try:
+        with h5py.File(path, "r", locking=False) as f:
+            if "samples" in f and "schema_version" in f.attrs:
+                return None
+            ds = f.get("raw")
+            if not isinstance(ds, h5py.Dataset) or ds.ndim != 2 or ds.dtype.kind != "u":
+                return None
+            cfg = f.attrs.get("config_toml")
+            cfg = cfg.decode() if isinstance(cfg, bytes) else cfg
+            return np.asarray(ds[()]), (cfg if isinstance(cfg, str) else None)
+    except OSError:
+        return None  # read_raw says what is wrong with it
 
 
 def load_frame(path: str | os.PathLike[str], what: str, bit_depth: int | None) -> np.ndarray:

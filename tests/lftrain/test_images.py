@@ -248,6 +248,19 @@ def test_decode_bit_depth_12_in_16_bit_words(tmp_path):
     np.testing.assert_allclose(views_of(dim), views_of(out) * 4095 / 65535, rtol=1e-5, atol=1e-7)
 
 
+def test_an_hdf5_raw_of_camera_counts_is_normalised_like_a_tiff(tmp_path):
+    r = raw_image(7)
+    q = np.round(r.astype(np.float64) * 4095).astype(np.uint16)
+    with h5py.File(tmp_path / "counts.h5", "w") as f:
+        f["raw"] = q
+    tifffile.imwrite(tmp_path / "counts.tif", q)
+    rc, a = decode(tmp_path, tmp_path / "counts.h5", "--bit-depth", "12", name="a.h5")
+    assert rc == 0
+    rc, b = decode(tmp_path, tmp_path / "counts.tif", "--bit-depth", "12", name="b.h5")
+    np.testing.assert_array_equal(views_of(a), views_of(b))
+    assert views_of(a).max() <= 1.0
+
+
 def test_decode_with_dark_and_white_frames(tmp_path, decoder):
     """16-bit TIFFs of image, dark and white; the views are those of the known corrected image
     (to within the quantisation of the three frames, amplified by 1 / w <= 2)."""
