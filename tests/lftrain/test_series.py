@@ -299,3 +299,17 @@ def test_a_signal_mid_series_leaves_whole_outputs(tmp_path, sig, status):
     assert res.returncode == 0, res.stderr
     assert f"{40 - len(done)} done now, {len(done)} kept" in res.stdout
     assert len(list(out.glob("*.h5"))) == 40
+
+
+def test_one_series_at_a_time_writes_an_output(tmp_path, capsys):
+    from lfsim.io import hold_lock
+
+    frames(tmp_path / "frames", ["a"])
+    out = tmp_path / "views"
+    out.mkdir()
+    with hold_lock(out / ".lftrain-series.lock"):
+        assert cli("decode", "--input", tmp_path / "frames", "--config", TINY, "--out", out) == 2
+    err = capsys.readouterr().err
+    assert "another lftrain decode series is writing it" in err and "pid" in err
+    assert not (out / "a.h5").exists()
+    assert cli("decode", "--input", tmp_path / "frames", "--config", TINY, "--out", out) == 0
