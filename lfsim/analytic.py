@@ -191,18 +191,27 @@ def _axis_segments(cam: Camera, axis: int, u0, z, half_size) -> _Segments:
 
 @dataclass
 class _Pairs:
-    """The live pairs of a batch of particles, in two groups (inside, rim): ``ix[g]`` index
-    the x-segments, ``iy[g]`` the y-segments (both of the :class:`_AlignedField`, the y ones in
-    its sorted order), ``value[g]`` in the particle table's flux units (intensity / (pi R^2)
-    folded in, clamped at 0)."""
+    """The live pairs of a batch of particles (indices into its :class:`_AlignedField`'s
+    segments, the y ones in its sorted order), values in the particle table's flux units
+    (intensity / (pi R^2) folded in, clamped at 0), in two groups: inside the aperture,
+    ``n_in[i]`` pairs for x-segment x0 + i in order (y-segments ``iy_in``), and cut by its rim
+    (``jx``, ``jy``)."""
 
-    ix: tuple[np.ndarray, np.ndarray]
-    iy: tuple[np.ndarray, np.ndarray]
-    value: tuple[np.ndarray, np.ndarray]
+    x0: int
+    n_in: np.ndarray
+    iy_in: np.ndarray
+    value_in: np.ndarray
+    jx: np.ndarray
+    jy: np.ndarray
+    value_rim: np.ndarray
+
+    @property
+    def ix_in(self) -> np.ndarray:
+        return np.repeat(np.arange(self.x0, self.x0 + self.n_in.size), self.n_in)
 
     @property
     def evaluations(self) -> int:
-        return int(self.ix[0].size + self.ix[1].size)
+        return int(self.iy_in.size + self.jy.size)
 
 
 @dataclass
@@ -232,9 +241,11 @@ def _edge_terms(terms, R, lo, hi, w_lo, w_hi) -> np.ndarray:
 
 
 class _AlignedField:
-    """A batch of particles on an aligned (unrotated) MLA: its per-axis segments and what
-    each pair of them needs, per segment. x-segments in particle order; y-segments in particle
-    order and by ``far`` within a particle (the key ``pid K + far``, see :meth:`pairs`)."""
+    """A block of particles on an aligned (unrotated) MLA: its per-axis segments and what each
+    pair of them needs, per segment, computed for the whole block (fewer, longer numpy calls);
+    its pairs in batches of particles (:meth:`pairs`) whose arrays fit the CPU's caches.
+    x-segments in particle order; y-segments in particle order and by ``far`` within a particle
+    (the key ``pid K + far``, see :meth:`pairs`)."""
 
     def __init__(self, cam: Camera, P: np.ndarray):
         R = cam.aperture_radius
@@ -264,27 +275,37 @@ class _AlignedField:
         self.y_near = np.maximum(0.0, np.maximum(lo, -hi)) ** 2
         self.y_value = 0.5 * (w_lo + w_hi) * (hi - lo)
         self.y_terms = _edge_terms(linear_corner_terms_y, R, lo, hi, w_lo, w_hi)
-        self.y_first = np.searchsorted(sy.pid[order], np.arange(n + 1))  # per particle
+        # per particle (and one past the last): where its segments start
+        self.x_first = np.searchsorted(self.x_pid, np.arange(n + 1))
+        self.y_first = np.searchsorted(sy.pid[order], np.arange(n + 1))
 
-    def pairs(self) -> _Pairs:
-        """The live pairs of the batch."""
+    def pairs(self, p0: int, p1: int) -> _Pairs:
+        """The live pairs of particles p0 .. p1 - 1 of the block."""
         R2 = self.R2
-        y_start = self.y_first[self.x_pid]
-        y_end = self.y_first[self.x_pid + 1]
+        xs = slice(int(self.x_first[p0]), int(self.x_first[p1]))
+        x_pid, x_far = self.x_pid[xs], self.x_far[xs]
+        y_start = self.y_first[x_pid]
+        y_end = self.y_first[x_pid + 1]
         # The end of each x-segment's inside prefix, far_y <= R^2 - far_x among its particle's
         # y-segments: a search for pid K + (R^2 - far_x) among the keys pid K + far_y. The sums
-        # round at ~pid K 1e-16 (~1e-11 mm^2 in a batch of 256): a rectangle that close to the
+        # round at ~pid K 1e-16 (~3e-11 mm^2 in a block of 1024): a rectangle that close to the
         # rim may fall on either side, where the product and the rim formula agree to ~1e-17
         # mm^2 (a pixel's rectangle is ~1 mm^2). No pair is lost or counted twice either way.
-        y_in = np.searchsorted(self.y_key, self.x_pid * self.K + (R2 - self.x_far), side="right")
+        y_in = np.searchsorted(self.y_key, x_pid * self.K + (R2 - x_far), side="right")
         y_in = np.clip(y_in, y_start, y_end)
-        ix_in, iy_in = _ranges(y_start, y_in - y_start)
-        value_in = self.x_value[ix_in] * self.y_value[iy_in]
+        # (the x side by np.repeat: cheaper than a gather through the pairs' x index)
+        n_in = y_in - y_start
+        first = np.cumsum(n_in) - n_in
+        iy_in = np.arange(int(n_in.sum())) + np.repeat(y_start - first, n_in)
+        value_in = np.repeat(self.x_value[xs], n_in) * self.y_value[iy_in]
 
         # the pairs beyond the prefix: dead or cut by the rim
         ix, iy = _ranges(y_in, y_end - y_in)
-        live = self.x_near[ix] + self.y_near[iy] < R2
-        jx, jy = ix[live], iy[live]
+        ix += xs.start
+        # (np.take of np.flatnonzero, not ix[live]: boolean indexing with a mask without
+        # pattern is several times slower)
+        live = np.flatnonzero(self.x_near[ix] + self.y_near[iy] < R2)
+        jx, jy = ix.take(live), iy.take(live)
         tx = np.take(self.x_terms, jx, axis=1)  # (12, n): each row contiguous
         ty = np.take(self.y_terms, jy, axis=1)
         x0, x1, y0, y1 = tx[:6], tx[6:], ty[:6], ty[6:]
@@ -296,25 +317,33 @@ class _AlignedField:
             + linear_corner_integral(x0, y0)
         )
         value_rim = np.maximum(rim, 0.0) * self.x_scale[jx]
-        return _Pairs(ix=(ix_in, jx), iy=(iy_in, jy), value=(value_in, value_rim))
+        return _Pairs(xs.start, n_in, iy_in, value_in, jx, jy, value_rim)
 
-    def scatter(self, rows: int, cols: int) -> _Scatter:
-        """The batch's light as flat pixel indices and values: a pair's index is its
-        y-segment's row offset plus its x-segment's column, and a batch that stays on the
-        sensor (the usual case) needs no mask."""
-        pr = self.pairs()
-        total = sum(float(v.sum()) for v in pr.value)
-        x_on = (self.x_pix >= 0) & (self.x_pix < cols)
-        y_on = (self.y_pix >= 0) & (self.y_pix < rows)
-        all_on = bool(x_on.all() and y_on.all())
+    def scatter(self, p0: int, p1: int, rows: int, cols: int) -> _Scatter:
+        """The light of particles p0 .. p1 - 1 as flat pixel indices and values: a pair's
+        index is its y-segment's row offset plus its x-segment's column, and a block that stays
+        on the sensor (the usual case) needs no mask."""
+        pr = self.pairs(p0, p1)
+        total = float(pr.value_in.sum()) + float(pr.value_rim.sum())
         y_off = self.y_pix * cols
+        groups = [
+            (np.repeat(self.x_pix[pr.x0 : pr.x0 + pr.n_in.size], pr.n_in), pr.iy_in, pr.value_in),
+            (self.x_pix.take(pr.jx), pr.jy, pr.value_rim),
+        ]
+        if bool(
+            (self.x_pix >= 0).all()
+            and (self.x_pix < cols).all()
+            and (self.y_pix >= 0).all()
+            and (self.y_pix < rows).all()
+        ):
+            parts = [(y_off.take(iy) + col, value) for col, iy, value in groups]
+            return _Scatter(parts, total, 0.0, pr.evaluations)
         parts = []
-        for ix, iy, value in zip(pr.ix, pr.iy, pr.value, strict=True):
-            if not all_on:
-                on = x_on[ix] & y_on[iy]
-                ix, iy, value = ix[on], iy[on], value[on]
-            parts.append((y_off[iy] + self.x_pix[ix], value))
-        on_sum = total if all_on else sum(float(v.sum()) for _, v in parts)
+        for col, iy, value in groups:
+            row = self.y_pix.take(iy)
+            on = np.flatnonzero((row >= 0) & (row < rows) & (col >= 0) & (col < cols))
+            parts.append((row.take(on) * cols + col.take(on), value.take(on)))
+        on_sum = sum(float(v.sum()) for _, v in parts)
         return _Scatter(parts, on_sum, total - on_sum, pr.evaluations)
 
 
@@ -357,13 +386,14 @@ def contributions(cam: Camera, particles: np.ndarray) -> Contributions:
     if cam.mla_rotation != 0.0:
         return _rotated_contributions(cam, P, half)
     field = _AlignedField(cam, P)
-    pairs = field.pairs()
-    ix, iy = np.concatenate(pairs.ix), np.concatenate(pairs.iy)
+    pairs = field.pairs(0, P.shape[0])
+    ix = np.concatenate([pairs.ix_in, pairs.jx])
+    iy = np.concatenate([pairs.iy_in, pairs.jy])
     return Contributions(
         pid=field.x_pid[ix],
         row=field.y_pix[iy],
         col=field.x_pix[ix],
-        value=np.concatenate(pairs.value),
+        value=np.concatenate([pairs.value_in, pairs.value_rim]),
         evaluations=pairs.evaluations,
     )
 
@@ -579,6 +609,15 @@ class RenderStats:
         return 0.0 if self.flux_total == 0 else 1.0 - self.flux_on_sensor / self.flux_total
 
 
+#: particles whose segments :func:`render_image` computes at once (:class:`_AlignedField`):
+#: a few batches, so that the per-segment work runs in fewer, longer numpy calls
+BATCHES_PER_BLOCK = 4
+
+
+def _block(chunk: int) -> int:
+    return chunk * BATCHES_PER_BLOCK
+
+
 def _chunks(n: int, size: int) -> Iterator[slice]:
     for start in range(0, n, size):
         yield slice(start, min(n, start + size))
@@ -597,7 +636,7 @@ def render_image(
     cam: Camera,
     particles: np.ndarray,
     *,
-    chunk: int = 256,
+    chunk: int = 128,
     threads: int | None = None,
 ) -> tuple[np.ndarray, RenderStats]:
     """Exact raw image of a particle field.
@@ -620,23 +659,29 @@ def render_image(
     # CPU's caches while its light is added.
     P = P[np.argsort(P[:, Y], kind="stable")]
 
-    def work(sl: slice) -> _Scatter:
+    def work(block: slice) -> list[_Scatter]:
+        Pb = P[block]
+        batches = list(_chunks(Pb.shape[0], chunk))
         if cam.mla_rotation != 0.0:
-            return _scatter_of_contributions(contributions(cam, P[sl]), rows, cols)
-        return _AlignedField(cam, P[sl]).scatter(rows, cols)
+            return [
+                _scatter_of_contributions(contributions(cam, Pb[b]), rows, cols) for b in batches
+            ]
+        field = _AlignedField(cam, Pb)
+        return [field.scatter(b.start, b.stop, rows, cols) for b in batches]
 
     image = np.zeros(rows * cols)
     on_sum = off_sum = 0.0
     evals = 0
     with ThreadPoolExecutor(max_workers=threads) as pool:
-        # the batches' light is added here, in batch order, so the sums do not depend on
+        # the light is added here, in block and batch order, so the sums do not depend on
         # ``threads`` (np.add.at into the image: no per-batch partial image to allocate)
-        for sc in pool.map(work, _chunks(P.shape[0], chunk)):
-            for idx, value in sc.parts:
-                np.add.at(image, idx, value)
-            on_sum += sc.on_sensor
-            off_sum += sc.off_sensor
-            evals += sc.evaluations
+        for scatters in pool.map(work, _chunks(P.shape[0], _block(chunk))):
+            for sc in scatters:
+                for idx, value in sc.parts:
+                    np.add.at(image, idx, value)
+                on_sum += sc.on_sensor
+                off_sum += sc.off_sensor
+                evals += sc.evaluations
     total = float(P[:, INTENSITY].sum())
     stats = RenderStats(
         particles=P.shape[0],

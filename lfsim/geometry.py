@@ -139,7 +139,7 @@ def linear_corner_terms_x(x, R: float, alpha, q) -> np.ndarray:
     hX = np.sqrt(np.maximum(R2 - X * X, 0.0))
     X2 = X * X
     P0 = 0.5 * (X * hX + R2 * np.arcsin(np.minimum(X / R, 1.0)))
-    P1 = -(hX**3) / 3.0
+    P1 = -(hX * hX * hX) / 3.0
     P2 = 0.5 * R2 * X - X2 * X / 6.0
     P3 = 0.25 * R2 * X2 - X2 * X2 / 8.0
     xc = sx * X
@@ -158,7 +158,7 @@ def linear_corner_terms_y(y, R: float, alpha, q) -> np.ndarray:
     gY = np.sqrt(np.maximum(R2 - hY * hY, 0.0))
     hY2 = hY * hY
     Q0 = Y * hY - 0.5 * (hY * gY + R2 * np.arcsin(np.minimum(hY / R, 1.0)))
-    Q1 = 0.5 * Y * hY2 + gY**3 / 3.0
+    Q1 = 0.5 * Y * hY2 + gY * gY * gY / 3.0
     Q2 = 0.5 * Y * Y * hY - 0.5 * R2 * hY + hY2 * hY / 6.0
     Q3 = 0.25 * Y * Y * hY2 - 0.25 * R2 * hY2 + hY2 * hY2 / 8.0
     yc = sy * Y
@@ -172,7 +172,10 @@ def linear_corner_integral(tx, ty) -> np.ndarray:
     :func:`linear_corner_terms_y` (``ty``) of its edges (arrays broadcast)."""
     X, Lx, A1, A2, C1, C2 = tx
     hY, Ly, B1, B2, D1, D2 = ty
-    return np.where(X <= hY, Lx * Ly, A1 * B1 + A2 * B2 + C1 * D1 + C2 * D2)
+    # the select as arithmetic, exact (1 x + 0 y = x; both finite): np.where on a mask without
+    # pattern is several times slower (branch mispredictions)
+    inside = (X <= hY).astype(np.float64)
+    return inside * (Lx * Ly) + (1.0 - inside) * (A1 * B1 + A2 * B2 + C1 * D1 + C2 * D2)
 
 
 def disc_square_fraction(diameter: float, side: float) -> float:
