@@ -218,6 +218,12 @@ class SubimageGrid:
             )
         set_(self, "views_per_axis", int(n_p))
 
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Unpickling (e.g. in a DataLoader worker) keeps the residual read-only."""
+        self.__dict__.update(state)
+        if self.residual_px is not None:
+            self.residual_px.setflags(write=False)
+
     # value semantics (the residual is an array): compared and hashed by value
     def _key(self) -> tuple[Any, ...]:
         res = None if self.residual_px is None else self.residual_px.tobytes()

@@ -4,6 +4,7 @@
 
 import dataclasses
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -111,6 +112,8 @@ def test_residual_adds_per_lens_and_is_read_only():
         g.residual_px[0, 0, 0] = 1.0  # stored read-only
     res[0, 0, 0] = 99.0  # a copy: the caller's array does not reach into the grid
     assert g.residual_px[0, 0, 0] != 99.0
+    h = pickle.loads(pickle.dumps(g))  # as DataLoader workers get it
+    assert h == g and hash(h) == hash(g) and not h.residual_px.flags.writeable
 
 
 def test_grid_is_compared_and_hashed_by_value():
