@@ -645,7 +645,7 @@ def _write(stage, report, rows, summary, means, ins, truths, centres_mm, g, s) -
         figures.append(name)
         if flow.name == "cylinder":
             name = f"profile-{e['group']:02d}.png"
-            put(name, _profile_png(e, tv, keep, axis, centres_mm, pi, flow))
+            put(name, _profile_png(e, tv, keep, axis, centres_mm, pi, flow, report["voxel_mm"]))
             figures.append(name)
     by_c = [r for r in summary if r["kind"] == "C"]
     if len({(r["input"], r["concentration_ppm"]) for r in by_c}) > len(ins):
@@ -712,7 +712,7 @@ def _pairs_in(e, pi) -> int:
     return sum(1 for _, _, c in pi.pairs if c == e["concentration_ppm"])
 
 
-def _profile_png(e, tv, keep, axis, centres_mm, pi, flow) -> bytes:
+def _profile_png(e, tv, keep, axis, centres_mm, pi, flow, voxel: float) -> bytes:
     """The streamwise component of the mean field across the stream, at the vector row nearest
     3 diameters downstream of the cylinder's axis and the depth nearest its centre (Fig. 16)."""
     from lfsim.plots import pyplot
@@ -732,7 +732,14 @@ def _profile_png(e, tv, keep, axis, centres_mm, pi, flow) -> bytes:
     for a in range(3):
         sl[2 - a] = slice(None) if a == jn else idx[a]
     fig, ax = plt.subplots(figsize=(5, 3.4))
-    ax.plot(coords[jn], tv[axis][tuple(sl)], "k-", lw=2, label="analytic truth")
+    # the analytic truth along the whole line (the centred displacement), and at the vectors
+    line = np.linspace(coords[jn][0], coords[jn][-1], 101)
+    pts = np.zeros((len(line), 3))
+    for a in range(3):
+        pts[:, a] = line if a == jn else coords[a][idx[a]]
+    dense = true_displacement_vox(flow, pts, pi.dt_s, voxel)[:, axis]
+    ax.plot(line, np.where(flow.solid(pts), np.nan, dense), "k-", lw=1, label="analytic")
+    ax.plot(coords[jn], tv[axis][tuple(sl)], "ks", ms=4, label="analytic at the vectors")
     for m, v in e["methods"].items():
         ax.plot(coords[jn], v[axis][tuple(sl)], "o-", ms=3, label=_NAMES[m])
     ax.set_xlabel(f"{'xyz'[jn]} (mm)")
@@ -740,6 +747,7 @@ def _profile_png(e, tv, keep, axis, centres_mm, pi, flow) -> bytes:
     ax.set_title(f"{'xyz'[js]} = {coords[js][idx[js]]:.2f} mm ({(coords[js][idx[js]] - c0[js]) / flow.d_mm:.1f} d), "
                  f"{'xyz'[ia]} = {coords[ia][idx[ia]]:.2f} mm; U = {flow.u_mm_s:g} mm/s", fontsize=8)  # fmt: skip
     ax.legend(fontsize=7)
+    fig.tight_layout()
     return _png(fig, plt)
 
 
