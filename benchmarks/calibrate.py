@@ -315,12 +315,12 @@ def run_cases(camera: str, repeats: int, v1) -> list[dict]:
 
 
 def _format(r: dict) -> str:
-    v1 = f" | v1 {r['v1_max_px']:8.3f} {r['v1_rms_px']:8.3f}" if "v1_max_px" in r else ""
+    v1 = f" | v1 {r['v1_max_px']:9.3g} {r['v1_rms_px']:9.3g}" if "v1_max_px" in r else ""
     return (
-        f"{r['camera']:6s} {r['case'][:72]:72s} max {r['max_px']:.5f} rms {r['rms_px']:.5f} px "
+        f"{r['camera']:6s} {r['case'][:60]:60s} max {r['max_px']:8.2e} rms {r['rms_px']:8.2e} px "
         f"{r['time_s']:6.1f} s rot {r['rotation_deg']:+.4f} field "
-        f"{'kept' if r['field_kept'] else 'no'} (off {r['max_px_field_off']:.5f}, on "
-        f"{r['max_px_field_on']:.5f}) used {r['lenses_used']}/{r['fully_lit']}{v1}"
+        f"{'kept' if r['field_kept'] else 'no  '} (off {r['max_px_field_off']:8.2e}, on "
+        f"{r['max_px_field_on']:8.2e}) used {r['lenses_used']}/{r['fully_lit']}{v1}"
     )
 
 

@@ -805,14 +805,14 @@ def _fit_radius(image, start, nbrs, R0):
     """Step 2's radius: the R minimising the template fits' summed squared residuals."""
 
     def cost(R):
-        f = _fit_lenses(image, start, nbrs, R, iterations=4)
+        f = _fit_lenses(image, start, nbrs, R, iterations=3)
         return float(np.sum(f.ssr[f.ok])) / max(int(f.ok.sum()), 1) if f.ok.any() else np.inf
 
     gr = (math.sqrt(5) - 1) / 2
     a, b = 0.9 * R0, 1.1 * R0
     c, d = b - gr * (b - a), a + gr * (b - a)
     fc, fd = cost(c), cost(d)
-    while b - a > 1e-4:
+    while b - a > 1e-3:  # 0.002 px in the diameter; the centres do not depend on it
         if fc < fd:
             b, d, fd = d, c, fc
             c = b - gr * (b - a)
@@ -878,7 +878,12 @@ def calibrate_white(
     bright = np.full(len(D), np.nan)
     fit_ok = np.zeros(len(D), dtype=bool)
     bar = tqdm(total=len(stages), desc="calibrate", unit="stage", disable=not progress)
+    naming = {"shift_lenses": [0, 0], "decided_by": "nearest node"}
     for n_stage, radius in enumerate(stages):
+        if n_stage == len(stages) - 1 and n_stage > 0:
+            # before the last stage: which node is the central lens, where the array's border shows
+            shift, naming = _name_lenses(white, c0, A, nominal.lenses, R)
+            c0 = c0 + A @ shift
         pred = c0 + D @ A.T
         sel = (cheb <= radius) & _disc_on_sensor(pred, R, cols, rows)
         if sel.sum() < 4:
@@ -1012,6 +1017,7 @@ def calibrate_white(
     dist = np.hypot(res_use[:, 0], res_use[:, 1])
     coarse.update(
         {
+            "naming": naming,
             "rotation_deg": math.degrees(_params_from_affine(c0, A)[2]),
             "stages_lenses": [int(r) for r in stages],
         }
@@ -1028,6 +1034,59 @@ def calibrate_white(
         coarse=coarse,
         source=source,
     )
+
+
+def _name_lenses(image, c0, A, lenses, R):
+    """Which lattice node is lens ((nx-1)/2, (ny-1)/2): the node nearest the nominal centre
+    (``c0``), unless the array's border shows. Nodes whose centre lies on the sensor, measured
+    over the pixels of their inner disc (R/2) on it, are lit or dark (mean over / under a third of the lit
+    nodes' median); for index shifts
+    s in {-1, 0, 1}^2 the lenses 0 ... n-1 must sit on lit nodes and the nodes beyond them on dark
+    ones. The shift with the fewest mismatches wins when it beats s = 0 by more than a lens or two
+    (dark lenses, vignetting). Returns (shift (2,), record)."""
+    rows, cols = image.shape
+    nx, ny = lenses
+    mx, my = np.meshgrid(np.arange(-2, nx + 2), np.arange(-2, ny + 2))
+    m = np.stack([mx - (nx - 1) / 2, my - (ny - 1) / 2], axis=-1).reshape(-1, 2)
+    p = c0 + m @ A.T
+    r = max(R / 2, 1.0)
+    # nodes whose centre is on the sensor, measured over their inner disc's pixels on it
+    inner = _disc_on_sensor(p, 0.0, cols, rows)
+    if not inner.any():
+        return np.zeros(2), {"shift_lenses": [0, 0], "decided_by": "nearest node"}
+    yy, xx = np.mgrid[-int(r) : int(r) + 1, -int(r) : int(r) + 1]
+    keep = np.hypot(xx, yy) <= r
+    xx, yy = xx[keep], yy[keep]
+    pi = p[inner]
+    ci = np.rint(pi[:, 0, None] + xx[None]).astype(int)
+    ri = np.rint(pi[:, 1, None] + yy[None]).astype(int)
+    on = (ci >= 0) & (ci < cols) & (ri >= 0) & (ri < rows)
+    vals = image[np.clip(ri, 0, rows - 1), np.clip(ci, 0, cols - 1)] * on
+    level = vals.sum(axis=1) / np.maximum(on.sum(axis=1), 1)
+    lit = level > np.median(level[level >= np.median(level)]) / 3
+    kx, ky = mx.ravel()[inner], my.ravel()[inner]
+    best, best_bad, bad0 = np.zeros(2), None, None
+    for sx in (-1, 0, 1):
+        for sy in (-1, 0, 1):
+            # with shift s, lens k sits on node k + s: node j holds lens j - s
+            inside = (kx - sx >= 0) & (kx - sx < nx) & (ky - sy >= 0) & (ky - sy < ny)
+            bad = int(np.sum(inside != lit))
+            if (sx, sy) == (0, 0):
+                bad0 = bad
+            if best_bad is None or bad < best_bad:
+                best, best_bad = np.array([sx, sy], dtype=float), bad
+    if bad0 - best_bad <= 2 + 0.01 * inner.sum():
+        return np.zeros(2), {
+            "shift_lenses": [0, 0],
+            "decided_by": "nearest node",
+            "mismatches": bad0,
+        }
+    return best, {
+        "shift_lenses": [int(best[0]), int(best[1])],
+        "decided_by": "the array's border",
+        "mismatches": best_bad,
+        "mismatches_nearest_node": bad0,
+    }
 
 
 def _disc_on_sensor(c: np.ndarray, R: float, cols: int, rows: int) -> np.ndarray:

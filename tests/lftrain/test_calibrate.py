@@ -196,18 +196,23 @@ def test_aligned_exact_small_camera_within_0002_px(small_cfg, small_cam):
 
 
 @pytest.mark.parametrize(
-    "rotation_deg, offset_um", [(0.7, (13.0, -7.0)), (-2.0, (-45.0, 48.0)), (2.0, (45.0, 45.0))]
+    "rotation_deg, offset_um",
+    [(0.7, (13.0, -7.0)), (-2.0, (-45.0, 48.0)), (2.0, (49.0, 49.0)), (1.0, (60.0, -55.0))],
 )
 def test_rotated_shifted_exact_images_within_0002_px(tiny_cfg, tiny_cam, rotation_deg, offset_um):
-    """Exact white images of rotated (up to 2 deg), shifted (0.45 pitch) MLAs, calibrated
+    """Exact white images of rotated (up to 2 deg), shifted (up to 0.6 pitch) MLAs, calibrated
     from the aligned nominal grid (the drawings): the rotation, pitch and every fully lit lens's
-    centre are found; the lens named central is the lattice node nearest the nominal centre."""
+    centre are found. At 2 deg and (49, 49) um the central lens is 0.507 pitch from the nominal
+    centre along the lattice's x, at (60, -55) um 0.6 pitch: the nearest node is the wrong lens,
+    and the array's border (visible on the tiny sensor) names them."""
     cfg = _misaligned(tiny_cfg, rotation_deg, offset_um)
     white, _ = white_image(Camera.from_config(cfg))
     cal = calibrate_white(white, SubimageGrid.from_camera(tiny_cam))
     err = _errors(cal, lens_centres_px(cfg), _lit(cfg))
     assert err.max() <= 0.002, err.max()
     assert cal.grid.rotation_deg == pytest.approx(rotation_deg, abs=1e-4)
+    if max(abs(v) for v in offset_um) > 48:
+        assert cal.coarse["naming"]["decided_by"] == "the array's border"
     for p in cal.grid.pitch_px:
         assert p == pytest.approx(tiny_cam.subimage_pitch / tiny_cam.pixel, rel=1e-5)
 
@@ -280,6 +285,7 @@ def test_dark_lenses_are_found_and_left_out(small_cfg, small_cam):
     assert cal.excluded()["dark"] == 5
 
 
+@pytest.mark.slow
 def test_the_worst_benchmark_case_on_the_small_camera(small_cfg, small_cam):
     """benchmarks/calibrate.py's worst case: +2 deg, offsets of 0.45 pitch, 50 % fall-off,
     2 % noise plus shot noise, 8-bit, hot and dead pixels, 5 dark lenses; the old (version 1)
@@ -292,9 +298,33 @@ def test_the_worst_benchmark_case_on_the_small_camera(small_cfg, small_cam):
     assert cal.grid.rotation_deg == pytest.approx(2.0, abs=0.01)
 
 
+def test_every_fault_at_once_on_the_tiny_camera(tiny_cfg, tiny_cam):
+    """The worst case, small enough for every run: -2 deg, (-0.45, +0.45) pitch, 50 % fall-off,
+    2 % noise and shot noise, 8-bit, hot and dead pixels, 2 dark lenses."""
+    case = (
+        "tiny worst",
+        -2.0,
+        ("pitch", -0.45, 0.45),
+        {
+            "falloff": 0.5,
+            "noise": 0.02,
+            "photons": 2000,
+            "bits": 8,
+            "hot": 1e-3,
+            "dead": 1e-3,
+            "dark_lenses": 2,
+        },
+    )
+    img, truth, lit, _ = case_image(tiny_cfg, case, seed=5)
+    cal = calibrate_white(img, SubimageGrid.from_camera(tiny_cam))
+    assert _errors(cal, truth, lit).max() <= 0.05
+    assert cal.excluded()["dark"] == 2
+
+
 # ---- the residual field ------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_residual_field_follows_a_distorted_lattice_and_stays_off_without(small_cfg, small_cam):
     """A synthetic barrel distortion (0.5 px at the outermost fully lit lens) rendered exactly:
     the rotated lattice alone misses it by ~0.25 px, the residual field (auto) is kept and the
