@@ -11,6 +11,9 @@ from lfsim.geometry import (
     disc_rect_bilinear,
     disc_rect_moments,
     disc_square_fraction,
+    linear_corner_integral,
+    linear_corner_terms_x,
+    linear_corner_terms_y,
     particle_square_side,
 )
 
@@ -69,6 +72,64 @@ def test_disc_rect_bilinear_against_brute_force():
         want = grid_integral(a0, a1, b0, b1, R, weight)
         # the same midpoint-rule error bound as the moments' test
         assert float(got) == pytest.approx(want, abs=2e-3 * R * R * max(1, R) / 10)
+
+
+def _linear_rect(a0, a1, b0, b1, radius, ax, qx, ay, qy):
+    """∫ (ax + qx a)(ay + qy b) over disc ∩ rectangle from the per-edge terms."""
+    tx = [linear_corner_terms_x(e, radius, ax, qx) for e in (a0, a1)]
+    ty = [linear_corner_terms_y(e, radius, ay, qy) for e in (b0, b1)]
+
+    def g(i, j):
+        return linear_corner_integral(tx[i], ty[j])
+
+    return g(1, 1) - g(0, 1) - g(1, 0) + g(0, 0)
+
+
+def test_linear_corner_integral_known_values():
+    # weight 1: the disc, a quarter, a half; weight a over the right half: 2 R^3 / 3
+    assert _linear_rect(-R, R, -R, R, R, 1, 0, 1, 0) == pytest.approx(math.pi * R * R, rel=1e-14)
+    assert _linear_rect(-20, 20, -20, 20, R, 1, 0, 1, 0) == pytest.approx(
+        math.pi * R * R, rel=1e-14
+    )
+    assert _linear_rect(0, R, 0, R, R, 1, 0, 1, 0) == pytest.approx(math.pi * R * R / 4, rel=1e-14)
+    assert _linear_rect(0, R, -R, R, R, 0, 1, 1, 0) == pytest.approx(2 * R**3 / 3, rel=1e-14)
+    # ∫ ab over the first quadrant of the disc: R^4 / 8
+    assert _linear_rect(0, R, 0, R, R, 0, 1, 0, 1) == pytest.approx(R**4 / 8, rel=1e-14)
+    assert _linear_rect(1, 2, 1, 3, R, 1, 0, 1, 0) == pytest.approx(2.0, rel=1e-14)  # inside
+    assert _linear_rect(12, 13, 12, 13, R, 1, 0, 1, 0) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_linear_corner_integral_matches_the_moments():
+    """The tracer's per-edge form against disc_rect_bilinear (corner moments) on 20,000 random
+    rectangles inside, outside and across the rim: both are exact, so they agree to float64
+    rounding of terms ~R^2 |weight| (bound 1e-12 of R^2 times the largest weight)."""
+    rng = np.random.default_rng(11)
+    n = 20000
+    a0, a1 = np.sort(rng.uniform(-15, 15, (2, n)), axis=0)
+    b0, b1 = np.sort(rng.uniform(-15, 15, (2, n)), axis=0)
+    wa, wb = rng.uniform(0, 1, (2, n))
+    qa, qb = rng.uniform(-3, 3, (2, n))
+    want = disc_rect_bilinear(a0, a1, b0, b1, R, wa, qa, wb, qb)
+    am, bm = 0.5 * (a0 + a1), 0.5 * (b0 + b1)
+    got = _linear_rect(a0, a1, b0, b1, R, wa - qa * am, qa, wb - qb * bm, qb)
+    weight = (np.abs(wa) + np.abs(qa) * 30) * (np.abs(wb) + np.abs(qb) * 30)
+    assert np.abs(got - want).max() <= 1e-12 * R * R * weight.max()
+
+
+def test_linear_corner_integral_against_brute_force():
+    rng = np.random.default_rng(13)
+    for _ in range(6):
+        a0, a1 = np.sort(rng.uniform(-15, 15, 2))
+        b0, b1 = np.sort(rng.uniform(-15, 15, 2))
+        ax, qx, ay, qy = rng.uniform(-1, 1, 4)
+        got = float(_linear_rect(a0, a1, b0, b1, R, ax, qx, ay, qy))
+
+        def weight(a, b, ax=ax, qx=qx, ay=ay, qy=qy):
+            return (ax + qx * a) * (ay + qy * b)
+
+        want = grid_integral(a0, a1, b0, b1, R, weight)
+        # the midpoint-rule bound of the moments' test
+        assert got == pytest.approx(want, abs=2e-3 * R * R * max(1, R) / 10)
 
 
 def test_disc_square_fraction_and_the_equal_area_square():
