@@ -290,9 +290,12 @@ def render_mitsuba(
         parts = (k0_all, k1_all, emitter, mi.UInt64(weights))
         run = _fast_kernel if kernel == "fast" else _reference_kernel
         run(sensor, spec, image, parts, P, batch_rays)
-    counts = np.asarray(image, dtype=np.uint64).reshape(rows_c, cols_c)
-    flux = counts.astype(np.float64)
-    flux /= float(WEIGHT_ONE) * n  # in place: the same quotient, one 72 MB buffer fewer
+    # flux = counts / (2^24 N), converted by Dr.Jit on every thread into its cached memory (no
+    # fresh 72 MB buffer per image for numpy to fault in): the same IEEE quotient as numpy's
+    # (tested); the divisor is opaque, as a literal one may become a reciprocal multiplication
+    flux_dr = mi.Float64(image) / dr.opaque(mi.Float64, float(WEIGHT_ONE) * n)
+    dr.eval(flux_dr)
+    flux = np.asarray(flux_dr).reshape(rows_c, cols_c)
     total = float(weights.sum()) / WEIGHT_ONE
     return RenderResult(flux, total, float(flux.sum()), P * n, time.perf_counter() - t0)
 
