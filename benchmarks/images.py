@@ -80,6 +80,57 @@ def tiff_against_hdf5_q(count: int = 2, bits: int = 12) -> list[dict]:
     return rows
 
 
+def white_q(count: int = 4, falloff: float = 0.3) -> dict[str, list[float]]:
+    """What --white does to the shipped small-camera model's reconstructions: Q (paper Eq. 5)
+    against the true volume (the run's own target model) of exact analytic renders
+    (C = 0.5 ppm), for the image as rendered; with a radial fall-off ``1 - falloff (r /
+    r_corner)^2`` left uncorrected; corrected with the white image of that camera (lfsim's exact
+    white image times the same fall-off) in lens mode; and in pixel mode (a flat field, which
+    does not depend on the fall-off: it divides it out with the sub-image profile)."""
+    import numpy as np
+
+    from lfsim.analytic import render_image
+    from lfsim.config import load_config
+    from lfsim.grids import VoxelGrid
+    from lfsim.optics import Camera
+    from lfsim.particles import generate_particles
+    from lfsim.render import normalise
+    from lfsim.resources import config_path
+    from lfsim.white import white_image
+    from lftrain.checkpoint import load_run_checkpoint
+    from lftrain.images import Normalisation
+    from lftrain.metrics import quality
+    from lftrain.reconstruct import LFDNNReconstructor
+
+    root = Path(__file__).resolve().parents[1]
+    ck = load_run_checkpoint(root / "models" / "small")
+    cfg = load_config(config_path("small"))
+    cam = Camera.from_config(cfg)
+    rec = LFDNNReconstructor(ck, device="cpu")
+    grid = VoxelGrid.from_config(cfg)
+    white, _ = white_image(cam)
+    rows, cols = white.shape
+    y, x = np.mgrid[0:rows, 0:cols]
+    r2 = ((x - (cols - 1) / 2) ** 2 + (y - (rows - 1) / 2) ** 2) / (((cols - 1) / 2) ** 2 * 2)
+    fall = (1 - falloff * r2).astype(np.float32)
+    vignetted_white = (white * fall).astype(np.float32)
+    lens = Normalisation(white=vignetted_white, white_source="white")
+    pixel = Normalisation(white=vignetted_white, white_source="white", white_mode="pixel")
+    out: dict[str, list[float]] = {
+        "as rendered": [], "fall-off, uncorrected": [], "fall-off, --white (lens)": [],
+        "fall-off, --white-mode pixel": [],
+    }  # fmt: skip
+    for i in range(count):
+        table = generate_particles(cfg, 0.5, 200 + i)
+        raw, _ = normalise(render_image(cam, table)[0])
+        truth = ck["run"].target.voxelize(table, grid).volume
+        seen = raw * fall
+        images = (raw, seen, lens.apply(seen, "raw"), pixel.apply(seen, "raw"))
+        for key, img in zip(out, images, strict=True):
+            out[key].append(quality(rec(img).volume, truth))
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     import hashlib
 
@@ -113,7 +164,9 @@ def main(argv: list[str] | None = None) -> int:
     files["PNG 16-bit"] = tmp / "raw.png"
     Image.fromarray(q).save(files["PNG 16-bit"])
     dark = np.full(q.shape, 2 / 65535, np.float32)
+    t0 = time.perf_counter()
     norm = Normalisation(dark=dark, white=white, dark_source="dark", white_source="white")
+    prepare_s = time.perf_counter() - t0
     grid = SubimageGrid.from_camera(Camera.from_config(cfg))
     dec = decoder_for(grid, volume_crop(cfg))
     raw0 = load_raw(files["TIFF 16-bit, none"]).raw
@@ -149,6 +202,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{ratio:22.2f}")  # fmt: skip
     for k, t in extra.items():
         print(f"   {k:<34} {'':>6} {1e3 * statistics.median(t[1:]):8.1f}")
+    print(f"   {'white prepared (lens mode), once':<34} {'':>6} {1e3 * prepare_s:8.1f}"
+          f"   (sub-image period found: {norm.white_period_px:.3f} px)")  # fmt: skip
     for p in files.values():
         p.unlink()
     tmp.rmdir()
@@ -157,6 +212,12 @@ def main(argv: list[str] | None = None) -> int:
     for i, r in enumerate(tiff_against_hdf5_q()):
         print(f"   image {i}: Q = {r['Q']:.8f}, largest voxel difference {r['max_abs_diff']:.2e} "
               f"(volume max {r['max']:.3f})")  # fmt: skip
+    q = white_q()
+    print("\nmodels/small, Q against the true volume of 4 exact renders (C = 0.5 ppm); the "
+          "fall-off is 30 % at the sensor's corners")  # fmt: skip
+    for key, values in q.items():
+        print(f"   {key:<30} mean Q {statistics.mean(values):.4f}   per image "
+              + " ".join(f"{v:.4f}" for v in values))  # fmt: skip
     return 0
 
 

@@ -47,6 +47,8 @@ __all__ = [
     "SERIES_SUFFIXES",
     "LIT_PERCENTILE",
     "DEFAULT_WHITE_FLOOR",
+    "WHITE_MODES",
+    "subimage_period_px",
     "ImageFile",
     "Normalisation",
     "read_image",
@@ -74,6 +76,10 @@ SERIES_SUFFIXES = (*IMAGE_SUFFIXES, ".h5", ".hdf5")
 LIT_PERCENTILE = 99.0
 #: white-image pixels below this share of the lit level count as unlit (set to 0)
 DEFAULT_WHITE_FLOOR = 0.1
+#: how --white divides: "lens" by the white image's smooth fall-off only (the sub-image pattern
+#: blurred away; what lfsim's images and so the LF-DNN's training data lack), "pixel" by the
+#: white image itself, pixel by pixel (a classic flat field)
+WHITE_MODES = ("lens", "pixel")
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _TIFF_MAGICS = (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+")  # classic and BigTIFF
@@ -295,6 +301,36 @@ def to_unit(image: ImageFile, bit_depth: int | None = None) -> np.ndarray:
     return (px.astype(np.float64) / full).astype(np.float32)
 
 
+def subimage_period_px(white: np.ndarray) -> float:
+    """The sub-image pitch of a white image in px, from the strongest period of its column and
+    row means (Hann-windowed spectrum, parabolic peak; periods 3 px ... a quarter of the
+    sensor): the mean of the two axes. Accurate to a few per cent, which is all the smoothing
+    of :class:`Normalisation` (``white_mode = "lens"``) needs.
+
+    Raises:
+        ValueError: no period stands out (the spectrum's peak is under 10 x its median):
+            not a white image of a lenslet camera.
+    """
+    periods = []
+    for axis in (0, 1):
+        prof = white.mean(axis=axis, dtype=np.float64)
+        n = prof.size
+        spec = np.abs(np.fft.rfft((prof - prof.mean()) * np.hanning(n)))
+        lo, hi = 4, min(n // 3, spec.size - 2)
+        if hi <= lo:
+            raise ValueError(f"the white image is too small ({n} px) to find its sub-image pitch")
+        k = lo + int(np.argmax(spec[lo:hi]))
+        if spec[k] < 10 * np.median(spec[lo:hi]):
+            raise ValueError(
+                "no sub-image pattern found (no period stands out in its spectrum): not a white "
+                "image of a lenslet camera; --white-mode pixel divides by any image"
+            )
+        a, b, c = np.log(spec[k - 1 : k + 2] + 1e-300)
+        shift = 0.5 * (a - c) / (a - 2 * b + c) if a - 2 * b + c != 0 else 0.0
+        periods.append(n / (k + shift))
+    return float(np.mean(periods))
+
+
 def lit_level(white: np.ndarray) -> float:
     """The lit level L of a white image: its :data:`LIT_PERCENTILE` th percentile (the
     brightest lenses' lit pixels; hot pixels on fewer than 1 % of the sensor do not move it)."""
@@ -305,15 +341,21 @@ def lit_level(white: np.ndarray) -> float:
 class Normalisation:
     """How a raw image becomes the [0, 1] image the decoder reads (``docs/images.md``).
 
-    ``out = max(to_unit(raw) - dark, 0) / w`` with ``w = max(white - dark, 0) / lit_level``;
-    pixels with ``w < white_floor`` are 0. ``dark`` and ``white`` are (rows, cols) float32 in
-    the same [0, 1] units (read with the same ``bit_depth``), or None.
+    ``out = max(to_unit(raw) - dark, 0) / w``; pixels with ``w < white_floor`` are 0. With
+    ``white_mode = "pixel"``, ``w = max(white - dark, 0) / lit_level`` (a classic flat field,
+    pixel by pixel); with ``"lens"`` (the default), ``w = G * max(white - dark, 0)``, the white
+    image blurred by a Gaussian of sigma one sub-image pitch (:func:`subimage_period_px`; the
+    sub-image pattern's fundamental is damped by exp(-2 pi^2) = 3e-9) and divided by its
+    maximum: the camera's smooth fall-off, leaving each sub-image's own profile (its partly
+    lit rim, the dark gaps) as lfsim renders it. ``dark`` and ``white`` are (rows, cols) float32
+    in the same [0, 1] units (read with the same ``bit_depth``), or None.
 
     Attributes:
         bit_depth: the camera's bits per pixel (None: the container's).
         dark: the dark frame (same exposure, lens cap on), or None.
         white: the white image (a diffuser, uniformly lit), or None.
         white_floor: the share of the lit level below which a white pixel counts as unlit.
+        white_mode: "lens" (the fall-off only) or "pixel" (a flat field), above.
         dark_source / white_source: where they came from (named in messages and records).
     """
 
@@ -323,6 +365,7 @@ class Normalisation:
     white_floor: float = DEFAULT_WHITE_FLOOR
     dark_source: str = ""
     white_source: str = ""
+    white_mode: str = "lens"
 
     def __post_init__(self) -> None:
         if self.bit_depth is not None and not 1 <= int(self.bit_depth) <= 32:
@@ -334,11 +377,24 @@ class Normalisation:
                 f"{self.dark_source} is {_size(self.dark.shape)}, {self.white_source} "
                 f"{_size(self.white.shape)}"
             )
+        if self.white_mode not in WHITE_MODES:
+            raise ValueError(f"white_mode must be one of {', '.join(WHITE_MODES)}")
         if self.white is not None:
             w = self.white if self.dark is None else np.maximum(self.white - self.dark, 0)
             level = lit_level(w)
             if not level > 0:
                 raise ValueError(f"{self.white_source}: no lit pixels (a white image is needed)")
+            if self.white_mode == "lens":
+                from scipy.ndimage import gaussian_filter
+
+                try:
+                    period = subimage_period_px(w)
+                except ValueError as exc:
+                    raise ValueError(f"{self.white_source}: {exc}") from None
+                m = gaussian_filter(w.astype(np.float32), period, mode="nearest", truncate=4.0)
+                level = float(m.max())
+                object.__setattr__(self, "_period", period)
+                w = m
             w = (w / level).astype(np.float32)
             inv = np.where(w >= self.white_floor, 1.0 / np.maximum(w, self.white_floor), 0.0)
             object.__setattr__(self, "_inverse_white", inv.astype(np.float32))
@@ -350,8 +406,14 @@ class Normalisation:
 
     @property
     def white_lit_level(self) -> float | None:
-        """L of the white image (after the dark subtraction), or None."""
+        """What the white image was divided by (after the dark subtraction): its 99th
+        percentile ("pixel"), its blurred maximum ("lens"); None without one."""
         return getattr(self, "_lit", None)
+
+    @property
+    def white_period_px(self) -> float | None:
+        """The sub-image pitch found in the white image ("lens" mode), or None."""
+        return getattr(self, "_period", None)
 
     def unit(self, image: ImageFile) -> np.ndarray:
         """:func:`to_unit` with this bit depth."""
@@ -387,6 +449,7 @@ class Normalisation:
             "dark_sha256": _array_digest(self.dark),
             "white_sha256": _array_digest(self.white),
             "white_floor": self.white_floor if self.white is not None else None,
+            "white_mode": self.white_mode if self.white is not None else None,
         }
 
 

@@ -72,14 +72,17 @@ INPUT_HELP = (
 
 def add_image_options(p) -> None:
     """--bit-depth, --dark, --white, --white-floor (the normalisation of docs/images.md)."""
-    from lftrain.images import DEFAULT_WHITE_FLOOR, LIT_PERCENTILE
+    from lftrain.images import DEFAULT_WHITE_FLOOR, LIT_PERCENTILE, WHITE_MODES
 
     g = p.add_argument_group(
         "raw image normalisation (docs/images.md)",
-        "An integer TIFF/PNG is divided by its container's full scale (255, 65535) or by "
-        "2^N - 1 with --bit-depth N; float TIFF and HDF5 images are taken as stored. Then "
-        "out = max(raw - dark, 0) / w, w = max(white - dark, 0) / L (L: the white image's "
-        f"{LIT_PERCENTILE:g}th percentile); pixels with w < the floor are set to 0.",
+        "An integer TIFF/PNG (or HDF5 'raw' of unsigned integers) is divided by its full scale "
+        "(255, 65535) or by 2^N - 1 with --bit-depth N; float TIFF and HDF5 images are taken as "
+        "stored. Then out = max(raw - dark, 0) / w, where w is, with --white-mode lens (the "
+        "default), the white image's smooth fall-off (white - dark blurred over one sub-image "
+        "pitch, over its maximum), or with --white-mode pixel the white image itself pixel by "
+        f"pixel (white - dark over its {LIT_PERCENTILE:g}th percentile); pixels with w < the floor "
+        "are set to 0.",
     )
     g.add_argument(
         "--bit-depth",
@@ -101,11 +104,20 @@ def add_image_options(p) -> None:
         "image is divided by, normalised to its lit level: flat-fields the vignetting",
     )
     g.add_argument(
+        "--white-mode",
+        choices=WHITE_MODES,
+        default="lens",
+        help="lens (default): divide by the fall-off across the field only, keeping each "
+        "sub-image's profile as lfsim renders it (what the LF-DNN was trained on); pixel: a "
+        "classic flat field, pixel by pixel (docs/images.md measures what each does to Q)",
+    )
+    g.add_argument(
         "--white-floor",
         type=float,
         default=DEFAULT_WHITE_FLOOR,
         metavar="F",
-        help=f"white pixels below F of the lit level count as unlit and give 0 (default "
+        help=f"where w < F the image is set to 0 (pixel mode: the gaps between sub-images, "
+        f"dead pixels; lens mode: regions the white image leaves dark; default "
         f"{DEFAULT_WHITE_FLOOR:g})",
     )
 
@@ -121,6 +133,8 @@ def normalisation_from_args(args):
         raise BadInput(f"--white-floor must lie in (0, 1) (got {args.white_floor:g})")
     if args.white is None and args.white_floor != _default_floor():
         raise BadInput("--white-floor applies with --white only")
+    if args.white is None and args.white_mode != "lens":
+        raise BadInput("--white-mode applies with --white only")
     dark = load_frame(args.dark, "--dark", args.bit_depth) if args.dark else None
     white = load_frame(args.white, "--white", args.bit_depth) if args.white else None
     try:
@@ -131,6 +145,7 @@ def normalisation_from_args(args):
             white_floor=args.white_floor,
             dark_source=str(args.dark or ""),
             white_source=str(args.white or ""),
+            white_mode=args.white_mode,
         )
     except ValueError as exc:
         raise BadInput(f"--dark/--white: {exc}") from None

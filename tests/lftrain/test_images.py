@@ -163,8 +163,9 @@ def test_dark_and_white_give_the_known_answer():
     raw[0, 0] = 0.25
     white = (0.8 * g + dark).astype(np.float32)  # exposed to 80 % of full scale
     norm = Normalisation(
-        dark=dark.astype(np.float32), white=white, dark_source="d", white_source="w"
-    )
+        dark=dark.astype(np.float32), white=white, dark_source="d", white_source="w",
+        white_mode="pixel",
+    )  # fmt: skip
     assert norm.white_lit_level == pytest.approx(0.8, rel=1e-6)  # the 99th percentile: lit
     out = norm.apply(raw, "raw")
     want = np.where(g >= 0.1, scene, 0.0)
@@ -173,13 +174,53 @@ def test_dark_and_white_give_the_known_answer():
     np.testing.assert_allclose(out, want, rtol=0, atol=2e-6)
     # a lower floor lets the barely lit pixels (g = 0.05) through, divided by their light share
     w_only = (white - dark).astype(np.float32)
-    low = Normalisation(white=w_only, white_floor=0.01, white_source="w")
+    low = Normalisation(white=w_only, white_floor=0.01, white_source="w", white_mode="pixel")
     got = low.apply((raw - dark).astype(np.float32), "raw")
     np.testing.assert_allclose(got[60:70], scene[60:70], rtol=0, atol=2e-5)  # 1/w = 20: 20x
     assert not got[70:80].any()
     # dark only: a plain difference, clipped at 0
     only_dark = Normalisation(dark=dark.astype(np.float32), dark_source="d").apply(raw, "raw")
     np.testing.assert_allclose(only_dark, np.maximum(raw - dark, 0), atol=1e-7)
+
+
+def test_lens_mode_divides_by_the_fall_off_and_keeps_the_sub_image_profile(tiny_cam):
+    """A camera with a 30 % radial fall-off: white = W f, image = 0.5 W f (W: lfsim's exact
+    white image, f = 1 - 0.3 r^2 / r_corner^2). Lens mode divides by f only (blurred over one
+    pitch and normalised to its maximum), so the result is proportional to W: the sub-image
+    rims and gaps as lfsim renders them. Bound: the blur of W f is mean(W) (f + sigma^2
+    lap(f) / 2) inside (ripple ~ exp(-2 pi^2)), lap f = -4a with a = 0.3 / r_c^2, so f is
+    recovered to 2 a sigma^2 = 1.0e-2 (sigma = 18.25 px, r_c = 141 px) up to a constant;
+    pixels within 3 sigma of the sensor's edge (blurred against the replicated border) are left
+    out. Pixel mode flattens the lit pixels instead."""
+    from lfsim.white import white_image
+    from lftrain.images import subimage_period_px
+
+    W, _ = white_image(tiny_cam)
+    assert subimage_period_px(W) == pytest.approx(1004 / 55, rel=0.02)  # 18.2545 px
+    n = W.shape[0]
+    y, x = np.mgrid[0:n, 0:n] - (n - 1) / 2
+    f = 1 - 0.3 * (x * x + y * y) / (2 * ((n - 1) / 2) ** 2)
+    white, raw = (W * f).astype(np.float32), (0.5 * W * f).astype(np.float32)
+    lens = Normalisation(white=white, white_source="w")
+    assert lens.white_period_px == pytest.approx(18.25, rel=0.02)
+    out = lens.apply(raw, "raw")
+    inner = np.zeros_like(W, dtype=bool)
+    inner[55:-55, 55:-55] = True
+    lit = inner & (W > 0.05)
+    ratio = out[lit] / W[lit]
+    assert ratio.max() / ratio.min() - 1 < 1.5e-2  # proportional to W: the profile kept
+    assert np.abs(out[lit] / (0.5 * W[lit] * f[lit]) - 1).max() > 0.05  # the fall-off removed
+    pixel = Normalisation(white=white, white_source="w", white_mode="pixel")
+    flat = pixel.apply(raw, "raw")  # raw L / white = 0.5 L wherever white >= floor L
+    np.testing.assert_allclose(flat[inner & (W > 0.1)], 0.5 * pixel.white_lit_level, rtol=1e-5)
+
+
+def test_lens_mode_refuses_a_white_image_without_a_sub_image_pattern():
+    flat = np.full((200, 200), 0.8, np.float32)
+    flat += np.random.default_rng(0).normal(0, 0.01, flat.shape).astype(np.float32)
+    with pytest.raises(ValueError, match="no sub-image pattern"):
+        Normalisation(white=flat, white_source="w")
+    Normalisation(white=flat, white_source="w", white_mode="pixel")  # any image divides
 
 
 def test_lit_level_ignores_a_few_hot_pixels():
@@ -274,7 +315,7 @@ def test_decode_with_dark_and_white_frames(tmp_path, decoder):
     for k, v in q.items():
         tifffile.imwrite(tmp_path / f"{k}.tif", v)
     rc, out = decode(tmp_path, tmp_path / "raw.tif", "--dark", tmp_path / "dark.tif",
-                     "--white", tmp_path / "white.tif")  # fmt: skip
+                     "--white", tmp_path / "white.tif", "--white-mode", "pixel")  # fmt: skip
     assert rc == 0
     want = decoder(np.where(g > 0, scene, 0.0).astype(np.float32))
     # each frame is off by half a count; (r - d) / ((w - d) / L) with w - d >= 0.45: the error
