@@ -2,11 +2,13 @@
 against the one before issue 15 (``lfsim/analytic.py`` at commit 3573a47, loaded from git
 history), timed in the same run.
 
-Per repeat, every concentration is rendered by both, in alternating order (old first on even
-repeats, new first on odd ones), after one warm-up of each that also checks that they agree
-(largest pixel difference over the largest pixel). Prints, per concentration, the median wall
-seconds per image of each, their ratio, the median of the per-repeat ratios (the robust figure
-on a shared machine: both sides of a ratio ran within seconds of each other), images per second,
+Per repeat, every case is rendered by both, in alternating order (old first on even repeats,
+new first on odd ones), after one warm-up of each that also checks that they agree (largest
+pixel difference over the largest pixel). The cases: the three concentrations, and the rotated
+MLA's exact path (200 particles of the C = 0.1 field, [mla] rotation_deg = 0.7,
+offset_um = [13, -7]). Prints, per case, the median wall seconds per image of each, their
+ratio, the median of the per-repeat ratios (the robust figure on a shared machine: both sides
+of a ratio ran within seconds of each other), the ratio of the CPU times, images per second,
 area evaluations per second and the projected wall time of 20,000 images
 (``lfsim render --count 20000 --renderer analytic`` or ``lftrain fit`` on fields rendered on
 the fly), with the CPU model and the load average before and after. The load average says how
@@ -20,6 +22,7 @@ the baseline commit it times today's tracer alone and says so.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import os
@@ -75,9 +78,20 @@ def load_baseline(commit: str = BASELINE_COMMIT) -> types.ModuleType | str:
 
 
 def _timed(module, cam, table, threads):
-    t0 = time.perf_counter()
+    """(wall s, CPU s of this process: all its threads), image, stats."""
+    t0, c0 = time.perf_counter(), time.process_time()
     image, stats = module.render_image(cam, table, threads=threads)
-    return time.perf_counter() - t0, image, stats
+    return (time.perf_counter() - t0, time.process_time() - c0), image, stats
+
+
+#: the rotated path (Green's theorem, docs/analytic.md "A rotated MLA"), timed on a few
+#: particles of the same camera with ``[mla] rotation_deg = 0.7``, ``offset_um = [13, -7]``
+ROTATED_PARTICLES = 200
+
+
+def _rotated_camera(cfg):
+    mla = dataclasses.replace(cfg.mla, rotation_deg=0.7, offset_um=(13.0, -7.0))
+    return Camera.from_config(dataclasses.replace(cfg, mla=mla))
 
 
 def run(repeats: int = 5, threads: int | None = None, config: str = "paper") -> dict:
@@ -91,28 +105,37 @@ def run(repeats: int = 5, threads: int | None = None, config: str = "paper") -> 
     else:
         impls["old"] = baseline
     tables = {c: generate_particles(cfg, c, seed=1234) for c in CONCENTRATIONS_PPM}
-    times = {(c, k): [] for c in CONCENTRATIONS_PPM for k in impls}
+    cams = {c: cam for c in CONCENTRATIONS_PPM}
+    # the rotated path: the first particles of the C = 0.1 field
+    tables["rotated"] = tables[CONCENTRATIONS_PPM[0]][:ROTATED_PARTICLES]
+    cams["rotated"] = _rotated_camera(cfg)
+    times = {(c, k): [] for c in tables for k in impls}
+    cpu = {(c, k): [] for c in tables for k in impls}
     evals, agreement = {}, {}
     for c, table in tables.items():  # warm-up, and the two must agree
-        _, img_new, st = _timed(analytic, cam, table, threads)
+        _, img_new, st = _timed(analytic, cams[c], table, threads)
         evals[c] = st.evaluations
         if "old" in impls:
-            _, img_old, _ = _timed(baseline, cam, table, threads)
+            _, img_old, _ = _timed(baseline, cams[c], table, threads)
             agreement[c] = float(np.abs(img_new - img_old).max() / max(img_old.max(), 1e-300))
     for r in range(repeats):
         order = list(impls) if r % 2 else list(reversed(impls))
         for c, table in tables.items():
             for k in order:
-                times[(c, k)].append(_timed(impls[k], cam, table, threads)[0])
+                (wall, cpu_s), _, _ = _timed(impls[k], cams[c], table, threads)
+                times[(c, k)].append(wall)
+                cpu[(c, k)].append(cpu_s)
     rows = []
     for c, table in tables.items():
         new = statistics.median(times[(c, "new")])
         row = {
-            "concentration_ppm": c,
+            "case": "rotated MLA 0.7 deg" if c == "rotated" else f"C = {c} ppm",
+            "concentration_ppm": CONCENTRATIONS_PPM[0] if c == "rotated" else c,
             "particles": int(table.shape[0]),
             "evaluations": evals[c],
             "new_median_s": new,
             "new_times_s": times[(c, "new")],
+            "new_cpu_median_s": statistics.median(cpu[(c, "new")]),
             "images_per_s": 1.0 / new,
             "evaluations_per_s": evals[c] / new,
             "projected_h": PROJECTED_IMAGES * new / 3600.0,
@@ -123,6 +146,8 @@ def run(repeats: int = 5, threads: int | None = None, config: str = "paper") -> 
             row.update(
                 old_median_s=old,
                 old_times_s=times[(c, "old")],
+                old_cpu_median_s=statistics.median(cpu[(c, "old")]),
+                cpu_ratio=statistics.median(cpu[(c, "old")]) / statistics.median(cpu[(c, "new")]),
                 ratio_of_medians=old / new,
                 median_ratio=statistics.median(o / n for o, n in pairs),
                 old_projected_h=PROJECTED_IMAGES * old / 3600.0,
@@ -179,29 +204,32 @@ def main(argv=None) -> int:
     if result["note"]:
         print(result["note"])
     has_old = "old_median_s" in result["rows"][0]
-    head = (
-        f"{'C (ppm)':>7} {'particles':>9} {'Meval/s':>8} {'new s':>7} {'img/s':>6} {'20k imgs':>8}"
-    )
+    head = f"{'case':>19} {'particles':>9} {'Meval/s':>8} {'new s':>7} {'img/s':>6} {'20k imgs':>8}"
     if has_old:
-        head += f" {'old s':>7} {'20k imgs':>8} {'ratio':>6} {'med. ratio':>10} {'max diff':>9}"
+        head += (
+            f" {'old s':>7} {'20k imgs':>8} {'ratio':>6} {'med. ratio':>10} {'CPU ratio':>9}"
+            f" {'max diff':>9}"
+        )
     print(head)
     for r in result["rows"]:
         line = (
-            f"{r['concentration_ppm']:>7.1f} {r['particles']:>9d} "
+            f"{r['case']:>19} {r['particles']:>9d} "
             f"{r['evaluations_per_s'] / 1e6:>8.1f} {r['new_median_s']:>7.3f} "
             f"{r['images_per_s']:>6.2f} {r['projected_h']:>7.2f}h"
         )
         if has_old:
             line += (
                 f" {r['old_median_s']:>7.3f} {r['old_projected_h']:>7.2f}h "
-                f"{r['ratio_of_medians']:>6.2f} {r['median_ratio']:>10.2f} "
+                f"{r['ratio_of_medians']:>6.2f} {r['median_ratio']:>10.2f} {r['cpu_ratio']:>9.2f} "
                 f"{r['max_rel_difference']:>9.1e}"
             )
         print(line)
     if has_old:
         print(
-            "ratio: old median / new median (> 1: today's is faster); med. ratio: median over "
-            "the repeats of old / new; max diff: largest |new - old| pixel / largest pixel"
+            "ratio: old median / new median wall time (> 1: today's is faster); med. ratio: "
+            "median over the repeats of old / new; CPU ratio: the same for the process's CPU "
+            "time (less sensitive to other programs on the machine); max diff: largest "
+            "|new - old| pixel / largest pixel"
         )
     print(
         f"20k imgs: {PROJECTED_IMAGES:,} images at the median, one process; wall times under "
