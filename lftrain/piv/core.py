@@ -222,6 +222,9 @@ def correlate_windows(
     mask: np.ndarray | None = None,
     workers: int = -1,
     floor: tuple[float, float] = (0.0, 0.0),
+    *,
+    overwrite: bool = False,
+    pool: ThreadPoolExecutor | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The normalised circular cross-correlation of window pairs.
 
@@ -234,6 +237,10 @@ def correlate_windows(
         workers: threads for scipy.fft (-1: all cores).
         floor: (A, B): a window whose standard deviation is not above this is flat (no
             signal), for frame A and B.
+        overwrite: ``a`` and ``b`` may be changed in place (float32 windows the caller made for
+            this call: no copy of them is taken where the mask cuts windows).
+        pool: a thread pool: frame A's windows are prepared and transformed in it while frame
+            B's are in this thread (numpy and scipy.fft release the GIL).
 
     Returns:
         ``(R, ok)``: R (n, wz, wy, wx) float32 with ``R[k, s]`` = sum_x a'(x) b'(x + s) /
@@ -246,34 +253,44 @@ def correlate_windows(
     axes = (1, 2, 3)
     shape = a.shape[1:]
     size = float(np.prod(shape))
-    a = np.asarray(a, dtype=np.float32)
-    b = np.asarray(b, dtype=np.float32)
     part = np.empty(0, dtype=np.intp)
+    m = count = None
     if mask is not None:
         part = np.flatnonzero(~mask.reshape(len(mask), -1).all(axis=1))  # the windows it cuts
-    if part.size:
-        # the windows the mask cuts: zero-mean over the voxels both frames have, the others 0
-        # (in real space, on copies of those windows only)
-        a, b = a.copy(), b.copy()
-        m = np.asarray(mask[part], dtype=np.float32)
-        count = np.maximum(m.sum(axis=axes, keepdims=True), 1.0)
-        for x in (a, b):
-            x[part] -= (x[part] * m).sum(axis=axes, keepdims=True) / count
-            x[part] *= m
-    # sum a'^2 = sum a^2 - (sum a)^2 / N for a' = a - mean(a): no zero-mean copy of the windows
-    sa = a.sum(axis=axes, dtype=np.float64)
-    sb = b.sum(axis=axes, dtype=np.float64)
-    ea = np.maximum(np.einsum("nijk,nijk->n", a, a, dtype=np.float64) - sa * sa / size, 0.0)
-    eb = np.maximum(np.einsum("nijk,nijk->n", b, b, dtype=np.float64) - sb * sb / size, 0.0)
+        if part.size:
+            m = np.asarray(mask[part], dtype=np.float32)
+            count = np.maximum(m.sum(axis=axes, keepdims=True), 1.0)
+
+    def spectrum(x: np.ndarray, fft_workers: int) -> tuple[np.ndarray, np.ndarray]:
+        """(the transform with its DC term 0, the energy sum x'^2) of one frame's windows."""
+        x = np.asarray(x, dtype=np.float32)
+        if part.size:
+            # the windows the mask cuts: zero-mean over the voxels both frames have, the
+            # others 0
+            if not overwrite:
+                x = x.copy()
+            xp = x[part]
+            xp -= (xp * m).sum(axis=axes, keepdims=True) / count
+            xp *= m
+            x[part] = xp
+        # sum x'^2 = sum x^2 - (sum x)^2 / N for x' = x - mean(x): no zero-mean copy
+        sx = x.sum(axis=axes, dtype=np.float64)
+        e = np.maximum(np.einsum("nijk,nijk->n", x, x, dtype=np.float64) - sx * sx / size, 0.0)
+        f = sfft.rfftn(x, axes=axes, workers=fft_workers)
+        # the zero-mean windows' transform is this with the DC term 0: the circular
+        # correlation of a' and b' is sum a b(x + s) - N mean(a) mean(b) at every s, exactly
+        f[:, 0, 0, 0] = 0.0
+        return f, e
+
+    if pool is not None:
+        job = pool.submit(spectrum, a, 1)
+        fb, eb = spectrum(b, 1)
+        fa, ea = job.result()
+    else:
+        fa, ea = spectrum(a, workers)
+        fb, eb = spectrum(b, workers)
     energy = np.sqrt(ea * eb)
     ok = (energy > _TINY) & (ea > size * floor[0] ** 2) & (eb > size * floor[1] ** 2)
-    fa = sfft.rfftn(a, axes=axes, workers=workers)
-    fb = sfft.rfftn(b, axes=axes, workers=workers)
-    del a, b
-    # the zero-mean windows' transforms are these with the DC term 0: the circular correlation
-    # of a' and b' is sum a b(x + s) - N mean(a) mean(b) at every s, exactly
-    fa[:, 0, 0, 0] = 0.0
-    fb[:, 0, 0, 0] = 0.0
     fb *= np.conj(fa)
     del fa
     r = sfft.irfftn(fb, s=shape, axes=axes, workers=workers)
@@ -544,14 +561,24 @@ def _shifted(grid: WindowGrid, lo_zyx) -> WindowGrid:
     return WindowGrid(grid.win_zyx, grid.step_zyx, starts)  # type: ignore[arg-type]
 
 
-def _correlate_pass(a, b, valid, grid: WindowGrid, workers: int, floor, with_ratio: bool):
+def _correlate_pass(
+    a, b, valid, grid: WindowGrid, workers: int, floor, with_ratio: bool, pool=None
+):
     """Correlate every window of ``grid``; ``valid`` None or the (nz, ny, nx) bool voxels both
-    frames have (the mask of :func:`correlate_windows`, applied to the batches that need it)."""
+    frames have (the mask of :func:`correlate_windows`, applied to the batches that need it);
+    ``pool`` a thread pool for frame A's share (:func:`correlate_windows`)."""
     gshape = grid.shape
     n = int(np.prod(gshape))
     per = max(1, _BATCH_VOXELS // int(np.prod(grid.win_zyx)))
-    wa = extract_windows(a, grid).reshape(n, *grid.win_zyx)
-    wb = extract_windows(b, grid).reshape(n, *grid.win_zyx)
+    a = np.asarray(a, dtype=np.float32)
+    b = np.asarray(b, dtype=np.float32)
+    if pool is not None:
+        job = pool.submit(extract_windows, a, grid)
+        wb = extract_windows(b, grid).reshape(n, *grid.win_zyx)
+        wa = job.result().reshape(n, *grid.win_zyx)
+    else:
+        wa = extract_windows(a, grid).reshape(n, *grid.win_zyx)
+        wb = extract_windows(b, grid).reshape(n, *grid.win_zyx)
     disp = np.empty((n, 3))
     peak = np.empty(n, dtype=np.float32)
     ratio = np.empty(n, dtype=np.float32)
@@ -561,7 +588,8 @@ def _correlate_pass(a, b, valid, grid: WindowGrid, workers: int, floor, with_rat
     for i in range(0, n, per):
         j = slice(i, i + per)
         m = wm[j] if wm is not None and not wm[j].all() else None
-        r, ok = correlate_windows(wa[j], wb[j], m, workers, floor)
+        # wa, wb are this call's own copies: the mask may change them in place
+        r, ok = correlate_windows(wa[j], wb[j], m, workers, floor, overwrite=True, pool=pool)
         disp[j], peak[j], ratio[j] = find_peaks(r, ok, with_ratio)
     return (
         np.moveaxis(disp.reshape(*gshape, 3), -1, 0),
@@ -617,8 +645,13 @@ def correlate_volumes(
             hi = tuple(int(st[-1]) + w for st, w in zip(grid.starts, grid.win_zyx, strict=True))
             voxels = tuple(np.arange(i, j, dtype=np.float64) for i, j in zip(lo, hi, strict=True))
             dense = dense_field(known, prev.grid, voxels)
-            if coef is None:
-                coef = (spline_coefficients(a, order), spline_coefficients(b, order))
+            if coef is None:  # both volumes' prefilters at once (scipy.ndimage releases the GIL)
+                if pool is not None:
+                    fc = pool.submit(spline_coefficients, a, order)
+                    cb = spline_coefficients(b, order)
+                    coef = (fc.result(), cb)
+                else:
+                    coef = (spline_coefficients(a, order), spline_coefficients(b, order))
             if pool is not None:
                 fa = pool.submit(deform, coef[0], dense, -0.5, order, lo)
                 bd, inb = deform(coef[1], dense, +0.5, order, lo)
@@ -631,7 +664,7 @@ def correlate_volumes(
             pred = dense_field(known, prev.grid, tuple(grid.centres(ax) for ax in range(3)))
         last = p == len(schedule) - 1
         box = grid if prev is None else _shifted(grid, lo)
-        resid, peak, ratio = _correlate_pass(ad, bd, valid, box, workers, floor, last)
+        resid, peak, ratio = _correlate_pass(ad, bd, valid, box, workers, floor, last, pool)
         disp = pred + resid
         flags = np.zeros(grid.shape, dtype=np.uint8)
         no_peak = ~np.all(np.isfinite(disp), axis=0)
