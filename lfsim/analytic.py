@@ -14,8 +14,14 @@ ray's MLA crossing by ``mla_per_object`` (about -1 mm/mm), so the lens a ray pas
 *fraction* phi_k(a) that ramps linearly from 0 to 1 across each lens edge, and the pixel value is
 the integral of phi_k(a) phi_l(b) over disc ∩ rectangle: a first-moment integral, also closed form
 (:func:`lfsim.geometry.disc_rect_bilinear`).  This makes the image continuous as a particle
-crosses a lens edge, at focus too.  What the particle's extent does on the *sensor* is neglected: it moves a ray there
-by ``s_mu / L`` per mm (0.004), at most 0.02 um = 0.003 px for a 10 um particle.
+crosses a lens edge, at focus too.  What the particle's extent does on the *sensor* is
+neglected: it moves a ray there by ``s_mu / L`` per mm (0.004), at most 0.02 um = 0.003 px for
+a 10 um particle.
+
+Speed (``docs/analytic.md``, "How the pairs are evaluated"): rectangles wholly inside the
+aperture are the product of their segments' integrals and are found without a test per pair;
+only those cut by the rim use the closed form, with its roots and arcsines taken once per
+segment end (:func:`lfsim.geometry.linear_corner_integral`).
 
 Every length is in mm; arrays are float64.
 """
@@ -23,6 +29,7 @@ Every length is in mm; arrays are float64.
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -251,7 +258,7 @@ class _AlignedField:
         R = cam.aperture_radius
         R2 = R * R
         self.R2 = R2
-        # K: a power of two > R^2 >= far: the particles' ranges of keys do not mix
+        # K: a power of two >= 2 R^2 > far (<= R^2): the particles' ranges of keys do not mix
         self.K = 2.0 ** math.ceil(math.log2(2.0 * R2))
         n = P.shape[0]
         half = 0.5 * particle_square_side(P[:, DIAMETER])
@@ -288,9 +295,10 @@ class _AlignedField:
         y_end = self.y_first[x_pid + 1]
         # The end of each x-segment's inside prefix, far_y <= R^2 - far_x among its particle's
         # y-segments: a search for pid K + (R^2 - far_x) among the keys pid K + far_y. The sums
-        # round at ~pid K 1e-16 (~3e-11 mm^2 in a block of 1024): a rectangle that close to the
-        # rim may fall on either side, where the product and the rim formula agree to ~1e-17
-        # mm^2 (a pixel's rectangle is ~1 mm^2). No pair is lost or counted twice either way.
+        # round at ~pid K 1.1e-16 (6e-11 mm^2 in a block of 512 on the paper camera, K = 512):
+        # a rectangle whose corner lies that close to the rim (~ that / 2R = 2e-12 mm from it)
+        # may fall on either side, where the product and the rim formula agree to ~1e-17 mm^2
+        # (a pixel's rectangle is ~1 mm^2). No pair is lost or counted twice either way.
         y_in = np.searchsorted(self.y_key, x_pid * self.K + (R2 - x_far), side="right")
         y_in = np.clip(y_in, y_start, y_end)
         # (the x side by np.repeat: cheaper than a gather through the pairs' x index)
@@ -618,6 +626,18 @@ def _block(chunk: int) -> int:
     return chunk * BATCHES_PER_BLOCK
 
 
+def _bounded_map(pool: ThreadPoolExecutor, fn, items, ahead: int) -> Iterator:
+    """``pool.map(fn, items)`` in order, with at most ``ahead`` items submitted and not yet
+    consumed (``pool.map`` submits them all at once and holds every result until it is read)."""
+    pending = deque()
+    for item in items:
+        pending.append(pool.submit(fn, item))
+        if len(pending) >= ahead:
+            yield pending.popleft().result()
+    while pending:
+        yield pending.popleft().result()
+
+
 def _chunks(n: int, size: int) -> Iterator[slice]:
     for start in range(0, n, size):
         yield slice(start, min(n, start + size))
@@ -644,7 +664,10 @@ def render_image(
     Args:
         cam: the camera.
         particles: (P, 5) table x_mm, y_mm, z_mm, diameter_mm, intensity.
-        chunk: particles per batch (bounds memory: ~1 MB per particle in flight).
+        chunk: particles per batch of pairs (128: their arrays, ~30k elements, stay in the
+            CPU's L2 cache); segments are computed per block of 4 batches. Memory beyond the
+            image: ~13 kB per particle of a block, at most 2 blocks per thread in flight and
+            one being added (paper camera: 20 MB with 1 thread, 32 MB with 2, measured).
         threads: worker threads (numpy releases the GIL in the kernels); default: the CPUs.
 
     Returns:
@@ -675,7 +698,7 @@ def render_image(
     with ThreadPoolExecutor(max_workers=threads) as pool:
         # the light is added here, in block and batch order, so the sums do not depend on
         # ``threads`` (np.add.at into the image: no per-batch partial image to allocate)
-        for scatters in pool.map(work, _chunks(P.shape[0], _block(chunk))):
+        for scatters in _bounded_map(pool, work, _chunks(P.shape[0], _block(chunk)), 2 * threads):
             for sc in scatters:
                 for idx, value in sc.parts:
                     np.add.at(image, idx, value)
