@@ -79,6 +79,33 @@ def test_circular_correlation_finds_an_integer_shift_exactly():
     assert np.all(np.isnan(disp[1])) and np.isnan(peak[1])
 
 
+def test_masked_correlation_is_the_zero_mean_one_over_the_mask_and_leaves_its_inputs():
+    """With a mask, R is the correlation of the windows made zero-mean over the masked voxels
+    and zero outside (computed here directly, in float64); the same with a thread pool; the
+    inputs are not changed unless ``overwrite``."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = np.random.default_rng(1)
+    a = (rng.random((3, 8, 8, 8)) + 2.0).astype(np.float32)  # a large mean: the DC term matters
+    b = np.roll(a, (1, 0, -2), axis=(1, 2, 3)) + 0.1 * rng.random(a.shape).astype(np.float32)
+    mask = np.ones(a.shape, dtype=bool)
+    mask[1, :2] = False  # window 1 is cut along z
+    a0, b0 = a.copy(), b.copy()
+    r, ok = correlate_windows(a, b, mask, workers=1)
+    assert np.array_equal(a, a0) and np.array_equal(b, b0)
+    for k in range(3):
+        m = mask[k].astype(np.float64)
+        x = (a[k] - (a[k] * m).sum() / m.sum()) * m
+        y = (b[k] - (b[k] * m).sum() / m.sum()) * m
+        want = np.real(np.fft.ifftn(np.conj(np.fft.fftn(x)) * np.fft.fftn(y)))
+        want /= np.sqrt((x**2).sum() * (y**2).sum())
+        np.testing.assert_allclose(r[k], want, atol=1e-5)
+    with ThreadPoolExecutor(2) as pool:
+        r2, ok2 = correlate_windows(a.copy(), b.copy(), mask, 1, overwrite=True, pool=pool)
+    np.testing.assert_allclose(r2, r, atol=1e-6)
+    assert ok.tolist() == ok2.tolist() == [True, True, True]
+
+
 def test_window_grid_of_the_paper_volume():
     # DESIGN.md §8: 141 x 141 x 71 voxels, 16^3 at 50 %: 16 x 16 x 7 vectors
     g = window_grid((71, 141, 141), (16, 16, 16), 0.5)
