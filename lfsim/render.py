@@ -8,10 +8,16 @@ Exact, deterministic accumulation. Every particle sends the same number of rays 
 (``rays_per_particle``); a ray carries the particle's intensity as a fixed-point integer
 (``round(intensity * 2^24)``) and lands in a uint64 image with ``dr.scatter_reduce``. Integer
 addition does not depend on order, so the image is the same bit for bit whatever the batch size,
-thread count or restart. Random numbers are counter-based (TEA hashes of the sample seed, the
-particle index and the ray index), so any particle's rays - and any sample - can be re-rendered
-alone. The image in flux units is ``counts / (2^24 N)``: an unbiased estimate of the analytic
-image (:func:`lfsim.analytic.render_image`), with shot noise ~ 1/sqrt(rays per pixel).
+thread count, ray order or restart. Random numbers are counter-based (a per-particle key from
+TEA hashes of the sample seed and the particle index, then murmur3-finalised Weyl sequences over
+the ray index), so any particle's rays - and any sample - can be re-rendered alone. The image in
+flux units is ``counts / (2^24 N)``: an unbiased estimate of the analytic image
+(:func:`lfsim.analytic.render_image`), with shot noise ~ 1/sqrt(rays per pixel).
+
+Two kernels trace the same rays: ``fast`` (the default, issue 15: a symbolic loop per particle,
+rays in the Z order of :func:`ld_ray_order`) and ``reference`` (one lane per ray, the kernel
+before it); the same bytes (tests/lfsim/test_render_kernel.py), ``benchmarks/render.py`` times
+both.
 """
 
 from __future__ import annotations
@@ -288,8 +294,10 @@ def render_mitsuba(
         k0_all, k1_all = mi.sample_tea_32(dr.arange(mi.UInt32, P), mi.UInt32(s_lo))
         k0_all, k1_all = mi.sample_tea_32(k0_all ^ mi.UInt32(s_hi), k1_all)
         parts = (k0_all, k1_all, emitter, mi.UInt64(weights))
-        run = _fast_kernel if kernel == "fast" else _reference_kernel
-        run(sensor, spec, image, parts, P, batch_rays)
+        if kernel == "fast":
+            _fast_kernel(sensor, spec, image, parts, P, batch_rays, particle_z_order(table))
+        else:
+            _reference_kernel(sensor, spec, image, parts, P, batch_rays)
     # flux = counts / (2^24 N), converted by Dr.Jit on every thread into its cached memory (no
     # fresh 72 MB buffer per image for numpy to fault in): the same IEEE quotient as numpy's
     # (tested); the divisor is opaque, as a literal one may become a reciprocal multiplication
@@ -300,10 +308,30 @@ def render_mitsuba(
     return RenderResult(flux, total, float(flux.sum()), P * n, time.perf_counter() - t0)
 
 
-def _fast_kernel(sensor, spec: _RaySpec, image, parts, P: int, batch_rays: int) -> None:
+def particle_z_order(table: np.ndarray, bits: int = 10) -> np.ndarray:
+    """The order in which the fast kernel takes the particles: along a Z (Morton) curve of their
+    lateral position (x_mm, y_mm quantised to 2^bits steps over the field's extent), so that
+    particles traced one after the other light neighbouring sub-images and their atomic adds
+    find the image's cache lines in cache. Only the order changes: a particle keeps its index,
+    so its rays (and the image's bytes) are the same. Returns (P,) uint32."""
+    P = len(table)
+    code = np.zeros(P, dtype=np.uint64)
+    for axis in (0, 1):
+        v = np.asarray(table[:, axis], dtype=np.float64)
+        lo, span = (float(v.min()), float(np.ptp(v))) if P else (0.0, 0.0)
+        q = ((v - lo) * ((2**bits - 1) / span) if span > 0 else np.zeros(P)).astype(np.uint64)
+        for b in range(bits):
+            code |= ((q >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b + axis)
+    return np.argsort(code, kind="stable").astype(np.uint32)
+
+
+def _fast_kernel(
+    sensor, spec: _RaySpec, image, parts, P: int, batch_rays: int, particle_order: np.ndarray
+) -> None:
     """Scatter every ray into ``image``: each particle gets ``lanes`` SIMD lanes that loop
     (``dr.while_loop``, one compiled loop) over its rays in the order of :func:`ld_ray_order`,
-    16 consecutive rays per packet per iteration. The particle's data is loaded once per lane,
+    16 consecutive rays per packet per iteration; the particles are taken in
+    ``particle_order`` (:func:`particle_z_order`). The particle's data is loaded once per lane,
     not once per ray; the launch size and its first particle are opaque, so one kernel serves
     every image of a run."""
     import drjit as dr
@@ -322,13 +350,14 @@ def _fast_kernel(sensor, spec: _RaySpec, image, parts, P: int, batch_rays: int) 
     iters = -(-n_pad // lanes)
     sc0_all = fmix32(k1_all)  # the per-particle scrambles, once (integers: exact)
     sc1_all = fmix32(k1_all + mi.UInt32(_GOLDEN))
-    dr.eval(k0_all, sc0_all, sc1_all, w_all)
+    p_order = mi.UInt32(particle_order)
+    dr.eval(k0_all, sc0_all, sc1_all, w_all, p_order)
     per_batch = max(1, batch_rays // (iters * lanes))
     for p0 in range(0, P, per_batch):
         count = min(P, p0 + per_batch) - p0
         lane = dr.arange(mi.UInt32, count * lanes)
         # opaque: a Python int would be baked into the kernel and recompile it every image
-        pid = lane // lanes + dr.opaque(mi.UInt32, p0)
+        pid = dr.gather(mi.UInt32, p_order, lane // lanes + dr.opaque(mi.UInt32, p0))
         within = lane % lanes
         # packet-sized chunks: lane (chunk c, slot t) traces positions (c iters + i) 16 + t
         first = (within // 16) * (iters * 16) + within % 16

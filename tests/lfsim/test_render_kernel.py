@@ -144,3 +144,23 @@ def test_image_is_an_ordinary_array(tiny_scene, tiny_cfg):
     np.testing.assert_array_equal(a, keep)
     assert a.flags.writeable and a.dtype == np.float64
     a[0, 0] += 1.0
+
+
+def test_particle_z_order(tiny_cfg):
+    """A permutation; neighbours in it are near each other: over n points spread uniformly on a
+    square, a Z curve's mean step is O(1/sqrt(n)) of the side (~0.03 at n = 4096), a random
+    order's ~0.52 of it."""
+    from lfsim.render import particle_z_order
+
+    rng = np.random.default_rng(2)
+    table = np.column_stack([rng.uniform(-5, 5, (4096, 2)), np.zeros((4096, 3))])
+    order = particle_z_order(table)
+    assert order.dtype == np.uint32
+    np.testing.assert_array_equal(np.sort(order), np.arange(len(table)))
+    z_step = np.linalg.norm(np.diff(table[order, :2], axis=0), axis=1).mean() / 10
+    table_step = np.linalg.norm(np.diff(table[:, :2], axis=0), axis=1).mean() / 10
+    assert table_step == pytest.approx(0.52, abs=0.03)
+    assert z_step < 0.1 * table_step
+    small = generate_particles(tiny_cfg, 1.0, 3)
+    for t in (np.zeros((0, 5)), small[:1], np.repeat(small[:1], 3, axis=0), small):
+        np.testing.assert_array_equal(np.sort(particle_z_order(t)), np.arange(len(t)))
