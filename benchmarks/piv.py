@@ -22,7 +22,10 @@ Prints (pinned seeds; synthetic Gaussian particles integrated over voxels, lftra
    8 x 8 x 16, 12 x 12 x 24 and 16^3, sigma 0.75 and 1 voxel, C = 0.1 ... 1 ppm (the window of
    ``lftrain evaluate --flows``).
 
-Run: ``.venv/bin/python -m benchmarks.piv [--quick] [--only shifts,locking,flows,speed,small]
+6. threads (only when asked): MART on one small-camera image with 1 and 2 torch threads (the
+   default of ``lftrain evaluate --flows --torch-threads``).
+
+Run: ``.venv/bin/python -m benchmarks.piv [--quick] [--only shifts,locking,flows,speed,small,threads]
 [--repeats N] [--json FILE]``.
 """
 
@@ -288,6 +291,54 @@ def small_windows(quick: bool) -> list[dict]:
     return rows
 
 
+# ---- 6. torch threads for the reconstructions of lftrain evaluate --flows ----------------------
+
+
+def torch_threads(repeats: int) -> dict:
+    """MART (5 iterations) on one small-camera image with 1 and with 2 torch threads,
+    alternating in this process: why ``lftrain evaluate --flows --torch-threads`` defaults to 1
+    (wall and CPU medians, the load average)."""
+    from pathlib import Path
+
+    import torch
+
+    from lfsim.config import load_config
+    from lfsim.optics import Camera
+    from lfsim.particles import generate_particles
+    from lfsim.render import normalise, render_analytic
+    from lftrain.mart import MartOperator, MartSettings
+    from lftrain.weights import build_weights
+
+    cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "small.toml")
+    parts = generate_particles(cfg, 0.5, 3)
+    raw, _ = normalise(render_analytic(Camera.from_config(cfg), parts).image)
+    op = MartOperator(build_weights(cfg, memory_check=False), "cpu")
+    before = torch.get_num_threads()
+    load0 = os.getloadavg()
+    t: dict[int, list[tuple[float, float]]] = {1: [], 2: []}
+    for n in (1, 2):  # warm-up
+        torch.set_num_threads(n)
+        op.reconstruct(raw, MartSettings())
+    for _ in range(repeats):
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            w, c = time.perf_counter(), time.process_time()
+            op.reconstruct(raw, MartSettings())
+            t[n].append((time.perf_counter() - w, time.process_time() - c))
+    torch.set_num_threads(before)
+    load1 = os.getloadavg()
+    out = {f"threads_{n}": {"wall_s": statistics.median(x[0] for x in v),
+                            "cpu_s": statistics.median(x[1] for x in v)}
+           for n, v in t.items()}  # fmt: skip
+    out.update(load_before=list(load0), load_after=list(load1), repeats=repeats)
+    print(f"\n6. MART (5 iterations) on one small-camera image, median of {repeats}, alternating:")
+    for n in (1, 2):
+        o = out[f"threads_{n}"]
+        print(f"   {n} torch thread(s): {o['wall_s']:.2f} s wall, {o['cpu_s']:.2f} s CPU")
+    print(f"   load average {load0[0]:.2f} before, {load1[0]:.2f} after, on {os.cpu_count()} CPUs")
+    return out
+
+
 # ---- 4. speed --------------------------------------------------------------------------------
 
 
@@ -437,6 +488,8 @@ def main(argv=None) -> int:
             out["against"] = against(args.against, args.repeats)
     if "small" in only:
         out["small_windows"] = small_windows(args.quick)
+    if "threads" in only:
+        out["torch_threads"] = torch_threads(args.repeats)
     if args.json:
         from lfsim.io import write_bytes
 
