@@ -219,11 +219,11 @@ def test_a_calibration_off_the_sensor_is_refused(data, tmp_path, capsys):
     d["centre_px"] = [5000.0, 100.0]
     off = tmp_path / "off.json"
     off.write_text(json.dumps(d))
-    with pytest.raises(CalibrationError, match=r"off.json: centre_px: .* off the sensor's 201"):
+    with pytest.raises(CalibrationError, match=r"off.json: centre_px: .* lie on the sensor of 201 x 201 px"):
         load_calibration(off)
     assert run(["decode", "--input", data / "shard-00000.h5", "--sample", 1, "--calibration",
                 off, "--out", tmp_path / "v.h5"]) == 2  # fmt: skip
-    assert "off the sensor" in capsys.readouterr().err and not (tmp_path / "v.h5").exists()
+    assert "lie on the sensor" in capsys.readouterr().err and not (tmp_path / "v.h5").exists()
     binary = tmp_path / "binary.json"
     binary.write_bytes(b"\xff\xfe{}")
     with pytest.raises(CalibrationError, match="binary.json: <file>: not UTF-8"):
