@@ -192,8 +192,8 @@ def _axis_segments(cam: Camera, axis: int, u0, z, half_size) -> _Segments:
 # The y-segments of each particle are sorted by far_y, so that for one x-segment the inside
 # y-segments are a prefix of that order: one searchsorted per x-segment finds it, and only the
 # pairs beyond it are tested (near) and evaluated. Segments and their per-end terms are computed
-# once for the whole particle table; the pairs, ~600 per particle at the paper's 10 um and
-# z within +-3.55 mm, in batches of particles small enough for the CPU's caches.
+# per block of particles; the pairs, ~620 per particle at the paper's 10 um and z within
+# +-3.55 mm, in batches of particles small enough for the CPU's caches.
 
 
 @dataclass
@@ -240,11 +240,14 @@ def _ranges(starts: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 def _edge_terms(terms, R, lo, hi, w_lo, w_hi) -> np.ndarray:
-    """(12, segments): the corner terms of each segment's two ends (lo: rows 0-5, hi: 6-11) for
-    its lens fraction, linear from ``w_lo`` at ``lo`` to ``w_hi`` at ``hi``: alpha + q t."""
+    """(6, 2 segments): the corner terms of each segment's ends for its lens fraction, linear
+    from ``w_lo`` at ``lo`` to ``w_hi`` at ``hi`` (alpha + q t): columns 0 .. n-1 the lo ends,
+    n .. 2n-1 the hi ends."""
     q = (w_hi - w_lo) / (hi - lo)
     alpha = 0.5 * (w_lo + w_hi) - q * 0.5 * (lo + hi)
-    return np.concatenate([terms(lo, R, alpha, q), terms(hi, R, alpha, q)])
+    return terms(
+        np.concatenate([lo, hi]), R, np.concatenate([alpha, alpha]), np.concatenate([q, q])
+    )
 
 
 class _AlignedField:
@@ -314,9 +317,11 @@ class _AlignedField:
         # pattern is several times slower)
         live = np.flatnonzero(self.x_near[ix] + self.y_near[iy] < R2)
         jx, jy = ix.take(live), iy.take(live)
-        tx = np.take(self.x_terms, jx, axis=1)  # (12, n): each row contiguous
-        ty = np.take(self.y_terms, jy, axis=1)
-        x0, x1, y0, y1 = tx[:6], tx[6:], ty[:6], ty[6:]
+        # (6, n) each, every row contiguous: lo ends at the segment's index, hi ends n later
+        x0 = np.take(self.x_terms, jx, axis=1)
+        x1 = np.take(self.x_terms, jx + self.x_pid.size, axis=1)
+        y0 = np.take(self.y_terms, jy, axis=1)
+        y1 = np.take(self.y_terms, jy + self.y_pix.size, axis=1)
         # G(x1, y1) - G(x0, y1) - G(x1, y0) + G(x0, y0)
         rim = (
             linear_corner_integral(x1, y1)

@@ -129,41 +129,55 @@ def disc_rect_bilinear(a0, a1, b0, b1, R: float, wa, qa, wb, qb) -> np.ndarray:
 # taken once per edge.
 
 
-def linear_corner_terms_x(x, R: float, alpha, q) -> np.ndarray:
+def linear_corner_terms_x(x, R: float, alpha, q, out: np.ndarray | None = None) -> np.ndarray:
     """Terms of an x edge for :func:`linear_corner_integral`: (6, ...) rows
-    X, Lx, A1, A2, C1, C2 (see the comment above) for the weight ``alpha + q a``."""
+    X, Lx, A1, A2, C1, C2 (see the comment above) for the weight ``alpha + q a``; written into
+    ``out`` (6, ...) when given."""
     x, alpha, q = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (x, alpha, q)))
+    if out is None:
+        out = np.empty((6, *x.shape))
     R2 = R * R
     sx = np.sign(x)
-    X = np.minimum(np.abs(x), R)
-    hX = np.sqrt(np.maximum(R2 - X * X, 0.0))
+    X = np.minimum(np.abs(x), R, out=out[0, ...])
     X2 = X * X
+    hX = np.sqrt(np.maximum(R2 - X2, 0.0))
     P0 = 0.5 * (X * hX + R2 * np.arcsin(np.minimum(X / R, 1.0)))
-    P1 = -(hX * hX * hX) / 3.0
-    P2 = 0.5 * R2 * X - X2 * X / 6.0
-    P3 = 0.25 * R2 * X2 - X2 * X2 / 8.0
+    P1 = (hX * hX * hX) * (-1.0 / 3.0)
+    P2 = (0.5 * R2 - X2 / 6.0) * X
+    P3 = (0.25 * R2 - X2 / 8.0) * X2
     xc = sx * X
-    C1 = alpha * sx
-    return np.stack([X, alpha * xc + 0.5 * q * xc * xc, C1 * P0 + q * P1, C1 * P2 + q * P3, C1, q])
+    C1 = np.multiply(alpha, sx, out=out[4, ...])
+    np.multiply(xc, alpha + (0.5 * q) * xc, out=out[1, ...])
+    np.add(C1 * P0, q * P1, out=out[2, ...])
+    np.add(C1 * P2, q * P3, out=out[3, ...])
+    out[5] = q
+    return out
 
 
-def linear_corner_terms_y(y, R: float, alpha, q) -> np.ndarray:
+def linear_corner_terms_y(y, R: float, alpha, q, out: np.ndarray | None = None) -> np.ndarray:
     """Terms of a y edge for :func:`linear_corner_integral`: (6, ...) rows
-    h_Y, Ly, B1, B2, D1, D2 (see the comment above) for the weight ``alpha + q b``."""
+    h_Y, Ly, B1, B2, D1, D2 (see the comment above) for the weight ``alpha + q b``; written
+    into ``out`` (6, ...) when given. (g_Y = sqrt(R^2 - h_Y^2) is Y itself, for Y <= R.)"""
     y, alpha, q = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (y, alpha, q)))
+    if out is None:
+        out = np.empty((6, *y.shape))
     R2 = R * R
     sy = np.sign(y)
     Y = np.minimum(np.abs(y), R)
-    hY = np.sqrt(np.maximum(R2 - Y * Y, 0.0))
-    gY = np.sqrt(np.maximum(R2 - hY * hY, 0.0))
+    Y2 = Y * Y
+    hY = np.sqrt(np.maximum(R2 - Y2, 0.0), out=out[0, ...])
     hY2 = hY * hY
-    Q0 = Y * hY - 0.5 * (hY * gY + R2 * np.arcsin(np.minimum(hY / R, 1.0)))
-    Q1 = 0.5 * Y * hY2 + gY * gY * gY / 3.0
-    Q2 = 0.5 * Y * Y * hY - 0.5 * R2 * hY + hY2 * hY / 6.0
-    Q3 = 0.25 * Y * Y * hY2 - 0.25 * R2 * hY2 + hY2 * hY2 / 8.0
+    Q0 = 0.5 * (Y * hY - R2 * np.arcsin(np.minimum(hY / R, 1.0)))
+    Q1 = (0.5 * hY2 + Y2 / 3.0) * Y
+    Q2 = (0.5 * Y2 - 0.5 * R2 + hY2 / 6.0) * hY
+    Q3 = (0.25 * Y2 - 0.25 * R2 + hY2 / 8.0) * hY2
     yc = sy * Y
-    B1 = alpha * sy
-    return np.stack([hY, alpha * yc + 0.5 * q * yc * yc, B1, q, B1 * Q0 + q * Q2, B1 * Q1 + q * Q3])
+    B1 = np.multiply(alpha, sy, out=out[2, ...])
+    np.multiply(yc, alpha + (0.5 * q) * yc, out=out[1, ...])
+    out[3] = q
+    np.add(B1 * Q0, q * Q2, out=out[4, ...])
+    np.add(B1 * Q1, q * Q3, out=out[5, ...])
+    return out
 
 
 def linear_corner_integral(tx, ty) -> np.ndarray:
