@@ -1,4 +1,6 @@
-"""``python -m lftrain evaluate``: LF-DNN against MART and PR-MART (:mod:`lftrain.evaluate`)."""
+"""``python -m lftrain evaluate``: LF-DNN against MART and PR-MART (:mod:`lftrain.evaluate`), and
+with ``--flows PAIRS`` the end-to-end velocimetry of image pairs of known flows through every
+method and the 3-D correlator (:mod:`lftrain.piv.evaluate`; docs/piv.md)."""
 
 from __future__ import annotations
 

@@ -173,3 +173,13 @@ def test_tiny_camera_pair_runs_with_4_voxel_windows(tiny_pairs, tmp_path):
     assert int(r["vectors"]) == 7
     for c in "uvw":
         assert abs(float(r[f"bias_{c}_vox"])) < 0.5, c
+
+
+def test_evaluate_needs_run_and_data_or_flows(tiny_pairs, tmp_path, capsys):
+    rep = tmp_path / "report"
+    assert run_cli(main, ["evaluate", "--out", str(rep)]) == 2
+    assert "give --run RUN and --data DIR (or --flows PAIRS" in capsys.readouterr().err
+    argv = ["evaluate", "--flows", str(tiny_pairs), "--data", str(tiny_pairs), "--out", str(rep)]
+    assert run_cli(main, argv) == 2
+    assert "--data and --flows" in capsys.readouterr().err
+    assert not rep.exists()
