@@ -135,6 +135,43 @@ def timed(fn):
     return time.perf_counter() - w0, time.process_time() - c0
 
 
+def pixels_per_packet(scene, table: np.ndarray, rays: int) -> dict[str, float]:
+    """Distinct pixels the 16 rays of a packet hit (mean over the packets of the first 64
+    particles), with the rays in index order and in :func:`lfsim.render.ld_ray_order`."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from lfsim import render
+    from lfsim.scene import sensor_of, set_particles
+
+    table = table[:64]
+    set_particles(scene, table)
+    sensor, emitter = sensor_of(scene), scene.emitters()[0]
+    spec = render._RaySpec(
+        rays, "lowdiscrepancy", 0, 8, rays // 64, sensor.camera.pixels[0], None, 0.0
+    )
+    k0, k1 = mi.sample_tea_32(dr.arange(mi.UInt32, len(table)), mi.UInt32(5))
+    out = {}
+    for name, order in (
+        ("index order", np.arange(rays)),
+        ("ld_ray_order", render.ld_ray_order(rays)),
+    ):
+        lane = dr.arange(mi.UInt32, len(table) * rays)
+        pid = lane // rays
+        s = dr.gather(mi.UInt32, mi.UInt32(order.astype(np.uint32)), lane % rays)
+        args = [dr.gather(mi.UInt32, k0, pid), render.fmix32(dr.gather(mi.UInt32, k1, pid))]
+        args.append(render.fmix32(dr.gather(mi.UInt32, k1, pid) + mi.UInt32(render._GOLDEN)))
+        args += [
+            dr.gather(mi.Float, getattr(emitter, a), pid) for a in ("x", "y", "z", "half_size")
+        ]
+        flat, ok = render._ray_target(sensor, spec, s, *args, sobol=render.sobol_2)
+        flat = np.where(np.asarray(ok), np.asarray(flat).astype(np.int64), -1).reshape(-1, 16)
+        srt = np.sort(flat, axis=1)
+        distinct = 1 + (np.diff(srt, axis=1) != 0).sum(axis=1) - (srt[:, 0] < 0)
+        out[name] = float(distinct.mean())
+    return out
+
+
 def med(xs):
     return statistics.median(xs) if xs else float("nan")
 
@@ -298,8 +335,14 @@ def main(argv=None) -> int:
         keys = keys[rep % len(keys) :] + keys[: rep % len(keys)]
         for k in keys:
             loc[k].append(timed(variants[k])[0])
+    ppp = pixels_per_packet(scene, table, rays)
     print()
     print(f"what locality buys, C = {c_loc} ({len(table)} particles), median of {repeats}:")
+    print(
+        "  distinct pixels hit by a packet of 16 rays: "
+        + ", ".join(f"{v:.1f} in {k}" for k, v in ppp.items())
+    )
+    summary["pixels_per_packet"] = ppp
     base = {"fast": loc["fast kernel (default)"], "bare": loc["bare kernel, 72 MB uint64 target"]}
     for k, ts in loc.items():
         ref = base["bare" if "bare" in k or k.startswith("  2 MB") or "float32" in k else "fast"]

@@ -38,12 +38,13 @@ KERNELS: tuple[str, ...] = ("fast", "reference")
 
 #: fixed-point scale of a ray's weight: intensity 1 -> 2^24 (float32's resolution)
 WEIGHT_ONE = 1 << 24
-#: rays per kernel launch: ~0.1-0.3 s of work on 2 cores, so Ctrl-C is seen within a second
-#: (the result never depends on it)
-BATCH_RAYS = 1 << 24
-#: SIMD lanes per particle in the fast kernel: 16 packets, each looping over n / 256 rays
-#: (2^14 rays: 64 iterations), so a launch has enough work items for every thread
-LANES_PER_PARTICLE = 256
+#: rays per kernel launch (DESIGN.md §3: ~1e7 per launch runs fastest on 2 cores; 2^22 and 2^26
+#: measured the same with the fast kernel, benchmarks/render.py), ~0.1 s of work, so Ctrl-C is
+#: seen well within a second; the result never depends on it
+BATCH_RAYS = 1 << 23
+#: SIMD lanes per particle in the fast kernel: 32 packets, each looping over n / 512 rays
+#: (2^14 rays: 32 iterations), so a launch of 2^23 rays has 2^18 lanes, work for 16 threads
+LANES_PER_PARTICLE = 512
 #: default rays per particle and aperture sampling, chosen from the measured speed/error curve
 #: (docs/psf.md): 2^14 low-discrepancy rays give 2.6 % relative L1 against the exact image at
 #: C = 0.5 on the paper camera in 0.94 s, below the mildest augmentation noise (mu = 0.002:
@@ -126,9 +127,9 @@ def ld_ray_order(m: int) -> np.ndarray:
     Returns (m,) uint32, a permutation of 0 .. m-1. Why: both coordinates of the (0, 2)-sequence
     are linear in the ray index over GF(2), and a particle's XOR scramble maps dyadic cells of
     the unit square onto dyadic cells, so rays next to each other in this order lie in the same
-    small cell of the aperture *for every particle*: the 16 lanes of a SIMD packet hit ~2.5
-    distinct pixels instead of 16 (paper camera, 2^14 rays), and their atomic adds fall on the
-    same cache lines. For m = 2^k blocks of a longer sequence (ray s = B m + r) the same order
+    small cell of the aperture *for every particle* (2^14 rays: a packet's 16 in one 4 x 4 block
+    of the 128 x 128 cells, tested), so a packet's atomic adds fall on a few pixels
+    (``benchmarks/render.py`` counts them). For m = 2^k blocks of a longer sequence (ray s = B m + r) the same order
     holds, the high index bits adding a constant XOR to both coordinates."""
     s = np.arange(m, dtype=np.uint32)
     y = s.copy()
@@ -346,7 +347,7 @@ def _fast_kernel(
         n_pad = -(-n // block) * block
     else:
         order, n_pad = None, n
-    lanes = min(LANES_PER_PARTICLE, 16 * -(-n_pad // 16))
+    lanes = min(LANES_PER_PARTICLE, 16 * -(-n_pad // 16))  # a multiple of 16 (one packet)
     iters = -(-n_pad // lanes)
     sc0_all = fmix32(k1_all)  # the per-particle scrambles, once (integers: exact)
     sc1_all = fmix32(k1_all + mi.UInt32(_GOLDEN))
