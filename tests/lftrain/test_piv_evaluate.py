@@ -183,3 +183,20 @@ def test_evaluate_needs_run_and_data_or_flows(tiny_pairs, tmp_path, capsys):
     assert run_cli(main, argv) == 2
     assert "--data and --flows" in capsys.readouterr().err
     assert not rep.exists()
+
+
+def test_truth_at_a_vector_is_the_centred_chord_of_a_rotation():
+    """Solid-body rotation about z by Omega dt = 1 rad: the centred displacement of the path
+    through x = (r, 0, z) is R(+1/2) x - R(-1/2) x = (0, 2 r sin(1/2), 0), 4 % shorter than
+    the Eulerian u(x) dt = (0, r, 0) (and pointing the same way: no radial part)."""
+    from lfsim.flows import parse_flow
+    from lftrain.piv.evaluate import true_displacement_vox
+
+    flow = parse_flow("rotation:omega_rad_s=100,axis=z")
+    dt, voxel = 0.01, 0.1
+    r = np.array([0.5, 1.0, 2.0])
+    pts = np.stack([r, np.zeros(3), np.array([0.0, 1.0, -3.0])], axis=1)
+    d = true_displacement_vox(flow, pts, dt, voxel)
+    np.testing.assert_allclose(d[:, 0], 0.0, atol=1e-3)
+    np.testing.assert_allclose(d[:, 1], 2 * r * np.sin(0.5) / voxel, atol=1e-3)
+    np.testing.assert_allclose(d[:, 2], 0.0, atol=1e-9)
