@@ -164,9 +164,12 @@ def main(argv: list[str] | None = None) -> int:
     files["PNG 16-bit"] = tmp / "raw.png"
     Image.fromarray(q).save(files["PNG 16-bit"])
     dark = np.full(q.shape, 2 / 65535, np.float32)
-    t0 = time.perf_counter()
-    norm = Normalisation(dark=dark, white=white, dark_source="dark", white_source="white")
-    prepare_s = time.perf_counter() - t0
+    prepare = []
+    for _ in range(4):  # the first (scipy's import, page faults) is a warm-up
+        t0 = time.perf_counter()
+        norm = Normalisation(dark=dark, white=white, dark_source="dark", white_source="white")
+        prepare.append(time.perf_counter() - t0)
+    prepare_s = statistics.median(prepare[1:])
     grid = SubimageGrid.from_camera(Camera.from_config(cfg))
     dec = decoder_for(grid, volume_crop(cfg))
     raw0 = load_raw(files["TIFF 16-bit, none"]).raw

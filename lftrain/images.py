@@ -49,6 +49,7 @@ __all__ = [
     "DEFAULT_WHITE_FLOOR",
     "WHITE_MODES",
     "subimage_period_px",
+    "fall_off",
     "ImageFile",
     "Normalisation",
     "read_image",
@@ -331,6 +332,47 @@ def subimage_period_px(white: np.ndarray) -> float:
     return float(np.mean(periods))
 
 
+#: a pixel whose pitch-wide box mean is below this share of the blurred white image lies in a
+#: dark lens (dust, a defect) or a cut one at the sensor's edge: left out of the fall-off map
+DARK_LENS_SHARE = 0.8
+
+
+def fall_off(white: np.ndarray, period_px: float) -> np.ndarray:
+    """The smooth fall-off map of a white image (rows, cols) -> float32, same shape: the
+    Gaussian blur (sigma = ``period_px``, one sub-image pitch) of the white image over its lit
+    lenses only (a normalised convolution, ``G(white M) / G(M)``). ``M`` leaves out the pixels
+    whose box mean over one pitch is below :data:`DARK_LENS_SHARE` of the blurred white image:
+    the cells of dark lenses, which would otherwise pull the map down around them by about
+    p^2 / (2 pi sigma^2) = 16 %. Where ``G(M) < 0.05`` (no lit lens within about 2 pitches) the
+    map is 0. Not normalised (the caller divides by its maximum).
+
+    The blur runs on blocks of ``b = floor(pitch / 6)`` px (3 px on an 18.25 px pitch: 9x fewer
+    pixels, 3x shorter kernels) and is interpolated back bilinearly: the map is smooth over a
+    pitch, and the sub-image harmonics that the block means alias into the passband are damped
+    by the block mean itself (its response at the 6th harmonic, 3.04 px, is ~1 %)."""
+    from scipy.ndimage import gaussian_filter, uniform_filter, zoom
+
+    w = white.astype(np.float32)
+    rows, cols = w.shape
+    box = uniform_filter(w, size=max(3, int(round(period_px))), mode="nearest")
+    b = max(1, int(period_px // 6))
+    R, C = -(-rows // b) * b, -(-cols // b) * b
+
+    def blocks(a: np.ndarray) -> np.ndarray:
+        a = np.pad(a, ((0, R - rows), (0, C - cols)), mode="edge")
+        return a.reshape(R // b, b, C // b, b).mean(axis=(1, 3), dtype=np.float32)
+
+    ws, boxs = blocks(w), blocks(box)
+    blur = dict(sigma=period_px / b, mode="nearest", truncate=4.0)
+    lit = (boxs >= DARK_LENS_SHARE * gaussian_filter(ws, **blur)).astype(np.float32)
+    num = gaussian_filter(ws * lit, **blur)
+    den = gaussian_filter(lit, **blur)
+    m = np.where(den > 0.05, num / np.maximum(den, 1e-6), 0.0).astype(np.float32)
+    if b > 1:
+        m = zoom(m, b, order=1, grid_mode=True, mode="nearest")[:rows, :cols]
+    return m
+
+
 def lit_level(white: np.ndarray) -> float:
     """The lit level L of a white image: its :data:`LIT_PERCENTILE` th percentile (the
     brightest lenses' lit pixels; hot pixels on fewer than 1 % of the sensor do not move it)."""
@@ -344,9 +386,9 @@ class Normalisation:
     ``out = max(to_unit(raw) - dark, 0) / w``; pixels with ``w < white_floor`` are 0. With
     ``white_mode = "pixel"``, ``w = max(white - dark, 0) / lit_level`` (a classic flat field,
     pixel by pixel); with ``"lens"`` (the default), ``w = G * max(white - dark, 0)``, the white
-    image blurred by a Gaussian of sigma one sub-image pitch (:func:`subimage_period_px`; the
-    sub-image pattern's fundamental is damped by exp(-2 pi^2) = 3e-9) and divided by its
-    maximum: the camera's smooth fall-off, leaving each sub-image's own profile (its partly
+    image blurred by a Gaussian of sigma one sub-image pitch over its lit lenses
+    (:func:`fall_off`, :func:`subimage_period_px`; the sub-image pattern's fundamental is
+    damped by exp(-2 pi^2) = 3e-9) and divided by its maximum: the camera's smooth fall-off, leaving each sub-image's own profile (its partly
     lit rim, the dark gaps) as lfsim renders it. ``dark`` and ``white`` are (rows, cols) float32
     in the same [0, 1] units (read with the same ``bit_depth``), or None.
 
@@ -385,13 +427,11 @@ class Normalisation:
             if not level > 0:
                 raise ValueError(f"{self.white_source}: no lit pixels (a white image is needed)")
             if self.white_mode == "lens":
-                from scipy.ndimage import gaussian_filter
-
                 try:
                     period = subimage_period_px(w)
                 except ValueError as exc:
                     raise ValueError(f"{self.white_source}: {exc}") from None
-                m = gaussian_filter(w.astype(np.float32), period, mode="nearest", truncate=4.0)
+                m = fall_off(w, period)
                 level = float(m.max())
                 object.__setattr__(self, "_period", period)
                 w = m

@@ -201,6 +201,9 @@ def test_lens_mode_divides_by_the_fall_off_and_keeps_the_sub_image_profile(tiny_
     y, x = np.mgrid[0:n, 0:n] - (n - 1) / 2
     f = 1 - 0.3 * (x * x + y * y) / (2 * ((n - 1) / 2) ** 2)
     white, raw = (W * f).astype(np.float32), (0.5 * W * f).astype(np.float32)
+    # dust on one lens of the white image only (lens (6, 6), the cell around pixel 118.25):
+    # left out of the map, which the neighbours fill (0.5 % measured on the small camera)
+    white[109:128, 109:128] = 0
     lens = Normalisation(white=white, white_source="w")
     assert lens.white_period_px == pytest.approx(18.25, rel=0.02)
     out = lens.apply(raw, "raw")
@@ -208,11 +211,20 @@ def test_lens_mode_divides_by_the_fall_off_and_keeps_the_sub_image_profile(tiny_
     inner[55:-55, 55:-55] = True
     lit = inner & (W > 0.05)
     ratio = out[lit] / W[lit]
-    assert ratio.max() / ratio.min() - 1 < 1.5e-2  # proportional to W: the profile kept
+    assert ratio.max() / ratio.min() - 1 < 2e-2  # proportional to W: the profile kept (1 % + 1 %)
     assert np.abs(out[lit] / (0.5 * W[lit] * f[lit]) - 1).max() > 0.05  # the fall-off removed
     pixel = Normalisation(white=white, white_source="w", white_mode="pixel")
     flat = pixel.apply(raw, "raw")  # raw L / white = 0.5 L wherever white >= floor L
-    np.testing.assert_allclose(flat[inner & (W > 0.1)], 0.5 * pixel.white_lit_level, rtol=1e-5)
+    np.testing.assert_allclose(
+        flat[inner & (white > 0.1)], 0.5 * pixel.white_lit_level, rtol=1e-5
+    )  # flattened
+    assert not flat[115:122, 115:122].any()  # and the dusty lens is dark (below the floor)
+    # without the mask the blur would dip by ~16 % around the dusty lens
+    from scipy.ndimage import gaussian_filter
+
+    plain = gaussian_filter(white, 18.25, mode="nearest", truncate=4.0)
+    full = gaussian_filter(W * f, 18.25, mode="nearest", truncate=4.0)
+    assert (1 - plain[118, 118] / full[118, 118]) > 0.1
 
 
 def test_lens_mode_refuses_a_white_image_without_a_sub_image_pattern():
