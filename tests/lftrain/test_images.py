@@ -227,6 +227,29 @@ def test_lens_mode_divides_by_the_fall_off_and_keeps_the_sub_image_profile(tiny_
     assert (1 - plain[118, 118] / full[118, 118]) > 0.1
 
 
+def test_decode_white_lens_mode_by_default(tmp_path, tiny_cam, decoder):
+    """The CLI's default: 16-bit TIFFs of white = W f and image = 0.5 W f (the lens-mode test's
+    camera); the views are those of the image without the fall-off, 0.5 W up to one constant:
+    every view value over the decoded 0.5 W agrees with the others to 2 % (the bound of the
+    library test) plus the TIFF rounding."""
+    from lfsim.white import white_image
+
+    W, _ = white_image(tiny_cam)
+    n = W.shape[0]
+    y, x = np.mgrid[0:n, 0:n] - (n - 1) / 2
+    f = 1 - 0.3 * (x * x + y * y) / (2 * ((n - 1) / 2) ** 2)
+    tifffile.imwrite(tmp_path / "white.tif", np.round(W * f * 65535).astype(np.uint16))
+    tifffile.imwrite(tmp_path / "raw.tif", np.round(0.5 * W * f * 65535).astype(np.uint16))
+    rc, out = decode(tmp_path, tmp_path / "raw.tif", "--white", tmp_path / "white.tif")
+    assert rc == 0
+    got, want = views_of(out), decoder((0.5 * W).astype(np.float32))
+    lit = want > 0.05
+    ratio = got[lit] / want[lit]
+    assert ratio.max() / ratio.min() - 1 < 2.5e-2
+    with h5py.File(out) as f_:
+        assert f_.attrs["normalisation_white_mode"] == "lens"
+
+
 def test_lens_mode_refuses_a_white_image_without_a_sub_image_pattern():
     flat = np.full((200, 200), 0.8, np.float32)
     flat += np.random.default_rng(0).normal(0, 0.01, flat.shape).astype(np.float32)
