@@ -60,6 +60,7 @@ def faulty_white(
     dead: float = 0.0,
     dark_lenses: int = 0,
     black_level: float = 0.0,
+    blur_px: float = 0.0,
     seed: int = 0,
 ) -> tuple[np.ndarray, list[tuple[int, int]]]:
     """A real camera's white image made from an exact one (seeded, reproducible).
@@ -77,6 +78,8 @@ def faulty_white(
         dark_lenses: that many lenses, drawn among those whose disc lies wholly on the sensor
             away from the border, dimmed to 2 % (dust, a dead lenslet).
         black_level: added to every pixel, as a fraction of a fully lit pixel.
+        blur_px: a Gaussian blur of the sub-images (sigma, px; a soft rim from microlens
+            diffraction or defocus), applied first. Outside issue 13's list of faults.
 
     Returns:
         (image, dark): float64 (rows, cols): the image in digital numbers when ``bits`` is given,
@@ -85,6 +88,10 @@ def faulty_white(
     rng = np.random.default_rng(seed)
     img = np.asarray(raw, dtype=np.float64).copy()
     rows, cols = img.shape
+    if blur_px:
+        from scipy.ndimage import gaussian_filter
+
+        img = gaussian_filter(img, blur_px)
     dark: list[tuple[int, int]] = []
     if dark_lenses:
         if centres_px is None:
@@ -217,6 +224,18 @@ CASES: list[tuple[str, float, tuple, dict]] = [
 ]
 
 
+#: cases outside issue 13's list of faults, measured with ``--extra`` (no target)
+EXTRA_CASES: list[tuple[str, float, tuple, dict]] = [
+    (
+        f"1 deg, (4, -3) px, blur {b} px, 30 % fall-off, 1 % noise, 12-bit",
+        1.0,
+        (4.0, -3.0),
+        {"blur_px": b, "falloff": 0.3, "noise": 0.01, "bits": 12},
+    )
+    for b in (0.5, 1.0, 2.0)
+]
+
+
 def case_image(cfg: Config, case, seed: int = 1):
     """(image, truth (ny, nx, 2), fully lit (ny, nx), camera) of one case: the image in digital
     numbers when the case quantises, else 1 = a fully lit pixel."""
@@ -269,20 +288,25 @@ def errors(model: np.ndarray, truth: np.ndarray, lit: np.ndarray) -> tuple[float
     return float(e.max()), float(np.sqrt(np.mean(e**2)))
 
 
-def run_cases(camera: str, repeats: int, v1) -> list[dict]:
+def run_cases(camera: str, repeats: int, v1, cases=CASES) -> list[dict]:
     from lftrain.calibrate import CalibrationError, calibrate_white
     from lftrain.decode import SubimageGrid
 
     cfg = load_config(ROOT / "configs" / f"{camera}.toml")
     nominal = SubimageGrid.from_camera(Camera.from_config(cfg))
     rows = []
-    for case in CASES:
+    for case in cases:
         img, truth, lit, _ = case_image(cfg, case)
         times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            cal = calibrate_white(img, nominal)
-            times.append(time.perf_counter() - t0)
+        try:
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                cal = calibrate_white(img, nominal)
+                times.append(time.perf_counter() - t0)
+        except CalibrationError as exc:  # an extra case may be refused: say so
+            print(f"{camera:6s} {case[0][:60]:60s} refused: {str(exc)[:150]}", flush=True)
+            rows.append({"camera": camera, "case": case[0], "refused": str(exc)})
+            continue
         mx, rms = errors(cal.grid.lens_centres_px(), truth, lit)
         row = {
             "camera": camera,
@@ -329,6 +353,11 @@ def main(argv=None) -> int:
     ap.add_argument("--camera", choices=("paper", "small", "both"), default="both")
     ap.add_argument("--repeats", type=int, default=1, help="calibrations timed per case")
     ap.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
+    ap.add_argument(
+        "--extra",
+        action="store_true",
+        help="also the cases outside issue 13's faults (blurred sub-images), without a target",
+    )
     args = ap.parse_args(argv)
     load0 = os.getloadavg()
     print(f"machine: {machine_name()}, {os.cpu_count()} CPUs, load average {load0[0]:.2f}")
@@ -339,6 +368,11 @@ def main(argv=None) -> int:
     rows = []
     for cam in cams:
         rows += run_cases(cam, args.repeats, v1)
+    extra = []
+    if args.extra:
+        print("outside issue 13's faults (no target):")
+        for cam in cams:
+            extra += run_cases(cam, args.repeats, v1, EXTRA_CASES)
     load1 = os.getloadavg()
     ok = all(r["max_px"] <= 0.05 for r in rows) and all(
         r["max_px"] <= 0.002 for r in rows if r["case"] == "aligned, exact"
@@ -349,7 +383,8 @@ def main(argv=None) -> int:
         f"on {os.cpu_count()} CPUs"
     )
     if args.json:
-        Path(args.json).write_text(json.dumps({"rows": rows, "load": [load0, load1]}, indent=2))
+        doc = {"rows": rows, "extra": extra, "load": [load0, load1]}
+        Path(args.json).write_text(json.dumps(doc, indent=2))
     return 0
 
 

@@ -17,10 +17,9 @@ with ``R(t) = [[cos t, -sin t], [sin t, cos t]]`` on (x, y) (+x turned towards +
    local mean over two pitches (which flattens vignetting) and Hann-windowed, has a 2-D Fourier
    transform whose strongest peaks within +-8 % of the nominal pitch frequency and within
    +-20 deg of the nominal lattice axes are the lattice's two reciprocal vectors k1, k2
-   (parabolic sub-bin interpolation of log |F|). Their phases give a lattice node; the lens on
-   the axis is the node nearest the nominal centre (so the nominal centre must be right to
-   within half a pitch). A peak under :data:`MIN_PEAK_RATIO` times the ring's median is "no
-   grid found".
+   (parabolic sub-bin interpolation of log |F|). Their phases give a lattice node, and the node
+   nearest the nominal centre starts the fit (step 4 names the lenses). A peak under
+   :data:`MIN_PEAK_RATIO` times the ring's median is "no sub-image grid found".
 2. **Per-lens centres: a template fit.** Each sub-image is fitted by least squares (Gauss-Newton)
    with ``background + (b0 + bx u + by v) * area(disc(c, R) ∩ pixel)``: the exact area of the
    disc of radius R centred at c that each pixel sees (:func:`lfsim.geometry.disc_rect_area`;
@@ -30,21 +29,25 @@ with ``R(t) = [[cos t, -sin t], [sin t, cos t]]`` on (x, y) (+x turned towards +
    model is exact on every pixel used; pixels that deviate from it by more than
    max(6 robust sigma, :data:`PIXEL_REJECT` x b0) (hot, dead) are dropped and the fit repeated.
    The radius R is one for all lenses, the least-squares best over the central lenses
-   (golden-section search within +-10 % of the nominal).
+   (golden-section search within +-10 % of the nominal). A template missing the central
+   sub-images by over :data:`MAX_MISFIT` of their brightness (rms) is "no sub-image grid found".
 3. **Grow outward.** Steps 2 and a robust affine fit of the centres on the lens indices are done
-   on the lenses within 3, 8, 20, 50 lenses of the centre, then on all, each stage starting from
+   on the lenses within 3, 10 and 30 lenses of the centre, then on all, each stage starting from
    the previous stage's lattice: a coarse error of 0.1 deg never reaches the outer lenses.
-4. **The lattice.** Centres are fitted with the model above (centre, two pitches, rotation:
+4. **Naming.** The central lens is the node nearest the nominal centre, unless the array's border
+   shows on the sensor: then index shifts of -1, 0, 1 per axis are scored by lit nodes inside
+   the array and dark nodes beyond it (:func:`_name_lenses`), before the last stage.
+5. **The lattice.** Centres are fitted with the model above (centre, two pitches, rotation:
    Gauss-Newton) over the lenses whose disc lies wholly on the sensor, not dark (brightness under
    half the median of its 7 x 7 neighbours) and whose fit converged; lenses farther from the
    model than max(6 x the median distance, :data:`OUTLIER_FLOOR_PX`) are dropped and the fit
-   repeated until none is.
-5. **Residual field** (``residual_field="auto"``): a smooth field, Legendre polynomials of degrees
+   repeated until none is. A rotation moving no lens by :data:`ROTATION_SNAP_PX` is 0.
+6. **Residual field** (``residual_field="auto"``): a smooth field, Legendre polynomials of degrees
    2 ... :data:`FIELD_DEGREE` in the normalised lens indices per component, fitted jointly with
    the lattice, is kept only when an F-test finds it significant (p < 1e-6) and it moves some
    lens by at least :data:`FIELD_MIN_PX`. The analytic camera has none; ``docs/calibration.md``
    has the measurements that chose this rule.
-6. **Diameter**: 2R; ``views_per_axis = floor(2R)``.
+7. **Diameter**: 2R; ``views_per_axis = floor(2R)``.
 
 A calibration is saved as JSON version 2 (:meth:`Calibration.save`; every field in
 ``docs/calibration.md``); :func:`load_calibration` reads versions 1 (axis-aligned) and 2 and
@@ -397,7 +400,7 @@ def check_calibration(grid: SubimageGrid, cfg_or_cam: Any, source: Any) -> None:
     from lfsim.optics import Camera
 
     cam = cfg_or_cam if isinstance(cfg_or_cam, Camera) else Camera.from_config(cfg_or_cam)
-    ours = f"the camera's ({getattr(cam, 'name', '') or 'config'})"
+    ours = "the config's"
     if tuple(grid.pixels) != tuple(cam.pixels):
         raise CalibrationError(
             source,
@@ -832,7 +835,7 @@ def calibrate_white(
     residual_field: Literal["auto", "on", "off"] = "auto",
     progress: bool = False,
 ) -> Calibration:
-    """Estimate the sub-image lattice from a white image (module docstring, steps 0-6).
+    """Estimate the sub-image lattice from a white image (module docstring, steps 0-7).
 
     Args:
         white: (rows, cols) white image, ``white[row, col]``, any positive scale (an integer
