@@ -154,27 +154,38 @@ def _axis_segments(cam: Camera, axis: int, u0, z, half_size) -> _Segments:
     par, loc = _ragged(q_hi - q_lo + 1)
     pix = q_lo[par] + loc
     edge = (pix - cam.pixels[axis] / 2) * cam.pixel
-    # beta = 0: the piece lands at one sensor position whatever the aperture point (a point on
-    # the main lens's front focal plane, z = f - s_o: its light leaves the lens collimated and
-    # each microlens focuses it onto the sensor): the whole piece falls into its one pixel
-    flat = beta[par] == 0.0
-    b = np.where(flat, 1.0, beta[par])
-    ta = np.where(flat, -np.inf, (edge - sigma[par]) / b)
-    tb = np.where(flat, np.inf, (edge + cam.pixel - sigma[par]) / b)
+    # per piece, gathered once per segment below: the pixel edges' aperture coordinates are
+    # (edge - sigma) / beta and (edge + pixel - sigma) / beta; the lens fraction is linear
+    flat = beta == 0.0
+    if flat.any():
+        # beta = 0: the piece lands at one sensor position whatever the aperture point (a point
+        # on the main lens's front focal plane, z = f - s_o: its light leaves the lens
+        # collimated and each microlens focuses it onto the sensor): the whole piece falls into
+        # its one pixel
+        b = np.where(flat, 1.0, beta)[par]
+        ta = np.where(flat[par], -np.inf, (edge - sigma[par]) / b)
+        tb = np.where(flat[par], np.inf, (edge + cam.pixel - sigma[par]) / b)
+    else:
+        b = beta[par]
+        d = edge - sigma[par]
+        ta = d / b
+        tb = (d + cam.pixel) / b
     plo, phi_ = lo[par], hi[par]
     new_lo = np.maximum(np.minimum(ta, tb), plo)
     new_hi = np.minimum(np.maximum(ta, tb), phi_)
     ok = new_hi > new_lo
-    par, pix, new_lo, new_hi = par[ok], pix[ok], new_lo[ok], new_hi[ok]
-    span = hi[par] - lo[par]
-    slope = (w_hi[par] - w_lo[par]) / span
+    if not ok.all():
+        keep = np.flatnonzero(ok)
+        par, pix, new_lo, new_hi, plo = (v.take(keep) for v in (par, pix, new_lo, new_hi, plo))
+    slope = ((w_hi - w_lo) / (hi - lo))[par]
+    w0 = w_lo[par]
     return _Segments(
         pid=seg_pid[par],
         pix=pix,
         lo=new_lo,
         hi=new_hi,
-        w_lo=w_lo[par] + slope * (new_lo - lo[par]),
-        w_hi=w_lo[par] + slope * (new_hi - lo[par]),
+        w_lo=w0 + slope * (new_lo - plo),
+        w_hi=w0 + slope * (new_hi - plo),
     )
 
 

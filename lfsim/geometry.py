@@ -120,13 +120,18 @@ def disc_rect_bilinear(a0, a1, b0, b1, R: float, wa, qa, wb, qb) -> np.ndarray:
 #     F11 = P3 + Q3), so G = A1 B1 + A2 B2 + C1 D1 + C2 D2 with
 #       A1 = alpha_x sx P0 + q_x P1, A2 = alpha_x sx P2 + q_x P3, C1 = alpha_x sx, C2 = q_x,
 #       B1 = alpha_y sy, B2 = q_y, D1 = alpha_y sy Q0 + q_y Q2, D2 = alpha_y sy Q1 + q_y Q3,
-#     where (u* = h_Y, sqrt(R^2 - u*^2) = g_Y = sqrt(R^2 - h_Y^2), asin(u*/R) = asin(h_Y/R)):
-#       P0 = (X h_X + R^2 asin(X/R)) / 2,  Q0 = Y h_Y - (h_Y g_Y + R^2 asin(h_Y/R)) / 2,
-#       P1 = -h_X^3 / 3,                    Q1 = Y h_Y^2 / 2 + g_Y^3 / 3,
+#     where (u* = h_Y, sqrt(R^2 - u*^2) = Y, asin(u*/R) = asin(h_Y/R)):
+#       P0 = (X h_X + R^2 asin(X/R)) / 2,  Q0 = (Y h_Y - R^2 asin(h_Y/R)) / 2,
+#       P1 = -h_X^3 / 3,                    Q1 = Y h_Y^2 / 2 + Y^3 / 3,
 #       P2 = R^2 X / 2 - X^3 / 6,           Q2 = Y^2 h_Y / 2 - R^2 h_Y / 2 + h_Y^3 / 6,
 #       P3 = R^2 X^2 / 4 - X^4 / 8,         Q3 = Y^2 h_Y^2 / 4 - R^2 h_Y^2 / 4 + h_Y^4 / 8.
 # Per corner that is a test, a select and four products: the square roots and arcsines are
-# taken once per edge.
+# taken once per edge. They are taken in a well-conditioned form, h = sqrt((R - t)(R + t)) and
+# asin as atan2: the per-corner form (_corner_moments, with asin(sqrt(R^2 - Y^2) / R)) loses
+# ~R / Y ulps of that arcsine at a corner outside the disc with Y near 0 (a y edge within
+# ~1e-4 mm of the axis), which the slope terms multiply by ~R |q|: measured 6e-7 of such a
+# rectangle's integral on the paper camera against a 50-digit evaluation, where this form is
+# exact to rounding (test_linear_corner_integral_is_well_conditioned).
 
 
 def linear_corner_terms_x(x, R: float, alpha, q, out: np.ndarray | None = None) -> np.ndarray:
@@ -140,8 +145,10 @@ def linear_corner_terms_x(x, R: float, alpha, q, out: np.ndarray | None = None) 
     sx = np.sign(x)
     X = np.minimum(np.abs(x), R, out=out[0, ...])
     X2 = X * X
-    hX = np.sqrt(np.maximum(R2 - X2, 0.0))
-    P0 = 0.5 * (X * hX + R2 * np.arcsin(np.minimum(X / R, 1.0)))
+    # h_X from (R - X)(R + X) and asin(X / R) as atan2(X, h_X): both accurate to rounding
+    # where X is near R (R^2 - X^2 and asin near 1 are not)
+    hX = np.sqrt((R - X) * (R + X))
+    P0 = 0.5 * (X * hX + R2 * np.arctan2(X, hX))
     P1 = (hX * hX * hX) * (-1.0 / 3.0)
     P2 = (0.5 * R2 - X2 / 6.0) * X
     P3 = (0.25 * R2 - X2 / 8.0) * X2
@@ -165,9 +172,11 @@ def linear_corner_terms_y(y, R: float, alpha, q, out: np.ndarray | None = None) 
     sy = np.sign(y)
     Y = np.minimum(np.abs(y), R)
     Y2 = Y * Y
-    hY = np.sqrt(np.maximum(R2 - Y2, 0.0), out=out[0, ...])
+    # h_Y from (R - Y)(R + Y) and asin(h_Y / R) as atan2(h_Y, Y): accurate to rounding where Y
+    # is near 0 (asin(h_Y / R) is near 1, where it loses ~R / Y ulps) or near R
+    hY = np.sqrt((R - Y) * (R + Y), out=out[0, ...])
     hY2 = hY * hY
-    Q0 = 0.5 * (Y * hY - R2 * np.arcsin(np.minimum(hY / R, 1.0)))
+    Q0 = 0.5 * (Y * hY - R2 * np.arctan2(hY, Y))
     Q1 = (0.5 * hY2 + Y2 / 3.0) * Y
     Q2 = (0.5 * Y2 - 0.5 * R2 + hY2 / 6.0) * hY
     Q3 = (0.25 * Y2 - 0.25 * R2 + hY2 / 8.0) * hY2

@@ -132,6 +132,36 @@ def test_linear_corner_integral_against_brute_force():
         assert got == pytest.approx(want, abs=2e-3 * R * R * max(1, R) / 10)
 
 
+def test_linear_corner_integral_is_well_conditioned():
+    """A rim rectangle of the paper camera (C = 1 ppm field, seed 1234) with its y edge 33 nm
+    from the axis and its x edge on the aperture's rim, weight (alpha + q a) with q = 1.31 /mm:
+    against the integral in closed form at 50 digits (mpmath), ∫ (alpha + q a) (b1 + h(a)) da,
+    h = sqrt(R^2 - a^2) (the lower edge b0 lies below -h over the whole piece). The per-edge
+    terms are exact to float64 rounding of the corner values (~1e4 here: 1e-11 of the result);
+    the per-corner moments (disc_rect_bilinear, the tracer before issue 15) lose 6e-7 of it in
+    asin(sqrt(R^2 - Y^2) / R) near 1."""
+    mp = pytest.importorskip("mpmath")
+    a0, a1, b0, b1 = -12.5, -12.442457066576248, -1.3594614667712621, -3.340254890623317e-05
+    q, w = 1.3075096024720487, 0.9623810309970171  # the lens fraction: w at the centre, slope q
+    alpha = w - q * 0.5 * (a0 + a1)
+    got = float(_linear_rect(a0, a1, b0, b1, R, alpha, q, 1.0, 0.0))
+    with mp.workdps(50):
+        r, A0, A1, B1 = (mp.mpf(v) for v in (R, a0, a1, b1))
+        assert mp.mpf(b0) < -mp.sqrt(r * r - A1 * A1)  # b0 is below the disc over [a0, a1]
+
+        def S(a):  # ∫ h
+            return (a * mp.sqrt(r * r - a * a) + r * r * mp.asin(a / r)) / 2
+
+        def T(a):  # ∫ a h
+            return -((r * r - a * a) ** mp.mpf(1.5)) / 3
+
+        al, qq = mp.mpf(alpha), mp.mpf(q)
+        exact = al * (B1 * (A1 - A0) + S(A1) - S(A0)) + qq * (
+            B1 * (A1 * A1 - A0 * A0) / 2 + T(A1) - T(A0)
+        )
+    assert got == pytest.approx(float(exact), rel=1e-10)
+
+
 def test_disc_square_fraction_and_the_equal_area_square():
     d = 2.0
     assert disc_square_fraction(d, d) == pytest.approx(1.0, rel=1e-14)  # circumscribed square
