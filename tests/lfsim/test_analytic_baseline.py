@@ -6,10 +6,13 @@ sensor and the MLA, exact focus, lens edges; rotated and shifted MLA: the Green'
 and the new scatter into the image).
 
 The bound: the issue allows 1e-6 of the largest pixel. Both tracers evaluate the same closed
-forms in float64; the rim rectangles are now summed from per-edge terms of size ~R^2 (the
-aperture's area, ~500 mm^2 on these cameras) where a pixel's rectangle is ~1 mm^2, so the two
-differ by ~1e-13 of a pixel's value (measured <= 4e-12 on the paper camera). The tests ask for
-1e-9: a thousand times that, and a thousand times tighter than the issue's bound. Skipped, with
+forms in float64, but the rim rectangles are now summed from per-edge terms of size up to
+~R^2 |weight| (~1e4 mm^2 on these cameras) where a pixel's rectangle is ~1 mm^2, and the old
+per-corner form loses ~R / Y ulps of an arcsine at corners within ~1e-4 mm of the axis
+(lfsim/geometry.py; test_analytic.test_linear_corner_integral_is_well_conditioned): the two
+differ by <= 4.4e-11 of the peak on these fields, 1.3e-9 on the paper camera's C = 1 field of
+benchmarks.analytic (where the old value is the wrong one). The tests ask for 1e-9 of the peak:
+20x the largest difference on their fields, 1000x tighter than the issue's bound. Skipped, with
 the reason, where git or the commit is not at hand."""
 
 import dataclasses
