@@ -334,7 +334,7 @@ def main(argv=None) -> int:
         keys = list(variants)
         keys = keys[rep % len(keys) :] + keys[: rep % len(keys)]
         for k in keys:
-            loc[k].append(timed(variants[k])[0])
+            loc[k].append(timed(variants[k]))
     ppp = pixels_per_packet(scene, table, rays)
     print()
     print(f"what locality buys, C = {c_loc} ({len(table)} particles), median of {repeats}:")
@@ -344,11 +344,16 @@ def main(argv=None) -> int:
     )
     summary["pixels_per_packet"] = ppp
     base = {"fast": loc["fast kernel (default)"], "bare": loc["bare kernel, 72 MB uint64 target"]}
+    print(f"  {'':<40} {'M rays/s':>8} {'M rays/CPU-s':>12}  speed against its default: wall, CPU")
     for k, ts in loc.items():
         ref = base["bare" if "bare" in k or k.startswith("  2 MB") or "float32" in k else "fast"]
-        ratio = med([r / x for x, r in zip(ts, ref, strict=True)])
-        print(f"  {k:<40} {n_loc / med(ts) / 1e6:>7.1f} M rays/s  x{ratio:.2f} of its default")
-    summary["locality"] = {k: n_loc / med(v) for k, v in loc.items()}
+        wall = med([r[0] / x[0] for x, r in zip(ts, ref, strict=True)])
+        cpu = med([r[1] for r in ref]) / med([x[1] for x in ts])
+        print(
+            f"  {k:<40} {n_loc / med([x[0] for x in ts]) / 1e6:>8.1f} "
+            f"{n_loc / med([x[1] for x in ts]) / 1e6:>12.1f}  x{wall:.2f}, x{cpu:.2f}"
+        )
+    summary["locality_rays_per_cpu_s"] = {k: n_loc / med([x[1] for x in v]) for k, v in loc.items()}
 
     # analytic renderer, timed by calling it (what --renderer analytic runs)
     an = {}
