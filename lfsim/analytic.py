@@ -250,12 +250,13 @@ def _ranges(starts: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndar
     return parent, np.arange(parent.size) + (starts - first)[parent]
 
 
-def _edge_terms(terms, R, lo, hi, w_lo, w_hi) -> np.ndarray:
+def _edge_terms(terms, R, lo, hi, w_lo, w_hi, scale=1.0) -> np.ndarray:
     """(6, 2 segments): the corner terms of each segment's ends for its lens fraction, linear
-    from ``w_lo`` at ``lo`` to ``w_hi`` at ``hi`` (alpha + q t): columns 0 .. n-1 the lo ends,
-    n .. 2n-1 the hi ends."""
+    from ``w_lo`` at ``lo`` to ``w_hi`` at ``hi``, times ``scale`` (alpha + q t): columns
+    0 .. n-1 the lo ends, n .. 2n-1 the hi ends."""
     q = (w_hi - w_lo) / (hi - lo)
-    alpha = 0.5 * (w_lo + w_hi) - q * 0.5 * (lo + hi)
+    alpha = (0.5 * (w_lo + w_hi) - q * 0.5 * (lo + hi)) * scale
+    q = q * scale
     return terms(
         np.concatenate([lo, hi]), R, np.concatenate([alpha, alpha]), np.concatenate([q, q])
     )
@@ -282,11 +283,12 @@ class _AlignedField:
         self.x_pid, self.x_pix = sx.pid, sx.pix
         self.x_near = np.maximum(0.0, np.maximum(sx.lo, -sx.hi)) ** 2
         self.x_far = np.maximum(np.abs(sx.lo), np.abs(sx.hi)) ** 2
-        self.x_scale = (P[:, INTENSITY] / (math.pi * R2))[sx.pid]
+        # flux per aperture area, folded into the x side of every pair
+        scale = (P[:, INTENSITY] / (math.pi * R2))[sx.pid]
         # a rectangle wholly inside the aperture integrates (wm + q (a - am)) (...) to
         # wm_x span_x * wm_y span_y: the first moments about its centre vanish
-        self.x_value = 0.5 * (sx.w_lo + sx.w_hi) * (sx.hi - sx.lo) * self.x_scale
-        self.x_terms = _edge_terms(linear_corner_terms_x, R, sx.lo, sx.hi, sx.w_lo, sx.w_hi)
+        self.x_value = 0.5 * (sx.w_lo + sx.w_hi) * (sx.hi - sx.lo) * scale
+        self.x_terms = _edge_terms(linear_corner_terms_x, R, sx.lo, sx.hi, sx.w_lo, sx.w_hi, scale)
 
         key = sy.pid * self.K + np.maximum(np.abs(sy.lo), np.abs(sy.hi)) ** 2
         order = np.argsort(key, kind="stable")
@@ -322,11 +324,12 @@ class _AlignedField:
         value_in = np.repeat(self.x_value[xs], n_in) * self.y_value[iy_in]
 
         # the pairs beyond the prefix: dead or cut by the rim
-        ix, iy = _ranges(y_in, y_end - y_in)
+        n_out = y_end - y_in
+        ix, iy = _ranges(y_in, n_out)
         ix += xs.start
         # (np.take of np.flatnonzero, not ix[live]: boolean indexing with a mask without
-        # pattern is several times slower)
-        live = np.flatnonzero(self.x_near[ix] + self.y_near[iy] < R2)
+        # pattern is several times slower; the x side by np.repeat)
+        live = np.flatnonzero(np.repeat(self.x_near[xs], n_out) + self.y_near[iy] < R2)
         jx, jy = ix.take(live), iy.take(live)
         # (6, n) each, every row contiguous: lo ends at the segment's index, hi ends n later
         x0 = np.take(self.x_terms, jx, axis=1)
@@ -340,7 +343,7 @@ class _AlignedField:
             - linear_corner_integral(x1, y0)
             + linear_corner_integral(x0, y0)
         )
-        value_rim = np.maximum(rim, 0.0) * self.x_scale[jx]
+        value_rim = np.maximum(rim, 0.0)  # (the flux scale is in the x terms)
         return _Pairs(xs.start, n_in, iy_in, value_in, jx, jy, value_rim)
 
     def scatter(self, p0: int, p1: int, rows: int, cols: int) -> _Scatter:
