@@ -99,6 +99,10 @@ def _decode(args, inp, cfg_given, grid_given):
     else:
         raise BadInput(f"{inp.description} carries no config: give --config")
     cam = Camera.from_config(cfg)
+    if grid_given is not None:  # a calibration of another camera: exit 2 naming the field
+        from lftrain.calibrate import check_calibration
+
+        check_calibration(grid_given, cam, args.calibration)
     grid = grid_given or SubimageGrid.from_camera(cam)
     want = sensor_shape(grid.pixels)
     if inp.raw.shape != want:
@@ -164,7 +168,13 @@ def run(args: argparse.Namespace) -> int:
     _write(args, out, png, inp, views, dec, cam, cfg, grid, **normalisation_attrs(norm))
     print(
         f"lftrain decode: {inp.description} -> {views.shape[0]} views of {views.shape[1]} x "
-        f"{views.shape[2]} lenses ({args.interpolation}, {args.orientation} orientation) -> {out}"
+        f"{views.shape[2]} lenses ({args.interpolation}, {args.orientation} orientation"
+        + (
+            f"; MLA rotated {grid.rotation_deg:+.4f} deg: the views are in the MLA's frame"
+            if grid.rotation_deg
+            else ""
+        )
+        + f") -> {out}"
     )
     return 0
 

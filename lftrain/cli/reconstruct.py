@@ -75,25 +75,44 @@ def add_parser(sub) -> None:
         choices=["off", "bf16"],
         help="bf16 autocast (faster on recent CPUs; docs/model.md measures the Q it costs)",
     )
+    p.add_argument(
+        "--frame",
+        default="world",
+        choices=["world", "mla"],
+        help="the frame of the volume: 'world' (default) turns the volume of a rotated or "
+        "shifted MLA (a calibration's rotation_deg and offset, or the input's own camera) into "
+        "the world's axes; 'mla' keeps the MLA's frame the network sees (docs/conventions.md, "
+        "'Misaligned MLA'); the same for an aligned camera",
+    )
     add_image_options(p)
     p.set_defaults(func=run)
 
 
-def _check_camera(ck, args, inp) -> None:
+def _check_camera(ck, args, inp):
     """An input that says its camera (a shard, lfsim's HDF5) must be the run's, unless a
-    calibration gives the grid."""
+    calibration gives the grid. A camera that differs from the run's only by its MLA's
+    rotation and offset (``mla.rotation_deg``, ``mla.offset_um``) is the run's camera with a
+    misaligned MLA: its own sub-image grid is returned, to decode it with (None otherwise)."""
     if inp.config_toml is None or args.calibration is not None:
-        return
+        return None
+    import dataclasses
+
     from lfsim.optics import Camera
     from lftrain.cli.common import config_from_text
+    from lftrain.decode import SubimageGrid
 
     theirs = config_from_text(inp.config_toml, f"{inp.description}: config_toml")
     ours = ck["run"].config
-    if Camera.from_config(theirs) != _run_camera(ck, args.run):
-        raise BadInput(
-            f"{inp.description}: made with the camera {theirs.name or '?'!r}, the run "
-            f"{args.run} was trained on the camera {ours.name or '?'!r}: use a run of that camera"
-        )
+    cam = Camera.from_config(theirs)
+    run_cam = _run_camera(ck, args.run)
+    if cam == run_cam:
+        return None
+    if dataclasses.replace(cam, mla_rotation=0.0, mla_offset=(0.0, 0.0)) == run_cam:
+        return SubimageGrid.from_camera(cam)
+    raise BadInput(
+        f"{inp.description}: made with the camera {theirs.name or '?'!r}, the run "
+        f"{args.run} was trained on the camera {ours.name or '?'!r}: use a run of that camera"
+    )
 
 
 def _reconstruct(rec, inp):
@@ -120,7 +139,6 @@ def _write(out, vti, result, meta) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from lfsim.units import mm_to_um
-    from lftrain.calibrate import load_calibration
     from lftrain.checkpoint import load_run_checkpoint
     from lftrain.images import expand_input_args, load_raw
     from lftrain.reconstruct import LFDNNReconstructor
@@ -141,10 +159,10 @@ def run(args: argparse.Namespace) -> int:
     if series is not None:
         return _run_series(args, series, ck, norm, device)
     inp = load_raw(args.input, args.sample, norm)
-    _check_camera(ck, args, inp)
-    cal = load_calibration(args.calibration) if args.calibration else None
-    _run_camera(ck, args.run)  # a bad camera in the checkpoint is the checkpoint's fault
-    rec = _reconstruct(LFDNNReconstructor(ck, cal, device=str(device), amp=args.amp), inp)
+    own_grid = _check_camera(ck, args, inp)
+    cal = _calibration(args, ck) or own_grid
+    rec = LFDNNReconstructor(ck, cal, device=str(device), amp=args.amp, frame=args.frame)
+    rec = _reconstruct(rec, inp)
     meta = {
         "input": inp.description,
         "run": str(args.run),
@@ -156,10 +174,35 @@ def run(args: argparse.Namespace) -> int:
     nz, ny, nx = rec.volume.shape
     print(
         f"lftrain reconstruct: {inp.description} -> volume {nx} x {ny} x {nz} voxels of "
-        f"{mm_to_um(rec.spacing_mm[0]):g} um in {rec.seconds:.2f} s -> {args.out}"
-        + (f", {vti}" if vti else "")
+        f"{mm_to_um(rec.spacing_mm[0]):g} um in {rec.seconds:.2f} s{_frame_note(rec)} -> "
+        f"{args.out}" + (f", {vti}" if vti else "")
     )
     return 0
+
+
+def _calibration(args, ck):
+    """The calibration's grid, checked against the run's camera (pixels, lenses, pitch,
+    diameter: a calibration of another camera exits 2 naming the file and the field)."""
+    from lftrain.calibrate import check_calibration, load_calibration
+
+    cam = _run_camera(ck, args.run)  # a bad camera in the checkpoint is the checkpoint's fault
+    if not args.calibration:
+        return None
+    grid = load_calibration(args.calibration)
+    check_calibration(grid, cam, args.calibration)
+    return grid
+
+
+def _frame_note(rec) -> str:
+    """', MLA rotated ... : world frame' for a misaligned grid, else ''."""
+    f = rec.mla_frame
+    if f is None:
+        return ""
+    dx, dy = (1e3 * v for v in f.offset_mm)
+    return (
+        f" (MLA rotated {f.rotation_deg:+.4f} deg, shifted ({dx:+.2f}, {dy:+.2f}) um; "
+        f"volume in the {rec.frame} frame)"
+    )
 
 
 def _checkpoint_path(args):
@@ -171,14 +214,12 @@ def _checkpoint_path(args):
 
 def _run_series(args, sources, ck, norm, device) -> int:
     from lfsim.grids import sensor_shape
-    from lftrain.calibrate import load_calibration
     from lftrain.images import load_raw, probe_image
     from lftrain.reconstruct import LFDNNReconstructor
     from lftrain.series import SeriesJob, plan_series, run_series
 
     plan = plan_series(sources, args.out, (args.run, args.calibration, args.dark, args.white))
-    _run_camera(ck, args.run)
-    cal = load_calibration(args.calibration) if args.calibration else None
+    cal = _calibration(args, ck)
     want = sensor_shape(cal.pixels) if cal else sensor_shape(ck["run"].config.sensor.pixels)
     for src in sources:  # every header before the first output: format, channels, size
         shape = probe_image(src)
@@ -187,13 +228,14 @@ def _run_series(args, sources, ck, norm, device) -> int:
                 f"{src}: the raw image is {shape[0]} x {shape[1]}, the run's camera "
                 f"{want[0]} x {want[1]}"
             )
-    rec = LFDNNReconstructor(ck, cal, device=str(device), amp=args.amp)  # the model, once
+    rec = LFDNNReconstructor(ck, cal, device=str(device), amp=args.amp, frame=args.frame)
     options = {
         "command": "lftrain reconstruct",
         "checkpoint_sha256": file_sha256(_checkpoint_path(args)),
         "checkpoint_epoch": int(ck["epoch"]),
         "calibration_sha256": file_sha256(args.calibration),
         "amp": args.amp,
+        "frame": args.frame,
         "normalisation": norm.record(),
     }
     meta = {
@@ -205,7 +247,11 @@ def _run_series(args, sources, ck, norm, device) -> int:
 
     def work(src, data, attrs, out, sides) -> str:
         inp = load_raw(src, None, norm, data)
-        _check_camera(ck, args, inp)
+        if _check_camera(ck, args, inp) is not None:
+            raise BadInput(
+                f"{inp.description}: made with the run's camera with a rotated or shifted MLA: "
+                "give the series its --calibration (lfsim white, lftrain calibrate)"
+            )
         result = _reconstruct(rec, inp)
         _write(out, sides.get(".vti"), result, {"input": inp.description, **meta, **attrs})
         return f"{src.name}: {result.seconds:.2f} s"
