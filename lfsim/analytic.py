@@ -65,7 +65,7 @@ def _ragged(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     counts = np.asarray(counts, dtype=np.int64)
     parent = np.repeat(np.arange(counts.size), counts)
     starts = np.cumsum(counts) - counts
-    local = np.arange(parent.size) - starts[parent]
+    local = np.arange(parent.size) - np.repeat(starts, counts)
     return parent, local
 
 
@@ -247,7 +247,7 @@ def _ranges(starts: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndar
     """(parent, index) over the ragged ranges ``range(starts[i], starts[i] + counts[i])``."""
     parent = np.repeat(np.arange(counts.size), counts)
     first = np.cumsum(counts) - counts
-    return parent, np.arange(parent.size) + (starts - first)[parent]
+    return parent, np.arange(parent.size) + np.repeat(starts - first, counts)
 
 
 def _edge_terms(terms, R, lo, hi, w_lo, w_hi, scale=1.0) -> np.ndarray:
@@ -714,10 +714,15 @@ def render_image(
     image = np.zeros(rows * cols)
     on_sum = off_sum = 0.0
     evals = 0
+    blocks = _chunks(P.shape[0], _block(chunk))
     with ThreadPoolExecutor(max_workers=threads) as pool:
+        # one thread: the blocks in this one, each added while its arrays are in the caches
+        results = (
+            map(work, blocks) if threads == 1 else _bounded_map(pool, work, blocks, 2 * threads)
+        )
         # the light is added here, in block and batch order, so the sums do not depend on
         # ``threads`` (np.add.at into the image: no per-batch partial image to allocate)
-        for scatters in _bounded_map(pool, work, _chunks(P.shape[0], _block(chunk)), 2 * threads):
+        for scatters in results:
             for sc in scatters:
                 for idx, value in sc.parts:
                     np.add.at(image, idx, value)
