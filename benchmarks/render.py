@@ -250,7 +250,7 @@ def main(argv=None) -> int:
             k = rep % len(runs)
             for what, fn in runs[k:] + runs[:k]:
                 t.setdefault((what, c), []).append(timed(fn))
-    compiled = sum(1 for k in dr.kernel_history() if k.get("cache_hit") is False)
+    compiled = sum(1 for k in dr.kernel_history() if not k.get("cache_hit", True))
 
     print()
     print(
@@ -292,6 +292,29 @@ def main(argv=None) -> int:
         if what == "old" and old is None:
             continue
         fixed[what] = med([timed(fn)[0] for _ in range(max(3, repeats))])
+    # kernels compiled for particle counts not seen yet (each concentration has its own count)
+    fresh = {}
+    for what, fn in (("new", r_new), ("old", r_old if old is not None else None)):
+        if fn is None:
+            continue
+        dr.kernel_history()
+        w0 = time.perf_counter()
+        # counts neither path has rendered (nor, likely, Dr.Jit's disk cache has seen)
+        base_count = 1000 + 2 * (os.getpid() % 400) + (what == "old")
+        for k in (0, 1000, 2000):
+            fn(tables[concs[0]][: base_count + k // 4])
+        hist = dr.kernel_history()
+        fresh[what] = (
+            sum(1 for h in hist if not h.get("cache_hit", True)),
+            sum(h.get("backend_time", 0.0) for h in hist) / 1e3,
+            time.perf_counter() - w0,
+        )
+    print(
+        "3 images of new particle counts: "
+        + ", ".join(
+            f"{k} compiled {v[0]} kernels ({v[1] * 1e3:.0f} ms of LLVM)" for k, v in fresh.items()
+        )
+    )
     print(
         "fixed cost of an image (one particle: accumulator, copy, conversion): "
         + ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in fixed.items())
