@@ -100,6 +100,12 @@ PIXEL_REJECT = 0.1
 #: the template fits' median rms residual, as a fraction of the lenses' brightness, above which
 #: the image is not a white image of this camera (2 % noise and 8 bits give ~0.03)
 MAX_MISFIT = 0.2
+#: the blurred template is tried when the sharp one misses the central lenses by more than
+#: this fraction of their brightness (rms per pixel; an exact image ~1e-3, 1 % noise 0.01), and
+#: kept when its mean squared residual is under BLUR_GAIN times the sharp one's (on a sharp image
+#: the sharp template is exact, so the blurred one never beats it)
+BLUR_TRIAL = 0.005
+BLUR_GAIN = 0.9
 #: a lens darker than this fraction of its neighbours' median brightness is "dark"
 DARK_LEVEL = 0.5
 #: lenses farther from the fitted lattice than max(6 x median distance, this) are outliers (px)
@@ -592,6 +598,22 @@ def _pixel_areas(dx: np.ndarray, dy: np.ndarray, R: float):
     return area, gx, gy
 
 
+def _blurred_disc(dx: np.ndarray, dy: np.ndarray, R: float, s: float):
+    """A disc of radius R with a soft edge, seen by the pixel centred at (dx, dy) from its centre:
+    ``Phi((R - d) / s)`` (Phi the normal CDF, d = |(dx, dy)|), and its derivatives in the disc
+    centre's x and y. ``s^2 = sigma^2 + 1/12``: a Gaussian blur of sigma plus the pixel box,
+    whose projection on any direction has variance 1/12. Centrally symmetric, like the sharp
+    template, so the centres stay unbiased; the curvature of the rim (~s^2 / 2R) goes into R."""
+    from scipy.special import ndtr
+
+    d = np.hypot(dx, dy)
+    z = (R - d) / s
+    g = ndtr(z)
+    dens = np.exp(-0.5 * z * z) / (math.sqrt(2 * math.pi) * s)
+    inv = 1.0 / np.maximum(d, 1e-9)
+    return g, dens * dx * inv, dens * dy * inv
+
+
 @dataclass
 class _LensFit:
     centre: np.ndarray  # (K, 2) px
@@ -611,6 +633,8 @@ def _fit_lenses(
     *,
     iterations: int = 6,
     margin_px: float = 0.5,
+    blur_px: float = 0.0,
+    exists: np.ndarray | None = None,
 ) -> _LensFit:
     """Template fits (module docstring, step 2) of K lenses, chunked.
 
@@ -620,6 +644,10 @@ def _fit_lenses(
         neighbours: (K, 4, 2) the predicted centres of each lens's four lattice neighbours (px);
             pixels closer to one than R + 0.71 + ``margin_px`` are not used.
         R: disc radius (px).
+        blur_px: 0 for the sharp disc (exact pixel areas); else the blurred disc's edge width
+            (Gaussian sigma, px): :func:`_blurred_disc`, neighbours' tails modelled, not masked.
+        exists: (K, 4) bool, whether each of the four neighbours is a lens of the array (the
+            blurred template adds only their tails); None: all are.
     """
     K = start.shape[0]
     out = _LensFit(
@@ -633,31 +661,48 @@ def _fit_lenses(
     )
     for lo in range(0, K, _CHUNK):
         sl = slice(lo, min(K, lo + _CHUNK))
-        res = _fit_chunk(image, start[sl], neighbours[sl], R, iterations, margin_px)
+        ex = None if exists is None else exists[sl]
+        res = _fit_chunk(image, start[sl], neighbours[sl], R, iterations, margin_px, blur_px, ex)
         for name in ("centre", "brightness", "background", "ssr", "kept", "ok", "rms"):
             getattr(out, name)[sl] = getattr(res, name)
     return out
 
 
-def _fit_chunk(image, start, neighbours, R, iterations, margin_px) -> _LensFit:
+def _fit_chunk(
+    image, start, neighbours, R, iterations, margin_px, blur_px=0.0, exists=None
+) -> _LensFit:
     """:func:`_fit_lenses` of one chunk. The pixels used are flattened into one list (lens-major),
-    and the normal equations summed per lens with ``np.bincount``."""
+    and the normal equations summed per lens with sparse sums."""
     rows, cols = image.shape
     Kn = start.shape[0]
-    h = int(math.ceil(R + 1.5))
+    s_edge = math.sqrt(blur_px**2 + 1 / 12) if blur_px else 0.0
+    win = R + 1.5 if not blur_px else R + 3 * s_edge
+    h = int(math.ceil(win))
     oy, ox = (a.ravel() for a in np.mgrid[-h : h + 1, -h : h + 1])
-    near = np.hypot(ox, oy) <= R + 1.5 + 0.7072  # |start - ref| <= 0.71 px
+    near = np.hypot(ox, oy) <= win + 0.7072  # |start - ref| <= 0.71 px
     ox, oy = ox[near], oy[near]
     ref = np.rint(start).astype(np.int64)
     C = ref[:, 0, None] + ox[None]  # (K, Q) columns
     Rw = ref[:, 1, None] + oy[None]  # (K, Q) rows
     valid = (C >= 0) & (C < cols) & (Rw >= 0) & (Rw < rows)
-    valid &= np.hypot(C - start[:, 0, None], Rw - start[:, 1, None]) <= R + 1.5
-    reach = R + 0.7072 + margin_px
-    for j in range(neighbours.shape[1]):
-        valid &= np.hypot(C - neighbours[:, j, 0, None], Rw - neighbours[:, j, 1, None]) >= reach
+    valid &= np.hypot(C - start[:, 0, None], Rw - start[:, 1, None]) <= win
+    if not blur_px:  # the sharp disc: pixels a neighbour's disc reaches are left out
+        reach = R + 0.7072 + margin_px
+        for j in range(neighbours.shape[1]):
+            d = np.hypot(C - neighbours[:, j, 0, None], Rw - neighbours[:, j, 1, None])
+            valid &= d >= reach
     lens, q = np.nonzero(valid)  # lens-major: each lens's pixels are contiguous
     X, Y = C[lens, q].astype(np.float64), Rw[lens, q].astype(np.float64)
+    tails = 0.0
+    if blur_px:  # the blurred neighbours' light, at their predicted centres (8 neighbours)
+        n4 = neighbours[lens]  # (P, 4, 2): +a1, -a1, +a2, -a2
+        e4 = np.ones((lens.size, 4), dtype=bool) if exists is None else exists[lens]
+        c0 = start[lens]
+        parts = [(n4[:, j], e4[:, j]) for j in range(4)]
+        parts += [(n4[:, i] + n4[:, j] - c0, e4[:, i] & e4[:, j]) for i in (0, 1) for j in (2, 3)]
+        tails = np.zeros(lens.size)
+        for nb, there in parts:
+            tails += there * _blurred_disc(X - nb[:, 0], Y - nb[:, 1], R, s_edge)[0]
     data = image[Rw[lens, q], C[lens, q]]
     u = (X - start[lens, 0]) / R
     v = (Y - start[lens, 1]) / R
@@ -679,7 +724,11 @@ def _fit_chunk(image, start, neighbours, R, iterations, margin_px) -> _LensFit:
     weight = np.ones(lens.size)
 
     def model():
-        area, gx, gy = _pixel_areas(X - cx[lens], Y - cy[lens], R)
+        if blur_px:
+            area, gx, gy = _blurred_disc(X - cx[lens], Y - cy[lens], R, s_edge)
+            area = area + tails
+        else:
+            area, gx, gy = _pixel_areas(X - cx[lens], Y - cy[lens], R)
         B = lin[lens, 1] + lin[lens, 2] * u + lin[lens, 3] * v
         return area, gx, gy, B, data - lin[lens, 0] - B * area
 
@@ -804,18 +853,12 @@ def _params_from_affine(c0, A):
     return np.array([c0[0], c0[1], th, math.hypot(A[0, 0], A[1, 0]), math.hypot(A[0, 1], A[1, 1])])
 
 
-def _fit_radius(image, start, nbrs, R0):
-    """Step 2's radius: the R minimising the template fits' summed squared residuals."""
-
-    def cost(R):
-        f = _fit_lenses(image, start, nbrs, R, iterations=3)
-        return float(np.sum(f.ssr[f.ok])) / max(int(f.ok.sum()), 1) if f.ok.any() else np.inf
-
+def _golden(cost, a: float, b: float, tol: float) -> float:
+    """The minimiser of a unimodal ``cost`` on [a, b], to ``tol``."""
     gr = (math.sqrt(5) - 1) / 2
-    a, b = 0.9 * R0, 1.1 * R0
     c, d = b - gr * (b - a), a + gr * (b - a)
     fc, fd = cost(c), cost(d)
-    while b - a > 1e-3:  # 0.002 px in the diameter; the centres do not depend on it
+    while b - a > tol:
         if fc < fd:
             b, d, fd = d, c, fc
             c = b - gr * (b - a)
@@ -825,6 +868,48 @@ def _fit_radius(image, start, nbrs, R0):
             d = a + gr * (b - a)
             fd = cost(d)
     return 0.5 * (a + b)
+
+
+def _fit_radius(image, start, nbrs, R0):
+    """Step 2's radius: the R minimising the template fits' summed squared residuals."""
+
+    def cost(R):
+        f = _fit_lenses(image, start, nbrs, R, iterations=3)
+        return float(np.sum(f.ssr[f.ok])) / max(int(f.ok.sum()), 1) if f.ok.any() else np.inf
+
+    # to 1e-3 px: 0.002 px in the diameter; the centres do not depend on it
+    return _golden(cost, 0.9 * R0, 1.1 * R0, 1e-3)
+
+
+def f_scale(image, start) -> float:
+    """The brightness scale of the lenses at ``start``: the median of the image there."""
+    ci = np.clip(np.rint(start[:, 0]).astype(int), 0, image.shape[1] - 1)
+    ri = np.clip(np.rint(start[:, 1]).astype(int), 0, image.shape[0] - 1)
+    return float(np.median(image[ri, ci]))
+
+
+def _mean_square(image, start, nbrs, R, blur_px, exists=None) -> float:
+    """Mean squared residual per pixel of the template fits (comparable across templates)."""
+    f = _fit_lenses(image, start, nbrs, R, iterations=3, blur_px=blur_px, exists=exists)
+    return float(np.mean(f.rms[f.ok] ** 2)) if f.ok.any() else np.inf
+
+
+def _fit_blur(image, start, nbrs, R0, exists=None):
+    """The blurred template's (R, sigma): coordinate descent from the nominal radius ``R0``
+    (a soft rim's half-height stays near it, where the sharp fit shrinks), sigma in [0.2, 4] px,
+    R within +-10 % of ``R0``."""
+    R, blur = R0, 1.0
+    for _ in range(2):
+        blur = _golden(
+            lambda b, R=R: _mean_square(image, start, nbrs, R, b, exists), 0.2, 4.0, 0.02
+        )
+        R = _golden(
+            lambda r, b=blur: _mean_square(image, start, nbrs, r, b, exists),
+            0.9 * R0,
+            1.1 * R0,
+            5e-3,
+        )
+    return R, blur
 
 
 def calibrate_white(
@@ -882,6 +967,7 @@ def calibrate_white(
     fit_ok = np.zeros(len(D), dtype=bool)
     bar = tqdm(total=len(stages), desc="calibrate", unit="stage", disable=not progress)
     naming = {"shift_lenses": [0, 0], "decided_by": "nearest node"}
+    blur_px, template = 0.0, {}
     for n_stage, radius in enumerate(stages):
         if n_stage == len(stages) - 1 and n_stage > 0:
             # before the last stage: which node is the central lens, where the array's border shows
@@ -895,9 +981,27 @@ def calibrate_white(
             )
         idx = np.nonzero(sel)[0]
         nbrs = _neighbours(pred[idx], A)
+        kx, ky = KX.ravel()[idx], KY.ravel()[idx]
+        exists = np.stack([kx + 1 < nx, kx > 0, ky + 1 < ny, ky > 0], axis=1)
         if n_stage == 0:
             R = _fit_radius(white, pred[idx], nbrs, R)
-        f = _fit_lenses(white, pred[idx], nbrs, R, margin_px=0.5 if n_stage < 2 else 0.25)
+            # a soft rim (blur): the blurred template where it fits clearly better (step 2)
+            sharp = _mean_square(white, pred[idx], nbrs, R, 0.0)
+            if sharp > (BLUR_TRIAL * f_scale(white, pred[idx])) ** 2:
+                Rb, b = _fit_blur(white, pred[idx], nbrs, nominal.radius_px, exists)
+                soft = _mean_square(white, pred[idx], nbrs, Rb, b, exists)
+                template = {"sharp_ms": sharp, "blurred_ms": soft, "blur_px": b}
+                if soft < BLUR_GAIN * sharp:
+                    R, blur_px = Rb, b
+        f = _fit_lenses(
+            white,
+            pred[idx],
+            nbrs,
+            R,
+            margin_px=0.5 if n_stage < 2 else 0.25,
+            blur_px=blur_px,
+            exists=exists,
+        )
         measured[idx], bright[idx], fit_ok[idx] = f.centre, f.brightness, f.ok
         misfit = float(np.median(f.rms[f.ok] / f.brightness[f.ok])) if f.ok.any() else np.inf
         if misfit > MAX_MISFIT:
@@ -1021,6 +1125,9 @@ def calibrate_white(
     coarse.update(
         {
             "naming": naming,
+            "template": "blurred disc" if blur_px else "sharp disc",
+            "blur_px": blur_px,
+            **({"template_trial": template} if template else {}),
             "rotation_deg": math.degrees(_params_from_affine(c0, A)[2]),
             "stages_lenses": [int(r) for r in stages],
         }

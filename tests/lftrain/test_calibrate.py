@@ -321,6 +321,30 @@ def test_every_fault_at_once_on_the_tiny_camera(tiny_cfg, tiny_cam):
     assert cal.excluded()["dark"] == 2
 
 
+@pytest.mark.parametrize("blur_px", [1.0, 2.0])
+def test_blurred_rims_use_the_blurred_template(tiny_cfg, tiny_cam, blur_px):
+    """Sub-images blurred by a Gaussian (a soft rim, outside issue 13's list of faults) plus 1 %
+    noise at 12 bits: the sharp template misses them, the blurred one (neighbours' tails
+    modelled) is chosen, its blur found within 10 %, every fully lit lens within 0.05 px."""
+    cfg = _misaligned(tiny_cfg, -1.5, (30.0, -40.0))
+    raw, _ = white_image(Camera.from_config(cfg))
+    img, _ = faulty_white(raw, blur_px=blur_px, noise=0.01, bits=12, seed=2)
+    cal = calibrate_white(img, SubimageGrid.from_camera(tiny_cam))
+    assert cal.coarse["template"] == "blurred disc"
+    # blur_px is the Gaussian sigma (the template adds the pixel box, variance 1/12, itself)
+    assert cal.coarse["blur_px"] == pytest.approx(blur_px, rel=0.1)
+    assert _errors(cal, lens_centres_px(cfg), _lit(cfg)).max() <= 0.05
+
+
+def test_sharp_images_keep_the_sharp_template(small_cfg, small_cam):
+    """On a noisy sharp image the blurred template is tried and refused: the sharp one is exact."""
+    case = next(c for c in CASES if c[0].startswith("-0.5 deg"))
+    img, truth, lit, _ = case_image(small_cfg, case)
+    cal = calibrate_white(img, SubimageGrid.from_camera(small_cam))
+    assert cal.coarse["template"] == "sharp disc" and "template_trial" in cal.coarse
+    assert _errors(cal, truth, lit).max() <= 0.002
+
+
 # ---- the residual field ------------------------------------------------------------------
 
 
