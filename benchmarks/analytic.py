@@ -15,7 +15,8 @@ the fly), with the CPU model and the load average before and after. The load ave
 far the wall times are the machine's speed: on a shared machine they are not, ratios are.
 
 Run: ``.venv/bin/python -m benchmarks.analytic [--repeats N] [--threads T] [--config NAME]
-[--json FILE]``; ``--threads 1`` is how ``lftrain.synthetic`` renders. Without git or without
+[--json FILE]``; ``--threads 1`` is how ``lftrain.synthetic`` renders. ``--profile`` prints
+instead where today's tracer spends its CPU time on one C = 0.5 image, by stage. Without git or without
 the baseline commit it times today's tracer alone and says so.
 """
 
@@ -157,6 +158,43 @@ def run(repeats: int = 5, threads: int | None = None, config: str = "paper") -> 
     return {"config": config, "threads": threads, "note": note, "rows": rows}
 
 
+def profile(config: str = "paper", concentration_ppm: float = 0.5) -> list[tuple[str, float]]:
+    """Where today's tracer spends its CPU time on one image (one thread, cProfile with the
+    process's CPU clock, after a warm-up): (stage, seconds) with the total first. The profiler
+    adds its own overhead to every call (a few per cent)."""
+    import cProfile
+    import pstats
+
+    cfg = load_config(ROOT / "configs" / f"{config}.toml")
+    cam = Camera.from_config(cfg)
+    table = generate_particles(cfg, concentration_ppm, seed=1234)
+    analytic.render_image(cam, table, threads=1)
+    prof = cProfile.Profile(timer=time.process_time)
+    prof.enable()
+    analytic.render_image(cam, table, threads=1)
+    prof.disable()
+    stats = pstats.Stats(prof).stats
+
+    def cum(name):  # cumulative seconds of the functions called ``name``
+        return sum(v[3] for k, v in stats.items() if k[2] == name)
+
+    def own(name):
+        return sum(v[2] for k, v in stats.items() if k[2] == name)
+
+    seg, terms, block = cum("_axis_segments"), cum("_edge_terms"), cum("__init__")
+    pairs = cum("pairs")
+    return [
+        ("total", cum("render_image")),
+        ("segments (lens pieces, pixel split)", seg),
+        ("per-end corner terms of the rim formula", terms),
+        ("rest of the per-block work (sort, ...)", block - seg - terms),
+        ("pairs: inside prefix, rim tests, rim values", pairs),
+        ("  of which the rim's corner formula", cum("linear_corner_integral")),
+        ("flat pixel indices", cum("scatter") - pairs),
+        ("np.add.at into the image", own("<method 'at' of 'numpy.ufunc' objects>")),
+    ]
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -182,7 +220,20 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--config", default="paper", choices=["paper", "small", "tiny"])
     ap.add_argument("--json", metavar="FILE", help="also write the results as JSON (atomically)")
+    ap.add_argument(
+        "--profile",
+        action="store_true",
+        help="instead: where today's tracer spends its CPU time on one C = 0.5 image (1 thread)",
+    )
     args = ap.parse_args(argv)
+    if args.profile:
+        rows = profile(args.config)
+        total = rows[0][1]
+        print(f"analytic tracer, {args.config} config, C = 0.5 ppm, 1 thread, {machine_name()}")
+        print(f"load average (1, 5, 15 min) {_load(os.getloadavg())}")
+        for name, sec in rows:
+            print(f"{name:45s} {sec * 1e3:7.1f} ms {sec / total * 100:4.0f} %")
+        return 0
     load_before = os.getloadavg()
     started = datetime.datetime.now(datetime.UTC)
     result = run(args.repeats, args.threads, args.config)
