@@ -129,7 +129,7 @@ def disc_rect_bilinear(a0, a1, b0, b1, R: float, wa, qa, wb, qb) -> np.ndarray:
 # taken once per edge. They are taken in a well-conditioned form, h = sqrt((R - t)(R + t)) and
 # asin as atan2: the per-corner form (_corner_moments, with asin(sqrt(R^2 - Y^2) / R)) loses
 # ~R / Y ulps of that arcsine at a corner outside the disc with Y near 0 (a y edge within
-# ~1e-4 mm of the axis), which the slope terms multiply by ~R |q|: measured 6e-7 of such a
+# ~1e-4 mm of the axis), which the slope terms multiply by ~R |q|: more than 1e-7 of such a
 # rectangle's integral on the paper camera against a 50-digit evaluation, where this form is
 # exact to rounding (test_linear_corner_integral_is_well_conditioned).
 

@@ -138,8 +138,8 @@ def test_linear_corner_integral_is_well_conditioned():
     against the integral in closed form at 50 digits (mpmath), ∫ (alpha + q a) (b1 + h(a)) da,
     h = sqrt(R^2 - a^2) (the lower edge b0 lies below -h over the whole piece). The per-edge
     terms are exact to float64 rounding of the corner values (~1e4 here: 1e-11 of the result);
-    the per-corner moments (disc_rect_bilinear, the tracer before issue 15) lose 6e-7 of it in
-    asin(sqrt(R^2 - Y^2) / R) near 1."""
+    the per-corner moments (disc_rect_bilinear, the tracer before issue 15) lose more than 1e-7
+    of it in asin(sqrt(R^2 - Y^2) / R) near 1."""
     mp = pytest.importorskip("mpmath")
     a0, a1, b0, b1 = -12.5, -12.442457066576248, -1.3594614667712621, -3.340254890623317e-05
     q, w = 1.3075096024720487, 0.9623810309970171  # the lens fraction: w at the centre, slope q
@@ -160,6 +160,10 @@ def test_linear_corner_integral_is_well_conditioned():
             B1 * (A1 * A1 - A0 * A0) / 2 + T(A1) - T(A0)
         )
     assert got == pytest.approx(float(exact), rel=1e-10)
+    # the per-corner form is off by far more here (why the tracer does not use it)
+    am = 0.5 * (a0 + a1)
+    per_corner = float(disc_rect_bilinear(a0, a1, b0, b1, R, alpha + q * am, q, 1.0, 0.0))
+    assert abs(per_corner - float(exact)) > 1e-7 * float(exact)
 
 
 def test_disc_square_fraction_and_the_equal_area_square():

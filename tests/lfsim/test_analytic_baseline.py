@@ -10,10 +10,10 @@ forms in float64, but the rim rectangles are now summed from per-edge terms of s
 ~R^2 |weight| (~1e4 mm^2 on these cameras) where a pixel's rectangle is ~1 mm^2, and the old
 per-corner form loses ~R / Y ulps of an arcsine at corners within ~1e-4 mm of the axis
 (lfsim/geometry.py; test_analytic.test_linear_corner_integral_is_well_conditioned): the two
-differ by <= 4.4e-11 of the peak on these fields, 1.3e-9 on the paper camera's C = 1 field of
-benchmarks.analytic (where the old value is the wrong one). The tests ask for 1e-9 of the peak:
-20x the largest difference on their fields, 1000x tighter than the issue's bound. Skipped, with
-the reason, where git or the commit is not at hand."""
+differ by ~1e-11 of the peak on these fields (their corners stay clear of that), by 1.3e-9 on
+the paper camera's C = 1 field of benchmarks.analytic (where the old value is the wrong one).
+The tests ask for 1e-9 of the peak, 1000x tighter than the issue's bound. Skipped, with the
+reason, where git or the commit is not at hand."""
 
 import dataclasses
 
