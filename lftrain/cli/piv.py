@@ -64,6 +64,9 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--device", help="cpu, cuda ... for the reconstruction (default: cuda when available)"
     )
+    p.add_argument("--torch-threads", type=int, default=1, metavar="N",
+                   help="torch CPU threads for the reconstruction (default 1: on a loaded 2-core "
+                   "machine MART was 19x slower with 2; docs/piv.md)")  # fmt: skip
     p.add_argument(
         "--out", required=True, metavar="FIELD.h5", help="the vector field (docs/piv.md)"
     )
@@ -142,6 +145,8 @@ def run(args: argparse.Namespace) -> int:
             raise BadInput("--dt: an image pair brings its own dt (lfsim render --dt)")
         if args.iterations < 0:
             raise BadInput(f"--iterations {args.iterations}: must be >= 0")
+        if args.torch_threads < 1:
+            raise BadInput(f"--torch-threads {args.torch_threads}: must be >= 1")
         inputs = (args.input, args.run, args.weights)
     else:
         if not (args.a and args.b):
@@ -184,6 +189,10 @@ def run(args: argparse.Namespace) -> int:
         from lftrain.piv.pairs import pair_volumes
 
         device = str(parse_device(args.device))
+        if device == "cpu":
+            import torch
+
+            torch.set_num_threads(args.torch_threads)
         a, b, pair = pair_volumes(
             args.input, args.pair, args.method, run=args.run, weights=args.weights,
             device=device, iterations=args.iterations, check=check,
