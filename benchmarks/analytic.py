@@ -8,7 +8,8 @@ pixel difference over the largest pixel). The cases: the three concentrations, a
 MLA's exact path (200 particles of the C = 0.1 field, [mla] rotation_deg = 0.7,
 offset_um = [13, -7]). Prints, per case, the median wall seconds per image of each, their
 ratio, the median of the per-repeat ratios (the robust figure on a shared machine: both sides
-of a ratio ran within seconds of each other), the ratio of the CPU times, images per second,
+of a ratio ran within seconds of each other), the ratio of the fastest runs (the least
+disturbed), the ratio of the CPU times, images per second,
 area evaluations per second and the projected wall time of 20,000 images
 (``lfsim render --count 20000 --renderer analytic`` or ``lftrain fit`` on fields rendered on
 the fly), with the CPU model and the load average before and after. The load average says how
@@ -16,8 +17,8 @@ far the wall times are the machine's speed: on a shared machine they are not, ra
 
 Run: ``.venv/bin/python -m benchmarks.analytic [--repeats N] [--threads T] [--config NAME]
 [--json FILE]``; ``--threads 1`` is how ``lftrain.synthetic`` renders. ``--profile`` prints
-instead where today's tracer spends its CPU time on one C = 0.5 image, by stage. Without git or without
-the baseline commit it times today's tracer alone and says so.
+instead where today's tracer spends its CPU time on one C = 0.5 image, by stage. Without git
+or without the baseline commit it times today's tracer alone and says so.
 """
 
 from __future__ import annotations
@@ -151,6 +152,7 @@ def run(repeats: int = 5, threads: int | None = None, config: str = "paper") -> 
                 cpu_ratio=statistics.median(cpu[(c, "old")]) / statistics.median(cpu[(c, "new")]),
                 ratio_of_medians=old / new,
                 median_ratio=statistics.median(o / n for o, n in pairs),
+                min_ratio=min(times[(c, "old")]) / min(times[(c, "new")]),
                 old_projected_h=PROJECTED_IMAGES * old / 3600.0,
                 max_rel_difference=agreement[c],
             )
@@ -258,7 +260,8 @@ def main(argv=None) -> int:
     head = f"{'case':>19} {'particles':>9} {'Meval/s':>8} {'new s':>7} {'img/s':>6} {'20k imgs':>8}"
     if has_old:
         head += (
-            f" {'old s':>7} {'20k imgs':>8} {'ratio':>6} {'med. ratio':>10} {'CPU ratio':>9}"
+            f" {'old s':>7} {'20k imgs':>8} {'ratio':>6} {'med. ratio':>10} {'min ratio':>9}"
+            f" {'CPU ratio':>9}"
             f" {'max diff':>9}"
         )
     print(head)
@@ -271,15 +274,17 @@ def main(argv=None) -> int:
         if has_old:
             line += (
                 f" {r['old_median_s']:>7.3f} {r['old_projected_h']:>7.2f}h "
-                f"{r['ratio_of_medians']:>6.2f} {r['median_ratio']:>10.2f} {r['cpu_ratio']:>9.2f} "
+                f"{r['ratio_of_medians']:>6.2f} {r['median_ratio']:>10.2f} {r['min_ratio']:>9.2f} "
+                f"{r['cpu_ratio']:>9.2f} "
                 f"{r['max_rel_difference']:>9.1e}"
             )
         print(line)
     if has_old:
         print(
             "ratio: old median / new median wall time (> 1: today's is faster); med. ratio: "
-            "median over the repeats of old / new; CPU ratio: the same for the process's CPU "
-            "time (less sensitive to other programs on the machine); max diff: largest "
+            "median over the repeats of old / new; min ratio: fastest old / fastest new (the "
+            "least disturbed runs); CPU ratio: old / new median CPU time of the process "
+            "(less sensitive to other programs on the machine); max diff: largest "
             "|new - old| pixel / largest pixel"
         )
     print(
