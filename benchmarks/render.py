@@ -147,7 +147,7 @@ def pixels_per_packet(scene, table: np.ndarray, rays: int) -> dict[str, float]:
     table = table[:64]
     set_particles(scene, table)
     sensor, emitter = sensor_of(scene), scene.emitters()[0]
-    spec = render._RaySpec(
+    spec = render.RaySpec(
         rays, "lowdiscrepancy", 0, 8, rays // 64, sensor.camera.pixels[0], None, 0.0
     )
     k0, k1 = mi.sample_tea_32(dr.arange(mi.UInt32, len(table)), mi.UInt32(5))
@@ -160,11 +160,11 @@ def pixels_per_packet(scene, table: np.ndarray, rays: int) -> dict[str, float]:
         pid = lane // rays
         s = dr.gather(mi.UInt32, mi.UInt32(order.astype(np.uint32)), lane % rays)
         args = [dr.gather(mi.UInt32, k0, pid), render.fmix32(dr.gather(mi.UInt32, k1, pid))]
-        args.append(render.fmix32(dr.gather(mi.UInt32, k1, pid) + mi.UInt32(render._GOLDEN)))
+        args.append(render.fmix32(dr.gather(mi.UInt32, k1, pid) + mi.UInt32(render.WEYL_GOLDEN)))
         args += [
             dr.gather(mi.Float, getattr(emitter, a), pid) for a in ("x", "y", "z", "half_size")
         ]
-        flat, ok = render._ray_target(sensor, spec, s, *args, sobol=render.sobol_2)
+        flat, ok = render.ray_target(sensor, spec, s, *args, sobol=render.sobol_2)
         flat = np.where(np.asarray(ok), np.asarray(flat).astype(np.int64), -1).reshape(-1, 16)
         srt = np.sort(flat, axis=1)
         distinct = 1 + (np.diff(srt, axis=1) != 0).sum(axis=1) - (srt[:, 0] < 0)

@@ -55,7 +55,7 @@ DEFAULT_SAMPLING = "lowdiscrepancy"
 #: block the fast kernel's ray order permutes (see ld_ray_order)
 INTERLEAVE_BLOCK = 1 << 14
 # 2^32 / golden ratio: the Weyl increment of the per-ray counter
-_GOLDEN = 0x9E3779B9
+WEYL_GOLDEN = 0x9E3779B9
 
 
 def fmix32(x):
@@ -143,7 +143,7 @@ def ld_ray_order(m: int) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class _RaySpec:
+class RaySpec:
     """What a ray's computation depends on besides its particle and index (module constants of
     one render)."""
 
@@ -157,7 +157,7 @@ class _RaySpec:
     rotation: float  # MLA rotation (rad)
 
 
-def _ray_target(sensor, spec: _RaySpec, s, key, sc0, sc1, x, y, z, hs, sobol):
+def ray_target(sensor, spec: RaySpec, s, key, sc0, sc1, x, y, z, hs, sobol):
     """Ray ``s`` of the particles (key, scrambles, position, half size): its flat pixel index in
     the (cropped) accumulator and whether it lands there. One definition for both kernels, so
     they trace the same rays (the same float32 operations in the same order)."""
@@ -166,7 +166,7 @@ def _ray_target(sensor, spec: _RaySpec, s, key, sc0, sc1, x, y, z, hs, sobol):
 
     # four 32-bit random words per ray: a Weyl sequence over the ray index, offset by the
     # particle's key, through the murmur3 finaliser (counter-based, batch independent)
-    base = key + s * mi.UInt32((4 * _GOLDEN) & 0xFFFFFFFF)
+    base = key + s * mi.UInt32((4 * WEYL_GOLDEN) & 0xFFFFFFFF)
     inv = 2.0**-24
     if spec.sampling == "lowdiscrepancy":
         # one scrambled (0, 2)-sequence per particle for the aperture, and its aligned
@@ -178,7 +178,7 @@ def _ray_target(sensor, spec: _RaySpec, s, key, sc0, sc1, x, y, z, hs, sobol):
         u1 = sobol(s, sc1)
     else:
         u0 = mi.Float(fmix32(base) >> 8) * inv
-        u1 = mi.Float(fmix32(base + mi.UInt32(_GOLDEN)) >> 8) * inv
+        u1 = mi.Float(fmix32(base + mi.UInt32(WEYL_GOLDEN)) >> 8) * inv
     m = spec.m
     if m > 0:
         strat = s < m * m
@@ -187,8 +187,8 @@ def _ray_target(sensor, spec: _RaySpec, s, key, sc0, sc1, x, y, z, hs, sobol):
         u0 = dr.select(strat, (cx + u0) * (1.0 / m), u0)
         u1 = dr.select(strat, (cy + u1) * (1.0 / m), u1)
     a, b = sensor.aperture_point(mi.Point2f(u0, u1))
-    v0 = mi.Float(fmix32(base + mi.UInt32(2 * _GOLDEN & 0xFFFFFFFF)) >> 8) * inv
-    v1 = mi.Float(fmix32(base + mi.UInt32(3 * _GOLDEN & 0xFFFFFFFF)) >> 8) * inv
+    v0 = mi.Float(fmix32(base + mi.UInt32(2 * WEYL_GOLDEN & 0xFFFFFFFF)) >> 8) * inv
+    v1 = mi.Float(fmix32(base + mi.UInt32(3 * WEYL_GOLDEN & 0xFFFFFFFF)) >> 8) * inv
     g = spec.ld_grid
     if spec.sampling == "lowdiscrepancy" and g > 1:
         v0 = (mi.Float(q % g) + v0) * (1.0 / g)
@@ -277,7 +277,7 @@ def render_mitsuba(
         )
     # particle strata of the low-discrepancy sampler: 8 x 8 once each keeps >= 64 rays
     ld_grid = 8 if n >= 4096 else (4 if n >= 256 else 1)
-    spec = _RaySpec(
+    spec = RaySpec(
         n=n,
         sampling=sampling,
         m=int(np.floor(np.sqrt(n))) if sampling == "stratified" else 0,
@@ -327,7 +327,7 @@ def particle_z_order(table: np.ndarray, bits: int = 10) -> np.ndarray:
 
 
 def _fast_kernel(
-    sensor, spec: _RaySpec, image, parts, P: int, batch_rays: int, particle_order: np.ndarray
+    sensor, spec: RaySpec, image, parts, P: int, batch_rays: int, particle_order: np.ndarray
 ) -> None:
     """Scatter every ray into ``image``: each particle gets ``lanes`` SIMD lanes that loop
     (``dr.while_loop``, one compiled loop) over its rays in the order of :func:`ld_ray_order`,
@@ -350,7 +350,7 @@ def _fast_kernel(
     lanes = min(LANES_PER_PARTICLE, 16 * -(-n_pad // 16))  # a multiple of 16 (one packet)
     iters = -(-n_pad // lanes)
     sc0_all = fmix32(k1_all)  # the per-particle scrambles, once (integers: exact)
-    sc1_all = fmix32(k1_all + mi.UInt32(_GOLDEN))
+    sc1_all = fmix32(k1_all + mi.UInt32(WEYL_GOLDEN))
     p_order = mi.UInt32(particle_order)
     dr.eval(k0_all, sc0_all, sc1_all, w_all, p_order)
     per_batch = max(1, batch_rays // (iters * lanes))
@@ -381,7 +381,7 @@ def _fast_kernel(
             else:
                 b = pos // block
                 s = b * block + dr.gather(mi.UInt32, order, pos - b * block, live)
-            flat, ok = _ray_target(sensor, spec, s, *args, sobol=sobol_2)
+            flat, ok = ray_target(sensor, spec, s, *args, sobol=sobol_2)
             # Direct: one atomic per lane; in this order they fall on a few cache lines per
             # packet (Local, which adds up equal targets first, measured no faster)
             dr.scatter_reduce(
@@ -393,7 +393,7 @@ def _fast_kernel(
         dr.eval(image)
 
 
-def _reference_kernel(sensor, spec: _RaySpec, image, parts, P: int, batch_rays: int) -> None:
+def _reference_kernel(sensor, spec: RaySpec, image, parts, P: int, batch_rays: int) -> None:
     """The plain kernel (lfsim before issue 15): one lane per ray, ray s of a particle in order,
     its data gathered per ray, Mitsuba's ``sobol_2``. Kept to test the fast one against."""
     import drjit as dr
@@ -418,13 +418,13 @@ def _reference_kernel(sensor, spec: _RaySpec, image, parts, P: int, batch_rays: 
         live = s < n  # the last block of a particle may be partly empty
         pid = local + dr.opaque(mi.UInt32, p0)
         k1 = dr.gather(mi.UInt32, k1_all, pid)
-        flat, ok = _ray_target(
+        flat, ok = ray_target(
             sensor,
             spec,
             s,
             dr.gather(mi.UInt32, k0_all, pid),
             fmix32(k1),
-            fmix32(k1 + mi.UInt32(_GOLDEN)),
+            fmix32(k1 + mi.UInt32(WEYL_GOLDEN)),
             dr.gather(mi.Float, emitter.x, pid),
             dr.gather(mi.Float, emitter.y, pid),
             dr.gather(mi.Float, emitter.z, pid),

@@ -244,7 +244,7 @@ def _run_flows(args: argparse.Namespace) -> int:
     """``lftrain evaluate --flows PAIRS ...`` (:func:`lftrain.piv.evaluate.evaluate_flows`)."""
     from lfsim.settings import ConfigError
     from lftrain.cli.common import parse_device
-    from lftrain.cli.piv import _window
+    from lftrain.cli.piv import parse_window
     from lftrain.piv.core import PIVSettings
     from lftrain.piv.evaluate import FlowEvalSettings, evaluate_flows
 
@@ -266,8 +266,8 @@ def _run_flows(args: argparse.Namespace) -> int:
     noise = _floats(args.noise or "", "--noise")
     try:
         piv = PIVSettings(
-            window=_window(args.window, "--window"),
-            first_window=_window(args.first_window, "--first-window"),
+            window=parse_window(args.window, "--window"),
+            first_window=parse_window(args.first_window, "--first-window"),
             overlap=args.overlap,
             passes=args.passes,
         )

@@ -105,7 +105,9 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
-def _window(text: str | None, flag: str):
+def parse_window(text: str | None, flag: str):
+    """A ``--window``-style option, ``"x,y,z"`` voxels or ``"n"`` for a cube, as a tuple
+    (x, y, z); None when not given; anything else exits 2 naming ``flag``."""
     if text is None:
         return None
     parts = [t.strip() for t in text.split(",")]
@@ -163,8 +165,8 @@ def run(args: argparse.Namespace) -> int:
         raise BadInput(f"--dt {args.dt}: must be > 0 and finite (seconds between the frames)")
     try:
         settings = PIVSettings(
-            window=_window(args.window, "--window"),
-            first_window=_window(args.first_window, "--first-window"),
+            window=parse_window(args.window, "--window"),
+            first_window=parse_window(args.first_window, "--first-window"),
             overlap=args.overlap,
             passes=args.passes,
             interpolation=args.interpolation,
