@@ -1,11 +1,24 @@
 """``python -m benchmarks``: every benchmark, one after the other (each also runs alone:
 ``python -m benchmarks.analytic``, ``.render``, ``.particle_model``, ``.left_out``, ``.decode``,
-``.calibrate``, ``.misaligned``, ``.train``, ``.data``, ``.mart``)."""
+``.calibrate``, ``.misaligned``, ``.images``, ``.train``, ``.data``, ``.mart``, ``.piv``)."""
 
 import importlib
 import sys
 
-NAMES = ("analytic", "render", "particle_model", "left_out", "decode", "calibrate", "misaligned", "train", "data", "mart", "piv")
+NAMES = (
+    "analytic",
+    "render",
+    "particle_model",
+    "left_out",
+    "decode",
+    "calibrate",
+    "misaligned",
+    "images",
+    "train",
+    "data",
+    "mart",
+    "piv",
+)
 
 for name in NAMES:
     try:
