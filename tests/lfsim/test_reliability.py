@@ -784,12 +784,12 @@ def test_a_shard_whose_config_is_not_toml_is_corrupt_not_a_traceback(tmp_path, c
 
 
 def test_an_interrupted_analytic_image_does_not_wait_for_its_other_chunks(tiny_cam, monkeypatch):
-    """render_image runs chunks in threads; on Ctrl-C it does not finish the whole image first
-    (Executor.map cancels the chunks not started when the exception passes through it)."""
+    """render_image runs blocks of particles in threads, at most 2 per thread in flight; on
+    Ctrl-C it does not finish the whole image first: the blocks not yet submitted never run."""
     from lfsim import analytic
 
     calls = []
-    real = analytic.contributions
+    real = analytic._AlignedField
 
     def slow(cam, particles):
         calls.append(1)
@@ -798,15 +798,15 @@ def test_an_interrupted_analytic_image_does_not_wait_for_its_other_chunks(tiny_c
         time.sleep(0.05)
         return real(cam, particles)
 
-    monkeypatch.setattr(analytic, "contributions", slow)
+    monkeypatch.setattr(analytic, "_AlignedField", slow)
     table = np.zeros((60, 5))
     table[:, 4] = 1.0
     t0 = time.time()
     with pytest.raises(KeyboardInterrupt):
-        analytic.render_image(tiny_cam, table, chunk=1, threads=2)
+        analytic.render_image(tiny_cam, table, chunk=1, threads=2)  # 15 blocks of 4 particles
     assert time.time() - t0 < 1.0
     time.sleep(0.2)
-    assert len(calls) < 10  # not the 60 chunks
+    assert len(calls) <= 4  # the blocks in flight, not the 15
 
 
 def test_inspect_reports_a_folder_that_mixes_runs(tmp_path, capsys):
