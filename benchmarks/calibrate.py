@@ -316,6 +316,7 @@ def run_cases(camera: str, repeats: int, v1, cases=CASES) -> list[dict]:
             "time_s": statistics.median(times),
             "rotation_deg": cal.grid.rotation_deg,
             "field_kept": cal.residual_field is not None,
+            "template": cal.coarse.get("template"),
             "lenses_used": cal.lenses_used,
             "excluded": cal.excluded(),
             "fully_lit": int(lit.sum()),
