@@ -841,6 +841,8 @@ def _lattice_fit(D, Z, params0, basis=None, *, aligned=False):
             J[:, 2] = 0.0
         step, *_ = np.linalg.lstsq(J, z - m, rcond=None)
         p = p + step
+        if aligned:
+            p[2] = 0.0  # exactly (lstsq leaves ~1e-27 in the zeroed column)
         if np.max(np.abs(step[:5])) < 1e-12 * max(1.0, np.max(np.abs(p[:2]))):
             break
     m, _ = _lattice_design(D, p, basis)
