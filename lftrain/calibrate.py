@@ -1220,10 +1220,13 @@ def _neighbours(centres: np.ndarray, A: np.ndarray) -> np.ndarray:
 
 def _dark(bright: np.ndarray, measured: np.ndarray) -> np.ndarray:
     """Lenses darker than :data:`DARK_LEVEL` of the median of their 7 x 7 measured neighbours."""
+    import warnings
+
     from scipy.ndimage import generic_filter
 
     b = np.where(measured, bright, np.nan)
-    with np.errstate(all="ignore"):
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN windows beyond the sensor
         ref = generic_filter(b, np.nanmedian, size=7, mode="constant", cval=np.nan)
         return measured & ~(bright >= DARK_LEVEL * ref)
 
