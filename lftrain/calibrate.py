@@ -98,7 +98,7 @@ MIN_PEAK_RATIO = 20.0
 #: 6 robust sigma) is dropped as hot or dead
 PIXEL_REJECT = 0.1
 #: the template fits' median rms residual, as a fraction of the lenses' brightness, above which
-#: the image is not a white image of this camera (2 % noise and 8 bits give ~0.03)
+#: the image is not a white image of this camera (2 % noise + shot noise at 8 bits: 0.021)
 MAX_MISFIT = 0.2
 #: the blurred template is tried when the sharp one misses the central lenses by more than
 #: this fraction of their brightness (rms per pixel; an exact image ~1e-3, 1 % noise 0.01), and
