@@ -101,7 +101,7 @@ PIXEL_REJECT = 0.1
 #: the image is not a white image of this camera (2 % noise + shot noise at 8 bits: 0.021)
 MAX_MISFIT = 0.2
 #: the blurred template is tried when the sharp one misses the central lenses by more than
-#: this fraction of their brightness (rms per pixel; an exact image ~1e-3, 1 % noise 0.01), and
+#: this fraction of their brightness (rms per pixel; the small camera's exact image 1.5e-4), and
 #: kept when its mean squared residual is under BLUR_GAIN times the sharp one's (on a sharp image
 #: the sharp template is exact, so the blurred one never beats it)
 BLUR_TRIAL = 0.005
