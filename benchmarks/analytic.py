@@ -29,14 +29,13 @@ import datetime
 import json
 import os
 import statistics
-import subprocess
-import sys
 import time
 import types
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks.baseline import module_at
 from lfsim import analytic
 from lfsim.config import load_config
 from lfsim.io import write_bytes
@@ -54,29 +53,10 @@ PROJECTED_IMAGES = 20_000
 
 
 def load_baseline(commit: str = BASELINE_COMMIT) -> types.ModuleType | str:
-    """``lfsim/analytic.py`` as of ``commit``, as a module of its own (it imports today's
-    ``lfsim.optics``, ``lfsim.geometry`` ...: the helpers it uses are unchanged), or a sentence
-    saying why not (no git, not a checkout, commit unknown)."""
-    try:
-        src = subprocess.run(
-            ["git", "-C", str(ROOT), "show", f"{commit}:lfsim/analytic.py"],
-            capture_output=True,
-            text=True,
-            check=True,
-            timeout=60,
-        ).stdout
-    except FileNotFoundError:
-        return "git is not installed"
-    except subprocess.CalledProcessError as exc:
-        return f"git show {commit}:lfsim/analytic.py failed: {exc.stderr.strip() or exc}"
-    except (OSError, subprocess.SubprocessError) as exc:
-        return f"git show {commit}:lfsim/analytic.py failed: {exc}"
-    name = f"lfsim_analytic_{commit}"
-    mod = types.ModuleType(name)
-    mod.__file__ = f"lfsim/analytic.py@{commit}"
-    sys.modules[name] = mod  # dataclasses look their module up there
-    exec(compile(src, mod.__file__, "exec"), mod.__dict__)
-    return mod
+    """``lfsim/analytic.py`` as of ``commit`` (:func:`benchmarks.baseline.module_at`: it
+    imports today's ``lfsim.optics``, ``lfsim.geometry`` ..., whose helpers it uses are
+    unchanged), or a sentence saying why not."""
+    return module_at(commit, "lfsim/analytic.py")
 
 
 def _timed(module, cam, table, threads):

@@ -21,18 +21,16 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.util
 import json
 import os
 import statistics
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks.baseline import module_at
 from lfsim.config import Config, load_config
 from lfsim.grids import lens_centres_px
 from lfsim.optics import Camera
@@ -263,24 +261,10 @@ def case_image(cfg: Config, case, seed: int = 1):
 
 
 def old_method():
-    """The version-1 ``calibrate_white`` (git 3573a47), or None when git cannot give it."""
-    try:
-        text = subprocess.run(
-            ["git", "show", "3573a47:lftrain/calibrate.py"],
-            cwd=ROOT,
-            capture_output=True,
-            check=True,
-            text=True,
-        ).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    path = Path(tempfile.mkdtemp()) / "calibrate_v1.py"
-    path.write_text(text)
-    spec = importlib.util.spec_from_file_location("calibrate_v1", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["calibrate_v1"] = mod  # dataclasses look their module up there
-    spec.loader.exec_module(mod)
-    return mod.calibrate_white
+    """The version-1 ``calibrate_white`` (git 3573a47, :func:`benchmarks.baseline.module_at`),
+    or None when git cannot give it."""
+    mod = module_at("3573a47", "lftrain/calibrate.py")
+    return None if isinstance(mod, str) else mod.calibrate_white
 
 
 def errors(model: np.ndarray, truth: np.ndarray, lit: np.ndarray) -> tuple[float, float]:

@@ -343,23 +343,13 @@ def torch_threads(repeats: int) -> dict:
 
 
 def _core_at(rev: str):
-    """``lftrain/piv/core.py`` as it was at git revision ``rev``, imported as its own module
-    (the baseline of ``--against``)."""
-    import importlib.util
-    import subprocess
-    import sys
-    import tempfile
-    from pathlib import Path
+    """``lftrain/piv/core.py`` as it was at git revision ``rev`` (the baseline of ``--against``,
+    :func:`benchmarks.baseline.module_at`); exits 2 saying why when git cannot give it."""
+    from benchmarks.baseline import module_at
 
-    root = Path(__file__).resolve().parents[1]
-    text = subprocess.run(["git", "show", f"{rev}:lftrain/piv/core.py"], cwd=root, check=True,
-                          capture_output=True, text=True).stdout  # fmt: skip
-    path = Path(tempfile.mkdtemp()) / "core_baseline.py"
-    path.write_text(text)
-    spec = importlib.util.spec_from_file_location("core_baseline", path)
-    mod = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
-    sys.modules["core_baseline"] = mod
-    spec.loader.exec_module(mod)  # type: ignore[union-attr]
+    mod = module_at(rev, "lftrain/piv/core.py")
+    if isinstance(mod, str):
+        raise SystemExit(f"benchmarks.piv --against {rev}: {mod}")
     return mod
 
 

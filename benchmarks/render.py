@@ -39,8 +39,6 @@ import json
 import os
 import resource
 import statistics
-import subprocess
-import sys
 import tempfile
 import time
 import types
@@ -48,6 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.baseline import module_at
 from lfsim.sysinfo import machine_name
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -59,21 +58,9 @@ PROJECTED_IMAGES = 20_000
 
 
 def load_baseline(commit: str = BASELINE_COMMIT) -> types.ModuleType | str:
-    """``lfsim/render.py`` as of ``commit`` as a module of its own, or a sentence saying why not."""
-    try:
-        src = subprocess.run(
-            ["git", "-C", str(ROOT), "show", f"{commit}:lfsim/render.py"],
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout
-    except (OSError, subprocess.CalledProcessError) as e:
-        return f"no baseline (git show {commit}:lfsim/render.py failed: {e})"
-    mod = types.ModuleType("lfsim_render_" + commit)
-    mod.__file__ = f"{commit}:lfsim/render.py"
-    sys.modules[mod.__name__] = mod  # dataclasses look their module up
-    exec(compile(src, mod.__file__, "exec"), mod.__dict__)
-    return mod
+    """``lfsim/render.py`` as of ``commit`` (:func:`benchmarks.baseline.module_at`), or a
+    sentence saying why not."""
+    return module_at(commit, "lfsim/render.py")
 
 
 def bare_kernel(n_rays: int, batch: int, target_px: int = 3001 * 3001, dtype: str = "uint64"):
