@@ -978,7 +978,7 @@ def _render(
                 results = pool.imap_unordered(
                     _render_shard_in_worker, ((s, str(out)) for s in todo)
                 )
-                workers_at_start = _worker_pids(pool)
+                workers_at_start = list(getattr(pool, "_pool", []))
                 while True:
                     try:
                         s, n = results.next(timeout=0.5)
@@ -987,7 +987,8 @@ def _render(
                     except _mp_context().TimeoutError:
                         # a worker killed from outside (the kernel's OOM killer, kill -9) is
                         # replaced by the pool, and its shard's result never comes: notice
-                        if _worker_pids(pool) != workers_at_start:
+                        if _a_worker_died(pool, workers_at_start):
+                            _unjam(pool)
                             raise EnvironmentFailure(
                                 out,
                                 "a render worker process died (killed by the system, for "
@@ -1010,10 +1011,33 @@ def _render(
     return RunReport(sorted(rendered), sorted(kept), sorted(redo), todo_samples)
 
 
-def _worker_pids(pool) -> set[int]:
-    """The pids of a multiprocessing pool's workers (``Pool._pool``, the standard library's own
-    list: a worker that dies is replaced there by a new process)."""
-    return {p.pid for p in getattr(pool, "_pool", [])}
+def _unjam(pool) -> None:
+    """After a worker was killed from outside: kill the others too, and free the task queue's
+    lock if the dead worker held it. A pool worker holds that lock (``Pool._inqueue._rlock``)
+    while it waits for its next task; killed then, it never releases it, and ``Pool.terminate``
+    (which takes the lock to drain the queue) waits forever: the render hung in about one run
+    in three once shards took a few seconds. Replacement workers start by importing lfsim and
+    Mitsuba (seconds), so none of them can hold the lock yet."""
+    procs = list(getattr(pool, "_pool", []))
+    for p in procs:
+        p.kill()
+    for p in procs:
+        p.join(timeout=5)
+    lock = getattr(getattr(pool, "_inqueue", None), "_rlock", None)
+    if lock is not None:
+        lock.acquire(block=False)  # free: now ours; held by a dead worker: not
+        lock.release()
+
+
+def _a_worker_died(pool, workers_at_start: list) -> bool:
+    """Whether one of the pool's first workers (``Pool._pool``, the standard library's own list)
+    has exited, or been replaced there by a new process: a worker exits only when killed
+    (no ``maxtasksperchild``), and the pool does not always replace it before the render
+    waits for its shard (checking the replacement alone hung about one run in three)."""
+    now = {p.pid for p in getattr(pool, "_pool", [])}
+    return now != {p.pid for p in workers_at_start} or any(
+        p.exitcode is not None for p in workers_at_start
+    )
 
 
 def _mp_context():
