@@ -283,26 +283,11 @@ class SubimageGrid:
         all on the sensor (-0.5 ... pixels - 0.5 px per axis), or None when they are. A grid
         used to decode must pass (its views would read zeros); a nominal grid that only starts
         a calibration need not."""
-        if self.is_axis_aligned:
-            for axis in (0, 1):
-                c = self.centres_px(axis)
-                if crop is not None:
-                    start, count = crop[axis]
-                    c = c[start : start + count]
-                lo, hi = float(c[0]), float(c[-1])
-                n = self.pixels[axis]
-                if lo < -0.5 or hi > n - 0.5:
-                    return (
-                        f"the sub-image centres along {'xy'[axis]} run from {lo:.2f} to {hi:.2f} px, "
-                        f"off the sensor's {n} pixels (-0.5 ... {n - 0.5}): centre_px "
-                        f"{self.centre_px[axis]:g}, pitch_px {self.pitch_px[axis]:g} and "
-                        f"{self.lenses[axis]} lenses do not describe this sensor"
-                    )
-            return None
-        c = self.lens_centres_px()
+        c = self.lens_centres_px()  # an aligned grid's: the per-axis centres, bit for bit
         if crop is not None:
             (x0, nx), (y0, ny) = crop
             c = c[y0 : y0 + ny, x0 : x0 + nx]
+        rotation = "" if self.is_axis_aligned else f", rotation_deg {self.rotation_deg:g}"
         for axis in (0, 1):
             lo, hi = float(c[..., axis].min()), float(c[..., axis].max())
             n = self.pixels[axis]
@@ -310,9 +295,8 @@ class SubimageGrid:
                 return (
                     f"the sub-image centres along {'xy'[axis]} run from {lo:.2f} to {hi:.2f} px, "
                     f"off the sensor's {n} pixels (-0.5 ... {n - 0.5}): centre_px "
-                    f"{self.centre_px[axis]:g}, pitch_px {self.pitch_px[axis]:g}, rotation_deg "
-                    f"{self.rotation_deg:g} and {self.lenses[axis]} lenses do not describe this "
-                    "sensor"
+                    f"{self.centre_px[axis]:g}, pitch_px {self.pitch_px[axis]:g}{rotation} and "
+                    f"{self.lenses[axis]} lenses do not describe this sensor"
                 )
         return None
 
