@@ -17,7 +17,7 @@ the fly), with the CPU model and the load average before and after. The load ave
 far the wall times are the machine's speed: on a shared machine they are not, ratios are.
 
 Run: ``.venv/bin/python -m benchmarks.analytic [--repeats N] [--threads T] [--config NAME]
-[--json FILE]``; ``--threads 1`` is how ``lftrain.synthetic`` renders. ``--profile`` prints
+[--json FILE]``; ``--threads 1`` is how ``lftrain.data.synthetic`` renders. ``--profile`` prints
 instead where today's tracer spends its CPU time on one C = 0.5 image, by stage. Without git
 or without the baseline commit it times today's tracer alone and says so.
 """
@@ -37,12 +37,12 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.baseline import module_at
-from lfsim import analytic
-from lfsim.config import load_config
-from lfsim.io import write_bytes
-from lfsim.optics import Camera
-from lfsim.particles import generate_particles
-from lfsim.sysinfo import default_threads, machine_name
+from lfsim.camera.load import load_config
+from lfsim.camera.optics import Camera
+from lfsim.common.io import write_bytes
+from lfsim.common.sysinfo import default_threads, machine_name
+from lfsim.fields.particles import generate_particles
+from lfsim.renderers import analytic
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -55,15 +55,15 @@ PROJECTED_IMAGES = 20_000
 
 def load_baseline(commit: str = BASELINE_COMMIT) -> types.ModuleType | str:
     """``lfsim/analytic.py`` as of ``commit`` (:func:`benchmarks.baseline.module_at`: it
-    imports today's ``lfsim.optics``, ``lfsim.geometry`` ..., whose helpers it uses are
+    imports today's ``lfsim.camera.optics``, ``lfsim.camera.geometry`` ..., whose helpers it uses are
     unchanged), or a sentence saying why not."""
     return module_at(commit, "lfsim/analytic.py")
 
 
 def _cpu() -> float:
     """CPU seconds of this process (all its threads) and of its kept worker processes
-    (:func:`lfsim.forkpool.cpu_seconds`, which the process clock does not count)."""
-    from lfsim import forkpool
+    (:func:`lfsim.renderers.forkpool.cpu_seconds`, which the process clock does not count)."""
+    from lfsim.renderers import forkpool
 
     return time.process_time() + forkpool.cpu_seconds()
 

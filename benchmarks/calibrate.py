@@ -1,12 +1,12 @@
 """Calibration from white images of misaligned cameras with a real camera's faults (issue 13).
 
-For each case a white image is rendered exactly (:func:`lfsim.white.white_image` of a camera
+For each case a white image is rendered exactly (:func:`lfsim.tools.white.white_image` of a camera
 whose MLA is rotated and shifted), spoiled by :func:`faulty_white` (vignetting, noise,
 quantisation, hot and dead pixels, dark lenses), and calibrated twice from the *nominal*
-(aligned) camera's grid, as a user with the drawings would: by :func:`lftrain.calibrate.calibrate_white`
+(aligned) camera's grid, as a user with the drawings would: by :func:`lftrain.data.calibrate.calibrate_white`
 and by the version-1 method (``git show 3573a47:lftrain/calibrate.py``, loaded as a temporary
 module; it is skipped when git or that commit is missing). Printed per case: the largest and rms
-distance of the model's sub-image centres from the truth (:func:`lfsim.grids.lens_centres_px`)
+distance of the model's sub-image centres from the truth (:func:`lfsim.camera.grids.lens_centres_px`)
 over the fully lit lenses (disc wholly on the sensor, not dark), the median time per
 calibration, the residual-field decision, and the same error with the residual field forced off
 and on. The targets (issue 13): every fully lit lens within 0.05 px in every case, the aligned
@@ -31,11 +31,12 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.baseline import module_at
-from lfsim.config import Config, load_config
-from lfsim.grids import lens_centres_px
-from lfsim.optics import Camera
-from lfsim.sysinfo import machine_name
-from lfsim.white import white_image
+from lfsim.camera.config import Config
+from lfsim.camera.grids import lens_centres_px
+from lfsim.camera.load import load_config
+from lfsim.camera.optics import Camera
+from lfsim.common.sysinfo import machine_name
+from lfsim.tools.white import white_image
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -273,8 +274,8 @@ def errors(model: np.ndarray, truth: np.ndarray, lit: np.ndarray) -> tuple[float
 
 
 def run_cases(camera: str, repeats: int, v1, cases=CASES) -> list[dict]:
-    from lftrain.calibrate import CalibrationError, calibrate_white
-    from lftrain.decode import SubimageGrid
+    from lftrain.data.calibrate import CalibrationError, calibrate_white
+    from lftrain.data.decode import SubimageGrid
 
     cfg = load_config(ROOT / "configs" / f"{camera}.toml")
     nominal = SubimageGrid.from_camera(Camera.from_config(cfg))

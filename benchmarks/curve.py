@@ -8,11 +8,11 @@ validation uses (``--seed``, the VALIDATION stream), noise-free, equal numbers p
 concentration: Q against the Gaussian sigma = 0.75 voxel truth (the headline truth of
 ``lftrain evaluate``), the paper's recall and ghost rate (Eq. 10-11), recall within 1 and 2
 voxels of the one-to-one matching, and the axial and lateral RMS of the pairs within 2 voxels
-(``gauss3`` localiser; :mod:`lftrain.positions`), as ``lftrain evaluate`` reports them. The
+(``gauss3`` localiser; :mod:`lftrain.evaluate.positions`), as ``lftrain evaluate`` reports them. The
 first row, ``truth``, scores the truth volume itself through the same detector, localiser and
 matching: the ceiling of these metrics for a perfect reconstruction (particles closer than
 the truth's Gaussians resolve merge into one detection). The network sees the views exactly as in
-training (:class:`lftrain.synthetic.FieldStream`, the run's decoder settings).
+training (:class:`lftrain.data.synthetic.FieldStream`, the run's decoder settings).
 
 Run: ``.venv/bin/python -m benchmarks.curve --snapshots runs/small-300k-snap [--fields 100]``
 (several ``--snapshots`` folders or checkpoint files may be given, with ``--labels``); writes
@@ -33,12 +33,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lfsim.sysinfo import machine_name
-from lftrain.checkpoint import RECORD_KEY, load_checkpoint, model_from_checkpoint
-from lftrain.metrics import detect, quality, score
-from lftrain.positions import localize, match_sample, position_errors, true_positions
-from lftrain.synthetic import VALIDATION, FieldStream
-from lftrain.targets import TargetSettings
+from lfsim.common.sysinfo import machine_name
+from lftrain.data.synthetic import VALIDATION, FieldStream
+from lftrain.data.targets import TargetSettings
+from lftrain.evaluate.metrics import detect, quality, score
+from lftrain.evaluate.positions import localize, match_sample, position_errors, true_positions
+from lftrain.lfdnn.checkpoint import RECORD_KEY, load_checkpoint, model_from_checkpoint
 
 #: the headline truth of lftrain evaluate
 HEADLINE = TargetSettings("gaussian", 0.75)
@@ -97,7 +97,7 @@ def metrics(vols: list[np.ndarray], stream: FieldStream, items: list[dict]) -> d
 
 def scores(vols, grid, tables, truths) -> dict[str, float]:
     """The metrics (module docstring) of volumes against particle tables (rows x, y, z mm, ...)
-    and truth volumes, on the voxel grid ``grid`` (:class:`lfsim.grids.VoxelGrid`)."""
+    and truth volumes, on the voxel grid ``grid`` (:class:`lfsim.camera.grids.VoxelGrid`)."""
     rows, matches = [], []
     for vol, parts, tgt in zip(vols, tables, truths, strict=True):
         det = detect(vol)
@@ -204,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def plot(rows: list[dict], path: Path) -> None:
     """Q, recall and RMS errors against samples seen, one line per run."""
-    from lfsim.plots import pyplot
+    from lfsim.common.plots import pyplot
 
     plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))

@@ -1,5 +1,5 @@
 """The on-the-fly data path against the model (issue 11): how many training samples per second
-the exact analytic tracer + decoder + target make (``lftrain.synthetic.FieldStream``) with 0, 1
+the exact analytic tracer + decoder + target make (``lftrain.data.synthetic.FieldStream``) with 0, 1
 and 2 DataLoader workers and with the symmetries that reuse a render, beside the training step
 rate of the same preset on the same machine, in the same run.
 
@@ -16,13 +16,13 @@ import time
 import torch
 from torch.utils.data import DataLoader
 
-from lfsim.config import load_config
-from lfsim.resources import config_path
-from lfsim.sysinfo import machine_name
-from lftrain.loss import hybrid_loss
-from lftrain.model import LFDNN, ModelSpec
-from lftrain.synthetic import FieldStream
-from lftrain.targets import TargetSettings
+from lfsim.camera.load import load_config
+from lfsim.common.resources import config_path
+from lfsim.common.sysinfo import machine_name
+from lftrain.data.synthetic import FieldStream
+from lftrain.data.targets import TargetSettings
+from lftrain.lfdnn.loss import hybrid_loss
+from lftrain.lfdnn.model import LFDNN, ModelSpec
 
 
 def _rate(loader, seconds: float, warm: int = 2) -> float:

@@ -6,12 +6,12 @@ Prints (medians after a warm-up, pinned seeds):
    aperture views, nearest), torch path on the CPU (and on CUDA when present, synchronised),
    and the one-off cost of building a decoder; then (1b) a rotated MLA's 2-D gather beside the
    aligned separable path, interleaved, on the paper and the small camera, with the load average;
-2. the interpolation's error: decoded exact raw images (``lfsim.analytic``, ideal points) against
-   the exact sub-aperture values (``lftrain.reference``), bilinear and nearest, by depth;
+2. the interpolation's error: decoded exact raw images (``lfsim.renderers.analytic``, ideal points) against
+   the exact sub-aperture values (``lftrain.methods.reference``), bilinear and nearest, by depth;
 3. calibration from the paper camera's white image: centre, pitch and diameter errors;
-4. dataset samples/s (``lftrain.dataset.ShardDataset`` through a DataLoader, noise augmentation
+4. dataset samples/s (``lftrain.data.dataset.ShardDataset`` through a DataLoader, noise augmentation
    on) with 0, 1 and 2 workers at small and paper scale, on shards rendered here with
-   ``--renderer analytic``, against the training-step rate of the LF-DNN (``lftrain.model``)
+   ``--renderer analytic``, against the training-step rate of the LF-DNN (``lftrain.lfdnn.model``)
    measured on this CPU.
 
 Run: ``.venv/bin/python -m benchmarks.decode [--quick] [--json FILE]``.
@@ -30,12 +30,12 @@ from pathlib import Path
 
 import numpy as np
 
-from lfsim.analytic import render_image
-from lfsim.config import load_config
-from lfsim.grids import sensor_shape
-from lfsim.optics import Camera
-from lfsim.sysinfo import machine_name
-from lftrain.decode import SubimageGrid, decoder_for, volume_crop
+from lfsim.camera.grids import sensor_shape
+from lfsim.camera.load import load_config
+from lfsim.camera.optics import Camera
+from lfsim.common.sysinfo import machine_name
+from lfsim.renderers.analytic import render_image
+from lftrain.data.decode import SubimageGrid, decoder_for, volume_crop
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -145,7 +145,7 @@ def misaligned_decode_speed(repeats: int) -> list[dict]:
 
 
 def interpolation_error(particles: int) -> list[dict]:
-    from lftrain.reference import exact_views
+    from lftrain.methods.reference import exact_views
 
     cfg = load_config(ROOT / "configs" / "small.toml")
     cam = Camera.from_config(cfg)
@@ -190,8 +190,8 @@ def interpolation_error(particles: int) -> list[dict]:
 
 
 def calibration_error() -> dict:
-    from lfsim.white import white_image
-    from lftrain.calibrate import calibrate_white
+    from lfsim.tools.white import white_image
+    from lftrain.data.calibrate import calibrate_white
 
     cfg = load_config(ROOT / "configs" / "paper.toml")
     cam = Camera.from_config(cfg)
@@ -229,7 +229,7 @@ def calibration_error() -> dict:
 
 
 def _render(cfg_name: str, count: int, out: Path) -> Path:
-    from lfsim.dataset import RunSettings, render_dataset
+    from lfsim.data.dataset import RunSettings, render_dataset
 
     cfg = load_config(ROOT / "configs" / f"{cfg_name}.toml")
     run = RunSettings(
@@ -257,7 +257,7 @@ class _EpochBatches:
 def _loader_rate(ds, workers: int, batch: int, epochs: int) -> dict:
     import torch
 
-    from lftrain.dataset import collate
+    from lftrain.data.dataset import collate
 
     sampler = _EpochBatches(len(ds), batch)
     dl = torch.utils.data.DataLoader(
@@ -287,7 +287,7 @@ def train_step_rate(views: int, slices: int, hw: int, preset: str, batch: int) -
     """Training samples per second of the LF-DNN on this CPU (Adam step, fp32)."""
     import torch
 
-    from lftrain.model import LFDNN, ModelSpec
+    from lftrain.lfdnn.model import LFDNN, ModelSpec
 
     torch.manual_seed(0)
     m = LFDNN(views, slices, ModelSpec.preset(preset))
@@ -303,7 +303,7 @@ def train_step_rate(views: int, slices: int, hw: int, preset: str, batch: int) -
 
 
 def dataset_rates(quick: bool) -> list[dict]:
-    from lftrain.dataset import ShardDataset
+    from lftrain.data.dataset import ShardDataset
 
     rows = []
     with tempfile.TemporaryDirectory(prefix="lftrain-bench-") as tmp:

@@ -4,10 +4,10 @@ scale (3001^2), beside lfsim's HDF5 and the decode itself (docs/images.md).
 One synthetic 16-bit image (a white image's sub-image pattern times sparse particle blobs, plus
 2 counts of read noise, so the compressors see camera-like data) is written as HDF5 float32
 (gzip, as ``lfsim white`` does), 16-bit TIFF (none, LZW, zlib) and 16-bit PNG. Each is read
-through :func:`lftrain.images.load_raw` (decoded and normalised to [0, 1]), interleaved in every
+through :func:`lftrain.data.images.load_raw` (decoded and normalised to [0, 1]), interleaved in every
 repeat so that load changes hit all alike; medians and the ratio to the HDF5 read of the same
 repeat are printed. Also: the SHA-256 a series records per source, the dark + white correction
-(:class:`lftrain.images.Normalisation`), and one numpy decode of the image.
+(:class:`lftrain.data.images.Normalisation`), and one numpy decode of the image.
 """
 
 from __future__ import annotations
@@ -24,12 +24,12 @@ from pathlib import Path
 def _image(rows: int = 3001):
     import numpy as np
 
-    from lfsim.config import load_config
-    from lfsim.resources import config_path
-    from lfsim.white import white_image
+    from lfsim.camera.load import load_config
+    from lfsim.common.resources import config_path
+    from lfsim.tools.white import white_image
 
     cfg = load_config(config_path("paper"))
-    from lfsim.optics import Camera
+    from lfsim.camera.optics import Camera
 
     white, _ = white_image(Camera.from_config(cfg))
     rng = np.random.default_rng(0)
@@ -49,16 +49,16 @@ def tiff_against_hdf5_q(count: int = 2, bits: int = 12) -> list[dict]:
     import numpy as np
     import tifffile
 
-    from lfsim.analytic import render_image
-    from lfsim.config import load_config
-    from lfsim.optics import Camera
-    from lfsim.particles import generate_particles
-    from lfsim.render import normalise
-    from lfsim.resources import config_path
-    from lftrain.checkpoint import load_run_checkpoint
-    from lftrain.images import Normalisation, load_raw
-    from lftrain.metrics import quality
-    from lftrain.reconstruct import LFDNNReconstructor
+    from lfsim.camera.load import load_config
+    from lfsim.camera.optics import Camera
+    from lfsim.common.resources import config_path
+    from lfsim.fields.particles import generate_particles
+    from lfsim.renderers.analytic import render_image
+    from lfsim.renderers.render import normalise
+    from lftrain.data.images import Normalisation, load_raw
+    from lftrain.evaluate.metrics import quality
+    from lftrain.lfdnn.checkpoint import load_run_checkpoint
+    from lftrain.lfdnn.reconstruct import LFDNNReconstructor
 
     root = Path(__file__).resolve().parents[1]
     ck = load_run_checkpoint(root / "models" / "small")
@@ -89,18 +89,18 @@ def white_q(count: int = 4, falloff: float = 0.3) -> dict[str, list[float]]:
     does not depend on the fall-off: it divides it out with the sub-image profile)."""
     import numpy as np
 
-    from lfsim.analytic import render_image
-    from lfsim.config import load_config
-    from lfsim.grids import VoxelGrid
-    from lfsim.optics import Camera
-    from lfsim.particles import generate_particles
-    from lfsim.render import normalise
-    from lfsim.resources import config_path
-    from lfsim.white import white_image
-    from lftrain.checkpoint import load_run_checkpoint
-    from lftrain.images import Normalisation
-    from lftrain.metrics import quality
-    from lftrain.reconstruct import LFDNNReconstructor
+    from lfsim.camera.grids import VoxelGrid
+    from lfsim.camera.load import load_config
+    from lfsim.camera.optics import Camera
+    from lfsim.common.resources import config_path
+    from lfsim.fields.particles import generate_particles
+    from lfsim.renderers.analytic import render_image
+    from lfsim.renderers.render import normalise
+    from lfsim.tools.white import white_image
+    from lftrain.data.images import Normalisation
+    from lftrain.evaluate.metrics import quality
+    from lftrain.lfdnn.checkpoint import load_run_checkpoint
+    from lftrain.lfdnn.reconstruct import LFDNNReconstructor
 
     root = Path(__file__).resolve().parents[1]
     ck = load_run_checkpoint(root / "models" / "small")
@@ -139,10 +139,10 @@ def main(argv: list[str] | None = None) -> int:
     import tifffile
     from PIL import Image
 
-    from lfsim.optics import Camera
-    from lfsim.sysinfo import machine_name
-    from lftrain.decode import SubimageGrid, decoder_for, volume_crop
-    from lftrain.images import Normalisation, load_raw
+    from lfsim.camera.optics import Camera
+    from lfsim.common.sysinfo import machine_name
+    from lftrain.data.decode import SubimageGrid, decoder_for, volume_crop
+    from lftrain.data.images import Normalisation, load_raw
 
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=5, help="timed repeats (default 5)")

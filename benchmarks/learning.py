@@ -1,5 +1,5 @@
 """What limits the LF-DNN's quality (issue 11): short trainings on fields rendered on the fly
-(:class:`lftrain.synthetic.FieldStream`), each for a fixed wall time, printing the validation Q
+(:class:`lftrain.data.synthetic.FieldStream`), each for a fixed wall time, printing the validation Q
 against the Gaussian sigma = 0.75 voxel truth (the headline truth of ``lftrain evaluate``) and
 against the trilinear truth, recall within 1 and 2 voxels, ghost rate and the axial and lateral
 RMS (:func:`benchmarks.curve.scores`) as samples are seen, for a list of variants: the target model
@@ -25,14 +25,14 @@ import torch
 from torch.utils.data import DataLoader
 
 from benchmarks.curve import scores, write_csv
-from lfsim.config import load_config
-from lfsim.resources import config_path
-from lfsim.sysinfo import machine_name
-from lftrain.loss import hybrid_loss
-from lftrain.metrics import quality
-from lftrain.model import LFDNN, ModelSpec
-from lftrain.synthetic import VALIDATION, FieldStream
-from lftrain.targets import TargetSettings, voxelize
+from lfsim.camera.load import load_config
+from lfsim.common.resources import config_path
+from lfsim.common.sysinfo import machine_name
+from lftrain.data.synthetic import VALIDATION, FieldStream
+from lftrain.data.targets import TargetSettings, voxelize
+from lftrain.evaluate.metrics import quality
+from lftrain.lfdnn.loss import hybrid_loss
+from lftrain.lfdnn.model import LFDNN, ModelSpec
 
 #: the position metrics of benchmarks.curve logged beside Q
 POSITION_KEYS = (
@@ -129,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "learning.csv", rows)
-    from lfsim.plots import pyplot
+    from lfsim.common.plots import pyplot
 
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))

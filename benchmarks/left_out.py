@@ -23,11 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
-from lfsim.analytic import render_psf
-from lfsim.config import load_config
-from lfsim.diffraction import airy_radius, apply, pixel_kernel
-from lfsim.optics import Camera
-from lfsim.psf import POSITIONS, compare
+from lfsim.camera.load import load_config
+from lfsim.camera.optics import Camera
+from lfsim.renderers.analytic import render_psf
+from lfsim.renderers.diffraction import airy_radius, apply, pixel_kernel
+from lfsim.tools.psf import POSITIONS, compare
 
 ROOT = Path(__file__).resolve().parents[1]
 LAMBDA_MM = 532e-6
@@ -67,7 +67,7 @@ def with_microlens_diffraction(cam: Camera, x, y, z, d) -> tuple[np.ndarray, np.
 
 def with_cos4(cam: Camera, x, y, z, d, n=4_000_000, seed=0) -> tuple[np.ndarray, np.ndarray]:
     """(PSF, PSF with cos^4 weights) from the same numpy rays, on the PSF's window."""
-    from lfsim.optics import trace_rays
+    from lfsim.camera.optics import trace_rays
 
     rng = np.random.default_rng(seed)
     r = np.sqrt(rng.random(n)) * cam.aperture_radius

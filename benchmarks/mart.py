@@ -3,10 +3,10 @@
 Prints, for one config (default ``small``; ``--config paper`` is the paper-scale target: W built
 in <= 10 min and held in <= 16 GB, 5 MART iterations in <= 2 min on the 2-core CPU):
 
-1. the build of W (:func:`lftrain.weights.build_weights`, point basis): seconds, non-zeros,
+1. the build of W (:func:`lftrain.methods.weights.build_weights`, point basis): seconds, non-zeros,
    bytes as MART holds it, the process's peak resident memory;
 2. the operator's setup (view blocks and their transposes uploaded);
-3. on an exact C = 0.5 image (``lfsim.analytic``): pre-recognition, and 5 MART iterations,
+3. on an exact C = 0.5 image (``lfsim.renderers.analytic``): pre-recognition, and 5 MART iterations,
    median of ``--repeats``; the bytes one iteration streams (the matrix twice: W_B E and
    W_B^T log r per block) over its time, the effective memory bandwidth, beside a STREAM-like
    numpy copy measured in the same run.
@@ -14,7 +14,7 @@ in <= 10 min and held in <= 16 GB, 5 MART iterations in <= 2 min on the 2-core C
 4. with ``--sweep``: MART's quality (Q, recall, ghost rate, against the trilinear target) over a
    grid of relaxation, dark-pixel floor, PR dilation and basis, on exact images at C = 0.1, 0.5,
    1 (3 seeds each): the measurement behind the defaults (``docs/mart.md``); and the block
-   update of :mod:`lftrain.mart` against a plain pixel-by-pixel loop of Elsinga's update (one
+   update of :mod:`lftrain.methods.mart` against a plain pixel-by-pixel loop of Elsinga's update (one
    seed per C).
 
 Run: ``.venv/bin/python -m benchmarks.mart [--config small|paper] [--repeats 3] [--sweep]
@@ -32,13 +32,13 @@ from pathlib import Path
 
 import numpy as np
 
-from lfsim.analytic import render_image
-from lfsim.config import load_config
-from lfsim.optics import Camera
-from lfsim.particles import generate_particles
-from lfsim.sysinfo import machine_name
-from lftrain.mart import MartOperator, MartSettings
-from lftrain.weights import build_weights
+from lfsim.camera.load import load_config
+from lfsim.camera.optics import Camera
+from lfsim.common.sysinfo import machine_name
+from lfsim.fields.particles import generate_particles
+from lfsim.renderers.analytic import render_image
+from lftrain.methods.mart import MartOperator, MartSettings
+from lftrain.methods.weights import build_weights
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -111,9 +111,9 @@ def main(argv: list[str] | None = None) -> int:
     print("the ground truth's own reprojection residual through W (how far from the image the "
           "best point-basis volume can be):")  # fmt: skip
     out["truth_residual"] = {}
-    from lfsim.grids import VoxelGrid
-    from lftrain.mart import reprojection_residual
-    from lftrain.targets import voxelize
+    from lfsim.camera.grids import VoxelGrid
+    from lftrain.data.targets import voxelize
+    from lftrain.methods.mart import reprojection_residual
 
     grid = VoxelGrid.from_config(cfg)
     for c in (0.1, 0.5, 1.0):
@@ -134,9 +134,9 @@ def main(argv: list[str] | None = None) -> int:
 def truth_residual_fine(cfg, cam) -> dict:
     """The truth's residual through W built on the grid refined twice per axis (the target on
     that grid too): how much of the mismatch the 0.1 mm grid causes."""
-    from lfsim.grids import VoxelGrid
-    from lftrain.mart import reprojection_residual
-    from lftrain.targets import voxelize
+    from lfsim.camera.grids import VoxelGrid
+    from lftrain.data.targets import voxelize
+    from lftrain.methods.mart import reprojection_residual
 
     W2 = build_weights(cfg, supersample=2)
     g = VoxelGrid.from_config(cfg)
@@ -172,9 +172,9 @@ SWEEP = [
 
 def sweep(cfg, W, op) -> list[dict]:
     """Mean Q / recall / ghost rate of each setting of :data:`SWEEP` (item 4)."""
-    from lfsim.grids import VoxelGrid
-    from lftrain.metrics import score
-    from lftrain.targets import voxelize
+    from lfsim.camera.grids import VoxelGrid
+    from lftrain.data.targets import voxelize
+    from lftrain.evaluate.metrics import score
 
     cam = Camera.from_config(cfg)
     grid = VoxelGrid.from_config(cfg)

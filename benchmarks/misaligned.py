@@ -1,19 +1,19 @@
 """Issue 13 item 5, end to end: a misaligned camera reconstructed by the model of the aligned one.
 
-For each field (``lfsim.particles.generate_particles`` of the small camera, seeds 910001 ...):
+For each field (``lfsim.fields.particles.generate_particles`` of the small camera, seeds 910001 ...):
 
-1. the exact raw image (``lfsim.analytic.render_image``) of the **aligned** small camera
+1. the exact raw image (``lfsim.renderers.analytic.render_image``) of the **aligned** small camera
    (configs/small.toml) and of the same camera with its MLA rotated and shifted
    (``[mla] rotation_deg``, ``offset_um``), both normalised to [0, 1] as ``lfsim render`` does;
-2. the misaligned camera's grid: calibrated from its exact white image (``lfsim.white``,
-   ``lftrain.calibrate.calibrate_white`` from the nominal grid of the aligned config), or its
+2. the misaligned camera's grid: calibrated from its exact white image (``lfsim.tools.white``,
+   ``lftrain.data.calibrate.calibrate_white`` from the nominal grid of the aligned config), or its
    true grid (``--grid true``: ``SubimageGrid.from_camera``);
 3. reconstruction with the shipped model trained on the aligned camera (models/small,
-   ``lftrain.reconstruct.LFDNNReconstructor`` with that grid as the calibration), in the MLA's
+   ``lftrain.lfdnn.reconstruct.LFDNNReconstructor`` with that grid as the calibration), in the MLA's
    frame and in the world's (``volume_to_world``);
 4. scores against the truth of the same particles (Gaussian sigma 0.75 voxel, the model's
-   target): Q (``lftrain.metrics.quality``, paper Eq. 5) and particle positions
-   (``lftrain.positions``: detection, gauss3 localisation, matching within 2 voxels; recall at
+   target): Q (``lftrain.evaluate.metrics.quality``, paper Eq. 5) and particle positions
+   (``lftrain.evaluate.positions``: detection, gauss3 localisation, matching within 2 voxels; recall at
    2 and 1 voxel, lateral/axial RMS, and the mean x, y, z error = bias).
 
 Rows (frames named): ``aligned`` (the aligned camera; the reference), ``world`` (the misaligned
@@ -45,8 +45,8 @@ SEED0 = 910001  # fields no training saw (tests/lftrain/test_shipped_model.py us
 
 
 def _scores(vol, truth, table, vox, found=None) -> dict:
-    from lftrain.metrics import detect, quality
-    from lftrain.positions import localize, match_sample, true_positions
+    from lftrain.evaluate.metrics import detect, quality
+    from lftrain.evaluate.positions import localize, match_sample, true_positions
 
     out = {"q": quality(vol, truth) if truth is not None else float("nan")}
     if found is None:
@@ -57,7 +57,7 @@ def _scores(vol, truth, table, vox, found=None) -> dict:
 
 
 def _pool(rows: list[dict], vox) -> dict:
-    from lftrain.positions import position_errors
+    from lftrain.evaluate.positions import position_errors
 
     qs = [r["q"] for r in rows]
     res = {"fields": len(rows), "q": float(np.mean(qs))}
@@ -89,18 +89,18 @@ def measure(
 ) -> dict:
     """The rows of the module docstring, pooled over ``fields`` fields; plus the grid used and
     its centre error against the truth at every lens."""
-    from lfsim.analytic import render_image
-    from lfsim.config import load_config
-    from lfsim.grids import VoxelGrid
-    from lfsim.optics import Camera
-    from lfsim.particles import generate_particles
-    from lfsim.render import normalise
-    from lftrain.checkpoint import load_run_checkpoint
-    from lftrain.decode import SubimageGrid
-    from lftrain.metrics import detect, quality
-    from lftrain.positions import localize
-    from lftrain.reconstruct import LFDNNReconstructor, positions_to_world, volume_to_world
-    from lftrain.targets import voxelize
+    from lfsim.camera.grids import VoxelGrid
+    from lfsim.camera.load import load_config
+    from lfsim.camera.optics import Camera
+    from lfsim.fields.particles import generate_particles
+    from lfsim.renderers.analytic import render_image
+    from lfsim.renderers.render import normalise
+    from lftrain.data.decode import SubimageGrid
+    from lftrain.data.targets import voxelize
+    from lftrain.evaluate.metrics import detect, quality
+    from lftrain.evaluate.positions import localize
+    from lftrain.lfdnn.checkpoint import load_run_checkpoint
+    from lftrain.lfdnn.reconstruct import LFDNNReconstructor, positions_to_world, volume_to_world
 
     cfg = load_config(ROOT / "configs" / "small.toml")
     mis = dataclasses.replace(
@@ -111,8 +111,8 @@ def measure(
     truth_grid = SubimageGrid.from_camera(cam_mis)
     info: dict = {"grid": grid}
     if grid == "calibrated":
-        from lfsim.white import white_image
-        from lftrain.calibrate import calibrate_white
+        from lfsim.tools.white import white_image
+        from lftrain.data.calibrate import calibrate_white
 
         t0 = time.perf_counter()
         white, _ = white_image(cam_mis)
@@ -181,7 +181,7 @@ def measure(
 
 
 def main(argv=None) -> int:
-    from lfsim.sysinfo import machine_name
+    from lfsim.common.sysinfo import machine_name
 
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter

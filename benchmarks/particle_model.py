@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from lfsim.analytic import render_image, render_psf
-from lfsim.config import load_config
-from lfsim.optics import Camera
+from lfsim.camera.load import load_config
+from lfsim.camera.optics import Camera
+from lfsim.renderers.analytic import render_image, render_psf
 
 ROOT = Path(__file__).resolve().parents[1]
 POSITIONS = {

@@ -42,7 +42,7 @@ import tracemalloc
 
 import numpy as np
 
-from lfsim.sysinfo import machine_name
+from lfsim.common.sysinfo import machine_name
 from lftrain.piv.core import PIVSettings, correlate_volumes
 from lftrain.piv.synthetic import (
     abc_flow,
@@ -302,12 +302,12 @@ def torch_threads(repeats: int) -> dict:
 
     import torch
 
-    from lfsim.config import load_config
-    from lfsim.optics import Camera
-    from lfsim.particles import generate_particles
-    from lfsim.render import normalise, render_analytic
-    from lftrain.mart import MartOperator, MartSettings
-    from lftrain.weights import build_weights
+    from lfsim.camera.load import load_config
+    from lfsim.camera.optics import Camera
+    from lfsim.fields.particles import generate_particles
+    from lfsim.renderers.render import normalise, render_analytic
+    from lftrain.methods.mart import MartOperator, MartSettings
+    from lftrain.methods.weights import build_weights
 
     cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "small.toml")
     parts = generate_particles(cfg, 0.5, 3)
@@ -481,7 +481,7 @@ def main(argv=None) -> int:
     if "threads" in only:
         out["torch_threads"] = torch_threads(args.repeats)
     if args.json:
-        from lfsim.io import write_bytes
+        from lfsim.common.io import write_bytes
 
         write_bytes(args.json, json.dumps(out, indent=1).encode(), what="--json")
     return 0

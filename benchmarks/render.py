@@ -7,7 +7,7 @@ low-discrepancy rays per particle), three things are timed one after the other, 
 turning every repeat: the bare kernel (the physics and nothing else: hash RNG, disc sample, the
 ray transfer, a uint64 scatter into a 3001^2 image, as many rays as the image), the render path
 before issue 15 (``lfsim/render.py`` at commit 3573a47, loaded from git history: today's
-kernel in the issue's words) and today's :func:`lfsim.render.render_mitsuba`. A warm-up of each
+kernel in the issue's words) and today's :func:`lfsim.renderers.render.render_mitsuba`. A warm-up of each
 first checks that old and new give the same bytes. Printed: median wall seconds per image,
 M rays/s, the medians of the per-repeat ratios (new / bare: item 1's target >= 0.9; new / old:
 item 2's target >= 1.5), and rays per CPU-second (process time, all threads: less disturbed by
@@ -29,7 +29,7 @@ shards is excluded. The CPU model and the load average before and after are prin
 shared machine the wall times are not the machine's speed, the ratios are.
 
 Run: ``.venv/bin/python -m benchmarks.render [--repeats N] [--quick] [--json FILE]``.
-``cuda_ad_mono`` is used when a CUDA device works (``lfsim.mitsuba_env``); without one, the
+``cuda_ad_mono`` is used when a CUDA device works (``lfsim.renderers.mitsuba_env``); without one, the
 LLVM variant.
 """
 
@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.baseline import module_at
-from lfsim.sysinfo import machine_name
+from lfsim.common.sysinfo import machine_name
 
 ROOT = Path(__file__).resolve().parents[1]
 #: the last commit with the render path as issue 15 measured it
@@ -80,7 +80,7 @@ def bare_kernel(
     import drjit as dr
     import mitsuba as mi
 
-    from lfsim.render import fmix32
+    from lfsim.renderers.render import fmix32
 
     F, si, fm, p, px, n_l, n_p, R = 100.0, 200.0, 0.8, 0.1, 0.0055, 165, 3001, 12.5
     T = mi.UInt64 if dtype == "uint64" else mi.Float
@@ -128,8 +128,8 @@ def bare_kernel(
 
 def _cpu() -> float:
     """CPU seconds of this process (all threads) and of its kept worker processes (the
-    analytic tracer's bands, :func:`lfsim.forkpool.cpu_seconds`)."""
-    from lfsim import forkpool
+    analytic tracer's bands, :func:`lfsim.renderers.forkpool.cpu_seconds`)."""
+    from lfsim.renderers import forkpool
 
     return time.process_time() + forkpool.cpu_seconds()
 
@@ -143,12 +143,12 @@ def timed(fn):
 
 def pixels_per_packet(scene, table: np.ndarray, rays: int) -> dict[str, float]:
     """Distinct pixels the 16 rays of a packet hit (mean over the packets of the first 64
-    particles), with the rays in index order and in :func:`lfsim.render.ld_ray_order`."""
+    particles), with the rays in index order and in :func:`lfsim.renderers.render.ld_ray_order`."""
     import drjit as dr
     import mitsuba as mi
 
-    from lfsim import render
-    from lfsim.scene import sensor_of, set_particles
+    from lfsim.renderers import render
+    from lfsim.renderers.scene import sensor_of, set_particles
 
     table = table[:64]
     set_particles(scene, table)
@@ -193,12 +193,13 @@ def main(argv=None) -> int:
     if args.repeats < 1:
         ap.error("--repeats must be >= 1")
 
-    from lfsim import render as new
-    from lfsim import shards
-    from lfsim.config import load_config, to_toml
-    from lfsim.optics import Camera
-    from lfsim.particles import generate_particles
-    from lfsim.scene import load_scene
+    from lfsim.camera.config import to_toml
+    from lfsim.camera.load import load_config
+    from lfsim.camera.optics import Camera
+    from lfsim.data import shards
+    from lfsim.fields.particles import generate_particles
+    from lfsim.renderers import render as new
+    from lfsim.renderers.scene import load_scene
 
     load_before = os.getloadavg()
     repeats = 1 if args.quick else args.repeats
@@ -466,7 +467,7 @@ def main(argv=None) -> int:
     print(f"load average after: {' '.join(f'{x:.2f}' for x in load_after)}")
     summary["load_after"] = load_after
     if args.json:
-        from lfsim.io import write_bytes
+        from lfsim.common.io import write_bytes
 
         write_bytes(args.json, json.dumps(summary, indent=1).encode())
     return 0

@@ -17,9 +17,9 @@ import time
 import numpy as np
 import torch
 
-from lfsim.sysinfo import machine_name
-from lftrain.loss import hybrid_loss, quality
-from lftrain.model import LFDNN, ModelSpec, parameter_count
+from lfsim.common.sysinfo import machine_name
+from lftrain.lfdnn.loss import hybrid_loss, quality
+from lftrain.lfdnn.model import LFDNN, ModelSpec, parameter_count
 
 SCALES = {  # (views, lens grid, slices, preset)
     "small": (324, 25, 71, "small"),
@@ -78,8 +78,8 @@ def inference(repeats: int) -> dict:
 @torch.no_grad()
 def trained_q(run: str, data: str, limit: int = 100) -> dict:
     """Q of a trained run on the test split, in fp32 and bf16 autocast (speed against error)."""
-    from lftrain.checkpoint import load_checkpoint, model_from_checkpoint
-    from lftrain.dataset import ShardDataset
+    from lftrain.data.dataset import ShardDataset
+    from lftrain.lfdnn.checkpoint import load_checkpoint, model_from_checkpoint
 
     ck = load_checkpoint(f"{run}/best.pt")
     model = model_from_checkpoint(ck)

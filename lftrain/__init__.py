@@ -1,11 +1,11 @@
-"""lftrain: from lfsim's shards to the LF-DNN.
+"""lftrain: from lfsim's shards to the LF-DNN and its baselines, one folder a stage.
 
-Stages, one module each (``docs/decode.md``): :mod:`lftrain.shards` (reading lfsim's shards and
-raw images), :mod:`lftrain.decode` (raw image -> sub-aperture views, paper Eq. 7-8),
-:mod:`lftrain.calibrate` (sub-image centres from a white image), :mod:`lftrain.targets` (particle
-table -> voxel volume), :mod:`lftrain.dataset` (a torch Dataset with the paper's noise
-augmentation and the 70/15/15 split). :mod:`lftrain.reference` holds slow exact references for
-tests and benchmarks.
+:mod:`lftrain.data` (shards and camera images -> sub-aperture views, calibration, voxel targets,
+the training samples) -> :mod:`lftrain.lfdnn` (the network, its loss, training, checkpoints,
+reconstruction) and :mod:`lftrain.methods` (MART / PR-MART on the weight matrix, the registry of
+every method) -> :mod:`lftrain.evaluate` (metrics, positions, the protocol, reports) and
+:mod:`lftrain.piv` (3-D PIV of reconstructed volume pairs); :mod:`lftrain.common` holds the
+outputs, :mod:`lftrain.cli` the commands.
 
 Importing lftrain never imports Mitsuba or Dr.Jit (DESIGN.md §1); submodules are imported on use.
 """

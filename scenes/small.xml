@@ -1,8 +1,8 @@
 <?xml version="1.0" encoding="utf-8"?>
-<!-- The small camera as a Mitsuba 3 scene, written by lfsim.scene.scene_xml from configs/small.toml.
-     Lengths in mm (the fields of lfsim.optics.Camera); the particle field is set per
-     image through traverse(). Load with lfsim.scene.load_scene(PATH), or with
-     mi.load_file once lfsim.mitsuba_env.use_variant() has registered the plugins.
+<!-- The small camera as a Mitsuba 3 scene, written by lfsim.renderers.scene.scene_xml from configs/small.toml.
+     Lengths in mm (the fields of lfsim.camera.optics.Camera); the particle field is set per
+     image through traverse(). Load with lfsim.renderers.scene.load_scene(PATH), or with
+     mi.load_file once lfsim.renderers.mitsuba_env.use_variant() has registered the plugins.
      tests/lfsim/test_scene.py checks it against the config. -->
 <scene version="3.0.0">
     <sensor type="lfsim_plenoptic">

@@ -4,8 +4,8 @@ import os
 
 import pytest
 
-from lfsim.config import load_config
-from lfsim.optics import Camera
+from lfsim.camera.load import load_config
+from lfsim.camera.optics import Camera
 
 from .helpers import CONFIGS
 

@@ -39,7 +39,7 @@ def run_cli(main, argv):
 def restore_sigint() -> None:
     """``preexec_fn`` of the signal tests' subprocesses: SIGINT back to its default. A test run
     started as a background job (``cmd &`` in a script, CI runners) inherits SIGINT ignored, and
-    the commands rightly leave an ignored SIGINT alone (lfsim.errors.signal_policy); the tests
+    the commands rightly leave an ignored SIGINT alone (lfsim.common.errors.signal_policy); the tests
     play the user at a terminal, where it is not ignored."""
     import signal
 

@@ -1,5 +1,5 @@
-"""The golden shards in tests/data/golden/: reading (lfsim.shards, lftrain.shards) and decoding
-(lftrain.decode) tested against checked-in files and values, without rendering; and a re-render
+"""The golden shards in tests/data/golden/: reading (lfsim.data.shards, lftrain.data.shards) and decoding
+(lftrain.data.decode) tested against checked-in files and values, without rendering; and a re-render
 of the same samples compared with the stored images.
 
 The data (about 100 kB, tests/data/README.md): two shards of the tiny camera, three samples each
@@ -29,10 +29,10 @@ import shutil
 import numpy as np
 import pytest
 
-from lfsim.config import load_config
-from lfsim.dataset import load_run
-from lfsim.optics import Camera
-from lfsim.shards import open_shard, verify_shard
+from lfsim.camera.load import load_config
+from lfsim.camera.optics import Camera
+from lfsim.data.dataset import load_run
+from lfsim.data.shards import open_shard, verify_shard
 from tests.helpers import CONFIGS, DATA
 
 GOLDEN_DIR = DATA / "golden"
@@ -59,7 +59,7 @@ def _sha(a: np.ndarray | bytes) -> str:
 
 def _decoder(cfg):
     """The decoder the golden views are made with: the volume's lenses, all views, bilinear."""
-    from lftrain.decode import SubimageGrid, decoder_for, volume_crop
+    from lftrain.data.decode import SubimageGrid, decoder_for, volume_crop
 
     return decoder_for(SubimageGrid.from_camera(Camera.from_config(cfg)), volume_crop(cfg))
 
@@ -218,7 +218,7 @@ def test_lfsim_reads_golden_shard(expected, renderer):
 @pytest.mark.parametrize("renderer", RENDERERS)
 def test_lfsim_golden_config_and_run(tiny_cfg_golden, renderer):
     """The shard's embedded config and run.toml are the tiny config and the recorded run."""
-    from lftrain.shards import config_from_toml
+    from lftrain.data.shards import config_from_toml
 
     folder = GOLDEN_DIR / renderer
     cfg, run = load_run(folder)
@@ -234,7 +234,7 @@ def test_lfsim_golden_config_and_run(tiny_cfg_golden, renderer):
 
 @pytest.mark.parametrize("renderer", RENDERERS)
 def test_lftrain_reads_golden_shard(expected, renderer):
-    from lftrain.shards import read_raw, shard_files
+    from lftrain.data.shards import read_raw, shard_files
 
     folder = GOLDEN_DIR / renderer
     assert shard_files(folder) == [folder / SHARD]
@@ -314,7 +314,7 @@ def test_rerender_golden_samples(expected, renderer):
       normalising peak, itself a pixel) agree to 1e-5 of the peak at all but 0.2% of the pixels,
       and the totals, which a move between pixels keeps, to 1e-4.
     """
-    from lfsim.dataset import SampleRenderer
+    from lfsim.data.dataset import SampleRenderer
 
     folder = GOLDEN_DIR / renderer
     cfg, run = load_run(folder)

@@ -32,7 +32,7 @@ MAY_IMPORT = {
     "benchmarks": {"lfsim", "lftrain", "benchmarks"},
 }
 #: modules pure optics and geometry live in: numpy only, never Mitsuba or torch
-OPTICS_CORE = ("lfsim.config", "lfsim.optics", "lfsim.analytic", "lfsim.geometry", "lfsim.grids")
+OPTICS_CORE = ("lfsim.camera.config", "lfsim.camera.optics", "lfsim.renderers.analytic", "lfsim.camera.geometry", "lfsim.camera.grids")
 MITSUBA = ("mitsuba", "drjit")
 TORCH = ("torch",)
 
@@ -81,10 +81,11 @@ def _type_checking_nodes(tree: ast.AST) -> set[int]:
     return skip
 
 
-def imports_of(mod: Module) -> list[Import]:
-    """Every import in a module's source that runs (all but ``if TYPE_CHECKING:`` blocks)."""
+def imports_of(mod: Module, *, type_only: bool = False) -> list[Import]:
+    """Every import in a module's source that runs (all but ``if TYPE_CHECKING:`` blocks), and
+    with ``type_only`` those too."""
     tree = ast.parse(mod.path.read_text(encoding="utf-8"), str(mod.path))
-    skip = _type_checking_nodes(tree)
+    skip = set() if type_only else _type_checking_nodes(tree)
     package = mod.name if mod.is_package else mod.name.rpartition(".")[0]
     out = []
     for node in ast.walk(tree):
@@ -103,11 +104,12 @@ def imports_of(mod: Module) -> list[Import]:
     return sorted(out, key=lambda i: (i.line, i.module, i.name or ""))
 
 
-def import_graph(mods: dict[str, Module]) -> dict[str, dict[str, int]]:
-    """{importer: {imported module: first line}} among ``mods``."""
+def import_graph(mods: dict[str, Module], *, type_only: bool = False) -> dict[str, dict[str, int]]:
+    """{importer: {imported module: first line}} among ``mods`` (``type_only``: counting the
+    imports under ``if TYPE_CHECKING:`` too)."""
     edges: dict[str, dict[str, int]] = {m: {} for m in mods}
     for m, mod in mods.items():
-        for imp in imports_of(mod):
+        for imp in imports_of(mod, type_only=type_only):
             sub = f"{imp.module}.{imp.name}" if imp.name else None
             target = sub if sub in mods else imp.module if imp.module in mods else None
             if target is None or target == m:
@@ -213,6 +215,38 @@ def private_imports(mods: dict[str, Module]) -> list[tuple[str, str, str]]:
 
 MODULES = find_modules()
 EDGES = import_graph(MODULES)
+ALL_EDGES = import_graph(MODULES, type_only=True)
+
+#: each package's folders in pipeline order (README "Layout"): a module imports only from its own
+#: folder and the folders before it; ``None`` is the package's own ``__init__`` / ``__main__``
+LAYERS = {
+    "lfsim": ("common", "camera", "fields", "renderers", "data", "tools", "cli", None),
+    "lftrain": ("common", "data", "lfdnn", "methods", "evaluate", "piv", "cli", None),
+}
+
+
+def layer_of(name: str) -> tuple[str, int] | None:
+    """(package, rank of its folder in :data:`LAYERS`) of a dotted module name."""
+    parts = name.split(".")
+    if parts[0] not in LAYERS:
+        return None
+    order = LAYERS[parts[0]]
+    folder = parts[1] if len(parts) > 1 and parts[1] in order else None
+    if len(parts) > 1 and folder is None and parts[1] != "__main__":
+        raise AssertionError(f"{name} is in no folder of LAYERS[{parts[0]!r}]")
+    return parts[0], order.index(folder)
+
+
+def upward_imports(edges: dict[str, dict[str, int]], mods) -> list[str]:
+    """'FILE:LINE: a imports b' for every import of a later folder of the same package."""
+    bad = []
+    for a, targets in edges.items():
+        la = layer_of(a)
+        for b, line in targets.items():
+            lb = layer_of(b)
+            if la and lb and la[0] == lb[0] and lb[1] > la[1]:
+                bad.append(f"{mods[a].rel}:{line}: {a} imports {b}")
+    return sorted(bad)
 
 
 # --------------------------------------------------------------------------------------------
@@ -254,8 +288,8 @@ def test_checkers_find_what_they_should(tmp_path):
 
 
 def test_graph_is_not_empty():
-    assert {"lfsim.config", "lftrain.decode", "lftrain.cli.fit"} <= set(MODULES)
-    assert "lfsim.optics" in EDGES["lfsim.config"]  # a function-level import
+    assert {"lfsim.camera.config", "lftrain.data.decode", "lftrain.cli.fit"} <= set(MODULES)
+    assert "lftrain.lfdnn.fit" in EDGES["lftrain.cli.fit"]  # a function-level import (torch)
     assert sum(map(len, EDGES.values())) > 100
 
 
@@ -268,6 +302,38 @@ def test_no_import_cycles():
     assert not found, "import cycles:\n" + "\n".join(
         describe_cycle(c, EDGES, MODULES) for c in found
     )
+
+
+def test_no_import_cycles_counting_type_only_imports():
+    """Not even an annotation closes a circle (issue 23: the config and the optics it describes)."""
+    found = cycles(ALL_EDGES)
+    assert not found, "import cycles:\n" + "\n".join(
+        describe_cycle(c, ALL_EDGES, MODULES) for c in found
+    )
+
+
+def test_folders_follow_the_pipeline():
+    """Every module is in a folder of :data:`LAYERS` and imports nothing from a later folder."""
+    for name in MODULES:
+        layer_of(name)  # raises for a module in no folder
+    bad = upward_imports(ALL_EDGES, MODULES)
+    assert not bad, "imports that point back up the layers:\n" + "\n".join(bad)
+
+
+def test_layer_checker_finds_an_upward_import(tmp_path):
+    mods = _fake_tree(
+        tmp_path,
+        {
+            "lfsim/__init__.py": "",
+            "lfsim/camera/__init__.py": "",
+            "lfsim/camera/config.py": "from lfsim.data.shards import x\n",
+            "lfsim/data/__init__.py": "",
+            "lfsim/data/shards.py": "from lfsim.camera.config import y\n",
+        },
+    )
+    assert upward_imports(import_graph(mods), mods) == [
+        "lfsim/camera/config.py:1: lfsim.camera.config imports lfsim.data.shards"
+    ]
 
 
 def test_layering():
@@ -345,8 +411,8 @@ def _fresh_import(name: str) -> list[str]:
 
 def test_import_scan_finds_and_restarts():
     """The scanner reports the module that loads a banned package and goes on, fresh, after it."""
-    scan = _import_scan(["lfsim.units", "lfsim.shards", "lfsim.grids"], ("h5py",))
-    assert scan == {"lfsim.units": [], "lfsim.shards": ["h5py"], "lfsim.grids": []}
+    scan = _import_scan(["lfsim.common.units", "lfsim.data.shards", "lfsim.camera.grids"], ("h5py",))
+    assert scan == {"lfsim.common.units": [], "lfsim.data.shards": ["h5py"], "lfsim.camera.grids": []}
 
 
 LFTRAIN_MODULES = sorted(m for m in MODULES if m.split(".")[0] == "lftrain" and "__main__" not in m)
@@ -381,3 +447,75 @@ def test_optics_core_imports_neither_mitsuba_nor_torch(name):
     """(d): config, optics, analytic, geometry and grids are numpy only."""
     loaded = set(_fresh_import(name))
     assert not loaded & set(MITSUBA + TORCH), sorted(loaded & set(MITSUBA + TORCH))
+
+
+# --------------------------------------------------------------------------------------------
+# (e) function-local imports only where the import is heavy or optional, and saying which
+
+#: what a kept function-local import says, on its line or on the comment line just above its
+#: group of imports: ``# heavy: torch`` (what it would load at import time) or ``# optional: ...``
+DEFERRED_MARKS = ("# heavy:", "# optional:")
+
+
+def unexplained_local_imports(mods: dict[str, Module]) -> list[str]:
+    """'FILE:LINE: import' for every import inside a function that neither its own line nor the
+    comment line above its run of imports explains (:data:`DEFERRED_MARKS`)."""
+    bad = []
+    for mod in mods.values():
+        lines = mod.path.read_text(encoding="utf-8").splitlines()
+        tree = ast.parse("\n".join(lines))
+        for fn in ast.walk(tree):
+            if not isinstance(fn, ast.FunctionDef | ast.AsyncFunctionDef):
+                continue
+            for node in ast.walk(fn):
+                if not isinstance(node, ast.Import | ast.ImportFrom):
+                    continue
+                if any(m in " ".join(lines[node.lineno - 1 : node.end_lineno]) for m in DEFERRED_MARKS):
+                    continue
+                i = node.lineno - 2  # walk up over the imports (and blank lines) of its group
+                while i >= 0 and (
+                    not lines[i].strip()
+                    or lines[i].lstrip().startswith(("import ", "from ", ")"))
+                    or lines[i].startswith(" " * (node.col_offset + 4))
+                ):
+                    i -= 1
+                if i >= 0 and any(m in lines[i] for m in DEFERRED_MARKS):
+                    continue
+                bad.append(f"{mod.rel}:{node.lineno}: {lines[node.lineno - 1].strip()}")
+    return sorted(bad)
+
+
+def test_local_import_checker(tmp_path):
+    mods = _fake_tree(
+        tmp_path,
+        {
+            "lfsim/__init__.py": "",
+            "lfsim/a.py": (
+                "def f():\n"
+                "    import json\n"  # unexplained
+                "    import torch  # heavy: torch\n"
+                "\n"
+                "def g():\n"
+                "    # heavy: Mitsuba\n"
+                "    import mitsuba\n"
+                "\n"
+                "    from lfsim.b import (\n"
+                "        c,\n"
+                "    )\n"
+                "    x = 1\n"
+                "    from lfsim.b import d\n"  # a new group: unexplained
+            ),
+        },
+    )
+    assert unexplained_local_imports(mods) == [
+        "lfsim/a.py:13: from lfsim.b import d",
+        "lfsim/a.py:2: import json",
+    ]
+
+
+def test_function_local_imports_are_heavy_or_optional():
+    """Issue 23: an import inside a function is kept only where the module is heavy (torch,
+    Mitsuba, matplotlib, ... : importing it at the top would load that for every command) or
+    optional, and says which; everything else is imported at the top of its module."""
+    found = unexplained_local_imports({k: v for k, v in MODULES.items() if k.split(".")[0] != "benchmarks"})
+    assert not found, f"{len(found)} function-local imports without '# heavy: ...' or '# optional: ...':\n" + "\n".join(found)

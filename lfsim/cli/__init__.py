@@ -1,7 +1,7 @@
 """Command line: ``python -m lfsim {config,psf,render,inspect,white} ...``.
 
 One module per subcommand (``lfsim/cli/<command>.py``: ``add_parser`` and ``run``), each thin:
-parse, call the library, report. :func:`lfsim.errors.run_command` runs it and maps what goes
+parse, call the library, report. :func:`lfsim.common.errors.run_command` runs it and maps what goes
 wrong to the exit status (docs/reliability.md): 2 for bad input (config, arguments), with a
 message naming the field or file (``FILE: field: message``) or the option, nothing written; 1 when
 the environment fails (disk full, permission), naming the file; 130 / 143 on SIGINT / SIGTERM.
@@ -13,7 +13,7 @@ import argparse
 from collections.abc import Sequence
 
 from lfsim.cli import config, inspect, psf, render, white
-from lfsim.errors import EXIT_BAD_INPUT, run_command
+from lfsim.common.errors import EXIT_BAD_INPUT, run_command
 
 __all__ = ["main", "build_parser", "EXIT_BAD_INPUT"]
 
@@ -39,7 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from lfsim.shards import CorruptShardError, MissingFilterError
+    from lfsim.data.shards import CorruptShardError, MissingFilterError
 
     return run_command(
         f"lfsim {args.command}", args.func, args, bad_input=(CorruptShardError, MissingFilterError)

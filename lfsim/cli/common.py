@@ -1,13 +1,17 @@
 """What every ``python -m lfsim`` subcommand shares: config loading (and, re-exported from
-:mod:`lfsim.errors`, the bad-input error and its exit status)."""
+:mod:`lfsim.common.errors`, the bad-input error and its exit status)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from lfsim.config import Config, load_config, printed_warnings
-from lfsim.errors import EXIT_BAD_INPUT, BadInput  # re-exported: their home is lfsim.errors
-from lfsim.resources import config_path
+from lfsim.camera.config import Config
+from lfsim.camera.load import load_config, printed_warnings
+from lfsim.common.errors import (  # re-exported: their home is lfsim.common.errors
+    EXIT_BAD_INPUT,
+    BadInput,
+)
+from lfsim.common.resources import config_path
 
 __all__ = ["EXIT_BAD_INPUT", "BadInput", "read_config", "DEFAULT_CONFIG"]
 

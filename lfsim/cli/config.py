@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 import json
 
+from lfsim.camera.config import to_toml
+from lfsim.camera.optics import derived_quantities
 from lfsim.cli.common import read_config
-from lfsim.config import to_toml
-from lfsim.optics import derived_quantities
 
 
 def add_parser(sub) -> None:

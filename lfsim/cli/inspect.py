@@ -1,4 +1,4 @@
-"""``python -m lfsim inspect``: summarise and verify shards (:mod:`lfsim.inspect`)."""
+"""``python -m lfsim inspect``: summarise and verify shards (:mod:`lfsim.tools.inspect`)."""
 
 from __future__ import annotations
 
@@ -21,6 +21,6 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lfsim.inspect import inspect_path
+    from lfsim.tools.inspect import inspect_path
 
     return inspect_path(args.path, png=args.png, sample=args.sample)

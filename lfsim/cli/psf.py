@@ -1,5 +1,5 @@
 """``python -m lfsim psf``: one particle's PSF into ``psf.h5`` (``--point``), or the PSF
-cross-check sweep (``--sweep``); the work is :mod:`lfsim.psf`'s."""
+cross-check sweep (``--sweep``); the work is :mod:`lfsim.tools.psf`'s."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import sys
 from pathlib import Path
 
 from lfsim.cli.common import BadInput, read_config
-from lfsim.io import check_output
-from lfsim.settings import ConfigError
-from lfsim.units import um_to_mm
+from lfsim.common.io import check_output
+from lfsim.common.settings import ConfigError
+from lfsim.common.units import um_to_mm
 
 #: SweepSettings / check_point field -> the option that sets it (for error messages)
 OPTION_OF_FIELD = {
@@ -152,8 +152,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _point(args, cfg, diameter_um: float) -> int:
-    from lfsim import psf as psfmod
-    from lfsim.render import DEFAULT_RAYS, DEFAULT_SAMPLING, SAMPLINGS
+    from lfsim.renderers.render import DEFAULT_RAYS, DEFAULT_SAMPLING, SAMPLINGS
+    from lfsim.tools import psf as psfmod
 
     if args.renderer == "analytic" and (args.rays is not None or args.sampling is not None):
         raise BadInput("--rays and --sampling apply to --renderer mitsuba only")
@@ -178,7 +178,7 @@ def _point(args, cfg, diameter_um: float) -> int:
         if Path(args.png).resolve() == out.resolve():
             raise BadInput(f"--png {args.png} is the --out file")
     if args.renderer == "mitsuba":  # rendered on the whole sensor: a uint64 and two float64 images
-        from lfsim.sysinfo import available_memory_bytes, format_bytes
+        from lfsim.common.sysinfo import available_memory_bytes, format_bytes
 
         cols, rows = cfg.sensor.pixels
         need, avail = 3 * 8.0 * rows * cols + 700e6, available_memory_bytes()
@@ -200,8 +200,8 @@ def _point(args, cfg, diameter_um: float) -> int:
         seed=args.seed,
     )
     if args.renderer != "analytic" and psf.image.size:
-        from lfsim.analytic import render_psf
-        from lfsim.optics import Camera
+        from lfsim.camera.optics import Camera
+        from lfsim.renderers.analytic import render_psf
 
         cam = Camera.from_config(cfg)
         exact = render_psf(cam, x, y, z, um_to_mm(diameter_um), flux=args.flux)
@@ -225,7 +225,7 @@ def _point(args, cfg, diameter_um: float) -> int:
         rays_per_particle=rays_used,
     )
     if args.png:
-        from lfsim.plots import save_psf_png
+        from lfsim.common.plots import save_psf_png
 
         save_psf_png(
             args.png, psf, title=f"PSF at ({x:g}, {y:g}, {z:g}) mm, d = {diameter_um:g} um"
@@ -251,7 +251,7 @@ def _point(args, cfg, diameter_um: float) -> int:
 
 
 def _sweep(args, cfg, diameter_um: float) -> int:
-    from lfsim import psf as psfmod
+    from lfsim.tools import psf as psfmod
 
     if args.png or args.renderer != "analytic":
         raise BadInput("--png and --renderer apply to --point only (the sweep renders all)")

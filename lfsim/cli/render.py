@@ -1,5 +1,5 @@
 """``python -m lfsim render``: a dataset of raw light-field images into shards
-(:func:`lfsim.dataset.render_dataset`)."""
+(:func:`lfsim.data.dataset.render_dataset`)."""
 
 from __future__ import annotations
 
@@ -143,11 +143,11 @@ def add_parser(sub) -> None:
 
 
 def run_settings(args: argparse.Namespace):
-    """The :class:`lfsim.dataset.RunSettings` of the command line, validated; a bad value is a
+    """The :class:`lfsim.data.dataset.RunSettings` of the command line, validated; a bad value is a
     :class:`BadInput` naming its option."""
-    from lfsim.dataset import RunSettings
-    from lfsim.render import DEFAULT_RAYS, DEFAULT_SAMPLING
-    from lfsim.settings import ConfigError
+    from lfsim.common.settings import ConfigError
+    from lfsim.data.dataset import RunSettings
+    from lfsim.renderers.render import DEFAULT_RAYS, DEFAULT_SAMPLING
 
     # options given where they do nothing (the settings hold a value either way)
     if args.renderer == "analytic" and (args.rays is not None or args.sampling is not None):
@@ -193,8 +193,8 @@ def run_settings(args: argparse.Namespace):
 
 def _flow_spec(text: str) -> str:
     """The canonical spec of ``--flow``: a spec, or a TOML file with a [flow] table."""
-    from lfsim import flows
-    from lfsim.settings import ConfigError
+    from lfsim.common.settings import ConfigError
+    from lfsim.fields import flows
 
     try:
         if text.endswith(".toml"):
@@ -208,8 +208,8 @@ def _flow_spec(text: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lfsim.dataset import RunError, render_dataset
-    from lfsim.errors import Terminated
+    from lfsim.common.errors import Terminated
+    from lfsim.data.dataset import RunError, render_dataset
 
     settings = run_settings(args)
     if args.workers < 1:
@@ -229,7 +229,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = read_config(args.config)
     out = Path(args.out) if args.out else Path("data") / (cfg.name or Path(cfg.source).stem)
     if args.variant:
-        from lfsim.mitsuba_env import use_variant
+        from lfsim.renderers.mitsuba_env import use_variant
 
         try:
             use_variant(args.variant)
@@ -255,7 +255,7 @@ def run(args: argparse.Namespace) -> int:
             "lfsim render: stopped; finished shards are kept whole, run the same command to resume",
             file=sys.stderr,
         )
-        raise  # lfsim.errors.run_command: exit status 130 (SIGINT) or 143 (SIGTERM)
+        raise  # lfsim.common.errors.run_command: exit status 130 (SIGINT) or 143 (SIGTERM)
     what = f"{rep.samples} samples" + (
         f", {rep.samples // 2} pairs of {settings.flow.split(':')[0]}" if settings.pairs else ""
     )

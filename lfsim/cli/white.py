@@ -1,4 +1,4 @@
-"""``python -m lfsim white``: the exact white image of a camera (:mod:`lfsim.white`)."""
+"""``python -m lfsim white``: the exact white image of a camera (:mod:`lfsim.tools.white`)."""
 
 from __future__ import annotations
 
@@ -30,10 +30,10 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lfsim.io import check_output
-    from lfsim.optics import Camera
-    from lfsim.sysinfo import available_memory_bytes, format_bytes
-    from lfsim.white import white_image, white_memory_bytes, write_white
+    from lfsim.camera.optics import Camera
+    from lfsim.common.io import check_output
+    from lfsim.common.sysinfo import available_memory_bytes, format_bytes
+    from lfsim.tools.white import white_image, white_memory_bytes, write_white
 
     cfg = read_config(args.config)
     out = check_output(args.out, what="--out")
@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     raw, scale = white_image(cam, lens_cell=not args.sharp)
     write_white(out, cfg, raw, scale, lens_cell=not args.sharp)
     if args.png:
-        from lfsim.plots import save_white_png
+        from lfsim.common.plots import save_white_png
 
         save_white_png(args.png, raw)
     print(

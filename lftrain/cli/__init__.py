@@ -5,8 +5,8 @@ One module per subcommand (:mod:`lftrain.cli.decode`, ``calibrate``, ``split``, 
 thin: parse, call the library, report. Bad input (a config, a file, an argument) exits with
 status 2 and a message naming the file and the field; nothing is written then. The environment
 failing (disk full, permission denied, a read-only folder) exits with status 1 and a message
-naming the file; Ctrl-C 130, SIGTERM 143 (:mod:`lfsim.errors`, docs/reliability.md). Every file
-is written through :func:`lfsim.io.output_file` (atomic, never onto its own input).
+naming the file; Ctrl-C 130, SIGTERM 143 (:mod:`lfsim.common.errors`, docs/reliability.md). Every file
+is written through :func:`lfsim.common.io.output_file` (atomic, never onto its own input).
 """
 
 from __future__ import annotations
@@ -39,14 +39,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Parse ``argv`` and run the subcommand under the one policy of both CLIs
-    (:func:`lfsim.errors.run_command`): bad input exits 2, the environment failing (disk full,
+    (:func:`lfsim.common.errors.run_command`): bad input exits 2, the environment failing (disk full,
     permission denied) 1 naming the file, Ctrl-C 130, SIGTERM 143; no tracebacks."""
-    from lfsim.config import ConfigError
-    from lfsim.errors import run_command
-    from lfsim.shards import CorruptShardError, MissingFilterError
-    from lftrain.calibrate import CalibrationError
-    from lftrain.checkpoint import CheckpointError
-    from lftrain.shards import InputError
+    from lfsim.camera.config import ConfigError
+    from lfsim.common.errors import run_command
+    from lfsim.data.shards import CorruptShardError, MissingFilterError
+    from lftrain.data.calibrate import CalibrationError
+    from lftrain.data.shards import InputError
+    from lftrain.lfdnn.checkpoint import CheckpointError
 
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -1,4 +1,4 @@
-"""``python -m lftrain calibrate``: the sub-image grid from a white image (:mod:`lftrain.calibrate`)."""
+"""``python -m lftrain calibrate``: the sub-image grid from a white image (:mod:`lftrain.data.calibrate`)."""
 
 from __future__ import annotations
 
@@ -45,10 +45,10 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from lfsim.optics import Camera
-    from lftrain.calibrate import calibrate_white
-    from lftrain.decode import SubimageGrid
-    from lftrain.images import load_raw
+    from lfsim.camera.optics import Camera
+    from lftrain.data.calibrate import calibrate_white
+    from lftrain.data.decode import SubimageGrid
+    from lftrain.data.images import load_raw
 
     out = check_out(args.out, inputs=(args.input, args.config))
     cfg = load_config(args.config)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from lfsim.errors import EXIT_BAD_INPUT, BadInput
+from lfsim.common.errors import EXIT_BAD_INPUT, BadInput
 
 __all__ = [
     "EXIT_BAD_INPUT",
@@ -19,8 +19,8 @@ __all__ = [
 def load_config(path: str):
     """A camera config file (or a shipped config's short name: tiny, small, paper), its
     warnings printed."""
-    from lfsim.config import load_config, printed_warnings
-    from lfsim.resources import config_path
+    from lfsim.camera.load import load_config, printed_warnings
+    from lfsim.common.resources import config_path
 
     with printed_warnings("lftrain"):
         return load_config(config_path(path))
@@ -28,20 +28,20 @@ def load_config(path: str):
 
 def config_from_text(text: str, source: str):
     """A config embedded in a file (a shard's ``config_toml``), its warnings printed."""
-    from lfsim.config import printed_warnings
-    from lftrain.shards import config_from_toml
+    from lfsim.camera.load import printed_warnings
+    from lftrain.data.shards import config_from_toml
 
     with printed_warnings("lftrain"):
         return config_from_toml(text, source)
 
 
 def check_out(path: str, *, what: str = "--out", inputs=(), outputs=()) -> Path:
-    """An output file path that can be one (:func:`lfsim.io.check_output`: not a folder, not
+    """An output file path that can be one (:func:`lfsim.common.io.check_output`: not a folder, not
     one of the command's ``inputs``) and is not one of its other ``outputs`` (which need not
     exist yet); call it for every output before any work."""
     import os
 
-    from lfsim.io import check_output
+    from lfsim.common.io import check_output
 
     for other in (o for o in outputs if o):
         if os.path.abspath(path) == os.path.abspath(other):
@@ -51,7 +51,7 @@ def check_out(path: str, *, what: str = "--out", inputs=(), outputs=()) -> Path:
 
 def parse_device(text: str | None, what: str = "--device"):
     """A torch device the machine has (None: cuda when available, else cpu), else BadInput."""
-    from lftrain.distributed import DeviceError, torch_device
+    from lftrain.lfdnn.distributed import DeviceError, torch_device
 
     try:
         return torch_device(text, what)
@@ -60,7 +60,7 @@ def parse_device(text: str | None, what: str = "--device"):
 
 
 # --------------------------------------------------------------------------------------------
-# raw images as cameras write them, and series (lftrain.images, lftrain.series, docs/images.md)
+# raw images as cameras write them, and series (lftrain.data.images, lftrain.data.series, docs/images.md)
 
 INPUT_HELP = (
     "a raw image: TIFF or PNG (8/16-bit grey, as camera software writes them), an HDF5 file "
@@ -72,7 +72,7 @@ INPUT_HELP = (
 
 def add_image_options(p) -> None:
     """--bit-depth, --dark, --white, --white-floor (the normalisation of docs/images.md)."""
-    from lftrain.images import DEFAULT_WHITE_FLOOR, LIT_PERCENTILE, WHITE_MODES
+    from lftrain.data.images import DEFAULT_WHITE_FLOOR, LIT_PERCENTILE, WHITE_MODES
 
     g = p.add_argument_group(
         "raw image normalisation (docs/images.md)",
@@ -123,9 +123,9 @@ def add_image_options(p) -> None:
 
 
 def normalisation_from_args(args):
-    """The :class:`lftrain.images.Normalisation` of the options, the frames read and checked
+    """The :class:`lftrain.data.images.Normalisation` of the options, the frames read and checked
     (BadInput / InputError naming the option and the file)."""
-    from lftrain.images import Normalisation, load_frame
+    from lftrain.data.images import Normalisation, load_frame
 
     if args.bit_depth is not None and not 1 <= args.bit_depth <= 32:
         raise BadInput(f"--bit-depth must lie in 1 ... 32 (got {args.bit_depth})")
@@ -161,7 +161,7 @@ def normalisation_attrs(norm) -> dict:
 
 
 def _default_floor() -> float:
-    from lftrain.images import DEFAULT_WHITE_FLOOR
+    from lftrain.data.images import DEFAULT_WHITE_FLOOR
 
     return DEFAULT_WHITE_FLOOR
 
@@ -186,7 +186,7 @@ def series_and_outputs(args, other_inputs: tuple, side: tuple[str, str]):
     output's path (:func:`side_path`) and, for one image, ``--out`` and the side output checked
     before any work (:func:`check_out`: neither may be one of the inputs, ``--input`` and
     ``other_inputs``). Returns (series, out or None, side path)."""
-    from lftrain.images import expand_input_args
+    from lftrain.data.images import expand_input_args
 
     series = expand_input_args(args.input)
     args.input = args.input[0] if len(args.input) == 1 else " ".join(args.input)

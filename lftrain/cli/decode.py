@@ -1,6 +1,6 @@
-"""``python -m lftrain decode``: a raw image -> sub-aperture views (VIEWS.h5, :func:`lftrain.decode.save_views`);
+"""``python -m lftrain decode``: a raw image -> sub-aperture views (VIEWS.h5, :func:`lftrain.data.decode.save_views`);
 a series of raw images (a folder, a glob) -> one views file per image or one for all
-(:mod:`lftrain.series`, docs/images.md)."""
+(:mod:`lftrain.data.series`, docs/images.md)."""
 
 from __future__ import annotations
 
@@ -87,9 +87,9 @@ def add_parser(sub) -> None:
 
 def _decode(args, inp, cfg_given, grid_given):
     """(views, decoder, camera, config, grid) of one raw image (``inp``: a RawInput)."""
-    from lfsim.grids import sensor_shape
-    from lfsim.optics import Camera
-    from lftrain.decode import SubimageGrid, decoder_for, volume_crop
+    from lfsim.camera.grids import sensor_shape
+    from lfsim.camera.optics import Camera
+    from lftrain.data.decode import SubimageGrid, decoder_for, volume_crop
 
     if cfg_given is not None:
         cfg = cfg_given
@@ -99,7 +99,7 @@ def _decode(args, inp, cfg_given, grid_given):
         raise BadInput(f"{inp.description} carries no config: give --config")
     cam = Camera.from_config(cfg)
     if grid_given is not None:  # a calibration of another camera: exit 2 naming the field
-        from lftrain.calibrate import check_calibration
+        from lftrain.data.calibrate import check_calibration
 
         check_calibration(grid_given, cam, args.calibration)
     grid = grid_given or SubimageGrid.from_camera(cam)
@@ -117,13 +117,13 @@ def _decode(args, inp, cfg_given, grid_given):
 
 def _write(args, out, png, inp, views, dec, cam, cfg, grid, **extra) -> None:
     """VIEWS.h5 (and the montage ``png``, renamed into place after it: both or none)."""
-    from lfsim.config import to_toml
-    from lfsim.io import output_file
-    from lftrain.decode import save_views
+    from lfsim.camera.config import to_toml
+    from lfsim.common.io import output_file
+    from lftrain.data.decode import save_views
 
     with contextlib.ExitStack() as stack:
         if png:  # the montage first, renamed into place only after VIEWS.h5: both or none
-            from lftrain.plots import save_montage
+            from lftrain.common.plots import save_montage
 
             tmp = stack.enter_context(output_file(png, what="--png"))
             with open(tmp, "wb") as fh:
@@ -142,8 +142,8 @@ def _write(args, out, png, inp, views, dec, cam, cfg, grid, **extra) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lftrain.calibrate import load_calibration
-    from lftrain.images import load_raw
+    from lftrain.data.calibrate import load_calibration
+    from lftrain.data.images import load_raw
 
     others = (args.calibration, args.config, args.dark, args.white)
     series, out, png = series_and_outputs(args, others, ("png", ".png"))
@@ -173,10 +173,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_series(args, sources, norm, cfg, grid) -> int:
-    from lfsim.config import to_toml
-    from lfsim.grids import sensor_shape
-    from lftrain.images import load_raw, probe_image
-    from lftrain.series import SeriesJob, plan_series, run_series
+    from lfsim.camera.config import to_toml
+    from lfsim.camera.grids import sensor_shape
+    from lftrain.data.images import load_raw, probe_image
+    from lftrain.data.series import SeriesJob, plan_series, run_series
 
     plan = plan_series(sources, args.out, (args.calibration, args.config, args.dark, args.white))
     for src in sources:  # every header before the first output: format, channels, size

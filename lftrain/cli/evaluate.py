@@ -11,7 +11,7 @@ from lftrain.cli.common import BadInput
 
 
 def add_parser(sub) -> None:
-    from lfsim.noise import PAPER_MU_LEVELS
+    from lfsim.data.noise import PAPER_MU_LEVELS
 
     p = sub.add_parser(
         "evaluate",
@@ -177,9 +177,9 @@ def _floats(text: str, flag: str) -> tuple[float, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lfsim.noise import PAPER_MU_LEVELS
+    from lfsim.data.noise import PAPER_MU_LEVELS
     from lftrain.cli.common import parse_device
-    from lftrain.mart import MartSettings
+    from lftrain.methods.mart import MartSettings
 
     if args.flows:
         return _run_flows(args)
@@ -197,7 +197,7 @@ def run(args: argparse.Namespace) -> int:
         if Path(args.out).exists() and Path(given).exists() and Path(args.out).samefile(given):
             raise BadInput(f"--out {args.out} is the command's own input ({what}): write elsewhere")
     parse_device(args.device)
-    from lfsim.settings import ConfigError
+    from lfsim.common.settings import ConfigError
 
     noise = _floats(args.noise, "--noise")
     radii = _floats(args.radii, "--radii")
@@ -220,7 +220,7 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:  # name the option, not the settings field
         flag = _FLAGS.get(exc.field, "--" + exc.field.replace("_", "-"))
         raise BadInput(f"{flag}: {exc.message}") from None
-    from lfsim.errors import is_environment_error
+    from lfsim.common.errors import is_environment_error
 
     try:
         evaluate(args.run, args.data, args.out, s)
@@ -242,7 +242,7 @@ _FLOW_FLAGS = {
 
 def _run_flows(args: argparse.Namespace) -> int:
     """``lftrain evaluate --flows PAIRS ...`` (:func:`lftrain.piv.evaluate.evaluate_flows`)."""
-    from lfsim.settings import ConfigError
+    from lfsim.common.settings import ConfigError
     from lftrain.cli.common import parse_device
     from lftrain.cli.piv import parse_window
     from lftrain.piv.core import PIVSettings

@@ -1,5 +1,5 @@
 """``python -m lftrain export``: a run's best checkpoint as a model folder that ships with the
-code (``models/NAME/``: weights, run record and model card; :func:`lftrain.checkpoint.export_model`)."""
+code (``models/NAME/``: weights, run record and model card; :func:`lftrain.lfdnn.checkpoint.export_model`)."""
 
 from __future__ import annotations
 
@@ -31,14 +31,14 @@ def add_parser(sub) -> None:
 
 
 def _training(run: Path) -> dict:
-    from lfsim.sysinfo import machine_name
-    from lftrain.checkpoint import training_seconds
+    from lfsim.common.sysinfo import machine_name
+    from lftrain.lfdnn.checkpoint import training_seconds
 
     return {"seconds": round(training_seconds(run), 1), "machine": machine_name()}
 
 
 def run(args: argparse.Namespace) -> int:
-    from lftrain.checkpoint import export_model, load_run_checkpoint
+    from lftrain.lfdnn.checkpoint import export_model, load_run_checkpoint
 
     run_dir, out = Path(args.run), Path(args.out)
     if not run_dir.is_dir():

@@ -1,5 +1,5 @@
-"""``python -m lftrain fit``: train the LF-DNN (:func:`lftrain.fit.fit`) on shards, or on fields
-rendered on the fly by the exact analytic tracer (:class:`lftrain.synthetic.FieldStream`).
+"""``python -m lftrain fit``: train the LF-DNN (:func:`lftrain.lfdnn.fit.fit`) on shards, or on fields
+rendered on the fly by the exact analytic tracer (:class:`lftrain.data.synthetic.FieldStream`).
 
 With no arguments it mirrors ``lfsim render``'s defaults: ``--data data/paper``, the fit settings
 of the shards' camera (``configs/fit-NAME.toml``), ``--out runs/NAME``; it prints what it chose."""
@@ -83,9 +83,9 @@ DEFAULT_DATA = "data/paper"
 
 def _shards_camera_name(data: str) -> str:
     """The camera name recorded in the first shard under ``data`` (BadInput when none)."""
-    from lfsim.shards import CorruptShardError, open_shard
+    from lfsim.data.shards import CorruptShardError, open_shard
     from lftrain.cli.common import config_from_text
-    from lftrain.shards import InputError, shard_files
+    from lftrain.data.shards import InputError, shard_files
 
     try:
         first = shard_files(data)[0]
@@ -106,7 +106,7 @@ def _shards_camera_name(data: str) -> str:
 
 
 def _fit_config_for(name: str) -> str:
-    from lfsim.resources import shipped_configs
+    from lfsim.common.resources import shipped_configs
 
     shipped = shipped_configs()
     if f"fit-{name}" not in shipped:
@@ -118,14 +118,14 @@ def _fit_config_for(name: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lfsim.config import ConfigError
-    from lfsim.noise import PAPER_MU_RANGE
-    from lfsim.resources import config_path
+    from lfsim.camera.config import ConfigError
+    from lfsim.common.resources import config_path
+    from lfsim.data.noise import PAPER_MU_RANGE
     from lftrain.cli.common import load_config
-    from lftrain.dataset import ShardDataset, split_json
-    from lftrain.fit import FitError, fit
-    from lftrain.settings import load_fit_config
-    from lftrain.synthetic import TRAIN, VALIDATION, FieldStream
+    from lftrain.data.dataset import ShardDataset, split_json
+    from lftrain.data.synthetic import TRAIN, VALIDATION, FieldStream
+    from lftrain.lfdnn.fit import FitError, fit
+    from lftrain.lfdnn.settings import load_fit_config
 
     if args.epochs is not None and args.epochs < 1:
         raise BadInput(f"--epochs must be >= 1 (got {args.epochs})")

@@ -123,8 +123,8 @@ def parse_window(text: str | None, flag: str):
 
 
 def run(args: argparse.Namespace) -> int:
-    from lfsim.io import output_file
-    from lfsim.settings import ConfigError
+    from lfsim.common.io import output_file
+    from lfsim.common.settings import ConfigError
     from lftrain.piv.core import PIVSettings
     from lftrain.piv.field import (
         check_pair,

@@ -1,5 +1,5 @@
-"""``python -m lftrain reconstruct``: a particle volume from a raw image with a trained run (:mod:`lftrain.reconstruct`);
-a series of raw images (a folder, a glob) with the model loaded once (:mod:`lftrain.series`,
+"""``python -m lftrain reconstruct``: a particle volume from a raw image with a trained run (:mod:`lftrain.lfdnn.reconstruct`);
+a series of raw images (a folder, a glob) with the model loaded once (:mod:`lftrain.data.series`,
 docs/images.md)."""
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from lftrain.cli.common import (
 def _run_camera(ck: dict, run: str):
     """The camera of a checkpoint's record; a record whose camera config does not make a camera
     is refused naming the checkpoint (not the input image)."""
-    from lfsim.optics import Camera
-    from lftrain.checkpoint import CheckpointError
+    from lfsim.camera.optics import Camera
+    from lftrain.lfdnn.checkpoint import CheckpointError
 
     try:
         return Camera.from_config(ck["run"].config)
@@ -96,9 +96,9 @@ def _check_camera(ck, args, inp):
         return None
     import dataclasses
 
-    from lfsim.optics import Camera
+    from lfsim.camera.optics import Camera
     from lftrain.cli.common import config_from_text
-    from lftrain.decode import SubimageGrid
+    from lftrain.data.decode import SubimageGrid
 
     theirs = config_from_text(inp.config_toml, f"{inp.description}: config_toml")
     ours = ck["run"].config
@@ -124,12 +124,12 @@ def _reconstruct(rec, inp):
 
 
 def _write(out, vti, result, meta) -> None:
-    from lfsim.io import output_file
-    from lftrain.reconstruct import write_volume
+    from lfsim.common.io import output_file
+    from lftrain.lfdnn.reconstruct import write_volume
 
     with contextlib.ExitStack() as stack:
         if vti:  # written first, renamed into place after VOLUME.h5: both or none
-            from lftrain.vtk import vti_bytes
+            from lftrain.common.vtk import vti_bytes
 
             tmp = stack.enter_context(output_file(vti, what="--vti"))
             tmp.write_bytes(vti_bytes(result.volume, result.origin_mm, result.spacing_mm))
@@ -137,10 +137,10 @@ def _write(out, vti, result, meta) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lfsim.units import mm_to_um
-    from lftrain.checkpoint import load_run_checkpoint
-    from lftrain.images import load_raw
-    from lftrain.reconstruct import LFDNNReconstructor
+    from lfsim.common.units import mm_to_um
+    from lftrain.data.images import load_raw
+    from lftrain.lfdnn.checkpoint import load_run_checkpoint
+    from lftrain.lfdnn.reconstruct import LFDNNReconstructor
 
     others = (args.run, args.calibration, args.dark, args.white)
     series, _, vti = series_and_outputs(args, others, ("vti", ".vti"))
@@ -176,7 +176,7 @@ def run(args: argparse.Namespace) -> int:
 def _calibration(args, ck):
     """The calibration's grid, checked against the run's camera (pixels, lenses, pitch,
     diameter: a calibration of another camera exits 2 naming the file and the field)."""
-    from lftrain.calibrate import check_calibration, load_calibration
+    from lftrain.data.calibrate import check_calibration, load_calibration
 
     cam = _run_camera(ck, args.run)  # a bad camera in the checkpoint is the checkpoint's fault
     if not args.calibration:
@@ -206,10 +206,10 @@ def _checkpoint_path(args):
 
 
 def _run_series(args, sources, ck, norm, device) -> int:
-    from lfsim.grids import sensor_shape
-    from lftrain.images import load_raw, probe_image
-    from lftrain.reconstruct import LFDNNReconstructor
-    from lftrain.series import SeriesJob, plan_series, run_series
+    from lfsim.camera.grids import sensor_shape
+    from lftrain.data.images import load_raw, probe_image
+    from lftrain.data.series import SeriesJob, plan_series, run_series
+    from lftrain.lfdnn.reconstruct import LFDNNReconstructor
 
     plan = plan_series(sources, args.out, (args.run, args.calibration, args.dark, args.white))
     cal = _calibration(args, ck)

@@ -1,4 +1,4 @@
-"""``python -m lftrain split``: the 70/15/15 split of a dataset (:func:`lftrain.dataset.split_record`)."""
+"""``python -m lftrain split``: the 70/15/15 split of a dataset (:func:`lftrain.data.dataset.split_record`)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ def add_parser(sub) -> None:
         "split",
         help="record the deterministic 70/15/15 train/val/test split of a dataset",
         description="Assign every sample of the shards to train, val or test by its id "
-        "(lftrain.dataset.split_of) and write the assignment as JSON.",
+        "(lftrain.data.dataset.split_of) and write the assignment as JSON.",
     )
     p.add_argument("--data", required=True, metavar="DIR", help="a folder of shards (or one shard)")
     p.add_argument("--seed", type=int, default=0, help="split seed (default 0)")
@@ -22,9 +22,9 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lfsim.shards import CorruptShardError, open_shard
-    from lftrain.dataset import save_split, split_record
-    from lftrain.shards import shard_files
+    from lfsim.data.shards import CorruptShardError, open_shard
+    from lftrain.data.dataset import save_split, split_record
+    from lftrain.data.shards import shard_files
 
     out = check_out(args.out, inputs=(args.data,))
     if not 0 <= args.seed < 2**32:

@@ -27,10 +27,10 @@ def evaluate(
 ) -> dict:
     """Evaluate a trained run on a data folder; writes ``out/report.json``, ``report.md`` and
     figures, and returns the report (a dict)."""
+    from lftrain.common.outputs import staged_folder
     from lftrain.evaluate.figures import save_figures
     from lftrain.evaluate.protocol import run_protocol
     from lftrain.evaluate.report import build_report, write_reports
-    from lftrain.outputs import staged_folder
 
     s = settings or EvalSettings()
     out = Path(out)

@@ -13,8 +13,8 @@ __all__ = ["save_figures"]
 
 
 def _save(fig, path: Path) -> None:
-    """One figure through :func:`lfsim.io.output_file` (atomic; an OSError names the file)."""
-    from lfsim.io import output_file
+    """One figure through :func:`lfsim.common.io.output_file` (atomic; an OSError names the file)."""
+    from lfsim.common.io import output_file
 
     with output_file(path, what="figure") as tmp:
         fig.savefig(tmp, format="png", dpi=110)

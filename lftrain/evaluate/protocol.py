@@ -1,28 +1,28 @@
 """``lftrain evaluate``'s protocol: what is reconstructed and scored (paper §3.5, Fig. 10-11).
 
-The run record (:class:`lftrain.run.RunRecord`) gives the split, the camera and the target
+The run record (:class:`lftrain.lfdnn.run.RunRecord`) gives the split, the camera and the target
 model. data shards (test split) -> per sample: raw image, particle table -> target volume
-(the fixed truths of :data:`lftrain.targets.TRUTHS`) -> three reconstructions (LF-DNN,
-:mod:`lftrain.mart` MART and PR-MART on W from :mod:`lftrain.weights`) -> metrics
-(:mod:`lftrain.metrics`) and the reprojection residual (:func:`lftrain.mart.reprojection_residual`,
+(the fixed truths of :data:`lftrain.data.targets.TRUTHS`) -> three reconstructions (LF-DNN,
+:mod:`lftrain.methods.mart` MART and PR-MART on W from :mod:`lftrain.methods.weights`) -> metrics
+(:mod:`lftrain.evaluate.metrics`) and the reprojection residual (:func:`lftrain.methods.mart.reprojection_residual`,
 no ground truth needed) -> rows (:class:`ProtocolResult`) -> :mod:`lftrain.evaluate.report`
 (report.json, report.md) and :mod:`lftrain.evaluate.figures`.
 
 Truths (issue 11): every method is scored against the same fixed set of truth volumes,
-:data:`lftrain.targets.TRUTHS` (Gaussian sigma = 0.75 voxel, the headline ``q``; trilinear;
+:data:`lftrain.data.targets.TRUTHS` (Gaussian sigma = 0.75 voxel, the headline ``q``; trilinear;
 Gaussian 0.5 and 1.0: ``q_g075``, ``q_trilinear``, ``q_g050``, ``q_g100``), whatever target the
-run was trained on. Positions: every detection (:func:`lftrain.metrics.detect`) is localised to
-sub-voxel precision (:func:`lftrain.positions.localize`, ``gauss3`` and ``centroid``) and matched
-one to one to the true particles within 2 and 1 voxels (:func:`lftrain.positions.match_sample`;
+run was trained on. Positions: every detection (:func:`lftrain.evaluate.metrics.detect`) is localised to
+sub-voxel precision (:func:`lftrain.evaluate.positions.localize`, ``gauss3`` and ``centroid``) and matched
+one to one to the true particles within 2 and 1 voxels (:func:`lftrain.evaluate.positions.match_sample`;
 the errors are those of the pairs within 2 voxels);
 the rows carry each image's rates and errors, :attr:`ProtocolResult.matches` the matches for
-pooling (:func:`lftrain.positions.position_errors`).
+pooling (:func:`lftrain.evaluate.positions.position_errors`).
 
 Samples: the run's test split of the data; for a run trained on fields rendered on the fly
 (split rule ``stream``), every sample of the data (none of them was seen in training).
 
 Conditions: every concentration in the samples, noise-free (as stored); Gaussian noise
-(:func:`lfsim.noise.gaussian_noise`, N(mu, mu^2) added to the normalised image, then clipped;
+(:func:`lfsim.data.noise.gaussian_noise`, N(mu, mu^2) added to the normalised image, then clipped;
 seeded by :func:`noisy_image`) at each mu on the samples nearest C = ``noise_c``; and, for the
 LF-DNN only, the same noise-free samples re-rendered by the other renderer (analytic <->
 Mitsuba). Every number is a mean over the samples of its condition (their count is reported).
@@ -40,19 +40,19 @@ from typing import Any, Literal
 
 import numpy as np
 
-from lfsim.noise import PAPER_MU_LEVELS
-from lftrain.mart import MartOperator, MartSettings, reprojection_residual
-from lftrain.weights import Basis
+from lfsim.data.noise import PAPER_MU_LEVELS
+from lftrain.methods.mart import MartOperator, MartSettings, reprojection_residual
+from lftrain.methods.weights import Basis
 
 METHODS: tuple[str, ...] = ("lfdnn", "mart", "pr-mart")
 LABELS = {"lfdnn": "LF-DNN", "mart": "MART", "pr-mart": "PR-MART"}
 METRICS = ("q", "recall", "ghost_rate", "precision", "ghosts_per_true", "elongation_z_mm")
-#: the localisers compared (lftrain.positions.METHODS); the first gives the rows' errors
+#: the localisers compared (lftrain.evaluate.positions.METHODS); the first gives the rows' errors
 LOCALIZERS: tuple[str, ...] = ("gauss3", "centroid")
 #: matching radii in voxels (Euclidean): recall and precision at each; the position errors are
 #: those of the pairs at the first, 2 voxels (within 1 voxel the RMS could not exceed 1 voxel)
 RADII: tuple[float, ...] = (2.0, 1.0)
-#: the columns of position metrics per image (the first localiser, lftrain.positions)
+#: the columns of position metrics per image (the first localiser, lftrain.evaluate.positions)
 POSITION_METRICS = (
     "recall_1vox", "recall_2vox", "precision_1vox", "precision_2vox",
     "lateral_bias_vox", "lateral_rms_vox", "axial_bias_vox", "axial_rms_vox",
@@ -75,7 +75,7 @@ Split = Literal["train", "val", "test"]
 @dataclass
 class EvalSettings:
     """Options of :func:`evaluate` (``lftrain evaluate --help``). Checked when built
-    (:meth:`validate`: a :class:`lfsim.settings.ConfigError` naming the field)."""
+    (:meth:`validate`: a :class:`lfsim.common.settings.ConfigError` naming the field)."""
 
     split: Split = "test"
     #: the target model the run must have been trained with ("" = any), e.g. "gaussian-0.75"
@@ -96,7 +96,7 @@ class EvalSettings:
     supersample: int = 1
     device: str = "cpu"
     seed: int = 0
-    #: refuse a weight matrix whose estimate (lftrain.weights.estimate_weights) exceeds the
+    #: refuse a weight matrix whose estimate (lftrain.methods.weights.estimate_weights) exceeds the
     #: memory available, before building it (False: build anyway)
     memory_check: bool = True
 
@@ -104,7 +104,7 @@ class EvalSettings:
         self.validate(None)
 
     def validate(self, source: str | None) -> None:
-        from lfsim.settings import ConfigError
+        from lfsim.common.settings import ConfigError
 
         def bad(name: str, message: str) -> ConfigError:
             return ConfigError(source or "<settings>", name, message)
@@ -141,9 +141,9 @@ def _test_samples(
 ) -> tuple[str, list[tuple[Path, int, float]]]:
     """(config TOML, [(shard, id, C)]) of the split's samples (``"all"``: every sample), in id
     order."""
-    from lfsim.shards import open_shard
-    from lftrain.dataset import split_of
-    from lftrain.shards import shard_files
+    from lfsim.data.shards import open_shard
+    from lftrain.data.dataset import split_of
+    from lftrain.data.shards import shard_files
 
     out, config_toml = [], ""
     for f in shard_files(data):
@@ -159,24 +159,24 @@ def _test_samples(
 
 
 class WeightCache:
-    """The weight matrices of one camera and voxel grid (paper Eq. 2, :mod:`lftrain.weights`):
+    """The weight matrices of one camera and voxel grid (paper Eq. 2, :mod:`lftrain.methods.weights`):
     loaded from a file when it holds the matrix asked for (checked: camera, grid, supersampling,
     basis), else built (and saved to the file when one is given)."""
 
     def __init__(
         self, cfg, grid, basis: Basis, log: Callable[[str], None] = print, memory_check: bool = True
     ):
-        from lfsim.grids import sensor_shape
+        from lfsim.camera.grids import sensor_shape
 
         self.cfg, self.grid, self.basis, self.log = cfg, grid, basis, log
         self.sensor = sensor_shape(cfg)
         self.memory_check = memory_check
 
     def check(self, supersamples: tuple[int, ...]) -> int:
-        """Refuse (:class:`lftrain.weights.MemoryError_`) the matrices of ``supersamples``
+        """Refuse (:class:`lftrain.methods.weights.MemoryError_`) the matrices of ``supersamples``
         together when their estimate exceeds the memory available (unless ``memory_check`` is
         off). Returns the estimate in bytes."""
-        from lftrain.weights import check_memory, estimate_weights
+        from lftrain.methods.weights import check_memory, estimate_weights
 
         ests = [estimate_weights(self.cfg, basis=self.basis, supersample=k) for k in supersamples]
         need = sum(e.bytes for e in ests)
@@ -189,7 +189,7 @@ class WeightCache:
         return need
 
     def get(self, supersample: int, path: Path | None = None):
-        from lftrain.weights import build_weights, load_weights
+        from lftrain.methods.weights import build_weights, load_weights
 
         k, log = supersample, self.log
         if path and path.exists():
@@ -219,7 +219,7 @@ class ProtocolResult:
     report describes: the camera ``cfg``, voxel ``grid``, MART's ``weights`` and ``operator``."""
 
     rows: list[dict]
-    matches: dict  # (condition, value, method, localiser) -> [lftrain.positions.SampleMatch]
+    matches: dict  # (condition, value, method, localiser) -> [lftrain.evaluate.positions.SampleMatch]
     cross: list[dict]
     curve: dict
     example: tuple | None
@@ -227,14 +227,14 @@ class ProtocolResult:
     grid: Any
     weights: Any
     operator: MartOperator
-    record: Any = None  # the run's lftrain.run.RunRecord
+    record: Any = None  # the run's lftrain.lfdnn.run.RunRecord
 
 
 def noisy_image(raw: np.ndarray, mu: float, seed: int, sample_id: int) -> np.ndarray:
     """The evaluation's noisy image of sample ``sample_id`` at level ``mu``: Gaussian noise
-    (:func:`lfsim.noise.gaussian_noise`) from the stream ``(seed, (id, round(mu * 1e6)))`` of the
-    one seeding rule (:func:`lfsim.noise.rng_for`)."""
-    from lfsim.noise import gaussian_noise, rng_for
+    (:func:`lfsim.data.noise.gaussian_noise`) from the stream ``(seed, (id, round(mu * 1e6)))`` of the
+    one seeding rule (:func:`lfsim.data.noise.rng_for`)."""
+    from lfsim.data.noise import gaussian_noise, rng_for
 
     return gaussian_noise(raw, mu, rng_for(seed, sample_id, int(round(mu * 1e6))))
 
@@ -249,15 +249,15 @@ def run_protocol(
     """Reconstruct and score the samples of every condition (module docstring)."""
     from tqdm import tqdm
 
-    from lfsim.grids import VoxelGrid
-    from lfsim.optics import Camera
-    from lfsim.shards import open_shard
-    from lftrain.checkpoint import load_run_checkpoint
-    from lftrain.metrics import detect, quality, score
-    from lftrain.positions import localize, match_sample, true_positions
-    from lftrain.reconstruct import LFDNNReconstructor
-    from lftrain.shards import config_from_toml
-    from lftrain.targets import TRUTHS, TargetSettings
+    from lfsim.camera.grids import VoxelGrid
+    from lfsim.camera.optics import Camera
+    from lfsim.data.shards import open_shard
+    from lftrain.data.shards import config_from_toml
+    from lftrain.data.targets import TRUTHS, TargetSettings
+    from lftrain.evaluate.metrics import detect, quality, score
+    from lftrain.evaluate.positions import localize, match_sample, true_positions
+    from lftrain.lfdnn.checkpoint import load_run_checkpoint
+    from lftrain.lfdnn.reconstruct import LFDNNReconstructor
 
     ck = load_run_checkpoint(run)
     record = ck["run"]  # the camera, split and target model the run was trained with
@@ -310,7 +310,7 @@ def run_protocol(
     readers: dict[Path, Any] = {}
 
     def read(f: Path, i: int):
-        from lftrain.shards import InputError, check_finite_raw
+        from lftrain.data.shards import InputError, check_finite_raw
 
         if f not in readers:
             readers[f] = open_shard(f)
@@ -386,7 +386,7 @@ def run_protocol(
 
 def _image_positions(m, grid) -> dict[str, float]:
     """One image's position metrics (:data:`POSITION_METRICS` for the default radii)."""
-    from lftrain.positions import position_errors
+    from lftrain.evaluate.positions import position_errors
 
     e = position_errors([m], grid.voxel, grid.counts[2])
     out = {}
@@ -399,10 +399,10 @@ def _image_positions(m, grid) -> dict[str, float]:
 
 
 def _cross_renderer(cfg, cam, grid, truth, chosen, read, net, W, stored) -> list[dict]:
-    """``truth``: the headline truth model (:class:`lftrain.targets.TargetSettings`)."""
-    from lfsim.render import normalise, render_analytic, render_mitsuba
-    from lfsim.scene import load_scene
-    from lftrain.metrics import quality, score
+    """``truth``: the headline truth model (:class:`lftrain.data.targets.TargetSettings`)."""
+    from lfsim.renderers.render import normalise, render_analytic, render_mitsuba
+    from lfsim.renderers.scene import load_scene
+    from lftrain.evaluate.metrics import quality, score
 
     scene = None
     rows = []
@@ -439,7 +439,7 @@ def _cross_renderer(cfg, cam, grid, truth, chosen, read, net, W, stored) -> list
 
 
 def _quality_curve(op, s, smps, read, grid, truth, stored) -> dict:
-    from lftrain.metrics import quality
+    from lftrain.evaluate.metrics import quality
 
     f, i, c = smps[0]
     smp = read(f, i)

@@ -34,9 +34,9 @@ def mean(rows: list[dict], key: str) -> float:
 
 
 def _positions(matches: dict, grid) -> dict:
-    """Pooled position errors (:func:`lftrain.positions.position_errors`): per condition,
+    """Pooled position errors (:func:`lftrain.evaluate.positions.position_errors`): per condition,
     method and localiser; and, for the noise-free images pooled, against depth per method."""
-    from lftrain.positions import position_errors
+    from lftrain.evaluate.positions import position_errors
 
     nz = grid.counts[2]
     table = []
@@ -64,10 +64,10 @@ def build_report(s, cfg, W, op, run, data, rows, cross, curve, wall, matches=Non
                  record=None) -> dict:  # fmt: skip
     """The report (report.json's content) of :func:`lftrain.evaluate.protocol.run_protocol`'s
     rows: means per condition and method (Q against every truth of
-    :data:`lftrain.targets.TRUTHS`, the paper's detection metrics, position errors), the
+    :data:`lftrain.data.targets.TRUTHS`, the paper's detection metrics, position errors), the
     renderer comparison, Table 3's costs."""
-    from lfsim.sysinfo import machine_name
-    from lftrain.targets import TRUTHS
+    from lfsim.common.sysinfo import machine_name
+    from lftrain.data.targets import TRUTHS
 
     qkeys = [truth_key(sp, sg) for sp, sg in TRUTHS]
 
@@ -101,7 +101,7 @@ def build_report(s, cfg, W, op, run, data, rows, cross, curve, wall, matches=Non
         m: mean([r for r in rows if r["method"] == m], "seconds_iterations")
         for m in ("mart", "pr-mart")
     }
-    from lftrain.checkpoint import training_seconds
+    from lftrain.lfdnn.checkpoint import training_seconds
 
     train_s = training_seconds(run)  # the run's log.csv has each epoch's seconds
     w_s = W.build_seconds
@@ -188,7 +188,7 @@ def markdown(rep: dict) -> str:
         L += ["## Particle positions", "",
               "Detections (regional maxima) localised to sub-voxel precision and matched one to "
               "one to the true particles by optimal assignment within a radius (Euclidean, "
-              "voxels; lftrain.positions). Errors are detection - truth of the pairs within 2 "
+              "voxels; lftrain.evaluate.positions). Errors are detection - truth of the pairs within 2 "
               "voxels; lateral pools x and y. Noise-free images pooled:", "",
               "| method | localiser | recall 1 vox | recall 2 vox | precision 1 | precision 2 | "
               "lateral bias / RMS (vox) | axial bias / RMS (vox) | lateral RMS (um) | axial RMS (um) |",
@@ -271,7 +271,7 @@ def markdown(rep: dict) -> str:
 
 def write_reports(out: Path, report: dict) -> None:
     """Write ``out/report.json`` and ``out/report.md``, each atomically."""
-    from lfsim.io import write_bytes
+    from lfsim.common.io import write_bytes
 
     for name, text in (("report.json", json.dumps(report, indent=1, default=float)),
                        ("report.md", markdown(report))):  # fmt: skip

@@ -83,7 +83,7 @@ _MIN_WINDOW = 4
 
 def _xyz(value, name: str) -> tuple[int, int, int]:
     """A window (x, y, z) of whole voxels, each >= _MIN_WINDOW, else ConfigError naming ``name``."""
-    from lfsim.settings import ConfigError
+    from lfsim.common.settings import ConfigError
 
     try:
         vals = [float(v) for v in value]
@@ -120,7 +120,7 @@ class PIVSettings:
     outlier_detection: bool = True  # the median test and replacement after every pass
 
     def __post_init__(self) -> None:
-        from lfsim.settings import ConfigError
+        from lfsim.common.settings import ConfigError
 
         object.__setattr__(self, "window", _xyz(self.window, "window"))
         if self.first_window is not None:
@@ -145,7 +145,7 @@ class PIVSettings:
         """The window of every pass, (x, y, z), for a volume of ``shape_zyx`` = (nz, ny, nx)
         voxels; ConfigError (field ``window`` or ``first_window``) when one is larger than the
         volume."""
-        from lfsim.settings import ConfigError
+        from lfsim.common.settings import ConfigError
 
         n_xyz = tuple(int(v) for v in shape_zyx[::-1])
         for name, win in (("window", self.window), ("first_window", self.first_window)):

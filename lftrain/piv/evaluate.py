@@ -7,7 +7,7 @@ and w against the analytic flow at the vector positions.
 **The truth at a vector.** The correlator's symmetric deformation measures the displacement of
 the particles whose *mid-point* lies at the window centre x (docs/piv.md). The truth there is
 the centred Lagrangian displacement ``X(+dt/2) - X(-dt/2)`` of the path through x, integrated
-with :func:`lfsim.flows.advect` (Dormand-Prince, to 1e-4 voxel) forwards and backwards from x,
+with :func:`lfsim.fields.flows.advect` (Dormand-Prince, to 1e-4 voxel) forwards and backwards from x,
 in voxels (the flow's mm over the voxel). For a uniform flow it is ``u dt``; on a rotation it is
 the chord, not the arc. It is the displacement at the point: the window's own spatial averaging
 of a curved field (the cylinder wake) is part of the measured error, and the truth method
@@ -28,8 +28,8 @@ of the cylinder (the paper's channel bulk speed), the speed of a uniform flow, e
 **Groups** (``summary.csv``): every input at every concentration C (noise-free as rendered),
 and, with noise levels mu, the ``noise_pairs`` pairs of each input nearest C = ``noise_c`` at
 mu = 0 (the same pairs as stored) and at every mu (Gaussian noise N(mu, mu^2) added to both
-frames, :func:`lfsim.noise.gaussian_noise`, seeded per sample id and mu by
-:func:`lfsim.noise.rng_for` as ``lftrain evaluate`` does). Bias and RMS pool every vector of the
+frames, :func:`lfsim.data.noise.gaussian_noise`, seeded per sample id and mu by
+:func:`lfsim.data.noise.rng_for` as ``lftrain evaluate`` does). Bias and RMS pool every vector of the
 group's pairs; ``eps_pct`` is the mean of the pairs'; ``eps_mean_pct`` and ``rms_mean_*`` are
 those of the **mean field** (the vectors averaged over the group's pairs, as the paper's Fig. 14
 averages 240 pairs). The truth volumes do not depend on the image noise: they are evaluated at
@@ -107,7 +107,7 @@ class FlowEvalSettings:
     torch_threads: int | None = 1
 
     def __post_init__(self) -> None:
-        from lfsim.settings import ConfigError
+        from lfsim.common.settings import ConfigError
 
         bad = [m for m in self.methods if m not in METHODS]
         if bad or not self.methods:
@@ -157,8 +157,8 @@ def list_pairs(path: str | os.PathLike[str], what: str = "--flows") -> PairInput
     BadInput naming ``what`` and the file when there is no such file, a shard holds single
     frames (schema 1) instead of pairs, the shards disagree on flow, dt or camera, or the
     shard's ``dt_s`` is not > 0 and finite."""
-    from lfsim.errors import BadInput
-    from lfsim.shards import CorruptShardError, open_shard
+    from lfsim.common.errors import BadInput
+    from lfsim.data.shards import CorruptShardError, open_shard
 
     p = Path(path)
     if p.is_dir():
@@ -217,9 +217,9 @@ def list_pairs(path: str | os.PathLike[str], what: str = "--flows") -> PairInput
 def true_displacement_vox(flow, points_mm: np.ndarray, dt_s: float, voxel_mm: float) -> np.ndarray:
     """(N, 3) the centred Lagrangian displacement (u, v, w) in voxels of the path through each
     of ``points_mm`` (N, 3) mm: ``X(+dt/2) - X(-dt/2)``, both halves integrated by
-    :func:`lfsim.flows.advect` to 1e-4 voxel (module docstring). Paths that reach a solid body
+    :func:`lfsim.fields.flows.advect` to 1e-4 voxel (module docstring). Paths that reach a solid body
     stop there (``flow.solid``)."""
-    from lfsim.flows import advect
+    from lfsim.fields.flows import advect
 
     pts = np.asarray(points_mm, dtype=np.float64)
     tol = 1e-4 * voxel_mm
@@ -319,7 +319,7 @@ def evaluate_flows(
     log=print,
 ) -> dict:
     """Evaluate every pair of ``inputs`` (pair shards or folders) by every method of ``s`` and
-    write the report folder ``out`` (whole or not at all: :func:`lftrain.outputs.staged_folder`):
+    write the report folder ``out`` (whole or not at all: :func:`lftrain.common.outputs.staged_folder`):
     ``report.json``, ``report.md``, ``pairs.csv``, ``summary.csv``, ``mean_fields.h5``,
     ``mean-NN.png`` (slices of every group's mean field, per method beside the truth),
     ``profile-NN.png`` (cylinder groups: the streamwise component across the wake, Fig. 16) and
@@ -329,16 +329,16 @@ def evaluate_flows(
     the option or the file: inputs, the window against the volume, the run's camera)."""
     from tqdm import tqdm
 
-    from lfsim.errors import BadInput
-    from lfsim.flows import parse_flow
-    from lfsim.grids import VoxelGrid
-    from lfsim.noise import gaussian_noise, rng_for
-    from lfsim.settings import ConfigError
-    from lfsim.shards import open_shard
-    from lftrain.outputs import staged_folder
+    from lfsim.camera.grids import VoxelGrid
+    from lfsim.common.errors import BadInput
+    from lfsim.common.settings import ConfigError
+    from lfsim.data.noise import gaussian_noise, rng_for
+    from lfsim.data.shards import open_shard
+    from lfsim.fields.flows import parse_flow
+    from lftrain.common.outputs import staged_folder
+    from lftrain.data.shards import config_from_toml
     from lftrain.piv.field import Volume, piv
     from lftrain.piv.pairs import PairReconstructor
-    from lftrain.shards import config_from_toml
 
     t_start = time.perf_counter()
     load0 = os.getloadavg()
@@ -538,7 +538,7 @@ def evaluate_flows(
 
 
 def _machine() -> str:
-    from lfsim.sysinfo import machine_name
+    from lfsim.common.sysinfo import machine_name
 
     return machine_name()
 
@@ -613,7 +613,7 @@ _NAMES = {"truth": "truth volumes", "lf-dnn": "LF-DNN", "mart": "MART", "pr-mart
 
 
 def _write(stage, report, rows, summary, means, ins, truths, centres_mm, g, s) -> None:
-    from lfsim.io import hdf5_bytes, write_bytes
+    from lfsim.common.io import hdf5_bytes, write_bytes
 
     def put(name: str, data: bytes) -> None:
         write_bytes(stage / name, data, what="--out")
@@ -663,7 +663,7 @@ def _write(stage, report, rows, summary, means, ins, truths, centres_mm, g, s) -
 def _mean_png(e, tv, keep, axis, centres_mm, pi, flow) -> bytes:
     """x-y slices (up to 5 depths) of the mean field per method beside the truth: the colour the
     streamwise component (voxels per frame), arrows the in-plane (u, v) (Fig. 14)."""
-    from lfsim.plots import pyplot
+    from lfsim.common.plots import pyplot
 
     plt = pyplot()
     fields = {"analytic truth": tv, **{_NAMES[m]: v for m, v in e["methods"].items()}}
@@ -715,7 +715,7 @@ def _pairs_in(e, pi) -> int:
 def _profile_png(e, tv, keep, axis, centres_mm, pi, flow, voxel: float) -> bytes:
     """The streamwise component of the mean field across the stream, at the vector row nearest
     3 diameters downstream of the cylinder's axis and the depth nearest its centre (Fig. 16)."""
-    from lfsim.plots import pyplot
+    from lfsim.common.plots import pyplot
 
     plt = pyplot()
     x, y, z = centres_mm
@@ -753,7 +753,7 @@ def _profile_png(e, tv, keep, axis, centres_mm, pi, flow, voxel: float) -> bytes
 
 def _curve_png(rows, key: str, label: str) -> bytes:
     """RMS of u, v, w (and the share of valid vectors) against ``key`` per method."""
-    from lfsim.plots import pyplot
+    from lfsim.common.plots import pyplot
 
     plt = pyplot()
     fig, axes = plt.subplots(1, 4, figsize=(13, 3.2))

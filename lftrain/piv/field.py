@@ -64,12 +64,12 @@ class Volume:
 
 
 def read_volume(path: str | os.PathLike[str], what: str = "--a") -> Volume:
-    """VOLUME.h5 as ``lftrain reconstruct`` writes it (:func:`lftrain.reconstruct.write_volume`:
+    """VOLUME.h5 as ``lftrain reconstruct`` writes it (:func:`lftrain.lfdnn.reconstruct.write_volume`:
     dataset ``volume`` [iz, iy, ix], attributes ``origin_mm``, ``spacing_mm``); BadInput naming
     ``what`` and the file when it is not one, or has NaN or infinite voxels."""
     import h5py
 
-    from lfsim.errors import BadInput
+    from lfsim.common.errors import BadInput
 
     p = Path(path)
     if not p.is_file():
@@ -106,7 +106,7 @@ def read_volume(path: str | os.PathLike[str], what: str = "--a") -> Volume:
 
 def check_pair(a: Volume, b: Volume) -> None:
     """BadInput naming both files when the volumes are not on one grid (shape, origin, spacing)."""
-    from lfsim.errors import BadInput
+    from lfsim.common.errors import BadInput
 
     def shape(v: Volume) -> str:
         nz, ny, nx = v.data.shape
@@ -203,8 +203,8 @@ def piv(
 
 
 def field_bytes(vf: VectorField) -> bytes:
-    """FIELD.h5 (module docstring) as bytes, built in memory (:func:`lfsim.io.hdf5_bytes`)."""
-    from lfsim.io import hdf5_bytes
+    """FIELD.h5 (module docstring) as bytes, built in memory (:func:`lfsim.common.io.hdf5_bytes`)."""
+    from lfsim.common.io import hdf5_bytes
 
     s = vf.settings
 
@@ -248,8 +248,8 @@ def field_bytes(vf: VectorField) -> bytes:
 
 
 def write_field(path: str | os.PathLike[str], vf: VectorField, inputs=()) -> None:
-    """FIELD.h5, atomically (:func:`lfsim.io.write_bytes`: nothing half-written)."""
-    from lfsim.io import write_bytes
+    """FIELD.h5, atomically (:func:`lfsim.common.io.write_bytes`: nothing half-written)."""
+    from lfsim.common.io import write_bytes
 
     write_bytes(path, field_bytes(vf), inputs=inputs)
 
@@ -265,7 +265,7 @@ def read_field(path: str | os.PathLike[str]) -> dict:
 
 
 def field_vti_bytes(vf: VectorField) -> bytes:
-    """A VTK ImageData file (.vti, XML, base64 binary; as :mod:`lftrain.vtk`) on the window
+    """A VTK ImageData file (.vti, XML, base64 binary; as :mod:`lftrain.common.vtk`) on the window
     centres: the point vectors ``velocity_mm_s`` (with dt) or ``displacement_vox`` (the active
     vectors: ParaView's glyphs and stream tracer take them), both when dt is known, and the
     scalars ``peak_ratio`` and ``flags``."""
@@ -316,7 +316,7 @@ def slices_png_bytes(vf: VectorField, component: str = "v", slices: int = 5) -> 
     """A picture like the paper's Fig. 14: x–y slices at ``slices`` depths (evenly spread over the
     z grid), the colour one component (``u``, ``v``, ``w`` or ``mag``; mm/s with dt, else
     voxels), arrows the in-plane (u, v); flagged vectors are marked with a cross."""
-    from lfsim.plots import pyplot
+    from lfsim.common.plots import pyplot
 
     plt = pyplot()
     vel = vf.velocity_mm_s

@@ -1,9 +1,9 @@
 """Both frames of a rendered image pair (``lfsim render --flow SPEC --dt S``, read with
-:func:`lfsim.shards.read_pair`) reconstructed into a volume pair on the camera's voxel grid,
+:func:`lfsim.data.shards.read_pair`) reconstructed into a volume pair on the camera's voxel grid,
 ready for :func:`lftrain.piv.field.piv`.
 
-Methods: ``lf-dnn`` (a trained run, :class:`lftrain.reconstruct.LFDNNReconstructor`), ``mart``
-and ``pr-mart`` (:class:`lftrain.mart.MartOperator` with the weight matrix of the pair's camera:
+Methods: ``lf-dnn`` (a trained run, :class:`lftrain.lfdnn.reconstruct.LFDNNReconstructor`), ``mart``
+and ``pr-mart`` (:class:`lftrain.methods.mart.MartOperator` with the weight matrix of the pair's camera:
 loaded from ``weights`` when that file exists, else built, and saved there when a path is
 given), and ``truth`` (the particle tables voxelised as Gaussians of sigma 0.75 voxel, the
 headline truth of ``lftrain evaluate``: what the correlator alone gets from these particles).
@@ -38,18 +38,18 @@ def pair_volumes(
     log=print,
 ) -> tuple[Volume, Volume, dict]:
     """(volume A, volume B, pair) of pair ``pair_id`` of ``input_path`` (a pair shard or a folder
-    of them) reconstructed by ``method``; ``pair`` is :func:`lfsim.shards.read_pair`'s dict.
+    of them) reconstructed by ``method``; ``pair`` is :func:`lfsim.data.shards.read_pair`'s dict.
     ``check(shape_zyx)``, when given, is called with the voxel grid before anything is
     reconstructed (so that a window that cannot fit is refused at once).
 
     Raises BadInput naming the option (``--pair``, ``--input``, ``--run``, ``--method``) for a
     pair that is not there, a run of another camera, or a method without what it needs."""
-    from lfsim.errors import BadInput, is_environment_error
-    from lfsim.grids import VoxelGrid
-    from lfsim.settings import ConfigError
-    from lfsim.shards import PairNotFoundError, read_pair
-    from lftrain.checkpoint import CheckpointError
-    from lftrain.shards import InputError, config_from_toml
+    from lfsim.camera.grids import VoxelGrid
+    from lfsim.common.errors import BadInput, is_environment_error
+    from lfsim.common.settings import ConfigError
+    from lfsim.data.shards import PairNotFoundError, read_pair
+    from lftrain.data.shards import InputError, config_from_toml
+    from lftrain.lfdnn.checkpoint import CheckpointError
 
     if method not in METHODS:
         raise BadInput(f"--method {method}: one of {', '.join(METHODS)}")
@@ -87,7 +87,7 @@ class PairReconstructor:
     """The volumes of image pairs of one camera by any of :data:`METHODS`, with the LF-DNN and
     MART's weight matrix loaded once and reused for every pair (``lftrain evaluate --flows``).
 
-    ``cfg`` the pair's camera config, ``grid`` its :class:`lfsim.grids.VoxelGrid`; ``where``
+    ``cfg`` the pair's camera config, ``grid`` its :class:`lfsim.camera.grids.VoxelGrid`; ``where``
     names the input in messages. The LF-DNN is loaded on the first ``lf-dnn`` call, the weight
     matrix on the first ``mart``/``pr-mart`` call (``weights``: loaded when that file exists,
     else built, and saved there when a path is given). BadInput naming the option for a
@@ -108,10 +108,10 @@ class PairReconstructor:
         if self._net is None:
             import time
 
-            from lfsim.errors import BadInput
-            from lfsim.optics import Camera
-            from lftrain.checkpoint import load_run_checkpoint
-            from lftrain.reconstruct import LFDNNReconstructor
+            from lfsim.camera.optics import Camera
+            from lfsim.common.errors import BadInput
+            from lftrain.lfdnn.checkpoint import load_run_checkpoint
+            from lftrain.lfdnn.reconstruct import LFDNNReconstructor
 
             if self.run is None:
                 raise BadInput("--method lf-dnn needs --run RUN (a trained run or model folder)")
@@ -129,13 +129,13 @@ class PairReconstructor:
         return self._net
 
     def operator(self):
-        """MART's :class:`lftrain.mart.MartOperator` on the camera's weight matrix (once)."""
+        """MART's :class:`lftrain.methods.mart.MartOperator` on the camera's weight matrix (once)."""
         if self._op is None:
             import time
 
-            from lfsim.errors import BadInput
-            from lftrain.mart import MartOperator
-            from lftrain.weights import (
+            from lfsim.common.errors import BadInput
+            from lftrain.methods.mart import MartOperator
+            from lftrain.methods.weights import (
                 MemoryError_,
                 build_weights,
                 check_memory,
@@ -173,13 +173,13 @@ class PairReconstructor:
         """The (nz, ny, nx) volume of one frame: ``raw`` its (rows, cols) image, ``particles``
         its (P, 5) table (used by ``truth`` only)."""
         if method == "truth":
-            from lftrain.targets import DEFAULT_SIGMA_VOX, TargetSettings
+            from lftrain.data.targets import DEFAULT_SIGMA_VOX, TargetSettings
 
             t = TargetSettings("gaussian", DEFAULT_SIGMA_VOX)
             return t.voxelize(particles, self.grid).volume
         if method == "lf-dnn":
             return self.net()(np.asarray(raw, dtype=np.float32)).volume
-        from lftrain.mart import MartSettings
+        from lftrain.methods.mart import MartSettings
 
         s = MartSettings(iterations=self.iterations, pre_recognition=method == "pr-mart")
         return self.operator().reconstruct(np.asarray(raw), s).volume

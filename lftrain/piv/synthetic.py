@@ -2,7 +2,7 @@
 (docs/piv.md, "Validation"; OpenPIV keeps such a generator beside its code).
 
 Particles are Gaussian blobs of standard deviation ``sigma_vox`` integrated over voxels
-(:func:`lftrain.targets.voxelize`, ``spread="gaussian"``). The displacement is defined at the
+(:func:`lftrain.data.targets.voxelize`, ``spread="gaussian"``). The displacement is defined at the
 particle's **mid-point** ``m``: frame A holds the particle at ``m - d(m)/2``, frame B at
 ``m + d(m)/2``, so that the true displacement of a window is ``d`` at its centre (the
 correlator's symmetric deformation measures exactly that, to the window average). Mid-points
@@ -42,12 +42,12 @@ class SyntheticPair:
 
 
 def _voxelize(pos_xyz: np.ndarray, shape_zyx, sigma_vox: float, pad: int) -> np.ndarray:
-    """Blobs at ``pos_xyz`` (voxel units) on the grid ``shape_zyx``, through lftrain.targets on
+    """Blobs at ``pos_xyz`` (voxel units) on the grid ``shape_zyx``, through lftrain.data.targets on
     a grid ``pad`` voxels larger on every side (so blobs near a face are not folded onto the
     face voxel), cropped back; normalised to max 1 (a common scale for A and B is not needed:
     the correlation is normalised)."""
-    from lfsim.grids import VoxelGrid
-    from lftrain.targets import voxelize
+    from lfsim.camera.grids import VoxelGrid
+    from lftrain.data.targets import voxelize
 
     nz, ny, nx = shape_zyx
     size = (nx + 2 * pad, ny + 2 * pad, nz + 2 * pad)

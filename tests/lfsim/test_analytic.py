@@ -5,8 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from lfsim.analytic import render_image, render_psf
-from lfsim.geometry import (
+from lfsim.camera.geometry import (
     disc_rect_area,
     disc_rect_bilinear,
     disc_rect_moments,
@@ -16,6 +15,7 @@ from lfsim.geometry import (
     linear_corner_terms_y,
     particle_square_side,
 )
+from lfsim.renderers.analytic import render_image, render_psf
 
 R = 12.5  # paper aperture radius, mm
 D10 = 0.010  # 10 um particle

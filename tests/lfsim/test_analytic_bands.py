@@ -1,7 +1,7 @@
 """The analytic tracer's worker processes (``render_image(threads > 1)`` on an aligned MLA,
-issue 15, :mod:`lfsim.forkpool`): each adds the light of one band of rows, so the image and the
+issue 15, :mod:`lfsim.renderers.forkpool`): each adds the light of one band of rows, so the image and the
 stats must be the same bytes as with one worker; a worker that fails or dies is reported, never
-a silent hole in the image, and its set of workers is ended; :func:`lfsim.forkpool.close`
+a silent hole in the image, and its set of workers is ended; :func:`lfsim.renderers.forkpool.close`
 leaves nothing running."""
 
 import dataclasses
@@ -11,9 +11,9 @@ import signal
 import numpy as np
 import pytest
 
-from lfsim import analytic, forkpool
-from lfsim.config import load_config
-from lfsim.optics import Camera
+from lfsim.camera.load import load_config
+from lfsim.camera.optics import Camera
+from lfsim.renderers import analytic, forkpool
 from tests.helpers import CONFIGS
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")

@@ -21,9 +21,9 @@ import numpy as np
 import pytest
 
 from benchmarks.analytic import BASELINE_COMMIT, load_baseline
-from lfsim import analytic
-from lfsim.config import load_config
-from lfsim.optics import Camera
+from lfsim.camera.load import load_config
+from lfsim.camera.optics import Camera
+from lfsim.renderers import analytic
 from tests.helpers import CONFIGS
 
 REL = 1e-9  # of the largest pixel (see the module docstring)
@@ -136,7 +136,7 @@ def test_paper_camera_image_is_unchanged(old):
 
 
 def test_contributions_are_unchanged(old):
-    """lftrain.weights builds MART's matrix from ``contributions``: the same (particle, pixel)
+    """lftrain.methods.weights builds MART's matrix from ``contributions``: the same (particle, pixel)
     entries with the same values (the order of the entries is free)."""
     cam = _camera("tiny")
     table = _field(cam, 40, 8)

@@ -8,8 +8,8 @@ import h5py
 import numpy as np
 import pytest
 
-from lfsim.analytic import render_psf
 from lfsim.cli import main
+from lfsim.renderers.analytic import render_psf
 from tests.helpers import CONFIGS, ROOT
 from tests.helpers import run_cli as _run_cli
 
@@ -167,8 +167,8 @@ def test_f_number_mismatch_is_a_warning_not_an_error(tmp_path, capsys):
 
 
 def test_psf_and_white_files_read_back_as_written(tmp_path, tiny_cam):
-    from lfsim.psf import read_psf
-    from lfsim.white import read_white, white_image
+    from lfsim.tools.psf import read_psf
+    from lfsim.tools.white import read_white, white_image
 
     out = tmp_path / "psf.h5"
     assert main(["psf", "--config", str(CONFIGS / "tiny.toml"), "--point", "0.1,0,0.5",

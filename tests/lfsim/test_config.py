@@ -7,8 +7,9 @@ import warnings
 import numpy as np
 import pytest
 
-from lfsim.config import ConfigError, ConfigWarning, load_config, parse_config, to_toml
-from lfsim.optics import lens_grid, particles_per_ppm, voxel_grid
+from lfsim.camera.config import ConfigError, ConfigWarning, to_toml
+from lfsim.camera.load import load_config, parse_config
+from lfsim.camera.optics import lens_grid, particles_per_ppm, voxel_grid
 from tests.helpers import CONFIGS
 
 

@@ -10,11 +10,11 @@ import h5py
 import numpy as np
 import pytest
 
-from lfsim import shards
-from lfsim.analytic import render_image
 from lfsim.cli import main
-from lfsim.dataset import RunSettings, render_dataset
-from lfsim.particles import generate_particles
+from lfsim.data import shards
+from lfsim.data.dataset import RunSettings, render_dataset
+from lfsim.fields.particles import generate_particles
+from lfsim.renderers.analytic import render_image
 from tests.helpers import CONFIGS, ROOT, restore_sigint
 from tests.helpers import run_cli as _run_cli
 
@@ -296,7 +296,7 @@ def test_library_call_matches_the_generator(tmp_path, tiny_cfg):
     assert rep.rendered == [0] and rep.samples == 2
     with shards.open_shard(tmp_path / "lib" / "shard-00000.h5") as r:
         s = r.read(1)
-    from lfsim.dataset import seed_for
+    from lfsim.data.dataset import seed_for
 
     want = generate_particles(tiny_cfg, s.concentration_ppm, seed_for(0, 1, 0)).astype(np.float32)
     np.testing.assert_array_equal(s.particles, want)
@@ -363,7 +363,7 @@ def test_paper_scale_end_to_end(tmp_path):
 
 
 def test_diffraction_option_is_applied_and_recorded(tmp_path, tiny_cam):
-    from lfsim.diffraction import apply
+    from lfsim.renderers.diffraction import apply
 
     out = tmp_path / "dif"
     assert render(out, "--renderer", "analytic", "--diffraction-nm", "532", count=1, k=1) == 0
@@ -378,7 +378,7 @@ def test_diffraction_option_is_applied_and_recorded(tmp_path, tiny_cam):
 
 
 def test_run_settings_validate_themselves_naming_the_field():
-    from lfsim.settings import ConfigError
+    from lfsim.common.settings import ConfigError
 
     ok = RunSettings(count=2, renderer="analytic", rays_per_particle=0)
     ok.validate()
@@ -419,8 +419,8 @@ def test_settings_errors_name_the_option(tmp_path, capsys, extra, words):
 
 
 def test_run_toml_reads_back_with_the_settings_loader(tmp_path):
-    from lfsim.dataset import load_run
-    from lfsim.settings import ConfigError
+    from lfsim.common.settings import ConfigError
+    from lfsim.data.dataset import load_run
 
     out = tmp_path / "out"
     assert render(out, "--renderer", "analytic", count=2, k=2) == 0

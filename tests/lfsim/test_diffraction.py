@@ -1,10 +1,10 @@
-"""Optional microlens diffraction (lfsim.diffraction)."""
+"""Optional microlens diffraction (lfsim.renderers.diffraction)."""
 
 import numpy as np
 import pytest
 
-from lfsim.analytic import render_psf
-from lfsim.diffraction import airy, airy_radius, apply, blur, pixel_kernel
+from lfsim.renderers.analytic import render_psf
+from lfsim.renderers.diffraction import airy, airy_radius, apply, blur, pixel_kernel
 
 
 def test_airy_pattern_and_radius(paper_cam):

@@ -1,4 +1,4 @@
-"""lfsim.errors and lfsim.io.output_file: exit codes, the signal policy, run_command's mapping of
+"""lfsim.common.errors and lfsim.common.io.output_file: exit codes, the signal policy, run_command's mapping of
 every error kind to a status and one line, and the one output helper (docs/reliability.md)."""
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ import textwrap
 
 import pytest
 
-from lfsim import errors
-from lfsim.errors import (
+from lfsim.common import errors
+from lfsim.common.errors import (
     EXIT_BAD_INPUT,
     EXIT_ENVIRONMENT,
     EXIT_OK,
@@ -24,8 +24,8 @@ from lfsim.errors import (
     Terminated,
     run_command,
 )
-from lfsim.io import check_output, hdf5_bytes, output_file, write_bytes
-from lfsim.settings import ConfigError
+from lfsim.common.io import check_output, hdf5_bytes, output_file, write_bytes
+from lfsim.common.settings import ConfigError
 from tests.helpers import ROOT, restore_sigint
 
 
@@ -130,7 +130,7 @@ def test_a_signal_swallowed_by_a_finaliser_is_raised_again(signum, monkeypatch):
     import time
     import weakref
 
-    from lfsim.errors import Terminated, raise_if_signalled, signal_policy
+    from lfsim.common.errors import Terminated, raise_if_signalled, signal_policy
 
     want = KeyboardInterrupt if signum == signal.SIGINT else Terminated
     finished = []
@@ -175,7 +175,7 @@ def test_environment_failure_names_the_file_and_pickles():
 SCRIPT = textwrap.dedent(
     """
     import sys, time
-    from lfsim.errors import run_command
+    from lfsim.common.errors import run_command
     def func(args):
         print("ready", flush=True)
         while True:
@@ -280,7 +280,7 @@ def test_hdf5_bytes_round_trip(tmp_path):
 
 def test_errors_imports_nothing_heavy():
     code = (
-        "import sys, lfsim.errors, lfsim.io; "
+        "import sys, lfsim.common.errors, lfsim.common.io; "
         "bad = [m for m in ('mitsuba', 'drjit', 'torch', 'h5py') if m in sys.modules]; "
         "print(bad); sys.exit(1 if bad else 0)"
     )

@@ -1,4 +1,4 @@
-"""lfsim.flows: the known flows against their formulas (known values, symmetries, zero
+"""lfsim.fields.flows: the known flows against their formulas (known values, symmetries, zero
 divergence), the spec parser and its errors, and the adaptive Runge–Kutta advection against
 closed-form trajectories."""
 
@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from lfsim import flows as F
-from lfsim.settings import ConfigError
+from lfsim.common.settings import ConfigError
+from lfsim.fields import flows as F
 
 #: a length scale per flow (mm) for the finite-difference step and the sampling box
 SCALE = {
@@ -333,7 +333,7 @@ def test_dormand_prince_tableau_is_scipys():
     np.testing.assert_allclose(dp["c"][:6], RK45.C, rtol=1e-15)
 
 
-TOL = 1e-5  # mm: 1e-4 voxel of 0.1 mm (lfsim.pairs.TOL_VOXEL)
+TOL = 1e-5  # mm: 1e-4 voxel of 0.1 mm (lfsim.fields.pairs.TOL_VOXEL)
 
 
 def test_uniform_motion_is_exact():

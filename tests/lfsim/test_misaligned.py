@@ -1,6 +1,6 @@
 """A misaligned MLA (``[mla] rotation_deg``, ``offset_um``; docs/conventions.md "Misaligned
 MLA"): config and its printing, the sign conventions measured on white images, the true
-sub-image centres (lfsim.grids.lens_centres_px), the analytic tracer's rotated path against its
+sub-image centres (lfsim.camera.grids.lens_centres_px), the analytic tracer's rotated path against its
 aligned path and Mitsuba. The independent Monte Carlo check is in test_montecarlo.py."""
 
 import dataclasses
@@ -11,15 +11,16 @@ import tomllib
 import numpy as np
 import pytest
 
-from lfsim.analytic import render_image, render_psf
+from lfsim.camera.config import ConfigError, to_toml
+from lfsim.camera.grids import lens_centres_px
+from lfsim.camera.load import load_config, parse_config
+from lfsim.camera.optics import Camera, trace_rays
 from lfsim.cli import main
-from lfsim.config import ConfigError, load_config, parse_config, to_toml
-from lfsim.grids import lens_centres_px
-from lfsim.optics import Camera, trace_rays
-from lfsim.psf import comparison_window, render_point
-from lfsim.render import render_mitsuba, render_ptracer
-from lfsim.scene import load_scene, scene_dict, scene_xml, sensor_of
-from lfsim.white import white_image
+from lfsim.renderers.analytic import render_image, render_psf
+from lfsim.renderers.render import render_mitsuba, render_ptracer
+from lfsim.renderers.scene import load_scene, scene_dict, scene_xml, sensor_of
+from lfsim.tools.psf import comparison_window, render_point
+from lfsim.tools.white import white_image
 from tests.helpers import CONFIGS, chi2_score
 
 D10 = 0.010

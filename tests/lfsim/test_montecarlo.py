@@ -1,8 +1,8 @@
 """The analytic tracer against an independent Monte Carlo forward trace.
 
-``lfsim.analytic`` integrates areas in closed form; here a plain-numpy Monte Carlo traces rays
+``lfsim.renderers.analytic`` integrates areas in closed form; here a plain-numpy Monte Carlo traces rays
 one by one through the camera of DESIGN.md section 2 and the two are compared pixel by pixel.
-The Monte Carlo imports nothing from ``lfsim.optics`` / ``lfsim.analytic`` beyond the camera's
+The Monte Carlo imports nothing from ``lfsim.camera.optics`` / ``lfsim.renderers.analytic`` beyond the camera's
 *primary* parameters (focal lengths, f-number, magnification, pitch, pixel, counts, read from the
 configs); every derived quantity (s_o, s_i, D, lens and pixel indices, the ray transfer) is
 re-derived below from DESIGN.md:
@@ -46,9 +46,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from lfsim.analytic import render_image, render_psf
-from lfsim.config import load_config
-from lfsim.optics import Camera
+from lfsim.camera.load import load_config
+from lfsim.camera.optics import Camera
+from lfsim.renderers.analytic import render_image, render_psf
 from tests.helpers import CONFIGS
 
 #: rays per PSF comparison: 0.5 s of Monte Carlo on 2 cores; a full pixel gets ~1e4 rays
@@ -604,7 +604,7 @@ def test_helper_message_names_the_worst_pixel():
 #
 # The same test, the same bounds: the Monte Carlo re-derives the rotated, shifted lattice from
 # the config's rotation_deg and offset_um (Geometry.of_config) and looks the lens up in 2-D;
-# the analytic tracer takes its other path (lfsim.analytic, "a rotated MLA"). Positions given
+# the analytic tracer takes its other path (lfsim.renderers.analytic, "a rotated MLA"). Positions given
 # as "lat" are points of the MLA in the array's own frame (lattice coordinates, lens centres at
 # multiples of the pitch), so that the cases sit on the rotated lenses' centres, edges, corners.
 

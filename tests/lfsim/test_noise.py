@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from lfsim.noise import (
+from lfsim.data.noise import (
     DEFAULT_BITS,
     DEFAULT_FULL_WELL_E,
     DEFAULT_READ_NOISE_E,

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from lfsim.optics import Camera, propagation, thin_lens, trace_rays
+from lfsim.camera.optics import Camera, propagation, thin_lens, trace_rays
 
 
 def test_first_order_quantities(paper_cam):

@@ -1,17 +1,18 @@
-"""Image pairs: lfsim.pairs (frame B = frame A advected, particles in and out, uniform density),
+"""Image pairs: lfsim.fields.pairs (frame B = frame A advected, particles in and out, uniform density),
 ``lfsim render --flow --dt`` (shard schema 2, determinism, resume, split, bad input) and
-:func:`lfsim.shards.read_pair`; old (schema 1) shards still read."""
+:func:`lfsim.data.shards.read_pair`; old (schema 1) shards still read."""
 
 import h5py
 import numpy as np
 import pytest
 
-from lfsim import flows, shards
+from lfsim.camera.load import load_config
 from lfsim.cli import main
-from lfsim.config import load_config
-from lfsim.dataset import seed_for
-from lfsim.pairs import TOL_VOXEL, pair_particles
-from lfsim.particles import generate_particles, intensity
+from lfsim.data import shards
+from lfsim.data.dataset import seed_for
+from lfsim.fields import flows
+from lfsim.fields.pairs import TOL_VOXEL, pair_particles
+from lfsim.fields.particles import generate_particles, intensity
 from tests.helpers import CONFIGS, DATA
 from tests.helpers import run_cli as _run_cli
 
@@ -43,7 +44,7 @@ def small_cfg():
 
 
 # --------------------------------------------------------------------------------------------
-# lfsim.pairs
+# lfsim.fields.pairs
 
 
 def test_frame_a_is_the_random_field_and_b_is_it_moved(small_cfg):
@@ -344,8 +345,8 @@ def test_verify_catches_a_pair_shard_missing_a_frame(tmp_path):
 
 
 def test_run_settings_validate_the_pair_fields_for_python_callers():
-    from lfsim.dataset import RunSettings
-    from lfsim.settings import ConfigError
+    from lfsim.common.settings import ConfigError
+    from lfsim.data.dataset import RunSettings
 
     for kwargs, field, words in (
         (dict(flow="vortex", dt_s=0.1), "flow", "unknown flow 'vortex'"),

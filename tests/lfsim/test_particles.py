@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from lfsim.particles import COLUMNS, generate_particles, illumination, particle_count
+from lfsim.fields.particles import COLUMNS, generate_particles, illumination, particle_count
 
 
 def test_counts_follow_the_concentration(paper_cfg):

@@ -5,13 +5,13 @@ import json
 import numpy as np
 import pytest
 
-from lfsim.analytic import render_image, render_psf
+from lfsim.camera.optics import trace_rays
 from lfsim.cli import main
-from lfsim.optics import trace_rays
-from lfsim.particles import generate_particles
-from lfsim.psf import compare, comparison_window, parse_range, ssim
-from lfsim.render import render_mitsuba, render_ptracer
-from lfsim.scene import load_scene, sensor_of
+from lfsim.fields.particles import generate_particles
+from lfsim.renderers.analytic import render_image, render_psf
+from lfsim.renderers.render import render_mitsuba, render_ptracer
+from lfsim.renderers.scene import load_scene, sensor_of
+from lfsim.tools.psf import compare, comparison_window, parse_range, ssim
 from tests.helpers import CONFIGS, chi2_score
 
 D10 = 0.010
@@ -165,8 +165,8 @@ def test_float32_transfer_is_enough(paper_scene, paper_cam, x0, y0, z):
 
 
 def test_dense_field_does_not_overflow_or_saturate():
-    from lfsim.config import load_config
-    from lfsim.optics import Camera
+    from lfsim.camera.load import load_config
+    from lfsim.camera.optics import Camera
 
     cfg = load_config(CONFIGS / "small.toml")
     cam = Camera.from_config(cfg)
@@ -185,8 +185,8 @@ def test_dense_field_does_not_overflow_or_saturate():
 
 def test_ptracer_matches_at_a_hard_case(paper_cam):
     tiny = load_scene(CONFIGS.parent / "scenes" / "tiny.xml")
-    from lfsim.config import load_config
-    from lfsim.optics import Camera
+    from lfsim.camera.load import load_config
+    from lfsim.camera.optics import Camera
 
     cam = Camera.from_config(load_config(CONFIGS / "tiny.toml"))
     table = np.array([[0.05, 0.05, 0.0, D10, 1.0], [0.0, 0.0, 3.0, D10, 1.0]])

@@ -22,9 +22,9 @@ import h5py
 import numpy as np
 import pytest
 
-from lfsim import shards
 from lfsim.cli import main
-from lfsim.io import hold_lock
+from lfsim.common.io import hold_lock
+from lfsim.data import shards
 from tests.helpers import CONFIGS, ROOT, restore_sigint
 from tests.helpers import run_cli as _run_cli
 
@@ -246,7 +246,7 @@ def test_two_renders_started_together_never_mix(tmp_path):
     if codes == [0, 2]:
         refused = next(err for rc, err in results if rc == 2)
         assert str(out) in refused and ("pid " in refused or "run.toml" in refused)
-    from lfsim.dataset import load_run
+    from lfsim.data.dataset import load_run
 
     _, run = load_run(out)
     for f in out.glob("shard-*.h5"):
@@ -394,7 +394,7 @@ def test_a_short_last_shard_is_completed_when_the_count_grows(tmp_path, capsys):
 def test_run_toml_records_the_identity_and_reads_back(tmp_path):
     import tomllib
 
-    from lfsim.dataset import load_run, run_identity
+    from lfsim.data.dataset import load_run, run_identity
 
     out = tmp_path / "run"
     assert render(out, count=2) == 0
@@ -468,10 +468,10 @@ def test_a_config_that_is_not_utf8_is_a_clean_error_naming_the_file(tmp_path, ca
 
 
 def test_settings_objects_validate_for_python_callers_too():
-    from lfsim.config import load_config
-    from lfsim.dataset import RunSettings
-    from lfsim.psf import SweepSettings, check_point
-    from lfsim.settings import ConfigError
+    from lfsim.camera.load import load_config
+    from lfsim.common.settings import ConfigError
+    from lfsim.data.dataset import RunSettings
+    from lfsim.tools.psf import SweepSettings, check_point
 
     for kwargs, field in (
         (dict(count=1, seed=2**63), "seed"),
@@ -583,7 +583,7 @@ def test_a_huge_count_is_refused_up_front_with_the_estimate(tmp_path, capsys):
 def test_the_disk_estimate_uses_the_kept_shards_and_can_be_overridden(
     tmp_path, capsys, monkeypatch
 ):
-    from lfsim import sysinfo
+    from lfsim.common import sysinfo
 
     out = tmp_path / "out"
     assert render(out, count=2, k=2) == 0
@@ -600,9 +600,9 @@ def test_the_disk_estimate_uses_the_kept_shards_and_can_be_overridden(
 
 
 def test_the_memory_estimate_refuses_and_can_be_overridden(tmp_path, capsys, monkeypatch):
-    from lfsim import sysinfo
-    from lfsim.config import load_config
-    from lfsim.dataset import RunSettings, estimate
+    from lfsim.camera.load import load_config
+    from lfsim.common import sysinfo
+    from lfsim.data.dataset import RunSettings, estimate
 
     cfg = load_config(TINY)
     small = estimate(cfg, RunSettings(count=2, samples_per_shard=2), 2, []).memory_per_worker
@@ -731,7 +731,7 @@ def test_psf_on_the_front_focal_plane_has_no_runtime_warning(tiny_cam, tmp_path,
     """z = f - s_o = -100 mm on the tiny camera: the light leaves the main lens collimated and
     every lens focuses it to a point (beta = 0 divided by zero before). The test suite turns
     warnings into errors, so a RuntimeWarning fails here."""
-    from lfsim.analytic import render_psf
+    from lfsim.renderers.analytic import render_psf
 
     psf = render_psf(tiny_cam, 0.0, 0.0, -100.0, 0.0)
     assert np.isfinite(psf.image).all()
@@ -756,7 +756,7 @@ def test_mitsuba_psf_of_a_point_on_a_lens_corner_is_cropped_from_its_own_image(t
     """Issue 16.9: the crop came from the analytic PSF, so a point whose light the two renderers
     give to different lenses lost 30 % of it, while flux_on_sensor said 1."""
     pytest.importorskip("mitsuba")
-    from lfsim.psf import read_psf
+    from lfsim.tools.psf import read_psf
 
     out = tmp_path / "corner.h5"
     argv = ["psf", "--config", TINY, "--point", "0.05,0.05,0", "--renderer", "mitsuba",
@@ -791,10 +791,10 @@ def test_an_interrupted_analytic_image_does_not_wait_for_its_other_chunks(
     tiny_cam, monkeypatch, path
 ):
     """render_image runs blocks of particles in threads, at most 2 per thread in flight, or in
-    bands of rows over processes (lfsim.forkpool); on Ctrl-C it does not finish the whole image
+    bands of rows over processes (lfsim.renderers.forkpool); on Ctrl-C it does not finish the whole image
     first: the blocks not yet submitted never run (threads), the caller's band stops at once and
     the workers are ended (bands)."""
-    from lfsim import analytic, forkpool
+    from lfsim.renderers import analytic, forkpool
 
     calls = []
     real = analytic._AlignedField

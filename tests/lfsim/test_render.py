@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from lfsim.analytic import render_image
-from lfsim.particles import generate_particles
-from lfsim.render import WEIGHT_ONE, render_mitsuba, render_ptracer
-from lfsim.scene import load_scene, sensor_of
+from lfsim.fields.particles import generate_particles
+from lfsim.renderers.analytic import render_image
+from lfsim.renderers.render import WEIGHT_ONE, render_mitsuba, render_ptracer
+from lfsim.renderers.scene import load_scene, sensor_of
 from tests.helpers import CONFIGS, chi2_score
 
 D10 = 0.010
@@ -119,7 +119,7 @@ def test_normalise_is_the_float32_of_the_quotient():
     """normalise divides into a float32 array directly: the bytes of the plain
     (image / peak).astype(float32), for float64 and float32 images; an empty or dark image
     keeps the scale 1."""
-    from lfsim.render import normalise
+    from lfsim.renderers.render import normalise
 
     rng = np.random.default_rng(3)
     for image in (rng.random((31, 17)) * 3.7, (rng.random((8, 9)) * 0.3).astype(np.float32)):

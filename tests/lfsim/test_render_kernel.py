@@ -4,9 +4,9 @@ the same bytes; its closed-form ``sobol_2`` against Mitsuba's; its ray order's l
 import numpy as np
 import pytest
 
-from lfsim.particles import generate_particles
-from lfsim.render import KERNELS, ld_ray_order, render_mitsuba, reverse_bits32
-from lfsim.scene import load_scene
+from lfsim.fields.particles import generate_particles
+from lfsim.renderers.render import KERNELS, ld_ray_order, render_mitsuba, reverse_bits32
+from lfsim.renderers.scene import load_scene
 from tests.helpers import CONFIGS
 
 
@@ -30,7 +30,7 @@ def test_sobol_2_closed_form_is_mitsubas_bit_for_bit(tiny_scene):  # (the scene 
     import drjit as dr
     import mitsuba as mi
 
-    from lfsim.render import sobol_2
+    from lfsim.renderers.render import sobol_2
 
     rng = np.random.default_rng(4)
     idx = np.concatenate(
@@ -113,7 +113,7 @@ def test_fast_kernel_gives_the_reference_bytes(tiny_scene, tiny_cfg, n, sampling
 
 
 def test_fast_kernel_gives_the_reference_bytes_misaligned():
-    from lfsim.config import load_config
+    from lfsim.camera.load import load_config
 
     cfg = load_config(CONFIGS / "tiny-misaligned.toml")
     scene = load_scene(cfg)
@@ -150,7 +150,7 @@ def test_particle_z_order(tiny_cfg):
     """A permutation; neighbours in it are near each other: over n points spread uniformly on a
     square, a Z curve's mean step is O(1/sqrt(n)) of the side (~0.03 at n = 4096), a random
     order's ~0.52 of it."""
-    from lfsim.render import particle_z_order
+    from lfsim.renderers.render import particle_z_order
 
     rng = np.random.default_rng(2)
     table = np.column_stack([rng.uniform(-5, 5, (4096, 2)), np.zeros((4096, 3))])
@@ -173,8 +173,8 @@ def test_a_signal_while_the_loop_is_traced_comes_out_as_itself(tiny_scene, tiny_
     body then): Dr.Jit wraps whatever the body raised in a RuntimeError, which made an
     interrupted render exit 1 with a traceback instead of 130 / 143 (seen in the signal test of
     test_reliability, ~1 run in 10)."""
-    from lfsim import render
-    from lfsim.errors import Terminated
+    from lfsim.common.errors import Terminated
+    from lfsim.renderers import render
 
     error = KeyboardInterrupt if signal_error == "KeyboardInterrupt" else Terminated
 

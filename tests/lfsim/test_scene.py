@@ -1,5 +1,5 @@
-"""Mitsuba scenes built from the in-memory config (lfsim.scene), the shipped example scenes, and
-the configs and scenes as package data (lfsim.resources)."""
+"""Mitsuba scenes built from the in-memory config (lfsim.renderers.scene), the shipped example scenes, and
+the configs and scenes as package data (lfsim.common.resources)."""
 
 import dataclasses
 import os
@@ -10,13 +10,13 @@ import zipfile
 import numpy as np
 import pytest
 
-from lfsim.analytic import render_image
-from lfsim.config import load_config
-from lfsim.optics import Camera
-from lfsim.particles import generate_particles
-from lfsim.render import render_mitsuba
-from lfsim.resources import config_path, scene_path, shipped_configs
-from lfsim.scene import load_scene, scene_dict, scene_xml, sensor_of
+from lfsim.camera.load import load_config
+from lfsim.camera.optics import Camera
+from lfsim.common.resources import config_path, scene_path, shipped_configs
+from lfsim.fields.particles import generate_particles
+from lfsim.renderers.analytic import render_image
+from lfsim.renderers.render import render_mitsuba
+from lfsim.renderers.scene import load_scene, scene_dict, scene_xml, sensor_of
 from tests.helpers import CONFIGS, ROOT, chi2_score
 
 CAMERAS = ("paper", "small", "tiny")
@@ -31,7 +31,7 @@ def test_shipped_scene_is_the_config_camera(name):
     assert sensor.camera == Camera.from_config(cfg)  # exact: repr() floats round-trip
     assert list(sensor.film().size()) == list(cfg.sensor.pixels)
     assert len(scene.emitters()) == 1
-    # the file is what scene_xml writes (regenerate: see lfsim.scene.scene_xml)
+    # the file is what scene_xml writes (regenerate: see lfsim.renderers.scene.scene_xml)
     text = (ROOT / "scenes" / f"{name}.xml").read_text()
     assert text == scene_xml(cfg, f"configs/{name}.toml")
 
@@ -82,7 +82,7 @@ def test_scene_from_a_shard_config_writes_nothing(tmp_path, tiny_cfg):
 
 
 def test_sensor_without_camera_properties_is_refused():
-    from lfsim.mitsuba_env import use_variant
+    from lfsim.renderers.mitsuba_env import use_variant
 
     use_variant("llvm_ad_mono")
     import mitsuba as mi
@@ -124,11 +124,11 @@ def test_wheel_carries_configs_and_scenes_and_renders(tmp_path):
     work = tmp_path / "work"
     work.mkdir()
     code = (
-        "import lfsim, lfsim.resources as r, numpy as np\n"
+        "import lfsim, lfsim.common.resources as r, numpy as np\n"
         f"assert lfsim.__file__.startswith({str(site)!r}), lfsim.__file__\n"
-        "from lfsim.config import load_config\n"
-        "from lfsim.scene import load_scene\n"
-        "from lfsim.render import render_mitsuba\n"
+        "from lfsim.camera.load import load_config\n"
+        "from lfsim.renderers.scene import load_scene\n"
+        "from lfsim.renderers.render import render_mitsuba\n"
         "cfg = load_config(r.config_path('tiny'))\n"
         "assert r.shipped_dir('scenes').parent.name == 'lfsim'\n"
         "load_scene(r.scene_path('tiny'))\n"

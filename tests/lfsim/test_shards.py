@@ -10,10 +10,9 @@ import h5py
 import numpy as np
 import pytest
 
-from lfsim import shards
-from lfsim.noise import NoiseSpec
-from lfsim.particles import COLUMNS
-from lfsim.shards import (
+from lfsim.data import shards
+from lfsim.data.noise import NoiseSpec
+from lfsim.data.shards import (
     PARTICLE_COLUMNS,
     SINGLE_SCHEMA_VERSION,
     CorruptShardError,
@@ -24,6 +23,7 @@ from lfsim.shards import (
     verify_shard,
     write_shard,
 )
+from lfsim.fields.particles import COLUMNS
 
 FORMATS = ["hdf5", "exr"]
 EXT = {"hdf5": ".h5", "exr": ".exr"}

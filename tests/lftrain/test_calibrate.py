@@ -1,7 +1,7 @@
-"""lfsim.white (exact white images) and lftrain.calibrate (the sub-image lattice from a white
+"""lfsim.tools.white (exact white images) and lftrain.data.calibrate (the sub-image lattice from a white
 image: rotated, shifted MLAs, a real camera's faults, the JSON versions, bad input).
 
-Truths: :func:`lfsim.grids.lens_centres_px` (the camera's sub-image centres, exact). Tolerances:
+Truths: :func:`lfsim.camera.grids.lens_centres_px` (the camera's sub-image centres, exact). Tolerances:
 0.002 px on exact white images (issue 13's aligned target; the template is exact up to the lens
 cell's symmetric 0.07 px smear, measured 1e-5 px), 0.05 px on spoiled ones (issue 13's target
 at every fully lit lens; measured <= 0.002 px, benchmarks/calibrate.py)."""
@@ -15,13 +15,14 @@ import numpy as np
 import pytest
 
 from benchmarks.calibrate import CASES, barrel_centres, case_image, faulty_white, fully_lit
-from lfsim.analytic import render_psf
-from lfsim.config import load_config
-from lfsim.geometry import disc_rect_area
-from lfsim.grids import lens_centres_px
-from lfsim.optics import Camera
-from lfsim.white import white_image
-from lftrain.calibrate import (
+from lfsim.camera.geometry import disc_rect_area
+from lfsim.camera.grids import lens_centres_px
+from lfsim.camera.load import load_config
+from lfsim.camera.optics import Camera
+from lfsim.renderers.analytic import render_psf
+from lfsim.tools.white import white_image
+from lftrain.cli import main as lftrain_main
+from lftrain.data.calibrate import (
     DARK,
     USED,
     Calibration,
@@ -30,8 +31,7 @@ from lftrain.calibrate import (
     check_calibration,
     load_calibration,
 )
-from lftrain.cli import main as lftrain_main
-from lftrain.decode import SubimageGrid, volume_crop
+from lftrain.data.decode import SubimageGrid, volume_crop
 from tests.helpers import CONFIGS
 
 
@@ -65,7 +65,7 @@ def test_sharp_white_subimage_is_the_aperture_disc(tiny_cam):
 
 def test_white_subimage_is_the_mean_of_focused_psfs_over_the_lens_cell(tiny_cam):
     """A uniformly lit focal plane is the sum of points; each images onto the MLA point it is
-    conjugate to. So the white image of lens k is the mean of lfsim.analytic's focused PSFs of
+    conjugate to. So the white image of lens k is the mean of lfsim.renderers.analytic's focused PSFs of
     points spread uniformly over the lens cell's conjugate (an independent computation, midpoint
     rule: 24 x 24 points resolve the 0.073 px smear to ~1e-3 of a pixel's value)."""
     cam = tiny_cam

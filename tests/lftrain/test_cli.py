@@ -8,13 +8,13 @@ import h5py
 import numpy as np
 import pytest
 
+from lfsim.camera.load import load_config
+from lfsim.camera.optics import Camera
 from lfsim.cli import main as lfsim_main
-from lfsim.config import load_config
-from lfsim.optics import Camera
-from lfsim.shards import open_shard
-from lftrain.calibrate import load_calibration
+from lfsim.data.shards import open_shard
 from lftrain.cli import main
-from lftrain.decode import SubimageGrid, decoder_for, volume_crop
+from lftrain.data.calibrate import load_calibration
+from lftrain.data.decode import SubimageGrid, decoder_for, volume_crop
 from tests.helpers import CONFIGS, ROOT
 
 TINY = str(CONFIGS / "tiny.toml")

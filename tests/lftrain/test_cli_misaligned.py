@@ -8,13 +8,13 @@ import h5py
 import numpy as np
 import pytest
 
+from lfsim.camera.grids import VoxelGrid
+from lfsim.camera.load import load_config
+from lfsim.camera.optics import Camera
 from lfsim.cli import main as lfsim_main
-from lfsim.config import load_config
-from lfsim.grids import VoxelGrid
-from lfsim.optics import Camera
 from lftrain.cli import main
-from lftrain.decode import MlaFrame, SubimageGrid
-from lftrain.reconstruct import volume_to_world
+from lftrain.data.decode import MlaFrame, SubimageGrid
+from lftrain.lfdnn.reconstruct import volume_to_world
 from tests.helpers import CONFIGS, run_cli
 from tests.lftrain.test_images import tiny_model  # noqa: F401 - the fixture `model` uses it
 

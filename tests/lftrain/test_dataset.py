@@ -1,4 +1,4 @@
-"""lftrain.dataset: a DataLoader over shards from ``lfsim render``; split, noise, corrupt samples."""
+"""lftrain.data.dataset: a DataLoader over shards from ``lfsim render``; split, noise, corrupt samples."""
 
 import json
 import logging
@@ -10,11 +10,11 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from lfsim.config import load_config
-from lfsim.dataset import RunSettings, render_dataset
-from lfsim.noise import gaussian_noise, sample_mu
-from lfsim.shards import CorruptShardError, open_shard
-from lftrain.dataset import (
+from lfsim.camera.load import load_config
+from lfsim.data.dataset import RunSettings, render_dataset
+from lfsim.data.noise import gaussian_noise, sample_mu
+from lfsim.data.shards import CorruptShardError, open_shard
+from lftrain.data.dataset import (
     SPLITS,
     ShardDataset,
     check_split,
@@ -23,8 +23,8 @@ from lftrain.dataset import (
     split_of,
     split_record,
 )
-from lftrain.shards import InputError
-from lftrain.targets import voxelize
+from lftrain.data.shards import InputError
+from lftrain.data.targets import voxelize
 from tests.helpers import CONFIGS
 
 SMALL = CONFIGS / "small.toml"
@@ -219,7 +219,7 @@ def test_corrupt_exr_sample_reports_file_and_id(tmp_path, exr_data, caplog):
             bad.append(exc.sample_id)
     assert len(bad) >= 1
     skip = ShardDataset(data, on_corrupt="skip")
-    with caplog.at_level(logging.WARNING, logger="lftrain.dataset"):
+    with caplog.at_level(logging.WARNING, logger="lftrain.data.dataset"):
         got = [b for b in batches(skip, 0) if b is not None]
     ids = sorted(i for b in got for i in b["id"].tolist())
     assert ids == sorted(set(range(6)) - set(bad))
@@ -248,7 +248,7 @@ def test_corrupted_hdf5_chunk_is_caught_by_its_checksum(tmp_path, h5_data, caplo
     with pytest.raises(CorruptShardError, match=r"shard-00000\.h5: sample 1: cannot read"):
         ds[1]
     skip = ShardDataset(data, on_corrupt="skip")
-    with caplog.at_level(logging.WARNING, logger="lftrain.dataset"):
+    with caplog.at_level(logging.WARNING, logger="lftrain.data.dataset"):
         assert skip[1] is None
     assert "shard-00000.h5: sample 1" in caplog.text
 
@@ -264,7 +264,7 @@ def test_truncated_shard_is_fatal_or_skipped(tmp_path, h5_data, exr_data, caplog
         f.truncate(int(victim.stat().st_size * 0.6))
     with pytest.raises(CorruptShardError, match=victim.name):
         ShardDataset(data)
-    with caplog.at_level(logging.WARNING, logger="lftrain.dataset"):
+    with caplog.at_level(logging.WARNING, logger="lftrain.data.dataset"):
         ds = ShardDataset(data, on_corrupt="skip")
     assert ds.ids() == [0, 1, 2] and ds.skipped_shards == [str(victim)]
     assert victim.name in caplog.text
@@ -300,8 +300,8 @@ def test_mixed_configs_and_duplicate_ids_are_refused(tmp_path, h5_data):
         ShardDataset(tmp_path / "nothing-here")
     with pytest.raises(ValueError, match="noise_mu"):
         ShardDataset(h5_data, noise_mu=(0.02, 0.002))
-    from lfsim.optics import Camera
-    from lftrain.decode import SubimageGrid
+    from lfsim.camera.optics import Camera
+    from lftrain.data.decode import SubimageGrid
 
     wrong = SubimageGrid.from_camera(Camera.from_config(cfg))  # tiny's grid on small's shards
     with pytest.raises(InputError, match="calibration: the calibration is for a 201 x 201"):
@@ -311,8 +311,8 @@ def test_mixed_configs_and_duplicate_ids_are_refused(tmp_path, h5_data):
 def test_pair_shards_are_refused_for_training(tmp_path):
     """Frames A and B of one pair must not fall on both sides of the split: fit refuses pairs."""
     from lfsim.cli import main as lfsim_main
-    from lftrain.dataset import ShardDataset
-    from lftrain.shards import InputError
+    from lftrain.data.dataset import ShardDataset
+    from lftrain.data.shards import InputError
 
     out = tmp_path / "pairs"
     rc = lfsim_main(["render", "--config", "tiny", "--renderer", "analytic", "--count", "1",

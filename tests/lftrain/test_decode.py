@@ -1,4 +1,4 @@
-"""lftrain.decode: conventions, exactness, disparity, refocusing, white images, torch path."""
+"""lftrain.data.decode: conventions, exactness, disparity, refocusing, white images, torch path."""
 
 import math
 import subprocess
@@ -10,11 +10,11 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from lfsim.analytic import render_image
-from lfsim.grids import lens_grid
-from lfsim.optics import Camera, trace_rays
-from lfsim.white import white_image
-from lftrain.decode import (
+from lfsim.camera.grids import lens_grid
+from lfsim.camera.optics import Camera, trace_rays
+from lfsim.renderers.analytic import render_image
+from lfsim.tools.white import white_image
+from lftrain.data.decode import (
     Decoder,
     SubimageGrid,
     decoder_for,
@@ -25,7 +25,7 @@ from lftrain.decode import (
     view_offsets,
     volume_crop,
 )
-from lftrain.reference import exact_views
+from lftrain.methods.reference import exact_views
 from tests.helpers import ROOT
 
 
@@ -34,7 +34,7 @@ def paper_decoder(cam, cfg, **kw):
 
 
 def slope_from_optics(cam, z):
-    """The disparity derived in lftrain.decode.disparity_slope, written out independently:
+    """The disparity derived in lftrain.data.decode.disparity_slope, written out independently:
     lenses per px of view offset = s_i^2 z p_x / ((s_o + z) s_o s_mu p_m)."""
     si, so, smu = cam.image_distance, cam.object_distance, cam.mla_distance
     return si**2 * z * cam.pixel / ((so + z) * so * smu * cam.mla_pitch)
@@ -216,8 +216,8 @@ def test_encode_then_decode_is_the_identity(pitch, phase, lenses, fill, orientat
 
 def test_decoded_analytic_image_equals_the_exact_views_on_a_pixel_aligned_camera():
     """A camera whose sub-images sit on an 18-px grid with the sample points on pixel centres:
-    decoding the exact raw image (lfsim.analytic) must give the exact sub-aperture values
-    (lftrain.reference, an independent interval computation) at every depth."""
+    decoding the exact raw image (lfsim.renderers.analytic) must give the exact sub-aperture values
+    (lftrain.methods.reference, an independent interval computation) at every depth."""
     pitch_mm = 0.1 * (200.0 + 0.8) / 200.0  # sub-image pitch 100.4 um
     cam = Camera(
         focal_length=100.0,
@@ -379,7 +379,7 @@ def test_views_of_a_white_image_are_flat_inside_the_aperture(small):
 
 @pytest.fixture(scope="module")
 def small():
-    from lfsim.config import load_config
+    from lfsim.camera.load import load_config
     from tests.helpers import CONFIGS
 
     cfg = load_config(CONFIGS / "small.toml")
@@ -425,8 +425,8 @@ def test_torch_path_on_cuda(paper_cam, paper_cfg):
 def test_lftrain_never_imports_mitsuba_or_drjit():
     code = (
         "import sys\n"
-        "import lftrain, lftrain.cli, lftrain.decode, lftrain.calibrate, lftrain.targets, "
-        "lftrain.dataset, lftrain.shards, lftrain.reference, lftrain.plots\n"
+        "import lftrain, lftrain.cli, lftrain.data.decode, lftrain.data.calibrate, lftrain.data.targets, "
+        "lftrain.data.dataset, lftrain.data.shards, lftrain.methods.reference, lftrain.common.plots\n"
         "from lftrain.cli import build_parser; build_parser()\n"
         "bad = [m for m in ('mitsuba', 'drjit') if m in sys.modules]\n"
         "assert not bad, bad\n"

@@ -1,6 +1,6 @@
-"""A misaligned MLA in lftrain.decode (issue 13 item 3): the shared centre model
+"""A misaligned MLA in lftrain.data.decode (issue 13 item 3): the shared centre model
 (``SubimageGrid`` with ``rotation_deg`` and ``residual_px``), its truth from the optics
-(:func:`lfsim.grids.lens_centres_px`), and what refuses a grid it cannot handle."""
+(:func:`lfsim.camera.grids.lens_centres_px`), and what refuses a grid it cannot handle."""
 
 import dataclasses
 import math
@@ -9,11 +9,11 @@ import pickle
 import numpy as np
 import pytest
 
-from lfsim.analytic import render_image
-from lfsim.config import load_config
-from lfsim.grids import lens_centres_px, sensor_shape
-from lfsim.optics import Camera
-from lftrain.decode import (
+from lfsim.camera.grids import lens_centres_px, sensor_shape
+from lfsim.camera.load import load_config
+from lfsim.camera.optics import Camera
+from lfsim.renderers.analytic import render_image
+from lftrain.data.decode import (
     Decoder,
     MlaFrame,
     SubimageGrid,
@@ -55,7 +55,7 @@ def _grid(**kw):
 def test_grid_from_camera_is_the_true_centres(config, rotation_deg, offset_um):
     """SubimageGrid.from_camera(cam).lens_centres_px() is lfsim's truth at every lens, for
     aligned, shifted and rotated + shifted arrays (the truth is computed independently from the
-    config in lfsim.grids)."""
+    config in lfsim.camera.grids)."""
     cfg = _with_mla(load_config(CONFIGS / config), rotation_deg=rotation_deg, offset_um=offset_um)
     g = SubimageGrid.from_camera(Camera.from_config(cfg))
     assert g.rotation_deg == pytest.approx(rotation_deg, abs=1e-12)
@@ -174,12 +174,12 @@ def test_off_sensor_uses_the_2d_centres():
 
 
 def test_pixel_views_of_a_rotated_mla_follow_the_rotated_axes(mis_cfg):
-    """lftrain.weights.pixel_views (MART's row blocks) on a rotated MLA: the pixel nearest each
+    """lftrain.methods.weights.pixel_views (MART's row blocks) on a rotated MLA: the pixel nearest each
     lens's true sub-image centre is in the central view, and the pixel nearest
     ``centre + R(t) (3, -2)`` is in view (ox, oy) = (3, -2). With the aligned formula (per-axis
     centres, no rotation) the corner lenses' pixels would be misassigned by the rotation's
     ~1.1 px at the corner."""
-    from lftrain.weights import pixel_views
+    from lftrain.methods.weights import pixel_views
 
     cam = Camera.from_config(mis_cfg)
     views = pixel_views(cam)
@@ -197,7 +197,7 @@ def test_pixel_views_of_a_rotated_mla_follow_the_rotated_axes(mis_cfg):
 
 
 def test_exact_views_refuse_a_rotated_mla(mis_cfg):
-    from lftrain.reference import exact_views
+    from lftrain.methods.reference import exact_views
 
     cam = Camera.from_config(mis_cfg)
     dec = decoder_for(
@@ -306,7 +306,7 @@ def test_rotated_decoder_refuses_nan_where_it_reads(mis_cfg):
 
 
 def _views_centroids(cfg, x0, y0, z, grid=None):
-    """Exact raw image (lfsim.analytic) of one particle whose image on the MLA is a square of
+    """Exact raw image (lfsim.renderers.analytic) of one particle whose image on the MLA is a square of
     exactly one lens pitch, decoded on the whole grid but its outer ring (sensor orientation):
     the particle's intensity centroid in each inner view, in lens units of the MLA's lattice
     (k - (n - 1)/2). Returns (uv (V, 2) px, centroids (V, 2) lenses, camera, grid).
@@ -418,7 +418,7 @@ def test_rotated_shifted_camera_shows_the_aligned_disparity(
 def test_mla_frame_of_a_grid_is_the_cameras(small_cfg):
     """MlaFrame.from_grid reads the rotation and the centre lens's MLA position off a grid (e.g.
     a calibration) with the nominal optics; on the true grid it is the camera's own frame."""
-    from lftrain.decode import MlaFrame
+    from lftrain.data.decode import MlaFrame
 
     mis = _with_mla(small_cfg, rotation_deg=-1.3, offset_um=(41.0, -27.5))
     cam, nominal = Camera.from_config(mis), Camera.from_config(small_cfg)
@@ -435,7 +435,7 @@ def test_mla_frame_round_trips_and_has_the_derived_signs():
     """to_world(to_mla(p)) = p; the centre lens's chief-ray point p0(z) = -offset (s_o + z)/s_i
     maps to the MLA frame's axis; a positive rotation turns world +x towards -y' in the MLA
     frame (the frame is turned by +t, so points in it by -t)."""
-    from lftrain.decode import MlaFrame
+    from lftrain.data.decode import MlaFrame
 
     f = MlaFrame(2.0, (0.03, -0.02), 200.0, 200.0)
     p = np.random.default_rng(4).uniform(-1.5, 1.5, (50, 3))

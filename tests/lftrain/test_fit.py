@@ -4,14 +4,14 @@ import numpy as np
 import pytest
 import torch
 
-from lfsim.config import load_config
-from lfsim.settings import ConfigError
-from lftrain.checkpoint import CheckpointError, load_checkpoint, model_from_checkpoint
-from lftrain.decode import DecoderSettings
-from lftrain.fit import FitError, fit
-from lftrain.run import ModelRecord, RunRecord, SplitInfo
-from lftrain.settings import FitConfig, load_fit_config
-from lftrain.targets import TargetSettings
+from lfsim.camera.load import load_config
+from lfsim.common.settings import ConfigError
+from lftrain.data.decode import DecoderSettings
+from lftrain.data.targets import TargetSettings
+from lftrain.lfdnn.checkpoint import CheckpointError, load_checkpoint, model_from_checkpoint
+from lftrain.lfdnn.fit import FitError, fit
+from lftrain.lfdnn.run import ModelRecord, RunRecord, SplitInfo
+from lftrain.lfdnn.settings import FitConfig, load_fit_config
 from tests.helpers import CONFIGS
 
 

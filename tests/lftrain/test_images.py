@@ -1,4 +1,4 @@
-"""Raw images as cameras write them (lftrain.images, ``lftrain decode --input X.tif|X.png``):
+"""Raw images as cameras write them (lftrain.data.images, ``lftrain decode --input X.tif|X.png``):
 8/16-bit TIFF and PNG against the HDF5 path, --bit-depth, dark and white normalisation,
 refusals (exit 2 naming the file, nothing written)."""
 
@@ -8,18 +8,18 @@ import pytest
 import tifffile
 from PIL import Image
 
-from lfsim.config import load_config
-from lfsim.optics import Camera
+from lfsim.camera.load import load_config
+from lfsim.camera.optics import Camera
 from lftrain.cli import main
-from lftrain.decode import SubimageGrid, decoder_for, volume_crop
-from lftrain.images import (
+from lftrain.data.decode import SubimageGrid, decoder_for, volume_crop
+from lftrain.data.images import (
     Normalisation,
     lit_level,
     natural_key,
     read_image,
     to_unit,
 )
-from lftrain.shards import InputError
+from lftrain.data.shards import InputError
 from tests.helpers import CONFIGS, run_cli
 
 TINY = str(CONFIGS / "tiny.toml")
@@ -39,12 +39,12 @@ def tiny_model(tmp_path_factory):
     without rendering training data."""
     import torch
 
-    from lftrain.checkpoint import save_checkpoint
-    from lftrain.decode import DecoderSettings
-    from lftrain.model import LFDNN, ModelSpec
-    from lftrain.run import ModelRecord, RunRecord, SplitInfo
-    from lftrain.settings import FitConfig
-    from lftrain.targets import TargetSettings
+    from lftrain.data.decode import DecoderSettings
+    from lftrain.data.targets import TargetSettings
+    from lftrain.lfdnn.checkpoint import save_checkpoint
+    from lftrain.lfdnn.model import LFDNN, ModelSpec
+    from lftrain.lfdnn.run import ModelRecord, RunRecord, SplitInfo
+    from lftrain.lfdnn.settings import FitConfig
 
     torch.manual_seed(0)
     cfg = load_config(TINY)
@@ -192,8 +192,8 @@ def test_lens_mode_divides_by_the_fall_off_and_keeps_the_sub_image_profile(tiny_
     recovered to 2 a sigma^2 = 1.0e-2 (sigma = 18.25 px, r_c = 141 px) up to a constant;
     pixels within 3 sigma of the sensor's edge (blurred against the replicated border) are left
     out. Pixel mode flattens the lit pixels instead."""
-    from lfsim.white import white_image
-    from lftrain.images import subimage_period_px
+    from lfsim.tools.white import white_image
+    from lftrain.data.images import subimage_period_px
 
     W, _ = white_image(tiny_cam)
     assert subimage_period_px(W) == pytest.approx(1004 / 55, rel=0.02)  # 18.2545 px
@@ -232,7 +232,7 @@ def test_decode_white_lens_mode_by_default(tmp_path, tiny_cam, decoder):
     camera); the views are those of the image without the fall-off, 0.5 W up to one constant:
     every view value over the decoded 0.5 W agrees with the others to 2 % (the bound of the
     library test) plus the TIFF rounding."""
-    from lfsim.white import white_image
+    from lfsim.tools.white import white_image
 
     W, _ = white_image(tiny_cam)
     n = W.shape[0]
@@ -457,7 +457,7 @@ def test_calibrate_takes_a_16_bit_tiff_white_image(tmp_path):
     moves an intensity-weighted centre by at most 7.6e-6 x the sub-image radius (9.1 px) / the
     mean lit share (0.78) = 9e-5 px; 1e-3 px leaves room for the fit's non-linearity."""
     from lfsim.cli import main as lfsim_main
-    from lftrain.calibrate import load_calibration
+    from lftrain.data.calibrate import load_calibration
 
     white = tmp_path / "white.h5"
     assert run_cli(lfsim_main, ["white", "--config", TINY, "--out", str(white)]) == 0

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from lfsim.analytic import render_image
-from lfsim.grids import VoxelGrid
-from lftrain.mart import MartOperator, MartSettings, reprojection_residual
-from lftrain.weights import build_weights, load_weights, pixel_views
+from lfsim.camera.grids import VoxelGrid
+from lfsim.renderers.analytic import render_image
+from lftrain.methods.mart import MartOperator, MartSettings, reprojection_residual
+from lftrain.methods.weights import build_weights, load_weights, pixel_views
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +54,7 @@ def test_flux_is_conserved_and_rows_are_grouped_by_view(W, tiny_cam):
 
 
 def test_the_central_view_is_the_sub_image_centre(tiny_cam):
-    from lftrain.decode import SubimageGrid
+    from lftrain.data.decode import SubimageGrid
 
     views = pixel_views(tiny_cam)
     g = SubimageGrid.from_camera(tiny_cam)
@@ -126,7 +126,7 @@ def test_mart_forward_projection_approaches_the_image(op, W, tiny_cfg):
 
 
 def test_uniform_start_matches_the_image_flux(op, W, tiny_cfg, tiny_cam):
-    from lfsim.particles import generate_particles
+    from lfsim.fields.particles import generate_particles
 
     img, _ = render_image(tiny_cam, generate_particles(tiny_cfg, 0.6, 2))
     img /= img.max()
@@ -184,8 +184,8 @@ def test_cuda_matches_cpu(W, op, tiny_cfg):  # pragma: no cover - needs a GPU
 
 
 def test_the_dark_level_sits_above_the_noise_and_is_zero_without_it(tiny_cfg, tiny_cam):
-    from lfsim.noise import gaussian_noise
-    from lfsim.particles import generate_particles
+    from lfsim.data.noise import gaussian_noise
+    from lfsim.fields.particles import generate_particles
 
     img, _ = render_image(tiny_cam, generate_particles(tiny_cfg, 0.6, 2))
     img = (img / img.max()).astype(np.float32)

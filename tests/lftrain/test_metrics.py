@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from lftrain.metrics import detect, match, otsu_threshold, quality, score, true_voxels
+from lftrain.evaluate.metrics import detect, match, otsu_threshold, quality, score, true_voxels
 
 SIZE = (2.0, 2.0, 2.0)  # mm: 20 x 20 x 20 voxels of 0.1 mm
 H = 0.1

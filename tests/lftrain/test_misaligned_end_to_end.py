@@ -11,19 +11,19 @@ import numpy as np
 import pytest
 
 from benchmarks.misaligned import measure
-from lfsim.config import load_config
-from lfsim.grids import VoxelGrid
-from lftrain.checkpoint import load_run_checkpoint
-from lftrain.decode import MlaFrame
-from lftrain.positions import true_positions
-from lftrain.reconstruct import (
+from lfsim.camera.grids import VoxelGrid
+from lfsim.camera.load import load_config
+from lftrain.data.decode import MlaFrame
+from lftrain.data.targets import voxelize
+from lftrain.evaluate.positions import true_positions
+from lftrain.lfdnn.checkpoint import load_run_checkpoint
+from lftrain.lfdnn.reconstruct import (
     LFDNNReconstructor,
     Reconstruction,
     positions_to_world,
     volume_to_world,
     write_volume,
 )
-from lftrain.targets import voxelize
 from tests.helpers import CONFIGS, ROOT
 
 
@@ -67,7 +67,7 @@ def test_misaligned_camera_reconstructs_in_the_world_frame():
 @pytest.mark.slow
 def test_misaligned_camera_calibrated_from_its_white_image():
     """The whole chain: the exact white image of the misaligned camera calibrated
-    (lftrain.calibrate.calibrate_white from the aligned config's nominal grid), then as above."""
+    (lftrain.data.calibrate.calibrate_white from the aligned config's nominal grid), then as above."""
     res = measure(fields=2, grid="calibrated")
     assert abs(res["grid"]["rotation_deg"] - 1.0) < 1e-3
     assert res["grid"]["centre_error_max_in_crop_px"] < 0.05  # issue 13's calibration target

@@ -1,12 +1,12 @@
-"""Model folders (lftrain export, lftrain.checkpoint.check_card): weights + run record + card."""
+"""Model folders (lftrain export, lftrain.lfdnn.checkpoint.check_card): weights + run record + card."""
 
 import json
 
 import h5py
 import pytest
 
-from lftrain.checkpoint import CheckpointError, load_run_checkpoint
 from lftrain.cli import main
+from lftrain.lfdnn.checkpoint import CheckpointError, load_run_checkpoint
 from tests.helpers import CONFIGS
 
 

@@ -5,8 +5,8 @@ import math
 import pytest
 import torch
 
-from lftrain.loss import hybrid_loss, nonzero_weight, quality, weighted_mae
-from lftrain.model import LFDNN, ModelSpec, model_size_mb, parameter_count
+from lftrain.lfdnn.loss import hybrid_loss, nonzero_weight, quality, weighted_mae
+from lftrain.lfdnn.model import LFDNN, ModelSpec, model_size_mb, parameter_count
 
 
 def test_shapes_any_input_size_and_upsampling():

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from lftrain.cli import main
+from lftrain.lfdnn.reconstruct import Reconstruction, write_volume
 from lftrain.piv.core import (
     FLAG_NO_PEAK,
     FLAG_OUTLIER,
@@ -31,7 +32,6 @@ from lftrain.piv.core import (
 )
 from lftrain.piv.field import read_field
 from lftrain.piv.synthetic import abc_flow, synthetic_pair, uniform
-from lftrain.reconstruct import Reconstruction, write_volume
 from tests.helpers import run_cli
 
 SPACING_MM = 0.1
@@ -135,7 +135,7 @@ def test_median_test_flags_and_replaces_an_outlier_and_keeps_a_smooth_field():
 
 
 def test_settings_refuse_what_cannot_work():
-    from lfsim.settings import ConfigError
+    from lfsim.common.settings import ConfigError
 
     for kw, field in (
         ({"overlap": 1.0}, "overlap"),

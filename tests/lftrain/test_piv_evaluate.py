@@ -189,7 +189,7 @@ def test_truth_at_a_vector_is_the_centred_chord_of_a_rotation():
     """Solid-body rotation about z by Omega dt = 1 rad: the centred displacement of the path
     through x = (r, 0, z) is R(+1/2) x - R(-1/2) x = (0, 2 r sin(1/2), 0), 4 % shorter than
     the Eulerian u(x) dt = (0, r, 0) (and pointing the same way: no radial part)."""
-    from lfsim.flows import parse_flow
+    from lfsim.fields.flows import parse_flow
     from lftrain.piv.evaluate import true_displacement_vox
 
     flow = parse_flow("rotation:omega_rad_s=100,axis=z")

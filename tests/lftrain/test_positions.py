@@ -1,10 +1,16 @@
-"""Particle positions (lftrain.positions): sub-voxel localisation and optimal matching."""
+"""Particle positions (lftrain.evaluate.positions): sub-voxel localisation and optimal matching."""
 
 import numpy as np
 import pytest
 from scipy.optimize import linear_sum_assignment
 
-from lftrain.positions import localize, match, match_sample, position_errors, true_positions
+from lftrain.evaluate.positions import (
+    localize,
+    match,
+    match_sample,
+    position_errors,
+    true_positions,
+)
 
 
 def blob(shape, centre, sigma=0.8, sampled=True):

@@ -1,7 +1,7 @@
 """lftrain under hostile but fair use (issue 16): damaged checkpoints and shards, calibrations
 that do not fit, inputs that are not what they claim, resumes with other settings, matrices that
 cannot fit in memory, a full or read-only disk. Every case exits with the policy's status
-(2 refused, 1 the environment failed; lfsim.errors), names the file, prints no traceback and
+(2 refused, 1 the environment failed; lfsim.common.errors), names the file, prints no traceback and
 leaves nothing half-written (docs/reliability.md)."""
 
 from __future__ import annotations
@@ -24,14 +24,14 @@ import numpy as np
 import pytest
 import torch
 
-from lfsim import shards as lfsim_shards
 from lfsim.cli import main as lfsim_main
-from lfsim.settings import ConfigError
-from lfsim.shards import Sample, open_shard, write_shard
-from lftrain.checkpoint import CheckpointError, load_checkpoint
+from lfsim.common.settings import ConfigError
+from lfsim.data import shards as lfsim_shards
+from lfsim.data.shards import Sample, open_shard, write_shard
 from lftrain.cli import main
-from lftrain.fit import FitError, cosine_lr, fit
-from lftrain.settings import FitConfig
+from lftrain.lfdnn.checkpoint import CheckpointError, load_checkpoint
+from lftrain.lfdnn.fit import FitError, cosine_lr, fit
+from lftrain.lfdnn.settings import FitConfig
 from tests.helpers import CONFIGS, ROOT
 from tests.lftrain.test_fit import ToyData
 
@@ -164,11 +164,11 @@ def test_a_bad_camera_in_a_checkpoint_blames_the_checkpoint(trained, data, tmp_p
 
 
 def test_a_nan_sample_is_refused_by_decode_reconstruct_and_mart(data, trained, tmp_path, capsys):
-    from lfsim.config import load_config
-    from lftrain.dataset import ShardDataset
-    from lftrain.mart import MartOperator
-    from lftrain.reconstruct import reconstruct
-    from lftrain.weights import build_weights
+    from lfsim.camera.load import load_config
+    from lftrain.data.dataset import ShardDataset
+    from lftrain.lfdnn.reconstruct import reconstruct
+    from lftrain.methods.mart import MartOperator
+    from lftrain.methods.weights import build_weights
 
     bad = shard_with_nan(data / "shard-00000.h5", tmp_path / "shard-00000.h5", 2)
     for cmd in (["decode", "--input", bad, "--sample", 2, "--out", tmp_path / "views.h5"],
@@ -194,7 +194,7 @@ def test_a_nan_sample_is_refused_by_decode_reconstruct_and_mart(data, trained, t
 def test_fit_refuses_a_nan_sample_or_skips_it(data, tmp_path, capsys):
     folder = tmp_path / "data"
     folder.mkdir()
-    from lftrain.dataset import split_of
+    from lftrain.data.dataset import split_of
 
     train_id = next(i for i in range(6) if split_of([i])[0] == "train")
     shard_with_nan(data / "shard-00000.h5", folder / "shard-00000.h5", train_id)
@@ -209,7 +209,7 @@ def test_fit_refuses_a_nan_sample_or_skips_it(data, tmp_path, capsys):
 
 
 def test_a_calibration_off_the_sensor_is_refused(data, tmp_path, capsys):
-    from lftrain.calibrate import CalibrationError, load_calibration
+    from lftrain.data.calibrate import CalibrationError, load_calibration
 
     white = tmp_path / "white.h5"
     assert lfsim_main(["white", "--config", str(CONFIGS / "tiny.toml"), "--out", str(white)]) == 0
@@ -369,8 +369,8 @@ def test_resume_with_other_settings_is_refused_naming_them(data, tmp_path, capsy
 
 
 def test_two_fits_into_one_folder_are_refused(trained, data, tmp_path, capsys):
-    from lfsim.io import hold_lock
-    from lftrain.fit import FIT_LOCK
+    from lfsim.common.io import hold_lock
+    from lftrain.lfdnn.fit import FIT_LOCK
 
     out = tmp_path / "r"
     out.mkdir()
@@ -427,9 +427,9 @@ def test_evaluate_refuses_a_weight_matrix_that_cannot_fit(trained, data, tmp_pat
 
 
 def test_evaluate_refuses_a_damaged_weight_file_and_nonsense_settings(trained, data, tmp_path, capsys):
-    from lfsim.config import load_config
+    from lfsim.camera.load import load_config
     from lftrain.evaluate import EvalSettings
-    from lftrain.weights import build_weights
+    from lftrain.methods.weights import build_weights
 
     w = build_weights(load_config(CONFIGS / "tiny.toml"))
     w.data[5] = np.nan
@@ -460,8 +460,8 @@ def test_evaluate_nonsense_options_are_refused_naming_the_option(trained, data, 
 
 
 def test_the_weight_estimate_matches_the_built_matrix_and_refuses_over_the_memory():
-    from lfsim.config import load_config
-    from lftrain.weights import MemoryError_, build_weights, check_memory, estimate_weights
+    from lfsim.camera.load import load_config
+    from lftrain.methods.weights import MemoryError_, build_weights, check_memory, estimate_weights
 
     cfg = load_config(CONFIGS / "tiny.toml")
     est, w = estimate_weights(cfg, supersample=2), build_weights(cfg, supersample=2)
@@ -553,13 +553,13 @@ def test_a_fit_that_fills_the_disk_leaves_no_run_folder(data, full_disk, capsys)
 
 
 def test_a_failed_volume_write_leaves_no_vti(data, trained, tmp_path, monkeypatch, capsys):
-    import lftrain.reconstruct
-    from lfsim.errors import EnvironmentFailure
+    import lftrain.lfdnn.reconstruct
+    from lfsim.common.errors import EnvironmentFailure
 
     def full(path, rec, meta):
         raise EnvironmentFailure(path, "No space left on device")
 
-    monkeypatch.setattr(lftrain.reconstruct, "write_volume", full)
+    monkeypatch.setattr(lftrain.lfdnn.reconstruct, "write_volume", full)
     assert run(["reconstruct", "--run", trained, "--input", data / "shard-00000.h5", "--sample", 2,
                 "--out", tmp_path / "vol.h5", "--vti", tmp_path / "vol.vti"]) == 1  # fmt: skip
     assert "vol.h5: No space left" in capsys.readouterr().err

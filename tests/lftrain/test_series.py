@@ -1,4 +1,4 @@
-"""Series of raw images (lftrain.series, ``lftrain decode|reconstruct --input DIR|GLOB``): one
+"""Series of raw images (lftrain.data.series, ``lftrain decode|reconstruct --input DIR|GLOB``): one
 output per image or one HDF5 for all, natural order, finished outputs kept on a rerun, changed
 images and options redone, Ctrl-C leaving only whole outputs, the model loaded once."""
 
@@ -209,7 +209,7 @@ def test_ctrl_c_leaves_only_whole_outputs_and_the_same_command_resumes(
 
 
 def test_reconstruct_a_series_loads_the_model_once(tmp_path, tiny_model, monkeypatch, capsys):  # noqa: F811
-    import lftrain.reconstruct as reconstruct_lib
+    import lftrain.lfdnn.reconstruct as reconstruct_lib
 
     src = frames(tmp_path / "frames")
     inits = []
@@ -302,7 +302,7 @@ def test_a_signal_mid_series_leaves_whole_outputs(tmp_path, sig, status):
 
 
 def test_one_series_at_a_time_writes_an_output(tmp_path, capsys):
-    from lfsim.io import hold_lock
+    from lfsim.common.io import hold_lock
 
     frames(tmp_path / "frames", ["a"])
     out = tmp_path / "views"

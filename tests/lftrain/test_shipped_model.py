@@ -6,17 +6,17 @@ import json
 import numpy as np
 import pytest
 
-from lfsim.analytic import render_image
-from lfsim.config import load_config
-from lfsim.grids import VoxelGrid
-from lfsim.optics import Camera
-from lfsim.particles import generate_particles
-from lfsim.render import normalise
-from lftrain.checkpoint import load_run_checkpoint
-from lftrain.metrics import detect, quality
-from lftrain.positions import localize, match_sample, position_errors, true_positions
-from lftrain.reconstruct import LFDNNReconstructor
-from lftrain.targets import voxelize
+from lfsim.camera.grids import VoxelGrid
+from lfsim.camera.load import load_config
+from lfsim.camera.optics import Camera
+from lfsim.fields.particles import generate_particles
+from lfsim.renderers.analytic import render_image
+from lfsim.renderers.render import normalise
+from lftrain.data.targets import voxelize
+from lftrain.evaluate.metrics import detect, quality
+from lftrain.evaluate.positions import localize, match_sample, position_errors, true_positions
+from lftrain.lfdnn.checkpoint import load_run_checkpoint
+from lftrain.lfdnn.reconstruct import LFDNNReconstructor
 from tests.helpers import CONFIGS, ROOT
 
 MODEL = ROOT / "models" / "small"

@@ -1,4 +1,4 @@
-"""On-the-fly training data (lftrain.synthetic) and ``lftrain fit --camera``."""
+"""On-the-fly training data (lftrain.data.synthetic) and ``lftrain fit --camera``."""
 
 import dataclasses
 import json
@@ -7,17 +7,17 @@ import numpy as np
 import pytest
 import torch
 
-from lfsim.analytic import render_image
-from lfsim.config import load_config
-from lfsim.grids import VoxelGrid
-from lfsim.optics import Camera
-from lfsim.render import normalise
-from lftrain.checkpoint import load_checkpoint
+from lfsim.camera.grids import VoxelGrid
+from lfsim.camera.load import load_config
+from lfsim.camera.optics import Camera
+from lfsim.renderers.analytic import render_image
+from lfsim.renderers.render import normalise
 from lftrain.cli import main
-from lftrain.fit import fit
-from lftrain.settings import FitConfig
-from lftrain.synthetic import TRAIN, VALIDATION, FieldStream, mirrored
-from lftrain.targets import TargetSettings, voxelize
+from lftrain.data.synthetic import TRAIN, VALIDATION, FieldStream, mirrored
+from lftrain.data.targets import TargetSettings, voxelize
+from lftrain.lfdnn.checkpoint import load_checkpoint
+from lftrain.lfdnn.fit import fit
+from lftrain.lfdnn.settings import FitConfig
 from tests.helpers import CONFIGS
 
 

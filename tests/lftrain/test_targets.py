@@ -1,4 +1,4 @@
-"""lftrain.targets: particle table -> voxel volume."""
+"""lftrain.data.targets: particle table -> voxel volume."""
 
 import math
 
@@ -7,9 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from lfsim.grids import VoxelGrid, voxel_grid
-from lfsim.particles import generate_particles
-from lftrain.targets import voxelize
+from lfsim.camera.grids import VoxelGrid, voxel_grid
+from lfsim.fields.particles import generate_particles
+from lftrain.data.targets import voxelize
 
 H = 0.1  # voxel side (mm) of every config here
 
@@ -130,7 +130,7 @@ def test_empty_and_bad_tables(grid):
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), c=st.sampled_from([0.2, 0.6, 1.0]))
 def test_generated_fields_keep_their_total_intensity(tiny_cfg, seed, c):
-    """Fields from lfsim.particles (float32-rounded, as in a shard): nothing is lost, the
+    """Fields from lfsim.fields.particles (float32-rounded, as in a shard): nothing is lost, the
     volume is linear in the particles, and its max is 1."""
     grid = VoxelGrid.from_config(tiny_cfg)
     p = generate_particles(tiny_cfg, c, seed).astype(np.float32)

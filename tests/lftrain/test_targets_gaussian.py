@@ -1,13 +1,13 @@
-"""The Gaussian particle model of lftrain.targets (issue 11, the tomographic-PIV truth)."""
+"""The Gaussian particle model of lftrain.data.targets (issue 11, the tomographic-PIV truth)."""
 
 import math
 
 import numpy as np
 import pytest
 
-from lfsim.grids import VoxelGrid
-from lfsim.settings import ConfigError
-from lftrain.targets import TRUTHS, TargetSettings, voxelize
+from lfsim.camera.grids import VoxelGrid
+from lfsim.common.settings import ConfigError
+from lftrain.data.targets import TRUTHS, TargetSettings, voxelize
 
 GRID = VoxelGrid((2.5, 2.5, 7.1), 0.1)  # the small camera's 25 x 25 x 71 voxels
 

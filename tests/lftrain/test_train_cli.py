@@ -6,9 +6,9 @@ import h5py
 import numpy as np
 import pytest
 
-from lftrain.checkpoint import load_checkpoint
 from lftrain.cli import main
-from lftrain.vtk import read_vti
+from lftrain.common.vtk import read_vti
+from lftrain.lfdnn.checkpoint import load_checkpoint
 from tests.helpers import ROOT
 
 
@@ -68,12 +68,12 @@ def test_fit_from_python_with_another_orientation_reconstructs_with_it(shards_di
     same way by reconstruct (it used to fall back to "object" and flip the views silently)."""
     import torch
 
-    from lftrain.checkpoint import model_from_checkpoint
-    from lftrain.dataset import ShardDataset
-    from lftrain.fit import fit
-    from lftrain.reconstruct import reconstruct
-    from lftrain.settings import FitConfig
-    from lftrain.shards import read_raw
+    from lftrain.data.dataset import ShardDataset
+    from lftrain.data.shards import read_raw
+    from lftrain.lfdnn.checkpoint import model_from_checkpoint
+    from lftrain.lfdnn.fit import fit
+    from lftrain.lfdnn.reconstruct import reconstruct
+    from lftrain.lfdnn.settings import FitConfig
 
     kw = dict(orientation="sensor", interpolation="nearest", views="aperture", spread="box")
     train = ShardDataset(shards_dir, split="train", noise_mu=None, **kw)

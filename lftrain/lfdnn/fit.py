@@ -1,0 +1,505 @@
+"""Training the LF-DNN (paper §3.4): Adam at 1e-4, cosine annealing, batch 32, hybrid loss,
+validation every epoch, best and last checkpoints, exact resume.
+
+Checkpoints (:mod:`lftrain.lfdnn.checkpoint`) hold the model, optimiser, scheduler, step, RNG states
+and the run record (:class:`lftrain.lfdnn.run.RunRecord`: camera, decoder, target model, split,
+network, these settings), which the training dataset fills (``train_ds.run_record``), so a run
+describes itself. DDP helpers: :mod:`lftrain.lfdnn.distributed`; the curve: :mod:`lftrain.common.plots`.
+
+Learning rate. Epoch e (0-based) of a run of E epochs trains at the cosine
+``lr_min + (lr - lr_min) (1 + cos(pi e / E)) / 2`` (:func:`cosine_lr`, paper 3.4: cosine
+annealing), a function of (e, E) only, set at the start of every epoch.
+
+Resume (``resume=True``) continues ``out/last.pt`` after its last finished epoch. The settings
+of the call must be the ones the checkpoint records (``ck["run"].fit``), except those that change
+how the work is done but not what is computed, which are applied and recorded:
+
+* ``epochs``: the schedule is re-planned for the new total: the remaining epochs train at
+  :func:`cosine_lr` over the new E, continuing from the current epoch (the lr an uninterrupted
+  run of E epochs would use there); every plan is kept in the checkpoint (``schedule``:
+  ``[{"from_epoch": 0, "epochs": 1}, {"from_epoch": 1, "epochs": 2}]``) and said in the log;
+* ``workers`` (DataLoader processes) and ``micro_batch`` (gradient accumulation: the same
+  gradient up to rounding);
+* the data folder's path (a moved folder; the camera, decoder, target and split must match).
+
+Any other change (lr, lr_min, batch_size, alpha, seed, augment, amp, the target, the network,
+the camera, the decoder, ...) is refused before anything is trained, naming every changed field
+with both values (:class:`FitError`): a checkpoint never records a setting it did not train with.
+
+Determinism. The order of training samples in epoch e comes from ``torch.Generator`` seeded with
+(seed, e) and the augmentation noise from (seed, epoch, sample) in the dataset, so an epoch does
+not depend on what ran before it; a resumed run restarts at the epoch after its last checkpoint
+and, on the CPU, ends with the same weights as an uninterrupted run (tested).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lfsim.common.errors import raise_if_signalled
+from lftrain.common.plots import save_training_curve
+from lftrain.lfdnn.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from lftrain.lfdnn.distributed import DeviceError, close_dist, init_dist, rank_batches, torch_device
+from lftrain.lfdnn.loss import hybrid_loss, quality
+from lftrain.lfdnn.model import LFDNN, model_size_mb, parameter_count
+from lftrain.lfdnn.settings import FitConfig
+
+
+class FitError(Exception):
+    """Bad training input; the message names the file or option."""
+
+
+#: the lock file of a run folder (lfsim.common.io.hold_lock): one fit at a time trains into it
+FIT_LOCK = ".lftrain-fit.lock"
+
+#: the fit settings a resumed run may change (module docstring): they change how the work is
+#: done, not what is computed; ``epochs`` re-plans the schedule
+RESUMABLE_CHANGES = ("epochs", "workers", "micro_batch")
+
+
+def cosine_lr(cfg: FitConfig, epoch: int, epochs: int | None = None) -> float:
+    """The learning rate of epoch ``epoch`` (0-based) of a run of ``epochs`` (default
+    ``cfg.epochs``): cosine annealing from ``cfg.lr`` at epoch 0 towards ``cfg.lr_min`` (reached
+    after the last epoch), ``lr_min + (lr - lr_min) (1 + cos(pi e / E)) / 2``."""
+    total = cfg.epochs if epochs is None else epochs
+    return cfg.lr_min + (cfg.lr - cfg.lr_min) * (1.0 + math.cos(math.pi * epoch / total)) / 2.0
+
+
+def _device(device: str | None) -> torch.device:
+    try:
+        return torch_device(device, training=True)
+    except DeviceError as exc:
+        raise FitError(str(exc)) from None
+
+
+def _changed_settings(path: Path, old, new) -> list[str]:
+    """What a resume changes in the run record (RunRecord ``old`` -> ``new``) that it may not:
+    ``FIELD: RECORDED -> NOW`` strings (module docstring)."""
+    import dataclasses
+
+    out = []
+    of, nf = dataclasses.asdict(old.fit), dataclasses.asdict(new.fit)
+    for k in of:
+        if k not in RESUMABLE_CHANGES and of[k] != nf.get(k):
+            out.append(f"{k}: {of[k]!r} -> {nf.get(k)!r}")
+    for k in ("decoder", "target", "split"):
+        if getattr(old, k) != getattr(new, k):
+            out.append(f"{k}: {getattr(old, k)} -> {getattr(new, k)}")
+    if old.config != new.config:
+        out.append(
+            f"camera: {old.config.name or '?'!r} -> {new.config.name or '?'!r} (camera_toml differs)"
+        )
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# training
+
+
+def _autocast(device: torch.device, amp: str):
+    if amp == "off" or (amp == "auto" and device.type != "cuda"):
+        return torch.autocast(device.type, enabled=False)
+    dtype = torch.bfloat16
+    if device.type == "cuda" and amp == "auto" and not torch.cuda.is_bf16_supported():
+        dtype = torch.float16
+    return torch.autocast(device.type, dtype=dtype)
+
+
+def _collate(items: list) -> dict | None:
+    """Stack items, leaving out the ones a dataset skipped (None: a corrupt sample)."""
+    kept = [it for it in items if it is not None]
+    if not kept:
+        return None
+    return {
+        "views": torch.stack([torch.as_tensor(it["views"]) for it in kept]),
+        "target": torch.stack([torch.as_tensor(it["target"]) for it in kept]),
+        "concentration_ppm": torch.tensor([float(it["concentration_ppm"]) for it in kept]),
+    }
+
+
+def _to(batch: dict, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    x = batch["views"].to(device)
+    if device.type == "cuda":
+        x = x.contiguous(memory_format=torch.channels_last)
+    return x, batch["target"].to(device), batch["concentration_ppm"].to(device)
+
+
+def _loader(ds, index_batches: list[list], workers: int):
+    """Batches in the given order; items are fetched by (epoch, index) so that a worker's copy
+    of the dataset needs no state."""
+    return torch.utils.data.DataLoader(
+        ds,
+        batch_sampler=index_batches,
+        collate_fn=_collate,
+        num_workers=workers,
+        multiprocessing_context="spawn" if workers else None,
+    )
+
+
+def loss_of(cfg: FitConfig):
+    """The hybrid loss with the run's settings (alpha, the loss weight rule)."""
+
+    def loss(out: torch.Tensor, y: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        return hybrid_loss(out, y, c, cfg.alpha, cfg.nonzero_threshold, cfg.nonzero_weight)
+
+    return loss
+
+
+@torch.no_grad()
+def evaluate(
+    model, ds, device, batch: int, amp: str = "off", workers: int = 0, loss_fn=hybrid_loss
+) -> dict[str, float]:
+    """Mean loss (default: the paper's hybrid loss) and Q over a dataset (no augmentation: the
+    dataset decides)."""
+    model.eval()
+    losses, qs = [], []
+    batches = [
+        [(0, i) for i in range(j, min(len(ds), j + batch))] for j in range(0, len(ds), batch)
+    ]
+    for b in _loader(ds, batches, workers):
+        raise_if_signalled()
+        if b is None:
+            continue
+        x, y, c = _to(b, device)
+        with _autocast(device, amp):
+            out = model(x)
+        losses.append(float(loss_fn(out, y, c)) * len(c))
+        qs.extend(quality(out, y).tolist())
+    n = max(1, len(qs))
+    return {"loss": sum(losses) / n, "q": float(np.mean(qs)) if qs else float("nan")}
+
+
+@dataclass
+class FitResult:
+    epochs: int
+    best_val: float
+    history: list[dict] = field(default_factory=list)
+
+
+def fit(
+    cfg: FitConfig,
+    train_ds,
+    val_ds,
+    out: str | Path,
+    *,
+    resume: bool = False,
+    device: str | None = None,
+    progress: bool = True,
+    log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
+    stop_after: int | None = None,
+    side_files: dict[str, str] | None = None,
+    space_check: bool = True,
+) -> FitResult:
+    """Train on ``train_ds`` (indexed by (epoch, i); items: dict with ``views`` (V, H, W),
+    ``target`` (K, fH, fW), ``concentration_ppm``; None for a skipped sample),
+    validate on ``val_ds`` every epoch, write ``out/{last,best}.pt``, ``log.csv``, ``curve.png``.
+    ``train_ds.run_record(cfg, model_config)`` gives the run record
+    (:meth:`lftrain.data.dataset.ShardDataset.run_record`) written into every checkpoint.
+    ``stop_after``: stop after that many epochs of this call (an interruption, for tests).
+    ``side_files``: name -> text of files written into ``out`` with the first checkpoint of
+    the call (the CLI's ``split.json``), like ``fit.json``: a call that fails before its first
+    checkpoint writes nothing (and removes ``out`` if it made it and left it empty).
+    ``space_check``: refuse (:class:`FitError`) a disk without room for the checkpoints."""
+    out = Path(out)
+    cfg.validate("fit settings")  # a FitConfig built by hand, or changed with object.__setattr__
+    dev = _device(device)
+    dist = init_dist()
+    if dev.type == "cuda" and dist.world > 1:
+        dev = torch.device("cuda", dist.local_rank)
+    torch.manual_seed(cfg.seed)
+    first = next((it for i in range(len(train_ds)) if (it := train_ds[(0, i)]) is not None), None)
+    if first is None:
+        raise FitError("the training split has no readable sample")
+    views, rows, cols = tuple(first["views"].shape)
+    slices, vrows, vcols = tuple(first["target"].shape)
+    if vrows % rows or vcols % cols or vrows // rows != vcols // cols:
+        raise FitError(
+            f"voxel grid {vrows}x{vcols} is not a whole multiple of the lens grid {rows}x{cols}"
+        )
+    model = LFDNN(views, slices, cfg.spec(), upsample=vrows // rows).to(dev)
+    if not callable(getattr(train_ds, "run_record", None)):
+        raise FitError("the training dataset gives no run record (a run_record(cfg, model) method)")
+    record = train_ds.run_record(cfg, model.config())
+    if dev.type == "cuda":
+        model = model.to(memory_format=torch.channels_last)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    start_epoch, step, best_val = 0, 0, math.inf
+    history: list[dict] = []
+    schedule = [{"from_epoch": 0, "epochs": cfg.epochs}]
+    if resume:
+        path = out / "last.pt"
+        ck = load_checkpoint(path, dev)
+        if ck["run"].model.config() != model.config():
+            raise FitError(
+                f"{path}: the checkpoint's model {ck['run'].model.config()} differs from "
+                f"{model.config()}"
+            )
+        changed = _changed_settings(path, ck["run"], record)
+        if changed:
+            raise FitError(
+                f"--resume {path}: the run was trained with other settings than these, and a "
+                f"checkpoint records what it trained with: {'; '.join(changed)} (recorded -> "
+                f"now). Resume with the recorded settings, or start a new run in another --out"
+            )
+        start_epoch, step, best_val = int(ck["epoch"]), int(ck["step"]), float(ck["best_val"])
+        if start_epoch > cfg.epochs:
+            raise FitError(
+                f"--epochs {cfg.epochs}: {path} has finished {start_epoch} epochs already"
+            )
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        history = list(ck.get("history", []))
+        old_epochs = ck["run"].fit.epochs
+        schedule = list(ck.get("schedule") or [{"from_epoch": 0, "epochs": old_epochs}])
+        set_rng_state(ck["rng"])
+        log(f"lftrain fit: resuming {path} after epoch {start_epoch}")
+        if old_epochs != cfg.epochs and start_epoch < cfg.epochs:
+            schedule.append({"from_epoch": start_epoch, "epochs": cfg.epochs})
+            log(
+                f"lftrain fit: epochs {old_epochs} -> {cfg.epochs}: the cosine schedule is "
+                f"re-planned over {cfg.epochs} epochs from epoch {start_epoch + 1} (lr "
+                f"{cosine_lr(cfg, start_epoch):.3g}; it was {cosine_lr(cfg, start_epoch, old_epochs):.3g})"
+            )
+        for k in RESUMABLE_CHANGES[1:]:
+            if getattr(ck["run"].fit, k) != getattr(cfg, k):
+                log(f"lftrain fit: {k} {getattr(ck['run'].fit, k)} -> {getattr(cfg, k)} (recorded)")
+        if ck["run"].data != record.data:
+            log(f"lftrain fit: data {ck['run'].data} -> {record.data} (recorded)")
+    elif (out / "last.pt").exists():
+        raise FitError(
+            f"--out {out}: holds a run already (last.pt); use --resume or another folder"
+        )
+    if not len(val_ds):
+        log(
+            "lftrain fit: no validation samples: best.pt is the last epoch's checkpoint "
+            "(nothing to choose it by)"
+        )
+    fit_json = json.dumps(
+        {
+            "run": record.to_dict(),
+            "parameters": parameter_count(model),
+            "samples": {"train": len(train_ds), "val": len(val_ds)},
+        },
+        indent=1,
+    )
+    made = dist.main and not out.exists()
+    written = False  # a checkpoint of this call is on disk (then fit.json and side files too)
+    lock = contextlib.ExitStack()
+    try:
+        if dist.main:
+            from lfsim.common.io import hold_lock
+
+            _check_writable(out, parameter_count(model), space_check)
+            # one fit per run folder: a second one (or a --resume beside a running fit) is
+            # refused at once, naming the holder; the kernel drops the lock if this one dies
+            lock.enter_context(hold_lock(
+                out / FIT_LOCK, what=f"--out {out}: another lftrain fit is training into it: "
+            ))  # fmt: skip
+            n_par = parameter_count(model)
+            log(
+                f"lftrain fit: LF-DNN {model.config()}: {n_par:,} parameters, {model_size_mb(model):.1f} MB; "
+                f"{len(train_ds)} training and {len(val_ds)} validation samples on {dev}"
+            )
+        ddp_model = model
+        if dist.world > 1:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+
+            ddp_model = DDP(model, device_ids=[dist.local_rank] if dev.type == "cuda" else None)
+
+        micro = cfg.micro_batch or cfg.batch_size
+        loss_fn = loss_of(cfg)
+        n_train = (
+            len(train_ds)
+            if not cfg.max_train_samples
+            else min(len(train_ds), cfg.max_train_samples)
+        )
+        bar = None
+        if progress and dist.main:
+            from tqdm import tqdm
+
+            bar = tqdm(
+                total=(cfg.epochs - start_epoch) * n_train,
+                unit="sample",
+                desc="fit",
+                dynamic_ncols=True,
+                file=sys.stderr,
+            )
+        last_epoch = cfg.epochs if stop_after is None else min(cfg.epochs, start_epoch + stop_after)
+        for epoch in range(start_epoch, last_epoch):
+            t0 = time.perf_counter()
+            lr = cosine_lr(cfg, epoch)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            ddp_model.train()
+            if hasattr(train_ds, "set_epoch"):
+                train_ds.set_epoch(epoch)
+            gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
+            run_loss, seen, steps_now, batch_seen = 0.0, 0, 0, 0
+            # fresh data every epoch (lftrain.data.synthetic) needs no shuffling, and keeps its order
+            shuffle = getattr(train_ds, "shuffle", True)
+            batches = rank_batches(n_train, cfg.batch_size, gen, dist, shuffle)
+            # micro-batches in order, each tagged with the size of its batch and whether it ends it
+            parts, tags = [], []
+            for batch in batches:
+                for j in range(0, len(batch), micro):
+                    parts.append([(epoch, i) for i in batch[j : j + micro]])
+                    tags.append((len(batch), j + micro >= len(batch)))
+            opt.zero_grad(set_to_none=True)
+            for b, (size, last) in zip(_loader(train_ds, parts, cfg.workers), tags, strict=True):
+                raise_if_signalled()  # a Ctrl-C that a finaliser swallowed
+                if b is not None:
+                    x, y, c = _to(b, dev)
+                    with _autocast(dev, cfg.amp):
+                        out_ = ddp_model(x)
+                    loss = loss_fn(out_, y, c) * (len(c) / size)
+                    value = float(loss.detach())
+                    if not math.isfinite(value):
+                        raise FitError(
+                            f"epoch {epoch + 1}, step {step + 1}: the training loss is {value} (lr "
+                            f"{lr:.3g}): the run diverged, or a sample holds NaN/Inf; nothing of "
+                            f"this epoch is saved"
+                            + (f" ({out / 'last.pt'} holds epoch {epoch})" if epoch else "")
+                        )
+                    loss.backward()
+                    run_loss += value * size
+                    seen += len(c)
+                    batch_seen += len(c)
+                    if bar:
+                        bar.update(len(c) * dist.world)
+                if last:
+                    if batch_seen:  # a batch whose every sample was skipped is no step
+                        opt.step()
+                        step += 1
+                        steps_now += 1
+                    opt.zero_grad(set_to_none=True)
+                    batch_seen = 0
+            if steps_now == 0:
+                raise FitError(
+                    f"epoch {epoch + 1}: no optimiser step ({n_train} training samples, batch "
+                    f"{cfg.batch_size}): every sample was skipped"
+                )
+            val = (
+                evaluate(model, val_ds, dev, micro, cfg.amp, loss_fn=loss_fn)
+                if len(val_ds)
+                else {"loss": float("nan"), "q": float("nan")}
+            )
+            row = {
+                "epoch": epoch + 1,
+                "step": step,
+                "lr": lr,
+                "train_loss": run_loss / max(1, seen),
+                "val_loss": val["loss"],
+                "val_q": val["q"],
+                "seconds": time.perf_counter() - t0,
+            }
+            history.append(row)
+            if dist.main:
+                # no validation samples: nothing to choose by, best.pt is the last epoch (said above)
+                is_best = val["loss"] < best_val or not len(val_ds)
+                best_val = min(best_val, val["loss"]) if math.isfinite(val["loss"]) else best_val
+                state = {
+                    "model": model.state_dict(),
+                    "optimizer": opt.state_dict(),
+                    "scheduler": {"rule": "cosine", "epochs": cfg.epochs, "lr": cfg.lr,
+                                  "lr_min": cfg.lr_min, "next_epoch": epoch + 1},
+                    "schedule": schedule,
+                    "epoch": epoch + 1,
+                    "step": step,
+                    "best_val": best_val,
+                    "rng": rng_state(),
+                    "history": history,
+                }  # fmt: skip
+                save_checkpoint(out / "last.pt", state, record)
+                if is_best:
+                    save_checkpoint(out / "best.pt", state, record)
+                if not written:
+                    _write_text(out / "fit.json", fit_json)
+                    for name, text in (side_files or {}).items():
+                        _write_text(out / name, text)
+                    written = True
+                _write_log(out, history)
+                if bar:
+                    bar.set_postfix(loss=f"{row['train_loss']:.4f}", val_q=f"{row['val_q']:.3f}")
+                else:
+                    log(
+                        f"epoch {epoch + 1}: train {row['train_loss']:.4f}, val {row['val_loss']:.4f}, Q {row['val_q']:.3f}"
+                    )
+        if bar:
+            bar.close()
+        if dist.main:
+            _tensorboard(out, history)
+            save_training_curve(out / "curve.png", history)
+    except BaseException:
+        lock.close()
+        if made and not written:  # nothing finished: leave no folder behind
+            with contextlib.suppress(OSError):
+                (out / FIT_LOCK).unlink(missing_ok=True)
+                out.rmdir()  # only when empty
+        raise
+    lock.close()
+    close_dist(dist)
+    return FitResult(cfg.epochs, best_val, history)
+
+
+def _check_writable(out: Path, parameters: int, space_check: bool = True) -> None:
+    """Make ``out`` and write a probe file into it before any training, so that a read-only or
+    missing folder is an :class:`lfsim.common.errors.EnvironmentFailure` naming it at once, not after
+    the first epoch; and refuse (:class:`FitError`, with the figures) a disk without room for the
+    checkpoints: last.pt, best.pt and the next last.pt while it is written, each ~12 bytes per
+    parameter (float32 weights and Adam's two moments) plus ~64 kB of record and RNG state."""
+    import tempfile
+
+    from lfsim.common.errors import environment_failure
+    from lfsim.common.sysinfo import free_disk_bytes
+
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out):
+            pass
+        free = free_disk_bytes(out)
+    except OSError as exc:
+        raise environment_failure(exc, out) from None
+    need = 3 * (12 * parameters + (1 << 16))
+    if space_check and free < need:  # refused up front like lfsim render's estimate: exit 2
+        raise FitError(
+            f"--out {out}: no room for the checkpoints: they need about {need / 1e6:.3g} MB, and "
+            f"{free / 1e6:.3g} MB is free there: free space or use another --out (or add "
+            "--no-space-check)"
+        )  # fmt: skip
+
+
+def _write_text(path: Path, text: str) -> None:
+    from lfsim.common.io import write_bytes
+
+    write_bytes(path, text.encode("utf-8"), what="fit output")
+
+
+def _write_log(out: Path, history: list[dict]) -> None:
+    from lfsim.common.io import output_file
+
+    with output_file(out / "log.csv", what="fit log") as tmp, open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(history[0]))
+        w.writeheader()
+        w.writerows(history)
+
+
+def _tensorboard(out: Path, history: list[dict]) -> None:
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except Exception:  # noqa: BLE001 - TensorBoard is optional
+        return
+    with SummaryWriter(str(out / "tensorboard")) as w:
+        for r in history:
+            for k in ("train_loss", "val_loss", "val_q", "lr"):
+                w.add_scalar(k, r[k], r["epoch"])
