@@ -36,9 +36,11 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import json
 import math
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -46,8 +48,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.nn.parallel import DistributedDataParallel as DDP
+from tqdm import tqdm
 
-from lfsim.common.errors import raise_if_signalled
+from lfsim.common.errors import environment_failure, raise_if_signalled
+from lfsim.common.io import hold_lock, output_file, write_bytes
+from lfsim.common.sysinfo import free_disk_bytes
 from lftrain.common.plots import save_training_curve
 from lftrain.lfdnn.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from lftrain.lfdnn.distributed import DeviceError, close_dist, init_dist, rank_batches, torch_device
@@ -86,8 +92,6 @@ def _device(device: str | None) -> torch.device:
 def _changed_settings(path: Path, old, new) -> list[str]:
     """What a resume changes in the run record (RunRecord ``old`` -> ``new``) that it may not:
     ``FIELD: RECORDED -> NOW`` strings (module docstring)."""
-    import dataclasses
-
     out = []
     of, nf = dataclasses.asdict(old.fit), dataclasses.asdict(new.fit)
     for k in of:
@@ -187,6 +191,56 @@ class FitResult:
     history: list[dict] = field(default_factory=list)
 
 
+@dataclass
+class _RunState:
+    """Where a run stands: the epoch to start at, the optimiser steps and best validation loss so
+    far, the per-epoch log rows, the schedule plans (module docstring), and whether a checkpoint
+    of this call is on disk (then fit.json and the side files too)."""
+
+    start_epoch: int
+    step: int
+    best_val: float
+    history: list[dict]
+    schedule: list[dict]
+    written: bool = False
+
+
+@dataclass
+class _Run:
+    """What every epoch of one fit call uses: the settings, data, model, optimiser, devices, the
+    run folder and record, and where to report; and, made from those, the model trained
+    (``ddp_model``: wrapped for DDP when there are several ranks), the micro-batch size, the loss
+    and the training samples per epoch (``max_train_samples``). ``bar``: the progress bar."""
+
+    cfg: FitConfig
+    train_ds: object
+    val_ds: object
+    model: LFDNN
+    opt: torch.optim.Optimizer
+    dev: torch.device
+    dist: object
+    out: Path
+    record: object
+    fit_json: str
+    side_files: dict[str, str] | None
+    log: Callable[[str], None]
+    ddp_model: torch.nn.Module = field(init=False)
+    micro: int = field(init=False)
+    n_train: int = field(init=False)
+    loss_fn: Callable = field(init=False)
+    bar: object = None
+
+    def __post_init__(self) -> None:
+        self.ddp_model = self.model
+        if self.dist.world > 1:
+            ids = [self.dist.local_rank] if self.dev.type == "cuda" else None
+            self.ddp_model = DDP(self.model, device_ids=ids)
+        self.micro = self.cfg.micro_batch or self.cfg.batch_size
+        self.loss_fn = loss_of(self.cfg)
+        n = len(self.train_ds)
+        self.n_train = n if not self.cfg.max_train_samples else min(n, self.cfg.max_train_samples)
+
+
 def fit(
     cfg: FitConfig,
     train_ds,
@@ -213,69 +267,18 @@ def fit(
     ``space_check``: refuse (:class:`FitError`) a disk without room for the checkpoints."""
     out = Path(out)
     cfg.validate("fit settings")  # a FitConfig built by hand, or changed with object.__setattr__
-    dev = _device(device)
-    dist = init_dist()
-    if dev.type == "cuda" and dist.world > 1:
-        dev = torch.device("cuda", dist.local_rank)
+    dev, dist = _devices(device)
     torch.manual_seed(cfg.seed)
-    first = next((it for i in range(len(train_ds)) if (it := train_ds[(0, i)]) is not None), None)
-    if first is None:
-        raise FitError("the training split has no readable sample")
-    views, rows, cols = tuple(first["views"].shape)
-    slices, vrows, vcols = tuple(first["target"].shape)
-    if vrows % rows or vcols % cols or vrows // rows != vcols // cols:
-        raise FitError(
-            f"voxel grid {vrows}x{vcols} is not a whole multiple of the lens grid {rows}x{cols}"
-        )
-    model = LFDNN(views, slices, cfg.spec(), upsample=vrows // rows).to(dev)
+    model = _new_model(cfg, train_ds, dev)
     if not callable(getattr(train_ds, "run_record", None)):
         raise FitError("the training dataset gives no run record (a run_record(cfg, model) method)")
     record = train_ds.run_record(cfg, model.config())
     if dev.type == "cuda":
         model = model.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    start_epoch, step, best_val = 0, 0, math.inf
-    history: list[dict] = []
-    schedule = [{"from_epoch": 0, "epochs": cfg.epochs}]
+    state = _RunState(0, 0, math.inf, [], [{"from_epoch": 0, "epochs": cfg.epochs}])
     if resume:
-        path = out / "last.pt"
-        ck = load_checkpoint(path, dev)
-        if ck["run"].model.config() != model.config():
-            raise FitError(
-                f"{path}: the checkpoint's model {ck['run'].model.config()} differs from "
-                f"{model.config()}"
-            )
-        changed = _changed_settings(path, ck["run"], record)
-        if changed:
-            raise FitError(
-                f"--resume {path}: the run was trained with other settings than these, and a "
-                f"checkpoint records what it trained with: {'; '.join(changed)} (recorded -> "
-                f"now). Resume with the recorded settings, or start a new run in another --out"
-            )
-        start_epoch, step, best_val = int(ck["epoch"]), int(ck["step"]), float(ck["best_val"])
-        if start_epoch > cfg.epochs:
-            raise FitError(
-                f"--epochs {cfg.epochs}: {path} has finished {start_epoch} epochs already"
-            )
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        history = list(ck.get("history", []))
-        old_epochs = ck["run"].fit.epochs
-        schedule = list(ck.get("schedule") or [{"from_epoch": 0, "epochs": old_epochs}])
-        set_rng_state(ck["rng"])
-        log(f"lftrain fit: resuming {path} after epoch {start_epoch}")
-        if old_epochs != cfg.epochs and start_epoch < cfg.epochs:
-            schedule.append({"from_epoch": start_epoch, "epochs": cfg.epochs})
-            log(
-                f"lftrain fit: epochs {old_epochs} -> {cfg.epochs}: the cosine schedule is "
-                f"re-planned over {cfg.epochs} epochs from epoch {start_epoch + 1} (lr "
-                f"{cosine_lr(cfg, start_epoch):.3g}; it was {cosine_lr(cfg, start_epoch, old_epochs):.3g})"
-            )
-        for k in RESUMABLE_CHANGES[1:]:
-            if getattr(ck["run"].fit, k) != getattr(cfg, k):
-                log(f"lftrain fit: {k} {getattr(ck['run'].fit, k)} -> {getattr(cfg, k)} (recorded)")
-        if ck["run"].data != record.data:
-            log(f"lftrain fit: data {ck['run'].data} -> {record.data} (recorded)")
+        state = _resume(cfg, out, dev, model, opt, record, log)
     elif (out / "last.pt").exists():
         raise FitError(
             f"--out {out}: holds a run already (last.pt); use --resume or another folder"
@@ -285,7 +288,112 @@ def fit(
             "lftrain fit: no validation samples: best.pt is the last epoch's checkpoint "
             "(nothing to choose it by)"
         )
-    fit_json = json.dumps(
+    fit_json = _fit_json(record, model, train_ds, val_ds)
+    made = dist.main and not out.exists()
+    lock = contextlib.ExitStack()
+    try:
+        if dist.main:
+            _claim_run_folder(out, model, space_check, lock)
+            _log_start(log, model, train_ds, val_ds, dev)
+        run = _Run(
+            cfg, train_ds, val_ds, model, opt, dev, dist, out, record, fit_json, side_files, log
+        )
+        if progress and dist.main:
+            run.bar = _progress_bar(run, state.start_epoch)
+        last_epoch = (
+            cfg.epochs if stop_after is None else min(cfg.epochs, state.start_epoch + stop_after)
+        )
+        for epoch in range(state.start_epoch, last_epoch):
+            t0 = time.perf_counter()
+            lr = cosine_lr(cfg, epoch)
+            run_loss, seen = _train_epoch(run, state, epoch, lr)
+            row = _epoch_row(run, state, epoch, lr, run_loss, seen, t0)
+            if dist.main:
+                _save_epoch(run, state, epoch, row)
+        _finish(run, state)
+    except BaseException:
+        lock.close()
+        if made and not state.written:  # nothing finished: leave no folder behind
+            with contextlib.suppress(OSError):
+                (out / FIT_LOCK).unlink(missing_ok=True)
+                out.rmdir()  # only when empty
+        raise
+    lock.close()
+    close_dist(dist)
+    return FitResult(cfg.epochs, state.best_val, state.history)
+
+
+def _devices(device: str | None):
+    """The training device and the distributed context (:func:`init_dist`): with several ranks
+    on CUDA, each rank trains on its own GPU."""
+    dev = _device(device)
+    dist = init_dist()
+    if dev.type == "cuda" and dist.world > 1:
+        dev = torch.device("cuda", dist.local_rank)
+    return dev, dist
+
+
+def _new_model(cfg: FitConfig, train_ds, dev: torch.device) -> LFDNN:
+    """An LF-DNN shaped by the first readable training sample: its views, its target's slices
+    and the upsampling from the lens grid to the voxel grid (refused unless a whole multiple)."""
+    first = next((it for i in range(len(train_ds)) if (it := train_ds[(0, i)]) is not None), None)
+    if first is None:
+        raise FitError("the training split has no readable sample")
+    views, rows, cols = tuple(first["views"].shape)
+    slices, vrows, vcols = tuple(first["target"].shape)
+    if vrows % rows or vcols % cols or vrows // rows != vcols // cols:
+        raise FitError(
+            f"voxel grid {vrows}x{vcols} is not a whole multiple of the lens grid {rows}x{cols}"
+        )
+    return LFDNN(views, slices, cfg.spec(), upsample=vrows // rows).to(dev)
+
+
+def _resume(cfg: FitConfig, out: Path, dev, model, opt, record, log) -> _RunState:
+    """Load ``out/last.pt`` into ``model`` and ``opt`` and the RNGs, after refusing a checkpoint
+    of another model or of other settings (module docstring) or one past ``cfg.epochs``; re-plan
+    the schedule for a new ``epochs`` and say what changed."""
+    path = out / "last.pt"
+    ck = load_checkpoint(path, dev)
+    if ck["run"].model.config() != model.config():
+        raise FitError(
+            f"{path}: the checkpoint's model {ck['run'].model.config()} differs from "
+            f"{model.config()}"
+        )
+    changed = _changed_settings(path, ck["run"], record)
+    if changed:
+        raise FitError(
+            f"--resume {path}: the run was trained with other settings than these, and a "
+            f"checkpoint records what it trained with: {'; '.join(changed)} (recorded -> "
+            f"now). Resume with the recorded settings, or start a new run in another --out"
+        )
+    start_epoch, step, best_val = int(ck["epoch"]), int(ck["step"]), float(ck["best_val"])
+    if start_epoch > cfg.epochs:
+        raise FitError(f"--epochs {cfg.epochs}: {path} has finished {start_epoch} epochs already")
+    model.load_state_dict(ck["model"])
+    opt.load_state_dict(ck["optimizer"])
+    history = list(ck.get("history", []))
+    old_epochs = ck["run"].fit.epochs
+    schedule = list(ck.get("schedule") or [{"from_epoch": 0, "epochs": old_epochs}])
+    set_rng_state(ck["rng"])
+    log(f"lftrain fit: resuming {path} after epoch {start_epoch}")
+    if old_epochs != cfg.epochs and start_epoch < cfg.epochs:
+        schedule.append({"from_epoch": start_epoch, "epochs": cfg.epochs})
+        log(
+            f"lftrain fit: epochs {old_epochs} -> {cfg.epochs}: the cosine schedule is "
+            f"re-planned over {cfg.epochs} epochs from epoch {start_epoch + 1} (lr "
+            f"{cosine_lr(cfg, start_epoch):.3g}; it was {cosine_lr(cfg, start_epoch, old_epochs):.3g})"
+        )
+    for k in RESUMABLE_CHANGES[1:]:
+        if getattr(ck["run"].fit, k) != getattr(cfg, k):
+            log(f"lftrain fit: {k} {getattr(ck['run'].fit, k)} -> {getattr(cfg, k)} (recorded)")
+    if ck["run"].data != record.data:
+        log(f"lftrain fit: data {ck['run'].data} -> {record.data} (recorded)")
+    return _RunState(start_epoch, step, best_val, history, schedule)
+
+
+def _fit_json(record, model, train_ds, val_ds) -> str:
+    """The text of ``fit.json``: the run record, the parameter count and the sample counts."""
+    return json.dumps(
         {
             "run": record.to_dict(),
             "parameters": parameter_count(model),
@@ -293,163 +401,171 @@ def fit(
         },
         indent=1,
     )
-    made = dist.main and not out.exists()
-    written = False  # a checkpoint of this call is on disk (then fit.json and side files too)
-    lock = contextlib.ExitStack()
-    try:
-        if dist.main:
-            from lfsim.common.io import hold_lock
 
-            _check_writable(out, parameter_count(model), space_check)
-            # one fit per run folder: a second one (or a --resume beside a running fit) is
-            # refused at once, naming the holder; the kernel drops the lock if this one dies
-            lock.enter_context(hold_lock(
-                out / FIT_LOCK, what=f"--out {out}: another lftrain fit is training into it: "
-            ))  # fmt: skip
-            n_par = parameter_count(model)
-            log(
-                f"lftrain fit: LF-DNN {model.config()}: {n_par:,} parameters, {model_size_mb(model):.1f} MB; "
-                f"{len(train_ds)} training and {len(val_ds)} validation samples on {dev}"
-            )
-        ddp_model = model
-        if dist.world > 1:
-            from torch.nn.parallel import DistributedDataParallel as DDP
 
-            ddp_model = DDP(model, device_ids=[dist.local_rank] if dev.type == "cuda" else None)
+def _claim_run_folder(out: Path, model, space_check: bool, lock: contextlib.ExitStack) -> None:
+    """Make ``out`` (writable, with room: :func:`_check_writable`) and hold its fit lock in
+    ``lock``."""
+    _check_writable(out, parameter_count(model), space_check)
+    # one fit per run folder: a second one (or a --resume beside a running fit) is
+    # refused at once, naming the holder; the kernel drops the lock if this one dies
+    lock.enter_context(hold_lock(
+        out / FIT_LOCK, what=f"--out {out}: another lftrain fit is training into it: "
+    ))  # fmt: skip
 
-        micro = cfg.micro_batch or cfg.batch_size
-        loss_fn = loss_of(cfg)
-        n_train = (
-            len(train_ds)
-            if not cfg.max_train_samples
-            else min(len(train_ds), cfg.max_train_samples)
-        )
-        bar = None
-        if progress and dist.main:
-            from tqdm import tqdm
 
-            bar = tqdm(
-                total=(cfg.epochs - start_epoch) * n_train,
-                unit="sample",
-                desc="fit",
-                dynamic_ncols=True,
-                file=sys.stderr,
-            )
-        last_epoch = cfg.epochs if stop_after is None else min(cfg.epochs, start_epoch + stop_after)
-        for epoch in range(start_epoch, last_epoch):
-            t0 = time.perf_counter()
-            lr = cosine_lr(cfg, epoch)
-            for g in opt.param_groups:
-                g["lr"] = lr
-            ddp_model.train()
-            if hasattr(train_ds, "set_epoch"):
-                train_ds.set_epoch(epoch)
-            gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
-            run_loss, seen, steps_now, batch_seen = 0.0, 0, 0, 0
-            # fresh data every epoch (lftrain.data.synthetic) needs no shuffling, and keeps its order
-            shuffle = getattr(train_ds, "shuffle", True)
-            batches = rank_batches(n_train, cfg.batch_size, gen, dist, shuffle)
-            # micro-batches in order, each tagged with the size of its batch and whether it ends it
-            parts, tags = [], []
-            for batch in batches:
-                for j in range(0, len(batch), micro):
-                    parts.append([(epoch, i) for i in batch[j : j + micro]])
-                    tags.append((len(batch), j + micro >= len(batch)))
-            opt.zero_grad(set_to_none=True)
-            for b, (size, last) in zip(_loader(train_ds, parts, cfg.workers), tags, strict=True):
-                raise_if_signalled()  # a Ctrl-C that a finaliser swallowed
-                if b is not None:
-                    x, y, c = _to(b, dev)
-                    with _autocast(dev, cfg.amp):
-                        out_ = ddp_model(x)
-                    loss = loss_fn(out_, y, c) * (len(c) / size)
-                    value = float(loss.detach())
-                    if not math.isfinite(value):
-                        raise FitError(
-                            f"epoch {epoch + 1}, step {step + 1}: the training loss is {value} (lr "
-                            f"{lr:.3g}): the run diverged, or a sample holds NaN/Inf; nothing of "
-                            f"this epoch is saved"
-                            + (f" ({out / 'last.pt'} holds epoch {epoch})" if epoch else "")
-                        )
-                    loss.backward()
-                    run_loss += value * size
-                    seen += len(c)
-                    batch_seen += len(c)
-                    if bar:
-                        bar.update(len(c) * dist.world)
-                if last:
-                    if batch_seen:  # a batch whose every sample was skipped is no step
-                        opt.step()
-                        step += 1
-                        steps_now += 1
-                    opt.zero_grad(set_to_none=True)
-                    batch_seen = 0
-            if steps_now == 0:
+def _log_start(log, model, train_ds, val_ds, dev) -> None:
+    """Say what is trained: the network, its size, the samples and the device."""
+    n_par = parameter_count(model)
+    log(
+        f"lftrain fit: LF-DNN {model.config()}: {n_par:,} parameters, {model_size_mb(model):.1f} MB; "
+        f"{len(train_ds)} training and {len(val_ds)} validation samples on {dev}"
+    )
+
+
+def _progress_bar(run: _Run, start_epoch: int):
+    """A tqdm bar over the samples of the epochs left to train."""
+    return tqdm(
+        total=(run.cfg.epochs - start_epoch) * run.n_train,
+        unit="sample",
+        desc="fit",
+        dynamic_ncols=True,
+        file=sys.stderr,
+    )
+
+
+def _micro_batches(run: _Run, epoch: int) -> tuple[list[list], list[tuple[int, bool]]]:
+    """The epoch's micro-batches in order (lists of (epoch, index)), each tagged with the size
+    of its batch and whether it ends it. The batch order comes from (seed, epoch) alone."""
+    gen = torch.Generator().manual_seed(run.cfg.seed * 1_000_003 + epoch)
+    # fresh data every epoch (lftrain.data.synthetic) needs no shuffling, and keeps its order
+    shuffle = getattr(run.train_ds, "shuffle", True)
+    batches = rank_batches(run.n_train, run.cfg.batch_size, gen, run.dist, shuffle)
+    parts, tags = [], []
+    for batch in batches:
+        for j in range(0, len(batch), run.micro):
+            parts.append([(epoch, i) for i in batch[j : j + run.micro]])
+            tags.append((len(batch), j + run.micro >= len(batch)))
+    return parts, tags
+
+
+def _train_epoch(run: _Run, state: _RunState, epoch: int, lr: float) -> tuple[float, int]:
+    """Train one epoch at ``lr`` (gradient accumulation over micro-batches, one optimiser step
+    per batch with a sample; ``state.step`` counts them); refuse a non-finite loss or an epoch
+    without a step. Returns the batch-size-weighted loss sum and the samples seen."""
+    cfg, opt, dev = run.cfg, run.opt, run.dev
+    for g in opt.param_groups:
+        g["lr"] = lr
+    run.ddp_model.train()
+    if hasattr(run.train_ds, "set_epoch"):
+        run.train_ds.set_epoch(epoch)
+    run_loss, seen, steps_now, batch_seen = 0.0, 0, 0, 0
+    parts, tags = _micro_batches(run, epoch)
+    opt.zero_grad(set_to_none=True)
+    for b, (size, last) in zip(_loader(run.train_ds, parts, cfg.workers), tags, strict=True):
+        raise_if_signalled()  # a Ctrl-C that a finaliser swallowed
+        if b is not None:
+            x, y, c = _to(b, dev)
+            with _autocast(dev, cfg.amp):
+                out_ = run.ddp_model(x)
+            loss = run.loss_fn(out_, y, c) * (len(c) / size)
+            value = float(loss.detach())
+            if not math.isfinite(value):
                 raise FitError(
-                    f"epoch {epoch + 1}: no optimiser step ({n_train} training samples, batch "
-                    f"{cfg.batch_size}): every sample was skipped"
+                    f"epoch {epoch + 1}, step {state.step + 1}: the training loss is {value} (lr "
+                    f"{lr:.3g}): the run diverged, or a sample holds NaN/Inf; nothing of "
+                    f"this epoch is saved"
+                    + (f" ({run.out / 'last.pt'} holds epoch {epoch})" if epoch else "")
                 )
-            val = (
-                evaluate(model, val_ds, dev, micro, cfg.amp, loss_fn=loss_fn)
-                if len(val_ds)
-                else {"loss": float("nan"), "q": float("nan")}
-            )
-            row = {
-                "epoch": epoch + 1,
-                "step": step,
-                "lr": lr,
-                "train_loss": run_loss / max(1, seen),
-                "val_loss": val["loss"],
-                "val_q": val["q"],
-                "seconds": time.perf_counter() - t0,
-            }
-            history.append(row)
-            if dist.main:
-                # no validation samples: nothing to choose by, best.pt is the last epoch (said above)
-                is_best = val["loss"] < best_val or not len(val_ds)
-                best_val = min(best_val, val["loss"]) if math.isfinite(val["loss"]) else best_val
-                state = {
-                    "model": model.state_dict(),
-                    "optimizer": opt.state_dict(),
-                    "scheduler": {"rule": "cosine", "epochs": cfg.epochs, "lr": cfg.lr,
-                                  "lr_min": cfg.lr_min, "next_epoch": epoch + 1},
-                    "schedule": schedule,
-                    "epoch": epoch + 1,
-                    "step": step,
-                    "best_val": best_val,
-                    "rng": rng_state(),
-                    "history": history,
-                }  # fmt: skip
-                save_checkpoint(out / "last.pt", state, record)
-                if is_best:
-                    save_checkpoint(out / "best.pt", state, record)
-                if not written:
-                    _write_text(out / "fit.json", fit_json)
-                    for name, text in (side_files or {}).items():
-                        _write_text(out / name, text)
-                    written = True
-                _write_log(out, history)
-                if bar:
-                    bar.set_postfix(loss=f"{row['train_loss']:.4f}", val_q=f"{row['val_q']:.3f}")
-                else:
-                    log(
-                        f"epoch {epoch + 1}: train {row['train_loss']:.4f}, val {row['val_loss']:.4f}, Q {row['val_q']:.3f}"
-                    )
-        if bar:
-            bar.close()
-        if dist.main:
-            _tensorboard(out, history)
-            save_training_curve(out / "curve.png", history)
-    except BaseException:
-        lock.close()
-        if made and not written:  # nothing finished: leave no folder behind
-            with contextlib.suppress(OSError):
-                (out / FIT_LOCK).unlink(missing_ok=True)
-                out.rmdir()  # only when empty
-        raise
-    lock.close()
-    close_dist(dist)
-    return FitResult(cfg.epochs, best_val, history)
+            loss.backward()
+            run_loss += value * size
+            seen += len(c)
+            batch_seen += len(c)
+            if run.bar:
+                run.bar.update(len(c) * run.dist.world)
+        if last:
+            if batch_seen:  # a batch whose every sample was skipped is no step
+                opt.step()
+                state.step += 1
+                steps_now += 1
+            opt.zero_grad(set_to_none=True)
+            batch_seen = 0
+    if steps_now == 0:
+        raise FitError(
+            f"epoch {epoch + 1}: no optimiser step ({run.n_train} training samples, batch "
+            f"{cfg.batch_size}): every sample was skipped"
+        )
+    return run_loss, seen
+
+
+def _epoch_row(
+    run: _Run, state: _RunState, epoch: int, lr: float, run_loss: float, seen: int, t0: float
+) -> dict:
+    """Validate (NaN without validation samples) and append the epoch's log row to
+    ``state.history``."""
+    val = (
+        evaluate(run.model, run.val_ds, run.dev, run.micro, run.cfg.amp, loss_fn=run.loss_fn)
+        if len(run.val_ds)
+        else {"loss": float("nan"), "q": float("nan")}
+    )
+    row = {
+        "epoch": epoch + 1,
+        "step": state.step,
+        "lr": lr,
+        "train_loss": run_loss / max(1, seen),
+        "val_loss": val["loss"],
+        "val_q": val["q"],
+        "seconds": time.perf_counter() - t0,
+    }
+    state.history.append(row)
+    return row
+
+
+def _save_epoch(run: _Run, state: _RunState, epoch: int, row: dict) -> None:
+    """On the main rank: write last.pt (and best.pt when it is the best so far), fit.json and the
+    side files with the call's first checkpoint, log.csv, and report the epoch."""
+    cfg, out = run.cfg, run.out
+    # no validation samples: nothing to choose by, best.pt is the last epoch (said above)
+    is_best = row["val_loss"] < state.best_val or not len(run.val_ds)
+    state.best_val = (
+        min(state.best_val, row["val_loss"]) if math.isfinite(row["val_loss"]) else state.best_val
+    )
+    ck_state = {
+        "model": run.model.state_dict(),
+        "optimizer": run.opt.state_dict(),
+        "scheduler": {"rule": "cosine", "epochs": cfg.epochs, "lr": cfg.lr,
+                      "lr_min": cfg.lr_min, "next_epoch": epoch + 1},
+        "schedule": state.schedule,
+        "epoch": epoch + 1,
+        "step": state.step,
+        "best_val": state.best_val,
+        "rng": rng_state(),
+        "history": state.history,
+    }  # fmt: skip
+    save_checkpoint(out / "last.pt", ck_state, run.record)
+    if is_best:
+        save_checkpoint(out / "best.pt", ck_state, run.record)
+    if not state.written:
+        _write_text(out / "fit.json", run.fit_json)
+        for name, text in (run.side_files or {}).items():
+            _write_text(out / name, text)
+        state.written = True
+    _write_log(out, state.history)
+    if run.bar:
+        run.bar.set_postfix(loss=f"{row['train_loss']:.4f}", val_q=f"{row['val_q']:.3f}")
+    else:
+        run.log(
+            f"epoch {epoch + 1}: train {row['train_loss']:.4f}, val {row['val_loss']:.4f}, Q {row['val_q']:.3f}"
+        )
+
+
+def _finish(run: _Run, state: _RunState) -> None:
+    """Close the progress bar; on the main rank write the TensorBoard log and the curve."""
+    if run.bar:
+        run.bar.close()
+    if run.dist.main:
+        _tensorboard(run.out, state.history)
+        save_training_curve(run.out / "curve.png", state.history)
 
 
 def _check_writable(out: Path, parameters: int, space_check: bool = True) -> None:
@@ -458,11 +574,6 @@ def _check_writable(out: Path, parameters: int, space_check: bool = True) -> Non
     the first epoch; and refuse (:class:`FitError`, with the figures) a disk without room for the
     checkpoints: last.pt, best.pt and the next last.pt while it is written, each ~12 bytes per
     parameter (float32 weights and Adam's two moments) plus ~64 kB of record and RNG state."""
-    import tempfile
-
-    from lfsim.common.errors import environment_failure
-    from lfsim.common.sysinfo import free_disk_bytes
-
     try:
         out.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryFile(dir=out):
@@ -480,14 +591,10 @@ def _check_writable(out: Path, parameters: int, space_check: bool = True) -> Non
 
 
 def _write_text(path: Path, text: str) -> None:
-    from lfsim.common.io import write_bytes
-
     write_bytes(path, text.encode("utf-8"), what="fit output")
 
 
 def _write_log(out: Path, history: list[dict]) -> None:
-    from lfsim.common.io import output_file
-
     with output_file(out / "log.csv", what="fit log") as tmp, open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(history[0]))
         w.writeheader()
@@ -496,7 +603,7 @@ def _write_log(out: Path, history: list[dict]) -> None:
 
 def _tensorboard(out: Path, history: list[dict]) -> None:
     try:
-        from torch.utils.tensorboard import SummaryWriter
+        from torch.utils.tensorboard import SummaryWriter  # optional: TensorBoard
     except Exception:  # noqa: BLE001 - TensorBoard is optional
         return
     with SummaryWriter(str(out / "tensorboard")) as w:
