@@ -5,9 +5,12 @@ name the file; docs/reliability.md)."""
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import io
 import os
+import socket
 import tempfile
+import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -139,7 +142,7 @@ def write_bytes(
 def hdf5_bytes(fill: Callable[[Any], None]) -> bytes:
     """An HDF5 file built in memory: ``fill(f)`` gets an open, writable ``h5py.File``; returns
     the file's bytes (for :func:`write_bytes`). Nothing touches the disk."""
-    import h5py
+    import h5py  # heavy: h5py (this module stays light for both CLIs' error path; test_errors)
 
     buf = io.BytesIO()
     with h5py.File(buf, "w") as f:
@@ -163,8 +166,6 @@ class LockHeld(BadInput):
 def lock_holder(lock: str | os.PathLike[str]) -> str | None:
     """Who holds the lock file ``lock`` right now (its text, ``pid N on HOST since ...``), or
     None when nobody does (also when it does not exist)."""
-    import fcntl
-
     try:
         fd = os.open(lock, os.O_RDONLY)
     except OSError:
@@ -195,10 +196,6 @@ def hold_lock(
     killed run never leaves its folder locked; the file itself stays (removing a lock file
     races with the next holder).
     """
-    import fcntl
-    import socket
-    import time
-
     lock = Path(lock)
     try:
         fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)

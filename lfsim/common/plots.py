@@ -1,8 +1,10 @@
-"""Figures (matplotlib, headless): PSF and white-image pictures; :func:`pyplot` for every other
-module that draws."""
+"""Figures (matplotlib, headless): PSF and white-image pictures; :func:`pyplot` and
+:func:`save_figure` for every other module that draws."""
 
 from __future__ import annotations
 
+import io
+import os
 from pathlib import Path
 
 from lfsim.common.io import output_file
@@ -10,12 +12,27 @@ from lfsim.common.io import output_file
 
 def pyplot():
     """matplotlib.pyplot on the headless Agg backend (figures are only ever saved to files)."""
-    import matplotlib
+    import matplotlib  # heavy: matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # heavy: matplotlib
 
     return plt
+
+
+def save_figure(fig, path: str | os.PathLike[str] | io.IOBase, what: str = "--png") -> None:
+    """Lay ``fig`` out, save it as a PNG into the file ``path`` (atomically:
+    :func:`lfsim.common.io.output_file`, which names it ``what`` in its messages) or into an
+    open binary file, and close it."""
+    try:
+        fig.tight_layout()
+        if isinstance(path, io.IOBase):  # an open file (a temporary one of output_file)
+            fig.savefig(path, format="png")
+        else:
+            with output_file(path, what=what) as tmp:
+                fig.savefig(tmp, format="png")
+    finally:
+        pyplot().close(fig)
 
 
 def save_psf_png(path: str | Path, psf, title: str = "") -> None:
@@ -34,12 +51,7 @@ def save_psf_png(path: str | Path, psf, title: str = "") -> None:
     ax.set_xlabel("column (px)")
     ax.set_ylabel("row (px)")
     ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    try:
-        with output_file(path, what="--png") as tmp:
-            fig.savefig(tmp, format="png")
-    finally:
-        plt.close(fig)
+    save_figure(fig, path)
 
 
 def save_white_png(path: str | Path, raw) -> None:
@@ -63,9 +75,4 @@ def save_white_png(path: str | Path, raw) -> None:
     for ax in axes:
         ax.set_xlabel("column (px)")
         ax.set_ylabel("row (px)")
-    fig.tight_layout()
-    try:
-        with output_file(path, what="--png") as tmp:
-            fig.savefig(tmp, format="png")
-    finally:
-        plt.close(fig)
+    save_figure(fig, path)

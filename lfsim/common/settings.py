@@ -21,6 +21,7 @@ fields are built and raises :class:`ConfigError`.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import tomllib
 import typing
@@ -213,8 +214,6 @@ def toml_value(v: Any) -> str:
             raise ValueError(f"cannot write the non-finite number {v!r} as a settings value")
         return repr(v)
     if isinstance(v, str):
-        import json
-
         # JSON's escapes (\\ \" \n \t \uXXXX ...) are TOML's; DEL is the one control
         # character JSON leaves raw
         return json.dumps(v, ensure_ascii=False).replace("\x7f", "\\u007f")

@@ -8,6 +8,8 @@ import os
 import platform
 from pathlib import Path
 
+from lfsim.common.errors import nearest_existing
+
 
 def default_threads() -> int:
     """Worker threads for the CPU kernels (analytic tracer, weight matrix): the CPUs this
@@ -61,8 +63,6 @@ def available_memory_bytes() -> int | None:
 def free_disk_bytes(path: str | os.PathLike[str]) -> int:
     """Free bytes for an unprivileged writer on the file system that holds ``path`` (or, when it
     does not exist yet, its nearest existing parent)."""
-    from lfsim.common.errors import nearest_existing
-
     st = os.statvfs(nearest_existing(path))
     return st.f_bavail * st.f_frsize
 
