@@ -41,31 +41,24 @@ import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 import numpy as np
-import torch
-import torch.utils.data
 
-from lfsim.camera.grids import VoxelGrid, sensor_shape
-from lfsim.data.noise import PAPER_MU_RANGE, NoiseSpec, gaussian_noise, rng_for, sample_mu
+from lfsim.camera.grids import sensor_shape
+from lfsim.camera.optics import Camera
+from lfsim.data.noise import PAPER_MU_RANGE, NoiseSpec, rng_for
 from lfsim.data.shards import CorruptShardError, ShardReader, open_shard
 from lftrain.data.decode import (
-    DecoderSettings,
     Interpolation,
     MlaFrame,
     Orientation,
     SubimageGrid,
     Views,
-    decoder_for,
-    volume_crop,
 )
+from lftrain.data.samples import Provenance, SampleSource, SplitInfo
 from lftrain.data.shards import InputError, config_from_toml, shard_files
 from lftrain.data.targets import Spread, TargetSettings
-
-if TYPE_CHECKING:  # pragma: no cover
-    from lftrain.lfdnn.run import RunRecord
-    from lftrain.lfdnn.settings import FitConfig
 
 __all__ = [
     "ShardDataset",
@@ -179,7 +172,7 @@ class _Entry:
     sample_id: int
 
 
-class ShardDataset(torch.utils.data.Dataset):
+class ShardDataset(SampleSource):
     """Map-style dataset over shards; ``len`` and ``[i]`` (a ``torch.utils.data.Dataset``).
 
     Args:
@@ -236,9 +229,7 @@ class ShardDataset(torch.utils.data.Dataset):
         self.on_corrupt = on_corrupt
         self.split = split
         self.split_seed = int(split_seed)
-        self.noise_mu = noise_mu
         self.seed = int(seed)
-        self.epoch = 0
         self.skipped_shards: list[str] = []
         self._readers: list[ShardReader] = []
         config_toml = None
@@ -265,31 +256,26 @@ class ShardDataset(torch.utils.data.Dataset):
             self._readers.append(r)
         if config_toml is None:
             raise InputError(sources[0], "<shards>", "no readable shard")
-        self.config = config_from_toml(config_toml, f"{config_file}:config_toml")
-        from lfsim.camera.optics import Camera
-
-        self.camera = Camera.from_config(self.config)
-        self.grid = calibration or SubimageGrid.from_camera(self.camera)
-        if self.grid.pixels != tuple(self.config.sensor.pixels):
+        config = config_from_toml(config_toml, f"{config_file}:config_toml")
+        camera = Camera.from_config(config)
+        grid = calibration or SubimageGrid.from_camera(camera)
+        if grid.pixels != tuple(config.sensor.pixels):
             raise InputError(
                 config_file,
                 "calibration",
-                f"the calibration is for a {self.grid.pixels[1]} x {self.grid.pixels[0]} sensor, "
-                f"the shards' camera has {self.config.sensor.pixels[1]} x {self.config.sensor.pixels[0]}",
+                f"the calibration is for a {grid.pixels[1]} x {grid.pixels[0]} sensor, "
+                f"the shards' camera has {config.sensor.pixels[1]} x {config.sensor.pixels[0]}",
             )
-        self.crop = volume_crop(self.config, self.grid.lenses)
-        self.voxels = VoxelGrid.from_config(self.config)
+        self._set_camera(
+            config, camera, grid, views, orientation, interpolation, target or TargetSettings(spread)
+        )
+        self.noise_mu = noise_mu
         # the views of a rotated or shifted MLA are in the MLA's frame (lftrain.data.decode.MlaFrame):
         # the targets are voxelised there too, so that views and targets agree
         self.mla_frame = MlaFrame.from_grid(self.grid, self.camera)
-        self.decoder_settings = DecoderSettings(views, orientation, interpolation)
-        self._decoder_args = (self.grid, self.crop, views, orientation, interpolation)
-        self.target_settings = target or TargetSettings(spread)
         self.spread = self.target_settings.spread
         self.source = sources[0] if len(sources) == 1 else sources
-        decoder = self.decoder()  # validates the options here rather than in a worker
-        self.views_shape = decoder.shape
-        self.uv = decoder.uv
+        self._check_decoder()
         seen: dict[int, str] = {}
         entries = []
         for i, r in enumerate(self._readers):
@@ -309,10 +295,6 @@ class ShardDataset(torch.utils.data.Dataset):
 
     # -- bookkeeping --------------------------------------------------------------------------
 
-    def decoder(self):
-        """This process's decoder (built once, cached)."""
-        return decoder_for(*self._decoder_args)
-
     def ids(self) -> list[int]:
         """The sample ids of the dataset (its split), ascending."""
         return [e.sample_id for e in self._entries]
@@ -321,24 +303,13 @@ class ShardDataset(torch.utils.data.Dataset):
         """The split of every sample in the shards (all subsets), for :func:`save_split`."""
         return split_record((sid for r in self._readers for sid in r.ids()), seed=self.split_seed)
 
-    def run_record(self, fit: FitConfig, model_config: dict[str, int]) -> RunRecord:
-        """The record of a run trained on this dataset (:class:`lftrain.lfdnn.run.RunRecord`): its
-        camera, decoder, target model and split, with the network and training settings."""
-        from lftrain.lfdnn.run import ModelRecord, RunRecord, SplitInfo
-
-        return RunRecord.create(
-            self.config,
-            decoder=self.decoder_settings,
-            target=self.target_settings,
-            split=SplitInfo(SPLIT_RULE, self.split_seed, SPLIT_FRACTIONS),
-            model=ModelRecord(**model_config),
-            fit=fit,
-            data=str(self.source),
-        )
-
-    def set_epoch(self, epoch: int) -> None:
-        """The epoch the next items belong to (it seeds the augmentation noise)."""
-        self.epoch = int(epoch)
+    def provenance(self) -> Provenance:
+        """The shards' camera, decoder, target model and split (:class:`SplitInfo` of
+        :data:`SPLIT_RULE`), data: the shards' path."""
+        return Provenance(
+            self.config, self.decoder_settings, self.target_settings,
+            SplitInfo(SPLIT_RULE, self.split_seed, SPLIT_FRACTIONS), str(self.source),
+        )  # fmt: skip
 
     def __len__(self) -> int:
         return len(self._entries)
@@ -380,29 +351,17 @@ class ShardDataset(torch.utils.data.Dataset):
             return None
         decoder = self.decoder()
         mu = 0.0
-        if self.noise_mu is not None and not baked:
-            rng = rng_for(self.seed, epoch, sid)  # the one seeding rule
-            mu = sample_mu(rng, *self.noise_mu)
-            rows, cols = decoder.footprint
-            raw = raw.copy()
-            raw[rows, cols] = gaussian_noise(raw[rows, cols], mu, rng)
-        views = decoder(raw)
+        if not baked:
+            raw, mu = self.augmented(raw, decoder, rng_for(self.seed, epoch, sid))  # the one seeding rule
         particles = sample.particles
         if not self.mla_frame.is_identity:
             particles = self.mla_frame.particles_to_mla(particles)
-        target = self.target_settings.voxelize(particles, self.voxels)
-        return {
-            "views": torch.from_numpy(views),
-            "target": torch.from_numpy(target.volume),
-            "id": sid,
-            "epoch": epoch,
-            "shard": str(reader.path),
-            "concentration_ppm": sample.concentration_ppm,
-            "noise_mu": mu,
-            "particles": int(sample.particles.shape[0]),
-            "raw_scale": float(sample.attrs.get("raw_scale", 1.0)),
-            "target_scale": target.scale,
-        }
+        return self.item(
+            raw, particles, decoder, id=sid, epoch=epoch, shard=str(reader.path),
+            concentration_ppm=sample.concentration_ppm, noise_mu=mu,
+            particles=int(sample.particles.shape[0]),
+            raw_scale=float(sample.attrs.get("raw_scale", 1.0)),
+        )  # fmt: skip
 
 
 def collate(items: list[dict[str, Any] | None]) -> dict[str, Any] | None:

@@ -43,7 +43,9 @@ import torch
 import torch.utils.data
 
 from lfsim.camera.config import Config
-from lfsim.data.noise import PAPER_MU_RANGE, gaussian_noise, rng_for, sample_mu, seed_sequence
+from lfsim.camera.optics import Camera
+from lfsim.data.noise import PAPER_MU_RANGE, rng_for, seed_sequence
+from lftrain.data.samples import Provenance, SampleSource, SplitInfo
 from lftrain.data.targets import TargetSettings
 
 __all__ = ["TRAIN", "VALIDATION", "FieldStream", "mirrored"]
@@ -56,7 +58,7 @@ TRAIN = 0
 VALIDATION = 1
 
 
-class FieldStream(torch.utils.data.Dataset):
+class FieldStream(SampleSource):
     """A map-style dataset of ``length`` fresh fields: index i is global sample ``offset + i``
     of the stream (module docstring). ``set_epoch(e)`` moves the window to
     ``offset = e * length`` (what :func:`lftrain.lfdnn.fit.fit` calls before each epoch), so every epoch
@@ -95,10 +97,6 @@ class FieldStream(torch.utils.data.Dataset):
         with_table: bool = False,
         symmetries: int = 1,
     ):
-        from lfsim.camera.grids import VoxelGrid
-        from lfsim.camera.optics import Camera
-        from lftrain.data.decode import DecoderSettings, SubimageGrid, volume_crop
-
         if length < 1:
             raise ValueError(f"length must be >= 1 samples (got {length})")
         square = config.sensor.pixels[0] == config.sensor.pixels[1] and (
@@ -113,14 +111,13 @@ class FieldStream(torch.utils.data.Dataset):
         # every epoch, and rendering it again would cost as much as a tenth of an epoch
         self._cache: dict[int, dict[str, Any]] | None = {} if fixed else None
         self._last: tuple[int, float, np.ndarray, np.ndarray, float] | None = None
-        self.config = config
-        self.camera = Camera.from_config(config)
-        if not self.camera.mla_aligned:  # mirroring a raw image is no symmetry of a rotated
+        camera = Camera.from_config(config)
+        if not camera.mla_aligned:  # mirroring a raw image is no symmetry of a rotated
             # or shifted lattice, and the views would be in the MLA's frame: train on the
             # aligned camera, whose model reconstructs a misaligned one too (docs/decode.md)
             from lfsim.common.settings import ConfigError
 
-            field = "mla.rotation_deg" if self.camera.mla_rotation else "mla.offset_um"
+            field = "mla.rotation_deg" if camera.mla_rotation else "mla.offset_um"
             raise ConfigError(
                 config.name or "the camera config",
                 field,
@@ -133,40 +130,19 @@ class FieldStream(torch.utils.data.Dataset):
         self.noise_mu = noise_mu
         self.fixed = fixed
         self.with_table = with_table
-        self.grid = SubimageGrid.from_camera(self.camera)
-        self.crop = volume_crop(config, self.grid.lenses)
-        self.voxels = VoxelGrid.from_config(config)
-        self.target_settings = target or TargetSettings()
-        self.decoder_settings = DecoderSettings(views, orientation, interpolation)
-        self._decoder_args = (self.grid, self.crop, views, orientation, interpolation)
-        decoder = self.decoder()  # validates the decoder options here, not in a worker
-        self.views_shape = decoder.shape
-        self.uv = decoder.uv
-        self.epoch = 0
-
-    def run_record(self, fit, model_config: dict[str, int]):
-        """The record of a run trained on this stream (:class:`lftrain.lfdnn.run.RunRecord`): split
-        rule ``"stream"`` (training stream :data:`TRAIN`, validation :data:`VALIDATION`, the
-        seed), data ``analytic:NAME`` (the camera's name)."""
-        from lftrain.lfdnn.run import ModelRecord, RunRecord, SplitInfo
-
-        return RunRecord.create(
-            self.config,
-            decoder=self.decoder_settings,
-            target=self.target_settings,
-            split=SplitInfo("stream", self.seed, (1.0, 0.0, 0.0)),
-            model=ModelRecord(**model_config),
-            fit=fit,
-            data=f"analytic:{self.config.name or self.config.source}",
+        self._set_camera(
+            config, camera, None, views, orientation, interpolation, target or TargetSettings()
         )
+        self._check_decoder()
 
-    def decoder(self):
-        from lftrain.data.decode import decoder_for
-
-        return decoder_for(*self._decoder_args)
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = int(epoch)
+    def provenance(self) -> Provenance:
+        """Split rule ``"stream"`` (training stream :data:`TRAIN`, validation
+        :data:`VALIDATION`, the seed), data ``analytic:NAME`` (the camera's name)."""
+        return Provenance(
+            self.config, self.decoder_settings, self.target_settings,
+            SplitInfo("stream", self.seed, (1.0, 0.0, 0.0)),
+            f"analytic:{self.config.name or self.config.source}",
+        )  # fmt: skip
 
     def __len__(self) -> int:
         return self.length
@@ -214,26 +190,11 @@ class FieldStream(torch.utils.data.Dataset):
         c, table, raw, scale = self._render(g // self.symmetries)
         raw, table = mirrored(raw, table, g % self.symmetries)
         decoder = self.decoder()
-        mu = 0.0
-        if self.noise_mu is not None:
-            rng = rng_for(self.seed, self.stream, g, 1)
-            mu = sample_mu(rng, *self.noise_mu)
-            rows, cols = decoder.footprint
-            raw[rows, cols] = gaussian_noise(raw[rows, cols], mu, rng)
-        views = decoder(raw)
-        target = self.target_settings.voxelize(table, self.voxels)
-        item = {
-            "views": torch.from_numpy(views),
-            "target": torch.from_numpy(target.volume),
-            "id": g,
-            "epoch": epoch,
-            "shard": f"analytic:{self.seed}:{self.stream}",
-            "concentration_ppm": c,
-            "noise_mu": mu,
-            "particles": int(table.shape[0]),
-            "raw_scale": float(scale),
-            "target_scale": target.scale,
-        }
+        raw, mu = self.augmented(raw, decoder, rng_for(self.seed, self.stream, g, 1))
+        item = self.item(
+            raw, table, decoder, id=g, epoch=epoch, shard=f"analytic:{self.seed}:{self.stream}",
+            concentration_ppm=c, noise_mu=mu, particles=int(table.shape[0]), raw_scale=float(scale),
+        )  # fmt: skip
         if self.with_table:
             item["table"] = torch.from_numpy(table)  # float64, as generated
         if self._cache is not None:

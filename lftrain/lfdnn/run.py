@@ -2,7 +2,7 @@
 
 A run is trained on shards of one camera, decoded one way, against targets of one intensity
 model, on one split, with one network and one set of training settings. The record holds all of
-it (:class:`RunRecord`); the dataset fills it (:meth:`lftrain.data.dataset.ShardDataset.run_record`),
+it (:class:`RunRecord`); the training source says where its samples come from (:meth:`lftrain.data.samples.SampleSource.provenance`) and :meth:`RunRecord.for_training` makes it,
 :func:`lftrain.lfdnn.fit.fit` writes it into every checkpoint (``ck["run"]``, plain data:
 :meth:`RunRecord.to_dict`), and :func:`lftrain.lfdnn.checkpoint.load_checkpoint` reads it back
 (:meth:`RunRecord.from_dict`, strict: a missing or unknown key is an error naming the checkpoint
@@ -31,6 +31,7 @@ from typing import Any
 from lfsim.camera.config import Config
 from lfsim.common.settings import ConfigError, build, internal
 from lftrain.data.decode import DecoderSettings
+from lftrain.data.samples import Provenance, SplitInfo
 from lftrain.data.targets import TargetSettings
 from lftrain.lfdnn.settings import FitConfig
 
@@ -38,15 +39,6 @@ __all__ = ["RunRecord", "SplitInfo", "ModelRecord", "RECORD_KEY"]
 
 #: the checkpoint key holding the record
 RECORD_KEY = "run"
-
-
-@dataclass(frozen=True)
-class SplitInfo:
-    """Which split the run used (:func:`lftrain.data.dataset.split_of`): the rule and its seed."""
-
-    rule: str
-    seed: int
-    fractions: tuple[float, float, float]
 
 
 @dataclass(frozen=True)
@@ -100,6 +92,23 @@ class RunRecord:
         from lfsim.camera.config import to_toml
 
         return cls(camera_toml=to_toml(config), config=config, **fields)
+
+    @classmethod
+    def for_training(
+        cls, source: Provenance, fit: FitConfig, model_config: dict[str, int]
+    ) -> RunRecord:
+        """The record of a run trained on the samples of ``source`` (a training source's
+        :meth:`lftrain.data.samples.SampleSource.provenance`) with the network
+        ``model_config`` (:meth:`lftrain.lfdnn.model.LFDNN.config`) and settings ``fit``."""
+        return cls.create(
+            source.config,
+            decoder=source.decoder,
+            target=source.target,
+            split=source.split,
+            model=ModelRecord(**model_config),
+            fit=fit,
+            data=source.data,
+        )
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data for the checkpoint (``torch.load(weights_only=True)`` reads it)."""

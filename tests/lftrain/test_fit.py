@@ -7,10 +7,11 @@ import torch
 from lfsim.camera.load import load_config
 from lfsim.common.settings import ConfigError
 from lftrain.data.decode import DecoderSettings
+from lftrain.data.samples import Provenance, SplitInfo
 from lftrain.data.targets import TargetSettings
 from lftrain.lfdnn.checkpoint import CheckpointError, load_checkpoint, model_from_checkpoint
 from lftrain.lfdnn.fit import FitError, fit
-from lftrain.lfdnn.run import ModelRecord, RunRecord, SplitInfo
+from lftrain.lfdnn.run import RunRecord
 from lftrain.lfdnn.settings import FitConfig, load_fit_config
 from tests.helpers import CONFIGS
 
@@ -25,15 +26,13 @@ class ToyData:
     def set_epoch(self, e):
         self.epoch = e
 
-    def run_record(self, fit_cfg, model_config):
-        return RunRecord.create(
+    def provenance(self):
+        return Provenance(
             load_config(CONFIGS / "tiny.toml"),
-            decoder=DecoderSettings("all", "object", "bilinear"),
-            target=TargetSettings("trilinear"),
-            split=SplitInfo("toy", self.seed, (0.7, 0.15, 0.15)),
-            model=ModelRecord(**model_config),
-            fit=fit_cfg,
-            data="toy",
+            DecoderSettings("all", "object", "bilinear"),
+            TargetSettings("trilinear"),
+            SplitInfo("toy", self.seed, (0.7, 0.15, 0.15)),
+            "toy",
         )
 
     def __len__(self):
@@ -181,7 +180,7 @@ def test_version_1_checkpoints_are_upgraded_by_the_documented_mapping_or_refused
 
 def test_fit_needs_a_dataset_with_a_run_record(tmp_path):
     class NoRecord(ToyData):
-        run_record = None
+        provenance = None
 
     with pytest.raises(FitError, match="run record"):
         fit(CFG, NoRecord(4), ToyData(2), tmp_path / "n", progress=False)
