@@ -46,6 +46,7 @@ from lfsim.camera.geometry import (
 from lfsim.camera.optics import Camera
 from lfsim.common.sysinfo import default_threads
 from lfsim.fields.particles import DIAMETER, INTENSITY, X, Y, Z
+from lfsim.renderers import forkpool
 
 __all__ = [
     "Contributions",
@@ -835,8 +836,6 @@ def _render_bands(cam, P, blocks, chunk: int, rows: int, cols: int, workers: int
     middle of its rows, which computes it whole; another band's worker computes only its pairs
     that land there. Returns (flat image, per-block stats), or ``None`` where the workers are
     busy (another thread): the caller then renders alone."""
-    from lfsim.renderers import forkpool
-
     lo, hi = _row_bounds(cam, P)
     b_lo = np.array([lo[b].min() for b in blocks])
     b_hi = np.array([hi[b].max() for b in blocks])

@@ -32,7 +32,7 @@ def _point_drjit_at_llvm19() -> None:
 
 def cuda_available() -> bool:
     _point_drjit_at_llvm19()
-    import drjit as dr
+    import drjit as dr  # heavy: Mitsuba (drjit; only after the libLLVM choice above)
 
     try:
         return bool(dr.has_backend(dr.JitBackend.CUDA))
@@ -50,7 +50,7 @@ def use_variant(variant: str | None = None) -> str:
     Returns the variant set. Raises ValueError for an unknown or unavailable variant.
     """
     _point_drjit_at_llvm19()
-    import mitsuba as mi
+    import mitsuba as mi  # heavy: Mitsuba (only after the libLLVM choice above)
 
     variant = variant or default_variant()
     if variant not in VARIANTS:
@@ -61,7 +61,7 @@ def use_variant(variant: str | None = None) -> str:
         raise ValueError(f"variant {variant!r} needs a CUDA device and none is usable")
     if mi.variant() != variant:
         mi.set_variant(variant)
-    from lfsim.renderers import plugins
+    from lfsim.renderers import plugins  # heavy: Mitsuba (lfsim.renderers.plugins)
 
     plugins.register()
     return variant

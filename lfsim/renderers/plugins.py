@@ -149,8 +149,6 @@ def _classes():
             own frame, ``R(-rotation) (x_mla - offset)`` (lfsim.camera.optics.Camera.lens_of), and the
             microlens is centred at ``offset + R(rotation) q`` (Camera.lens_centre_xy)."""
             cam = self.camera
-            import math
-
             cs, sn = math.cos(cam.mla_rotation), math.sin(cam.mla_rotation)
             ox, oy = cam.mla_offset
             nx, ny = cam.lenses

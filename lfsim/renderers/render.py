@@ -30,6 +30,9 @@ from typing import Literal
 
 import numpy as np
 
+from lfsim.renderers.analytic import render_image
+from lfsim.renderers.scene import sensor_of, set_particles
+
 Renderer = Literal["mitsuba", "ptracer", "analytic"]
 Sampling = Literal["independent", "stratified", "lowdiscrepancy"]
 Kernel = Literal["fast", "reference"]
@@ -67,7 +70,7 @@ def fmix32(x):
     Used instead of ``mi.sample_tea_32``: TEA with its default 4 rounds is visibly correlated over
     consecutive ray indices (a chi-square test against the analytic image fails by ~20 sigma),
     and 8 rounds cost a third of the kernel's speed."""
-    import mitsuba as mi
+    import mitsuba as mi  # heavy: Mitsuba
 
     x = x ^ (x >> 16)
     x = x * mi.UInt32(0x85EBCA6B)
@@ -98,7 +101,7 @@ def sobol_2(index, scramble):
     The generator is the Pascal matrix mod 2: output bit j (from the top) is the XOR of the
     index bits k with C(k, j) odd, i.e. (Lucas) with j a submask of k. That is a superset XOR
     transform, five shift-and-mask steps, then a bit reversal."""
-    import mitsuba as mi
+    import mitsuba as mi  # heavy: Mitsuba
 
     y = index
     for shift, mask in ((1, 0x55555555), (2, 0x33333333), (4, 0x0F0F0F0F), (8, 0x00FF00FF)):
@@ -168,8 +171,8 @@ def ray_target(sensor, spec: RaySpec, s, key, sc0, sc1, x, y, z, hs, sobol):
     """Ray ``s`` of the particles (key, scrambles, position, half size): its flat pixel index in
     the (cropped) accumulator and whether it lands there. One definition for both kernels, so
     they trace the same rays (the same float32 operations in the same order)."""
-    import drjit as dr
-    import mitsuba as mi
+    import drjit as dr  # heavy: Mitsuba
+    import mitsuba as mi  # heavy: Mitsuba
 
     # four 32-bit random words per ray: a Weyl sequence over the ray index, offset by the
     # particle's key, through the murmur3 finaliser (counter-based, batch independent)
@@ -251,10 +254,8 @@ def render_mitsuba(
     Returns:
         :class:`RenderResult`; ``image`` in flux units.
     """
-    import drjit as dr
-    import mitsuba as mi
-
-    from lfsim.renderers.scene import sensor_of, set_particles
+    import drjit as dr  # heavy: Mitsuba
+    import mitsuba as mi  # heavy: Mitsuba
 
     if rays_per_particle < 1:
         raise ValueError(f"rays_per_particle must be >= 1 (got {rays_per_particle})")
@@ -330,8 +331,8 @@ def zeroed_accumulator(size: int):
     parallel kernel (the zero is opaque, so it is not a literal): 1.7 ms for the paper camera's
     9.0e6 pixels on 2 cores, where materialising ``dr.zeros`` on the first scatter is a
     single-threaded memset of 4-7 ms on the caller's thread (``benchmarks/render.py``)."""
-    import drjit as dr
-    import mitsuba as mi
+    import drjit as dr  # heavy: Mitsuba
+    import mitsuba as mi  # heavy: Mitsuba
 
     image = mi.UInt64(dr.arange(mi.UInt32, size) * dr.opaque(mi.UInt32, 0))
     dr.eval(image)
@@ -365,8 +366,8 @@ def _fast_kernel(
     are taken in ``particle_order`` (:func:`particle_z_order`). The particle's data is loaded
     once per lane, not once per ray; the launch size and its first particle are opaque, so one
     kernel serves every image of a run."""
-    import drjit as dr
-    import mitsuba as mi
+    import drjit as dr  # heavy: Mitsuba
+    import mitsuba as mi  # heavy: Mitsuba
 
     k0_all, k1_all, emitter, w_all = parts
     n = spec.n
@@ -449,8 +450,8 @@ def _traced(fn, *args, **kwargs):
 def _reference_kernel(sensor, spec: RaySpec, image, parts, P: int, batch_rays: int) -> None:
     """The plain kernel (lfsim before issue 15): one lane per ray, ray s of a particle in order,
     its data gathered per ray, Mitsuba's ``sobol_2``. Kept to test the fast one against."""
-    import drjit as dr
-    import mitsuba as mi
+    import drjit as dr  # heavy: Mitsuba
+    import mitsuba as mi  # heavy: Mitsuba
 
     k0_all, k1_all, emitter, w_all = parts
     n = spec.n
@@ -498,9 +499,7 @@ def render_ptracer(
     image is divided by spp to get flux units. spp is chosen so that about ``rays_per_particle``
     rays leave each particle on average. Not bitwise reproducible (float32 splatting).
     """
-    import mitsuba as mi
-
-    from lfsim.renderers.scene import sensor_of, set_particles
+    import mitsuba as mi  # heavy: Mitsuba
 
     t0 = time.perf_counter()
     table = np.asarray(table, dtype=np.float64).reshape(-1, 5)
@@ -522,8 +521,6 @@ def render_ptracer(
 def render_analytic(cam, table: np.ndarray, threads: int | None = None) -> RenderResult:
     """The exact expectation (:func:`lfsim.renderers.analytic.render_image`, ``threads`` workers:
     default the CPUs), in the same form."""
-    from lfsim.renderers.analytic import render_image
-
     t0 = time.perf_counter()
     img, st = render_image(cam, table, threads=threads)
     return RenderResult(img, st.flux_total, st.flux_on_sensor, 0, time.perf_counter() - t0)

@@ -26,6 +26,7 @@ __all__ = ["scene_dict", "scene_xml", "load_scene", "sensor_of", "emitter_of", "
 
 
 def _camera_properties(cfg: Config) -> dict[str, Any]:
+    # heavy: Mitsuba (lfsim.renderers.plugins imports it at its top)
     from lfsim.renderers.plugins import camera_properties
 
     return camera_properties(Camera.from_config(cfg))
@@ -90,7 +91,7 @@ def load_scene(scene_or_cfg: str | Path | Config, variant: str | None = None):
     """Load a camera scene with lfsim's plugins: from a config in memory (``mi.load_dict``), or
     from an XML file (``mi.load_file``)."""
     use_variant(variant)
-    import mitsuba as mi
+    import mitsuba as mi  # heavy: Mitsuba (imported when a render starts)
 
     if isinstance(scene_or_cfg, Config):
         return mi.load_dict(scene_dict(scene_or_cfg))
@@ -107,7 +108,7 @@ def emitter_of(scene):
 
 def set_particles(scene, table: np.ndarray) -> None:
     """Put a particle table (P, 5: x_mm, y_mm, z_mm, diameter_mm, intensity) into the scene."""
-    import mitsuba as mi
+    import mitsuba as mi  # heavy: Mitsuba (imported when a render starts)
 
     table = np.asarray(table, dtype=np.float64).reshape(-1, 5)
     cam = sensor_of(scene).camera
