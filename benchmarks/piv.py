@@ -39,10 +39,18 @@ import resource
 import statistics
 import time
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 
+from benchmarks.baseline import module_at
+from lfsim.camera.load import load_config
+from lfsim.camera.optics import Camera
+from lfsim.common.io import write_bytes
 from lfsim.common.sysinfo import machine_name
+from lfsim.fields.particles import generate_particles
+from lfsim.renderers.render import normalise, render_analytic
+from lftrain.methods.weights import build_weights
 from lftrain.piv.core import PIVSettings, correlate_volumes
 from lftrain.piv.synthetic import (
     abc_flow,
@@ -298,16 +306,10 @@ def torch_threads(repeats: int) -> dict:
     """MART (5 iterations) on one small-camera image with 1 and with 2 torch threads,
     alternating in this process: why ``lftrain evaluate --flows --torch-threads`` defaults to 1
     (wall and CPU medians, the load average)."""
-    from pathlib import Path
-
+    # heavy: torch
     import torch
 
-    from lfsim.camera.load import load_config
-    from lfsim.camera.optics import Camera
-    from lfsim.fields.particles import generate_particles
-    from lfsim.renderers.render import normalise, render_analytic
     from lftrain.methods.mart import MartOperator, MartSettings
-    from lftrain.methods.weights import build_weights
 
     cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "small.toml")
     parts = generate_particles(cfg, 0.5, 3)
@@ -345,8 +347,6 @@ def torch_threads(repeats: int) -> dict:
 def _core_at(rev: str):
     """``lftrain/piv/core.py`` as it was at git revision ``rev`` (the baseline of ``--against``,
     :func:`benchmarks.baseline.module_at`); exits 2 saying why when git cannot give it."""
-    from benchmarks.baseline import module_at
-
     mod = module_at(rev, "lftrain/piv/core.py")
     if isinstance(mod, str):
         raise SystemExit(f"benchmarks.piv --against {rev}: {mod}")
@@ -481,8 +481,6 @@ def main(argv=None) -> int:
     if "threads" in only:
         out["torch_threads"] = torch_threads(args.repeats)
     if args.json:
-        from lfsim.common.io import write_bytes
-
         write_bytes(args.json, json.dumps(out, indent=1).encode(), what="--json")
     return 0
 

@@ -58,7 +58,7 @@ __all__ = [
 ]
 
 Axis = Literal["x", "y", "z"]
-_AXIS = {"x": 0, "y": 1, "z": 2}
+_AXIS = {name: k for k, name in enumerate(typing.get_args(Axis))}  # x: 0, y: 1, z: 2
 
 
 def _frame(axis: str) -> tuple[int, int, int]:
@@ -97,6 +97,33 @@ class Flow:
         return flow_to_text(self)
 
 
+class _AboutAxis(Flow):
+    """Base of the flows about an axis through a centre c: the subclass declares ``axis`` and
+    ``x0_mm``, ``y0_mm``, ``z0_mm`` (c) and gives :meth:`_about`, the velocity from the offsets
+    from c in the frame of the axis (or, like the cylinder, its own :meth:`velocity`)."""
+
+    def velocity(self, points_mm: Any) -> np.ndarray:
+        r = _points(points_mm) - self._centre()
+        return self._about(r, *_frame(self.axis))
+
+    def _centre(self) -> np.ndarray:
+        return np.array([self.x0_mm, self.y0_mm, self.z0_mm])
+
+    def _about(self, r: np.ndarray, a: int, i: int, j: int) -> np.ndarray:  # pragma: no cover
+        """(N, 3) velocity at the offsets ``r`` = x − c; ``a`` the axis, (i, j) the plane across
+        it, right-handed (:func:`_frame`)."""
+        raise NotImplementedError
+
+
+def _swirl(r: np.ndarray, i: int, j: int, omega: Any) -> np.ndarray:
+    """The velocity ω e_a × r of an angular velocity ω (one, or one per point) about the axis a:
+    u_i = −ω r_j, u_j = ω r_i, 0 along the axis."""
+    out = np.zeros_like(r)
+    out[:, i] = -omega * r[:, j]
+    out[:, j] = omega * r[:, i]
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # the flows
 
@@ -116,7 +143,7 @@ class Uniform(Flow):
 
 
 @dataclass(frozen=True)
-class SolidBodyRotation(Flow):
+class SolidBodyRotation(_AboutAxis):
     """Solid-body rotation about an axis through the centre c: u = Ω e_axis × (x − c).
 
     In the plane across the axis (p, q right-handed with the axis: (y, z) for x, (z, x) for y,
@@ -131,14 +158,8 @@ class SolidBodyRotation(Flow):
     y0_mm: float = 0.0
     z0_mm: float = 0.0
 
-    def velocity(self, points_mm: Any) -> np.ndarray:
-        p = _points(points_mm)
-        a, i, j = _frame(self.axis)
-        r = p - np.array([self.x0_mm, self.y0_mm, self.z0_mm])
-        out = np.zeros_like(p)
-        out[:, i] = -self.omega_rad_s * r[:, j]
-        out[:, j] = self.omega_rad_s * r[:, i]
-        return out
+    def _about(self, r: np.ndarray, a: int, i: int, j: int) -> np.ndarray:
+        return _swirl(r, i, j, self.omega_rad_s)
 
 
 def _swirl_over_r(r2: np.ndarray, gamma: float, rc: float) -> np.ndarray:
@@ -150,8 +171,13 @@ def _swirl_over_r(r2: np.ndarray, gamma: float, rc: float) -> np.ndarray:
     return gamma / (2.0 * math.pi * rc**2) * f
 
 
+def _lamb_oseen(r: np.ndarray, i: int, j: int, gamma: float, rc: float) -> np.ndarray:
+    """The Lamb–Oseen swirl at the offsets ``r`` from the axis (plane (i, j) across it)."""
+    return _swirl(r, i, j, _swirl_over_r(r[:, i] ** 2 + r[:, j] ** 2, gamma, rc))
+
+
 @dataclass(frozen=True)
-class LambOseen(Flow):
+class LambOseen(_AboutAxis):
     """Lamb–Oseen vortex about an axis through c: azimuthal velocity only,
 
         u_θ(r) = Γ / (2π r) · (1 − exp(−r² / r_c²)),
@@ -170,19 +196,12 @@ class LambOseen(Flow):
     y0_mm: float = 0.0
     z0_mm: float = 0.0
 
-    def velocity(self, points_mm: Any) -> np.ndarray:
-        p = _points(points_mm)
-        a, i, j = _frame(self.axis)
-        r = p - np.array([self.x0_mm, self.y0_mm, self.z0_mm])
-        w = _swirl_over_r(r[:, i] ** 2 + r[:, j] ** 2, self.gamma_mm2_s, self.rc_mm)
-        out = np.zeros_like(p)
-        out[:, i] = -w * r[:, j]
-        out[:, j] = w * r[:, i]
-        return out
+    def _about(self, r: np.ndarray, a: int, i: int, j: int) -> np.ndarray:
+        return _lamb_oseen(r, i, j, self.gamma_mm2_s, self.rc_mm)
 
 
 @dataclass(frozen=True)
-class Burgers(Flow):
+class Burgers(_AboutAxis):
     """Burgers vortex about an axis through c: the Lamb–Oseen swirl held steady by an
     axisymmetric strain,
 
@@ -201,21 +220,17 @@ class Burgers(Flow):
     y0_mm: float = 0.0
     z0_mm: float = 0.0
 
-    def velocity(self, points_mm: Any) -> np.ndarray:
-        p = _points(points_mm)
-        a, i, j = _frame(self.axis)
-        r = p - np.array([self.x0_mm, self.y0_mm, self.z0_mm])
-        w = _swirl_over_r(r[:, i] ** 2 + r[:, j] ** 2, self.gamma_mm2_s, self.rc_mm)
+    def _about(self, r: np.ndarray, a: int, i: int, j: int) -> np.ndarray:
+        out = _lamb_oseen(r, i, j, self.gamma_mm2_s, self.rc_mm)  # then the strain:
         half = 0.5 * self.alpha_1_s
-        out = np.empty_like(p)
-        out[:, i] = -w * r[:, j] - half * r[:, i]
-        out[:, j] = w * r[:, i] - half * r[:, j]
+        out[:, i] -= half * r[:, i]
+        out[:, j] -= half * r[:, j]
         out[:, a] = self.alpha_1_s * r[:, a]
         return out
 
 
 @dataclass(frozen=True)
-class HillVortex(Flow):
+class HillVortex(_AboutAxis):
     """Hill's spherical vortex of radius a, steady in the frame that moves with it: the stream
     at infinity is U along +axis (in fluid at rest the vortex travels at U along −axis).
 
@@ -239,10 +254,7 @@ class HillVortex(Flow):
     y0_mm: float = 0.0
     z0_mm: float = 0.0
 
-    def velocity(self, points_mm: Any) -> np.ndarray:
-        p = _points(points_mm)
-        ia, i, j = _frame(self.axis)
-        d = p - np.array([self.x0_mm, self.y0_mm, self.z0_mm])
+    def _about(self, d: np.ndarray, ia: int, i: int, j: int) -> np.ndarray:
         z = d[:, ia]
         r2 = d[:, i] ** 2 + d[:, j] ** 2
         R2 = r2 + z**2
@@ -257,7 +269,7 @@ class HillVortex(Flow):
         ur_over_r_in = -1.5 * U * z / a**2
         uz = np.where(inside, uz_in, uz_out)
         w = np.where(inside, ur_over_r_in, ur_over_r_out)
-        out = np.empty_like(p)
+        out = np.empty_like(d)
         out[:, ia] = uz
         out[:, i] = w * d[:, i]
         out[:, j] = w * d[:, j]
@@ -295,7 +307,7 @@ class ABC(Flow):
 
 
 @dataclass(frozen=True)
-class CylinderWake(Flow):
+class CylinderWake(_AboutAxis):
     """Flow past a circular cylinder across the volume (paper Fig. 12: the axis along z, the
     stream along y): inviscid potential flow around the cylinder plus Oseen's linearised wake.
 
@@ -339,7 +351,7 @@ class CylinderWake(Flow):
     def _plane(self, p: np.ndarray) -> tuple[int, int, np.ndarray, np.ndarray]:
         ia, js = _AXIS[self.axis], _AXIS[self.stream]
         jn = 3 - ia - js
-        d = p - np.array([self.x0_mm, self.y0_mm, self.z0_mm])
+        d = p - self._centre()
         return js, jn, d[:, js], d[:, jn]
 
     def solid(self, points_mm: Any) -> np.ndarray:
@@ -347,7 +359,7 @@ class CylinderWake(Flow):
         return s * s + n * n < (0.5 * self.d_mm) ** 2
 
     def velocity(self, points_mm: Any) -> np.ndarray:
-        from scipy.special import k0e, k1e
+        from scipy.special import k0e, k1e  # heavy: scipy
 
         p = _points(points_mm)
         js, jn, s, n = self._plane(p)

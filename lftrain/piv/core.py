@@ -35,6 +35,8 @@ from typing import Literal
 
 import numpy as np
 
+from lfsim.common.settings import ConfigError
+
 __all__ = [
     "Interpolation",
     "PIVSettings",
@@ -83,8 +85,6 @@ _MIN_WINDOW = 4
 
 def _xyz(value, name: str) -> tuple[int, int, int]:
     """A window (x, y, z) of whole voxels, each >= _MIN_WINDOW, else ConfigError naming ``name``."""
-    from lfsim.common.settings import ConfigError
-
     try:
         vals = [float(v) for v in value]
     except (TypeError, ValueError):
@@ -120,8 +120,6 @@ class PIVSettings:
     outlier_detection: bool = True  # the median test and replacement after every pass
 
     def __post_init__(self) -> None:
-        from lfsim.common.settings import ConfigError
-
         object.__setattr__(self, "window", _xyz(self.window, "window"))
         if self.first_window is not None:
             object.__setattr__(self, "first_window", _xyz(self.first_window, "first_window"))
@@ -145,8 +143,6 @@ class PIVSettings:
         """The window of every pass, (x, y, z), for a volume of ``shape_zyx`` = (nz, ny, nx)
         voxels; ConfigError (field ``window`` or ``first_window``) when one is larger than the
         volume."""
-        from lfsim.common.settings import ConfigError
-
         n_xyz = tuple(int(v) for v in shape_zyx[::-1])
         for name, win in (("window", self.window), ("first_window", self.first_window)):
             if win is None:
@@ -248,7 +244,7 @@ def correlate_windows(
         index ``s`` stands for the shift ``s`` or ``s - w``); ``ok`` (n,) bool, False where a
         window is flat (no correlation).
     """
-    import scipy.fft as sfft
+    import scipy.fft as sfft  # heavy: scipy
 
     axes = (1, 2, 3)
     shape = a.shape[1:]
@@ -451,7 +447,7 @@ def interpolation_matrix(centres: np.ndarray, points: np.ndarray) -> np.ndarray:
     """(len(points), len(centres)): the weights of a not-a-knot cubic spline through values at
     ``centres`` evaluated at ``points`` (one axis; extrapolated beyond the end centres by the end
     pieces). Two centres give the straight line, three the parabola, one a constant."""
-    from scipy.interpolate import CubicSpline
+    from scipy.interpolate import CubicSpline  # heavy: scipy
 
     centres = np.asarray(centres, dtype=np.float64)
     points = np.asarray(points, dtype=np.float64)
@@ -479,7 +475,7 @@ def spline_coefficients(volume: np.ndarray, order: int) -> np.ndarray:
     particles outside), then, for orders above 1, prefiltered (``scipy.ndimage.spline_filter``)
     with the mirror boundary far enough out in the zeros not to reach the volume. This is what
     ``map_coordinates(prefilter=True, mode="grid-constant")`` does inside the volume, done once."""
-    from scipy import ndimage
+    from scipy import ndimage  # heavy: scipy
 
     padded = np.pad(np.asarray(volume, dtype=np.float32), _SPLINE_PAD)
     if order == 1:
@@ -508,7 +504,7 @@ def deform(
     the padded coefficients, where all modes agree, and ``"nearest"`` skips the per-tap bounds
     test of ``"grid-constant"`` (40 % of the cubic call's time on a 141 x 141 x 71 volume).
     Points outside get some value there, which does not matter: they are masked (``inside``)."""
-    from scipy import ndimage
+    from scipy import ndimage  # heavy: scipy
 
     pad = _SPLINE_PAD
     full = tuple(n - 2 * pad for n in coefficients.shape)

@@ -11,6 +11,10 @@ so particles leave and enter through the faces and the density stays uniform.
 
 Positions and displacements are in voxel units here, ``(x, y, z)``, with voxel ``(ix, iy, iz)``
 centred at ``(ix, iy, iz)`` (the array index); volumes are ``[iz, iy, ix]``.
+
+The displacement fields are the flows of :mod:`lfsim.fields.flows` (:func:`flow_displacement`:
+1 mm = 1 voxel, 1 mm/s = 1 voxel per frame); :func:`uniform`, :func:`solid_body_rotation`,
+:func:`lamb_oseen` and :func:`abc_flow` give their parameters in voxels.
 """
 
 from __future__ import annotations
@@ -21,9 +25,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lfsim.camera.grids import VoxelGrid
+from lfsim.fields.flows import ABC, Flow, LambOseen, SolidBodyRotation, Uniform
+from lftrain.data.targets import voxelize
+
 __all__ = [
     "SyntheticPair",
     "synthetic_pair",
+    "flow_displacement",
     "uniform",
     "solid_body_rotation",
     "lamb_oseen",
@@ -46,9 +55,6 @@ def _voxelize(pos_xyz: np.ndarray, shape_zyx, sigma_vox: float, pad: int) -> np.
     a grid ``pad`` voxels larger on every side (so blobs near a face are not folded onto the
     face voxel), cropped back; normalised to max 1 (a common scale for A and B is not needed:
     the correlation is normalised)."""
-    from lfsim.camera.grids import VoxelGrid
-    from lftrain.data.targets import voxelize
-
     nz, ny, nx = shape_zyx
     size = (nx + 2 * pad, ny + 2 * pad, nz + 2 * pad)
     grid = VoxelGrid(tuple(float(s) for s in size), 1.0)  # 1 "mm" voxels: mm = voxel units
@@ -105,69 +111,68 @@ def synthetic_pair(
     return SyntheticPair(a, b, count)
 
 
-# ---- displacement fields (voxel units; x, y, z) ------------------------------------------------
+# ---- displacement fields: the flows of lfsim.fields.flows in voxel units ---------------------
+
+
+def flow_displacement(flow: Flow, dt_s: float = 1.0, voxel_mm: float = 1.0) -> Displacement:
+    """The displacement of a frame in the steady ``flow`` (:mod:`lfsim.fields.flows`), in voxels:
+    ``d(p) = u(p voxel_mm) dt_s / voxel_mm`` at the mid-points ``p`` (voxels, the flow's origin
+    at voxel (0, 0, 0)). With the defaults 1 mm is 1 voxel and 1 mm/s is 1 voxel per frame: the
+    flow's parameters are then in voxels and voxels per frame."""
+    scale = float(dt_s) / float(voxel_mm)
+
+    def d(p: np.ndarray) -> np.ndarray:
+        return flow.velocity(np.asarray(p, dtype=np.float64) * voxel_mm) * scale
+
+    return d
+
+
+def _centre(centre_xyz) -> dict[str, float]:
+    return dict(zip(("x0_mm", "y0_mm", "z0_mm"), (float(v) for v in centre_xyz), strict=True))
 
 
 def uniform(shift_xyz) -> Displacement:
-    """The same displacement ``shift_xyz`` (voxels) everywhere."""
-    s = np.asarray(shift_xyz, dtype=np.float64)
-
-    def d(p: np.ndarray) -> np.ndarray:
-        return np.broadcast_to(s, p.shape).copy()
-
-    return d
+    """The same displacement ``shift_xyz`` (voxels) everywhere (:class:`Uniform`)."""
+    u, v, w = (float(s) for s in shift_xyz)
+    return flow_displacement(Uniform(u_mm_s=u, v_mm_s=v, w_mm_s=w))
 
 
 def solid_body_rotation(centre_xyz, omega_xyz) -> Displacement:
     """``d = omega x (p - centre)``: rotation about ``centre`` with the angular displacement
-    vector ``omega`` (radians per frame; a displacement, not a velocity)."""
-    c = np.asarray(centre_xyz, dtype=np.float64)
-    w = np.asarray(omega_xyz, dtype=np.float64)
+    vector ``omega`` (radians per frame; a displacement, not a velocity): the sum of the
+    :class:`SolidBodyRotation` about x, y and z by its three components."""
+    parts = [
+        flow_displacement(SolidBodyRotation(omega_rad_s=float(w), axis=axis, **_centre(centre_xyz)))
+        for axis, w in zip("xyz", omega_xyz, strict=True)
+    ]
 
     def d(p: np.ndarray) -> np.ndarray:
-        return np.cross(w, p - c)
+        return parts[0](p) + parts[1](p) + parts[2](p)
 
     return d
+
+
+#: the Lamb–Oseen profile (1 - exp(-x^2)) / x is largest at x = r / r_c = 1.12091
+_LAMB_OSEEN_PEAK = 1.12091
 
 
 def lamb_oseen(centre_xyz, axis: int, peak_vox: float, core_vox: float) -> Displacement:
-    """A Lamb–Oseen vortex about the line through ``centre`` along ``axis`` (0 = x, 1 = y,
-    2 = z): azimuthal displacement ``d_theta(r) = G (1 - exp(-r^2 / rc^2)) / r`` with G set so
-    that its maximum (at r = 1.1209 rc) is ``peak_vox``; counter-clockwise about +axis."""
-    c = np.asarray(centre_xyz, dtype=np.float64)
+    """A Lamb–Oseen vortex (:class:`LambOseen`, r_c = ``core_vox``) about the line through
+    ``centre`` along ``axis`` (0 = x, 1 = y, 2 = z): azimuthal displacement
+    ``d_theta(r) = G (1 - exp(-r^2 / rc^2)) / r``, G = Γ / 2π set so that its maximum (at
+    r = 1.1209 rc) is ``peak_vox``; counter-clockwise about +x and +z, clockwise about +y (the
+    sense about the other two axes taken in ascending order, (x, z) for y)."""
     rc = float(core_vox)
-    g = peak_vox / ((1 - math.exp(-(1.12091**2))) / (1.12091 * rc))
-    i, j = [k for k in range(3) if k != axis]
-
-    def d(p: np.ndarray) -> np.ndarray:
-        q = p - c
-        r2 = q[:, i] ** 2 + q[:, j] ** 2
-        with np.errstate(invalid="ignore", divide="ignore"):
-            f = np.where(r2 > 0, g * (1 - np.exp(-r2 / rc**2)) / np.where(r2 > 0, r2, 1.0), 0.0)
-        out = np.zeros_like(q)
-        out[:, i] = -f * q[:, j]
-        out[:, j] = f * q[:, i]
-        return out
-
-    return d
+    x = _LAMB_OSEEN_PEAK
+    gamma = 2 * math.pi * peak_vox * x * rc / (1 - math.exp(-(x**2)))
+    sense = -1.0 if axis == 1 else 1.0  # LambOseen turns counter-clockwise about every axis
+    flow = LambOseen(gamma_mm2_s=sense * gamma, rc_mm=rc, axis="xyz"[axis], **_centre(centre_xyz))
+    return flow_displacement(flow)
 
 
 def abc_flow(wavelength_vox: float, amplitude_vox: float, abc=(1.0, 1.0, 1.0)) -> Displacement:
-    """The Arnold–Beltrami–Childress field (divergence-free) of wavelength ``wavelength_vox``:
-    ``d = amp (A sin kz + C cos ky, B sin kx + A cos kz, C sin ky + B cos kx)``, k = 2 pi / L.
-    Each component varies along the two other axes only."""
-    k = 2 * math.pi / float(wavelength_vox)
-    A, B, C = (float(v) for v in abc)
-
-    def d(p: np.ndarray) -> np.ndarray:
-        x, y, z = p[:, 0], p[:, 1], p[:, 2]
-        return amplitude_vox * np.stack(
-            [
-                A * np.sin(k * z) + C * np.cos(k * y),
-                B * np.sin(k * x) + A * np.cos(k * z),
-                C * np.sin(k * y) + B * np.cos(k * x),
-            ],
-            axis=1,
-        )
-
-    return d
+    """The Arnold–Beltrami–Childress field (:class:`ABC`, divergence-free) of wavelength
+    ``wavelength_vox``: ``d = amp (A sin kz + C cos ky, B sin kx + A cos kz, C sin ky + B cos kx)``,
+    k = 2 pi / L. Each component varies along the two other axes only."""
+    a, b, c = (amplitude_vox * float(v) for v in abc)
+    return flow_displacement(ABC(a_mm_s=a, b_mm_s=b, c_mm_s=c, wavelength_mm=float(wavelength_vox)))

@@ -53,23 +53,29 @@ def test_spec_toml_table_and_file_give_the_same_flow(tmp_path):
     assert F.load_flow(p) == f
 
 
-@pytest.mark.parametrize(
-    "spec, field, words",
-    [
-        ("vortex", "flow", "unknown flow 'vortex' (known: abc, burgers, cylinder"),
-        ("lamb-oseen:gama_mm2_s=1", "lamb-oseen.gama_mm2_s", "unknown parameter of flow"),
-        ("lamb-oseen:gamma_mm2_s=nan", "lamb-oseen.gamma_mm2_s", "must be finite"),
-        ("uniform:u_mm_s=inf", "uniform.u_mm_s", "must be finite"),
-        ("uniform:u_mm_s=fast", "uniform.u_mm_s", "must be a number"),
-        ("lamb-oseen:rc_mm=0", "lamb-oseen.rc_mm", "must be > 0"),
-        ("burgers:alpha_1_s=-1", "burgers.alpha_1_s", "must be > 0"),
-        ("rotation:axis=w", "rotation.axis", "must be one of 'x' | 'y' | 'z'"),
-        ("cylinder:axis=y", "cylinder.stream", "must differ from axis"),
-        ("uniform:u_mm_s=1,u_mm_s=2", "uniform.u_mm_s", "given twice"),
-        ("uniform:u_mm_s", "uniform", "is not key=value"),
-        ("", "flow", "must be NAME"),
-    ],
-)
+#: a bad spec | the field its ConfigError names | words of its message (which may hold "|")
+BAD_SPECS = """
+vortex                     | flow                   | unknown flow 'vortex' (known: abc, burgers, cylinder
+lamb-oseen:gama_mm2_s=1    | lamb-oseen.gama_mm2_s  | unknown parameter of flow
+lamb-oseen:gamma_mm2_s=nan | lamb-oseen.gamma_mm2_s | must be finite
+uniform:u_mm_s=inf         | uniform.u_mm_s         | must be finite
+uniform:u_mm_s=fast        | uniform.u_mm_s         | must be a number
+lamb-oseen:rc_mm=0         | lamb-oseen.rc_mm       | must be > 0
+burgers:alpha_1_s=-1       | burgers.alpha_1_s      | must be > 0
+rotation:axis=w            | rotation.axis          | must be one of 'x' | 'y' | 'z'
+cylinder:axis=y            | cylinder.stream        | must differ from axis
+uniform:u_mm_s=1,u_mm_s=2  | uniform.u_mm_s         | given twice
+uniform:u_mm_s             | uniform                | is not key=value
+                           | flow                   | must be NAME
+"""
+
+
+def _rows(table):
+    """The rows of a text table: three cells split at the first two "|", stripped."""
+    return [tuple(c.strip() for c in line.split("|", 2)) for line in table.splitlines() if line]
+
+
+@pytest.mark.parametrize("spec, field, words", _rows(BAD_SPECS))
 def test_bad_specs_name_the_flow_and_the_parameter(spec, field, words):
     with pytest.raises(ConfigError) as err:
         F.parse_flow(spec)
@@ -79,18 +85,15 @@ def test_bad_specs_name_the_flow_and_the_parameter(spec, field, words):
 
 def test_bad_toml_flows_name_the_file_and_the_key(tmp_path):
     p = tmp_path / "f.toml"
-    p.write_text('[flow]\nname = "hill"\na_mm = nan\n')
-    with pytest.raises(ConfigError, match=r"f.toml: flow.a_mm: must be finite"):
-        F.load_flow(p)
-    p.write_text('[flow]\nname = "hill"\nradius = 1\n')
-    with pytest.raises(ConfigError, match=r"flow.radius: unknown parameter of flow 'hill'"):
-        F.load_flow(p)
-    p.write_text("[flow]\nu_mm_s = 1\n")
-    with pytest.raises(ConfigError, match=r"flow.name: missing"):
-        F.load_flow(p)
-    p.write_text('[flow]\nname = "hill"\n[camera]\nx = 1\n')
-    with pytest.raises(ConfigError, match=r"camera: unknown table"):
-        F.load_flow(p)
+    for text, match in [
+        ('[flow]\nname = "hill"\na_mm = nan\n', r"f.toml: flow.a_mm: must be finite"),
+        ('[flow]\nname = "hill"\nradius = 1\n', r"flow.radius: unknown parameter of flow 'hill'"),
+        ("[flow]\nu_mm_s = 1\n", r"flow.name: missing"),
+        ('[flow]\nname = "hill"\n[camera]\nx = 1\n', r"camera: unknown table"),
+    ]:
+        p.write_text(text)
+        with pytest.raises(ConfigError, match=match):
+            F.load_flow(p)
 
 
 # --------------------------------------------------------------------------------------------
