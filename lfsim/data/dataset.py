@@ -32,6 +32,7 @@ import errno
 import hashlib
 import itertools
 import math
+import multiprocessing as mp
 import os
 import re
 import signal
@@ -39,21 +40,30 @@ import sys
 import tempfile
 import tomllib
 from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
+from tqdm import tqdm
 
 from lfsim.camera.config import Config, to_toml
 from lfsim.camera.load import parse_config
+from lfsim.camera.optics import Camera, particles_per_ppm
+from lfsim.common import sysinfo  # its memory and disk probes, looked up per call
 from lfsim.common.errors import EnvironmentFailure, environment_failure, raise_if_signalled
 from lfsim.common.io import LockHeld, hold_lock, lock_holder, write_bytes
 from lfsim.common.settings import ConfigError, build, load_toml, toml_value
+from lfsim.common.sysinfo import format_bytes
 from lfsim.data import shards
 from lfsim.data.noise import NoiseSpec, seed_sequence
 from lfsim.fields import flows
+from lfsim.fields.pairs import PairSettingsError, check_pair_settings, pair_particles
 from lfsim.fields.particles import generate_particles
+from lfsim.renderers import diffraction, render
+from lfsim.renderers.mitsuba_env import use_variant
 from lfsim.renderers.render import (
     DEFAULT_RAYS,
     DEFAULT_SAMPLING,
@@ -63,6 +73,7 @@ from lfsim.renderers.render import (
     Sampling,
     normalise,
 )
+from lfsim.renderers.scene import load_scene
 
 #: the microlens diffraction wavelengths a run may ask for (nm): 0 (none) up to the near infrared
 DIFFRACTION_RANGE_NM = (0.0, 2000.0)
@@ -250,8 +261,6 @@ class SampleRenderer:
         variant: str | None = None,
         threads: int | None = None,
     ):
-        from lfsim.camera.optics import Camera
-
         self.cfg, self.run = cfg, run
         self.threads = threads  # CPUs for one image (None: all of them)
         self.cam = Camera.from_config(cfg)
@@ -259,23 +268,17 @@ class SampleRenderer:
         self._pair_cache: tuple[int, tuple[np.ndarray, np.ndarray]] | None = None
         self.scene = None
         if run.renderer in ("mitsuba", "ptracer"):
-            from lfsim.renderers.mitsuba_env import use_variant
-
             use_variant(variant)
-            import drjit as dr
+            import drjit as dr  # heavy: Mitsuba (after use_variant set the variant)
 
             if threads:
                 dr.set_thread_count(threads)
-            from lfsim.renderers.scene import load_scene
-
             self.scene = load_scene(cfg, variant)
 
     def pair_tables(self, pair_id: int) -> tuple[np.ndarray, np.ndarray]:
         """The particle tables (float64) of frames A and B of pair ``pair_id`` (kept for the
         second frame)."""
         if self._pair_cache is None or self._pair_cache[0] != pair_id:
-            from lfsim.fields.pairs import pair_particles
-
             cfg, run = self.cfg, self.run
             c = concentration_of(cfg, run, 2 * pair_id)
             a, b, _ = pair_particles(
@@ -290,8 +293,6 @@ class SampleRenderer:
         return self._pair_cache[1]
 
     def sample(self, sample_id: int) -> shards.Sample:
-        from lfsim.renderers import render
-
         cfg, run = self.cfg, self.run
         c = concentration_of(cfg, run, sample_id)
         if run.pairs:
@@ -308,8 +309,6 @@ class SampleRenderer:
             res = render.render_mitsuba(
                 self.scene, table, run.rays_per_particle, rseed, run.sampling
             )
-        from lfsim.renderers import diffraction
-
         image = diffraction.apply(self.cam, res.image, run.diffraction_nm)
         raw, scale = normalise(image)
         spec = NoiseSpec.parse(run.noise)
@@ -738,8 +737,6 @@ def estimate(cfg: Config, run: RunSettings, samples_todo: int, kept_files: list[
     (:data:`_BASE_BYTES`). Disk: the mean size per sample of the shards kept, else a lower
     bound (:data:`_DISK_RATIO` of the float32 image + the particle table).
     """
-    from lfsim.camera.optics import particles_per_ppm
-
     cols, rows = cfg.sensor.pixels
     image = 4.0 * rows * cols
     c_max = run.concentration_ppm or max(cfg.particles.concentration_ppm)
@@ -770,10 +767,8 @@ def _check_estimates(
     check_space: bool,
     check_memory: bool,
 ) -> None:
-    from lfsim.common.sysinfo import available_memory_bytes, format_bytes, free_disk_bytes
-
     if check_memory:
-        avail = available_memory_bytes()
+        avail = sysinfo.available_memory_bytes()
         need = workers * est.memory_per_worker
         if avail is not None and need > avail:
             raise RunError(
@@ -784,7 +779,7 @@ def _check_estimates(
                 "--samples-per-shard or the concentration (or add --no-memory-check)"
             )
     if check_space and samples_todo:
-        free = free_disk_bytes(out)
+        free = sysinfo.free_disk_bytes(out)
         if est.disk > free:
             how = "measured on the shards kept" if est.measured else "at least"
             raise RunError(
@@ -876,8 +871,6 @@ def render_dataset(
             f"{num_shards})"
         )
     if run.pairs:
-        from lfsim.fields.pairs import PairSettingsError, check_pair_settings
-
         try:
             check_pair_settings(cfg, flows.parse_flow(run.flow), run.dt_s)
         except PairSettingsError as exc:
@@ -998,9 +991,6 @@ def _render_in_workers(out, cfg, run, variant, todo, workers: int, threads: int)
     its shard forever; the checks that noticed it still hung about 1 run in 4 inside pytest.)
     On any error or Ctrl-C the workers are killed at once: a shard being written is a
     temporary file, removed by the caller."""
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-    from concurrent.futures.process import BrokenProcessPool
-
     ex = ProcessPoolExecutor(
         max_workers=workers,
         mp_context=_mp_context(),
@@ -1038,8 +1028,6 @@ def _render_in_workers(out, cfg, run, variant, todo, workers: int, threads: int)
 
 
 def _mp_context():
-    import multiprocessing as mp
-
     return mp.get_context("spawn")  # Dr.Jit / LLVM state must not be forked
 
 
@@ -1054,8 +1042,6 @@ class _NoBar:
 def _progress(total: int, enabled: bool):
     if not enabled or total == 0:
         return _NoBar()
-    from tqdm import tqdm
-
     return tqdm(total=total, unit="sample", desc="render", dynamic_ncols=True, file=sys.stderr)
 
 

@@ -20,7 +20,7 @@ sample ``2 p + f`` frame ``f`` (0: A, 1: B) of pair ``p``, with the attributes `
 as version 1, byte for byte what the code before pairs wrote; both versions are read
 (:func:`read_pair` reads a pair back).
 
-The exact layout is ``docs/shards.md``. This module imports only numpy, h5py, OpenEXR (lazily)
+The exact layout is ``docs/shards.md``. This module imports only numpy, h5py, OpenEXR
 and hdf5plugin (lazily, when present) -- never the renderer.
 
 Readers (:func:`open_shard`) are lazy: opening reads only the metadata and closes the file; the
@@ -47,6 +47,7 @@ from typing import Any, Literal
 
 import h5py
 import numpy as np
+import OpenEXR
 
 from lfsim.common.io import atomic_output
 from lfsim.fields.particles import COLUMNS as PARTICLE_COLUMNS  # the particle table's columns
@@ -265,7 +266,7 @@ def _check_values(sample: Sample) -> str | None:
 def _hdf5plugin() -> Any | None:
     """The hdf5plugin module when it imports and its Zstd filter is registered, else None."""
     try:
-        import hdf5plugin
+        import hdf5plugin  # optional: hdf5plugin (Zstd; gzip without it)
     except Exception:  # ImportError, or a broken plugin library
         return None
     if not h5py.h5z.filter_avail(hdf5plugin.ZSTD_ID):
@@ -464,8 +465,6 @@ def _exr_value(value: Any) -> str:
 def _exr_bytes(
     samples: list[Sample], config_toml: str, root: dict[str, Any], version: int
 ) -> bytes:
-    import OpenEXR
-
     rows, cols = samples[0].raw.shape
     # attributes every part of a multi-part file must share
     display = (np.array([0, 0], np.int32), np.array([cols - 1, rows - 1], np.int32))
@@ -483,8 +482,6 @@ def _exr_bytes(
 
 
 def _exr_sample_parts(s: Sample, display: Any, extra: dict[str, str]) -> list[Any]:
-    import OpenEXR
-
     base = {
         "compression": OpenEXR.ZIP_COMPRESSION,
         "type": OpenEXR.scanlineimage,
@@ -926,8 +923,6 @@ class _ExrReader(ShardReader):
     def _decode_part(self, name: str) -> dict[str, np.ndarray]:
         """The channels of one part: its chunks copied into a single-part EXR file in memory,
         decoded by OpenEXR (so only this part is read and decompressed)."""
-        import OpenEXR
-
         part = self._parts[name]
         fh = self._handle_here()
         index = part.index
