@@ -46,6 +46,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import h5py
 import numpy as np
 
 from lfsim.camera.config import Config, to_toml
@@ -302,8 +303,6 @@ def write_white(
 
 def read_white(path: str | Path) -> WhiteFile:
     """Read a file written by :func:`write_white`."""
-    import h5py
-
     with h5py.File(path, "r") as f:
         raw = f["raw"][...]
         attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in f.attrs.items()}
