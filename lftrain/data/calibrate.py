@@ -60,14 +60,19 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from numpy.polynomial import legendre
+from tqdm import tqdm
 
 from lfsim.camera.geometry import disc_rect_area
 from lfsim.camera.grids import sensor_shape
+from lfsim.camera.optics import Camera
+from lfsim.common.io import write_bytes
 from lftrain.data.decode import SubimageGrid
 
 __all__ = [
@@ -149,8 +154,6 @@ def _field_terms(degree: int) -> list[tuple[int, int]]:
 
 def _field_basis(lenses: tuple[int, int], terms: list[tuple[int, int]]) -> np.ndarray:
     """(ny, nx, T): P_i(s) P_j(t), ``s = (kx - (nx-1)/2) / max((nx-1)/2, 1)``, t likewise."""
-    from numpy.polynomial import legendre
-
     nx, ny = lenses
     s = (np.arange(nx) - (nx - 1) / 2) / max((nx - 1) / 2, 1)
     t = (np.arange(ny) - (ny - 1) / 2) / max((ny - 1) / 2, 1)
@@ -263,8 +266,6 @@ class Calibration:
 
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the calibration as JSON, atomically (:func:`lfsim.common.io.write_bytes`)."""
-        from lfsim.common.io import write_bytes
-
         write_bytes(path, (json.dumps(self.to_json(), indent=2) + "\n").encode("utf-8"))
 
 
@@ -403,8 +404,6 @@ def check_calibration(grid: SubimageGrid, cfg_or_cam: Any, source: Any) -> None:
     ``subimage_diameter_px`` lie within :data:`CAMERA_TOLERANCE` of the optics' (a real MLA is
     off by a fraction of a per cent; another camera's by more). Raises
     :class:`CalibrationError` naming ``source`` and the field."""
-    from lfsim.camera.optics import Camera
-
     cam = cfg_or_cam if isinstance(cfg_or_cam, Camera) else Camera.from_config(cfg_or_cam)
     ours = "the config's"
     for name, part, theirs, mine in (
@@ -492,7 +491,7 @@ def _peak_offset(lm: float, l0: float, lp: float) -> float:
 def _coarse_lattice(image: np.ndarray, nominal: SubimageGrid, source: str):
     """(c0, A, info): the central lens's centre (x, y) px and the lattice matrix A (2 x 2, columns
     the lattice vectors along kx and ky, px) from the 2-D spectrum of the central crop."""
-    from scipy.ndimage import uniform_filter
+    from scipy.ndimage import uniform_filter  # heavy: scipy
 
     rows, cols = image.shape
     pitch = float(np.mean(nominal.pitch_px))
@@ -601,7 +600,7 @@ def _blurred_disc(dx: np.ndarray, dy: np.ndarray, R: float, s: float):
     centre's x and y. ``s^2 = sigma^2 + 1/12``: a Gaussian blur of sigma plus the pixel box,
     whose projection on any direction has variance 1/12. Centrally symmetric, like the sharp
     template, so the centres stay unbiased; the curvature of the rim (~s^2 / 2R) goes into R."""
-    from scipy.special import ndtr
+    from scipy.special import ndtr  # heavy: scipy
 
     d = np.hypot(dx, dy)
     z = (R - d) / s
@@ -704,7 +703,7 @@ def _fit_chunk(
     u = (X - start[lens, 0]) / R
     v = (Y - start[lens, 1]) / R
     count = np.bincount(lens, minlength=Kn)
-    from scipy.sparse import csr_matrix
+    from scipy.sparse import csr_matrix  # heavy: scipy
 
     indptr = np.concatenate([[0], np.cumsum(count)])
 
@@ -938,6 +937,31 @@ def calibrate_white(
     """
     if residual_field not in ("auto", "on", "off"):
         raise ValueError(f"residual_field must be 'auto', 'on' or 'off' (got {residual_field!r})")
+    white = _checked_white(white, nominal, source)
+    sweep = _grow_outward(white, nominal, source, progress)
+    status = _lens_status(sweep, white.shape, nominal.lenses, source)
+    lattice = _fit_lattice(sweep, status, nominal.lenses, residual_field)
+    _snap_rotation(lattice, sweep)
+    grid = _grid_of(lattice, sweep.R, nominal, source)
+    dist = np.hypot(lattice.res[:, 0], lattice.res[:, 1])
+    nx, ny = nominal.lenses
+    return Calibration(
+        grid=grid,
+        measured_px=sweep.measured.reshape(ny, nx, 2),
+        status=status.reshape(ny, nx),
+        residual_rms_px=float(np.sqrt(np.mean(dist**2))),
+        residual_max_px=float(dist.max()),
+        iterations=lattice.iterations,
+        residual_field=lattice.field,
+        field_test=lattice.field_test,
+        coarse=_coarse_record(sweep),
+        source=source,
+    )
+
+
+def _checked_white(white: np.ndarray, nominal: SubimageGrid, source: str) -> np.ndarray:
+    """Step 0: the white image as float64, refused unless of the sensor's shape, finite, with
+    some light, and white (:func:`check_white`)."""
     rows, cols = sensor_shape(nominal.pixels)
     white = np.asarray(white)
     if white.ndim != 2 or white.shape != (rows, cols):
@@ -951,9 +975,40 @@ def calibrate_white(
     if not np.all(np.isfinite(white)) or float(white.max()) <= 0:
         raise CalibrationError(source or None, "raw", "white image must be finite with some light")
     check_white(white, nominal, source)
+    return white
 
-    from tqdm import tqdm
 
+@dataclass
+class _Sweep:
+    """Steps 1-4's result (:func:`_grow_outward`). ``D``: (N, 2) lens indices from the array's
+    centre, lens (kx, ky) at row ``ky * nx + kx``; ``c0``, ``A``: the last stage's affine lattice;
+    ``R``, ``blur_px``: the template's radius and blur (``template``: the blur trial's record);
+    ``measured``, ``bright``: (N, 2) centres (NaN where none is measured or the disc is off the
+    sensor) and (N,) brightnesses; ``on``: the lenses of the last stage (disc wholly on the
+    sensor), ``idx`` their rows and ``ok`` whether their fit converged; ``coarse``: step 1's
+    record; ``naming``: step 4's; ``stages``: the stages' radii (lenses)."""
+
+    D: np.ndarray
+    c0: np.ndarray
+    A: np.ndarray
+    R: float
+    blur_px: float
+    template: dict
+    measured: np.ndarray
+    bright: np.ndarray
+    on: np.ndarray
+    idx: np.ndarray
+    ok: np.ndarray
+    coarse: dict
+    naming: dict
+    stages: list[float]
+
+
+def _grow_outward(white: np.ndarray, nominal: SubimageGrid, source: str, progress: bool) -> _Sweep:
+    """Steps 1-4: the coarse lattice, then template fits of the lenses within each stage's
+    radius and an affine lattice fit of their centres, each stage starting from the previous
+    one's lattice; the lenses are named before the last stage."""
+    rows, cols = white.shape
     nx, ny = nominal.lenses
     KX, KY = np.meshgrid(np.arange(nx), np.arange(ny))
     D = np.stack([KX - (nx - 1) / 2, KY - (ny - 1) / 2], axis=-1).reshape(-1, 2)  # (N, 2)
@@ -963,7 +1018,6 @@ def calibrate_white(
     stages = [r for r in _STAGES if r < cheb.max()] + [float(cheb.max())]
     measured = np.full((len(D), 2), np.nan)
     bright = np.full(len(D), np.nan)
-    fit_ok = np.zeros(len(D), dtype=bool)
     bar = tqdm(total=len(stages), desc="calibrate", unit="stage", disable=not progress)
     naming = {"shift_lenses": [0, 0], "decided_by": "nearest node"}
     blur_px, template = 0.0, {}
@@ -983,15 +1037,7 @@ def calibrate_white(
         kx, ky = KX.ravel()[idx], KY.ravel()[idx]
         exists = np.stack([kx + 1 < nx, kx > 0, ky + 1 < ny, ky > 0], axis=1)
         if n_stage == 0:
-            R = _fit_radius(white, pred[idx], nbrs, R)
-            # a soft rim (blur): the blurred template where it fits clearly better (step 2)
-            sharp = _mean_square(white, pred[idx], nbrs, R, 0.0)
-            if sharp > (BLUR_TRIAL * f_scale(white, pred[idx])) ** 2:
-                Rb, b = _fit_blur(white, pred[idx], nbrs, nominal.radius_px, exists)
-                soft = _mean_square(white, pred[idx], nbrs, Rb, b, exists)
-                template = {"sharp_ms": sharp, "blurred_ms": soft, "blur_px": b}
-                if soft < BLUR_GAIN * sharp:
-                    R, blur_px = Rb, b
+            R, blur_px, template = _template_trial(white, pred[idx], nbrs, R, nominal, exists)
         f = _fit_lenses(
             white,
             pred[idx],
@@ -1001,52 +1047,114 @@ def calibrate_white(
             blur_px=blur_px,
             exists=exists,
         )
-        measured[idx], bright[idx], fit_ok[idx] = f.centre, f.brightness, f.ok
-        misfit = float(np.median(f.rms[f.ok] / f.brightness[f.ok])) if f.ok.any() else np.inf
-        if misfit > MAX_MISFIT:
-            raise CalibrationError(
-                source or None,
-                "raw",
-                f"no sub-image grid found: the sub-images near the centre are not discs of "
-                f"{2 * R:.2f} px on the lattice found (the template misses them by "
-                f"{100 * misfit:.0f} % of their brightness, rms; a white image of this camera, "
-                f"even noisy, by a few %; over {100 * MAX_MISFIT:g} % is refused): is this a white "
-                "image of this camera?",
-            )
-        if f.ok.sum() < 4:
-            raise CalibrationError(
-                source or None,
-                "raw",
-                f"no sub-image grid found: {int(f.ok.sum())} of {idx.size} sub-images near the "
-                "centre could be fitted: is this a white image of this camera?",
-            )
+        measured[idx], bright[idx] = f.centre, f.brightness
+        _check_stage_fit(f, idx, R, source)
         c0, A, _ = _affine_fit(D[idx], measured[idx], f.ok)
         bar.update()
     bar.close()
     # the last stage fitted every lens whose disc the lattice puts wholly on the sensor
-    on = sel
-    measured[~on] = np.nan
+    measured[~sel] = np.nan
+    return _Sweep(
+        D, c0, A, R, blur_px, template, measured, bright, sel, idx, f.ok, coarse, naming, stages
+    )
 
-    status = np.full(len(D), OFF_SENSOR, dtype=np.int8)
-    status[idx] = USED
-    status[idx[~f.ok]] = FAILED
-    dark = _dark(bright.reshape(ny, nx), (status == USED).reshape(ny, nx)).ravel()
-    status[(status == USED) & dark] = DARK
-    # a measured centre whose disc is not wholly on the sensor is measured, but not used
-    partly = (status == USED) & ~_disc_on_sensor(measured, R, cols, rows)
-    status[partly] = OFF_SENSOR
-    use = status == USED
-    if use.sum() < max(8, 0.25 * on.sum()):
+
+def _template_trial(white, start, nbrs, R, nominal: SubimageGrid, exists):
+    """Step 2's template over the central lenses: the best radius of the sharp disc, and the
+    blurred disc where the sharp one misses by over :data:`BLUR_TRIAL` and the blurred one fits
+    clearly better (:data:`BLUR_GAIN`). Returns (R, blur_px, the trial's record or {})."""
+    R = _fit_radius(white, start, nbrs, R)
+    blur_px, template = 0.0, {}
+    # a soft rim (blur): the blurred template where it fits clearly better (step 2)
+    sharp = _mean_square(white, start, nbrs, R, 0.0)
+    if sharp > (BLUR_TRIAL * f_scale(white, start)) ** 2:
+        Rb, b = _fit_blur(white, start, nbrs, nominal.radius_px, exists)
+        soft = _mean_square(white, start, nbrs, Rb, b, exists)
+        template = {"sharp_ms": sharp, "blurred_ms": soft, "blur_px": b}
+        if soft < BLUR_GAIN * sharp:
+            R, blur_px = Rb, b
+    return R, blur_px, template
+
+
+def _check_stage_fit(f: _LensFit, idx: np.ndarray, R: float, source: str) -> None:
+    """Refuse a stage whose template misses the sub-images by over :data:`MAX_MISFIT` (rms, of
+    their brightness) or that fitted fewer than 4 lenses: not a white image of this camera."""
+    misfit = float(np.median(f.rms[f.ok] / f.brightness[f.ok])) if f.ok.any() else np.inf
+    if misfit > MAX_MISFIT:
         raise CalibrationError(
             source or None,
             "raw",
-            f"no sub-image grid found: only {int(use.sum())} of {int(on.sum())} sub-images on the "
-            "sensor could be measured: is this a white image of this camera?",
+            f"no sub-image grid found: the sub-images near the centre are not discs of "
+            f"{2 * R:.2f} px on the lattice found (the template misses them by "
+            f"{100 * misfit:.0f} % of their brightness, rms; a white image of this camera, "
+            f"even noisy, by a few %; over {100 * MAX_MISFIT:g} % is refused): is this a white "
+            "image of this camera?",
+        )
+    if f.ok.sum() < 4:
+        raise CalibrationError(
+            source or None,
+            "raw",
+            f"no sub-image grid found: {int(f.ok.sum())} of {idx.size} sub-images near the "
+            "centre could be fitted: is this a white image of this camera?",
         )
 
-    params0 = _params_from_affine(c0, A)
+
+def _lens_status(
+    sweep: _Sweep, shape: tuple[int, int], lenses: tuple[int, int], source: str
+) -> np.ndarray:
+    """Each lens's :data:`STATUS` before the lattice fit: used, off the sensor (also a measured
+    centre whose disc is not wholly on it), failed, or dark (:func:`_dark`); refused when too
+    few are usable."""
+    rows, cols = shape
+    nx, ny = lenses
+    status = np.full(len(sweep.D), OFF_SENSOR, dtype=np.int8)
+    status[sweep.idx] = USED
+    status[sweep.idx[~sweep.ok]] = FAILED
+    dark = _dark(sweep.bright.reshape(ny, nx), (status == USED).reshape(ny, nx)).ravel()
+    status[(status == USED) & dark] = DARK
+    # a measured centre whose disc is not wholly on the sensor is measured, but not used
+    partly = (status == USED) & ~_disc_on_sensor(sweep.measured, sweep.R, cols, rows)
+    status[partly] = OFF_SENSOR
+    use = status == USED
+    if use.sum() < max(8, 0.25 * sweep.on.sum()):
+        raise CalibrationError(
+            source or None,
+            "raw",
+            f"no sub-image grid found: only {int(use.sum())} of {int(sweep.on.sum())} sub-images on the "
+            "sensor could be measured: is this a white image of this camera?",
+        )
+    return status
+
+
+@dataclass
+class _Lattice:
+    """Steps 5-6's result (:func:`_fit_lattice`): the lattice parameters ``p`` (centre x, y,
+    rotation, two pitches, then the field's coefficients when it is kept), the used lenses'
+    residuals ``res`` (K, 2) and mask ``use`` (N,), the outlier-rejection ``iterations``, the
+    kept residual ``field`` (or None) and its test's record; ``terms`` and ``basis`` (N, T): the
+    field's Legendre terms and their values at every lens."""
+
+    p: np.ndarray
+    res: np.ndarray
+    use: np.ndarray
+    iterations: int
+    field: ResidualField | None
+    field_test: dict[str, Any]
+    terms: list[tuple[int, int]]
+    basis: np.ndarray
+
+
+def _fit_lattice(
+    sweep: _Sweep, status: np.ndarray, lenses: tuple[int, int], residual_field: str
+) -> _Lattice:
+    """Steps 5-6: robust lattice fits (with the residual field where it is tried and kept:
+    :func:`_field_decision`, ``residual_field``) until no lens is rejected as an outlier
+    (``status`` marks them)."""
+    D, measured = sweep.D, sweep.measured
+    use = status == USED
+    params0 = _params_from_affine(sweep.c0, sweep.A)
     terms = _field_terms(FIELD_DEGREE)
-    basis_all = _field_basis(nominal.lenses, terms).reshape(len(D), -1)
+    basis_all = _field_basis(lenses, terms).reshape(len(D), -1)
     # step 4 (and 5 with the field): robust lattice fits until no lens is rejected
     iterations = 0
     with_field = residual_field != "off" and use.sum() > 4 * (5 + 2 * len(terms))
@@ -1076,19 +1184,32 @@ def calibrate_white(
             coef = p_fld[5:].reshape(len(terms), 2)
             field_obj = ResidualField(tuple(terms), coef)
             field_test["kept"] = True
-    # a rotation that moves no lens by ROTATION_SNAP_PX is 0: the separable, aligned grid
+    return _Lattice(p_use, res_use, use, iterations, field_obj, field_test, terms, basis_all)
+
+
+def _snap_rotation(lattice: _Lattice, sweep: _Sweep) -> None:
+    """A rotation that moves no lens by :data:`ROTATION_SNAP_PX` is 0: refit ``lattice`` as the
+    separable, aligned grid (in place)."""
+    D, use, p_use = sweep.D, lattice.use, lattice.p
     reach = float(np.max(np.hypot(D[:, 0] * p_use[3], D[:, 1] * p_use[4])))
     if abs(p_use[2]) * reach < ROTATION_SNAP_PX:
-        p_use, res_use = _lattice_fit(
+        lattice.p, lattice.res = _lattice_fit(
             D[use],
-            measured[use],
+            sweep.measured[use],
             p_use,
-            None if field_obj is None else basis_all[use],
+            None if lattice.field is None else lattice.basis[use],
             aligned=True,
         )
-        if field_obj is not None:
-            field_obj = ResidualField(tuple(terms), p_use[5:].reshape(len(terms), 2))
-    cx, cy, th, px, py = (float(v) for v in p_use[:5])
+        if lattice.field is not None:
+            lattice.field = ResidualField(
+                tuple(lattice.terms), lattice.p[5:].reshape(len(lattice.terms), 2)
+            )
+
+
+def _grid_of(lattice: _Lattice, R: float, nominal: SubimageGrid, source: str) -> SubimageGrid:
+    """Step 7: the :class:`SubimageGrid` of the fitted lattice and diameter 2R, refused when
+    its pitch or diameter is not the nominal one's (within the search's tolerances)."""
+    cx, cy, th, px, py = (float(v) for v in lattice.p[:5])
     d = 2.0 * R
     for got, want in zip((px, py), nominal.pitch_px, strict=True):
         if abs(got / want - 1) > _PITCH_SEARCH:
@@ -1107,42 +1228,35 @@ def calibrate_white(
             "10 %: is this a white image of this camera?",
         )
     try:
-        grid = SubimageGrid(
+        return SubimageGrid(
             pitch_px=(px, py),
             centre_px=(cx, cy),
             lenses=nominal.lenses,
             pixels=nominal.pixels,
             diameter_px=d,
             rotation_deg=math.degrees(th),
-            residual_px=None if field_obj is None else field_obj.evaluate(nominal.lenses),
+            residual_px=None if lattice.field is None else lattice.field.evaluate(nominal.lenses),
         )
     except ValueError as exc:
         raise CalibrationError(
             source or None, "raw", f"no usable sub-image grid found: {exc}"
         ) from None
-    dist = np.hypot(res_use[:, 0], res_use[:, 1])
+
+
+def _coarse_record(sweep: _Sweep) -> dict[str, Any]:
+    """Step 1's record completed with the naming, the template and the stages."""
+    coarse = sweep.coarse
     coarse.update(
         {
-            "naming": naming,
-            "template": "blurred disc" if blur_px else "sharp disc",
-            "blur_px": blur_px,
-            **({"template_trial": template} if template else {}),
-            "rotation_deg": math.degrees(_params_from_affine(c0, A)[2]),
-            "stages_lenses": [int(r) for r in stages],
+            "naming": sweep.naming,
+            "template": "blurred disc" if sweep.blur_px else "sharp disc",
+            "blur_px": sweep.blur_px,
+            **({"template_trial": sweep.template} if sweep.template else {}),
+            "rotation_deg": math.degrees(_params_from_affine(sweep.c0, sweep.A)[2]),
+            "stages_lenses": [int(r) for r in sweep.stages],
         }
     )
-    return Calibration(
-        grid=grid,
-        measured_px=measured.reshape(ny, nx, 2),
-        status=status.reshape(ny, nx),
-        residual_rms_px=float(np.sqrt(np.mean(dist**2))),
-        residual_max_px=float(dist.max()),
-        iterations=iterations,
-        residual_field=field_obj,
-        field_test=field_test,
-        coarse=coarse,
-        source=source,
-    )
+    return coarse
 
 
 def _name_lenses(image, c0, A, lenses, R):
@@ -1217,9 +1331,7 @@ def _neighbours(centres: np.ndarray, A: np.ndarray) -> np.ndarray:
 
 def _dark(bright: np.ndarray, measured: np.ndarray) -> np.ndarray:
     """Lenses darker than :data:`DARK_LEVEL` of the median of their 7 x 7 measured neighbours."""
-    import warnings
-
-    from scipy.ndimage import generic_filter
+    from scipy.ndimage import generic_filter  # heavy: scipy
 
     b = np.where(measured, bright, np.nan)
     with np.errstate(all="ignore"), warnings.catch_warnings():
@@ -1231,7 +1343,7 @@ def _dark(bright: np.ndarray, measured: np.ndarray) -> np.ndarray:
 def _field_decision(res_aff, res_fld, n_terms, p_fld, basis_all):
     """Step 5: keep the field when the F-test (p < FIELD_P_VALUE) finds it and it moves some
     lens by at least FIELD_MIN_PX. Returns (keep, record)."""
-    from scipy.stats import f as f_dist
+    from scipy.stats import f as f_dist  # heavy: scipy
 
     n = 2 * len(res_aff)
     q = 2 * n_terms
