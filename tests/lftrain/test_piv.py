@@ -16,6 +16,8 @@ import h5py
 import numpy as np
 import pytest
 
+import lftrain.cli.piv as cli_piv
+import lftrain.piv.field as field_mod
 from lftrain.cli import main
 from lftrain.lfdnn.reconstruct import Reconstruction, write_volume
 from lftrain.piv.core import (
@@ -345,14 +347,14 @@ def test_cli_bad_input_exits_2_naming_it_and_writes_nothing(
 def test_cli_full_disk_leaves_nothing_half_written(volumes, tmp_path, monkeypatch, capsys):
     """A write that fails (as a full disk does) exits 1 naming the file; the VTI written first
     is not renamed into place and no temporary file stays."""
-    import lftrain.piv.field as field_mod
-
     d, _, _ = volumes
 
     def broken(*args, **kwargs):
         raise OSError(28, "No space left on device")
 
+    # the function, and the command's name for it where it imports it at its top
     monkeypatch.setattr(field_mod, "write_field", broken)
+    monkeypatch.setattr(cli_piv, "write_field", broken, raising=False)
     out, vti = tmp_path / "field.h5", tmp_path / "field.vti"
     argv = [
         "piv",
