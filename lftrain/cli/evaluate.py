@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from lfsim.cli.common import add_skip_check_options
 from lftrain.cli.common import BadInput
 
 
@@ -92,7 +93,7 @@ def add_parser(sub) -> None:
     )
     p.add_argument(
         "--methods",
-        help="any of lfdnn,mart,pr-mart (default all three); with --flows any of "
+        help="any of lf-dnn,mart,pr-mart (default all three); with --flows any of "
         "truth,lf-dnn,mart,pr-mart (default all four)",
     )
     p.add_argument(
@@ -136,10 +137,9 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--weights", metavar="W.npz", help="load W from this file, or build and save it there"
     )
-    p.add_argument(
-        "--no-memory-check",
-        action="store_true",
-        help="build MART's weight matrix even when its estimate exceeds the memory available "
+    add_skip_check_options(
+        p,
+        memory="build MART's weight matrix even when its estimate exceeds the memory available "
         "(by default such a run is refused up front, with the estimate in GB)",
     )
     p.add_argument("--device", default="cpu", help="cpu, cuda ... (default cpu)")
@@ -180,13 +180,14 @@ def run(args: argparse.Namespace) -> int:
     from lfsim.data.noise import PAPER_MU_LEVELS
     from lftrain.cli.common import parse_device
     from lftrain.methods.mart import MartSettings
+    from lftrain.methods.registry import method_name
 
     if args.flows:
         return _run_flows(args)
     if not args.run or not args.data:
         raise BadInput("give --run RUN and --data DIR (or --flows PAIRS for the velocimetry)")
     if args.methods is None:
-        args.methods = "lfdnn,mart,pr-mart"
+        args.methods = "lf-dnn,mart,pr-mart"
     if args.noise is None:
         args.noise = ",".join(f"{mu:g}" for mu in PAPER_MU_LEVELS)
     from lftrain.evaluate import EvalSettings, evaluate
@@ -209,7 +210,7 @@ def run(args: argparse.Namespace) -> int:
             split=args.split, per_c=args.per_c, noise_levels=noise, noise_c=args.noise_c,
             noise_samples=args.noise_samples if noise else 0,
             curve_iterations=args.curve_iterations, cross_renderer=not args.no_cross_renderer,
-            methods=tuple(m.strip() for m in args.methods.split(",") if m.strip()),
+            methods=tuple(method_name(m) for m in args.methods.split(",") if m.strip()),
             mart=MartSettings(**common),
             pr_mart=MartSettings(**common, pre_recognition=True, pr_threshold=args.pr_threshold,
                                  pr_dilate_px=args.pr_dilate),
@@ -245,6 +246,7 @@ def _run_flows(args: argparse.Namespace) -> int:
     from lfsim.common.settings import ConfigError
     from lftrain.cli.common import parse_device
     from lftrain.cli.piv import parse_window
+    from lftrain.methods.registry import method_name
     from lftrain.piv.core import PIVSettings
     from lftrain.piv.evaluate import FlowEvalSettings, evaluate_flows
 
@@ -259,9 +261,7 @@ def _run_flows(args: argparse.Namespace) -> int:
             raise BadInput(f"--out {args.out} is the command's own input ({what}): write elsewhere")
     device = str(parse_device(args.device))
     methods = tuple(
-        {"lfdnn": "lf-dnn"}.get(m.strip(), m.strip())
-        for m in (args.methods or "truth,lf-dnn,mart,pr-mart").split(",")
-        if m.strip()
+        method_name(m) for m in (args.methods or "truth,lf-dnn,mart,pr-mart").split(",") if m.strip()
     )
     noise = _floats(args.noise or "", "--noise")
     try:

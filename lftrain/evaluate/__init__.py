@@ -12,7 +12,11 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from lftrain.evaluate.protocol import LABELS, METHODS, METRICS, EvalSettings
+from lftrain.common.outputs import staged_folder
+from lftrain.evaluate.figures import save_figures
+from lftrain.evaluate.protocol import METHODS, METRICS, EvalSettings, run_protocol
+from lftrain.evaluate.report import build_report, write_reports
+from lftrain.methods.registry import LABELS
 
 __all__ = ["evaluate", "EvalSettings", "METHODS", "LABELS", "METRICS"]
 
@@ -27,11 +31,6 @@ def evaluate(
 ) -> dict:
     """Evaluate a trained run on a data folder; writes ``out/report.json``, ``report.md`` and
     figures, and returns the report (a dict)."""
-    from lftrain.common.outputs import staged_folder
-    from lftrain.evaluate.figures import save_figures
-    from lftrain.evaluate.protocol import run_protocol
-    from lftrain.evaluate.report import build_report, write_reports
-
     s = settings or EvalSettings()
     out = Path(out)
     t_start = time.perf_counter()

@@ -7,15 +7,16 @@ from pathlib import Path
 
 import numpy as np
 
-from lftrain.evaluate.protocol import LABELS, METHODS
+from lfsim.common.io import output_file
+from lfsim.common.plots import pyplot
+from lftrain.evaluate.protocol import METHODS
+from lftrain.methods.registry import LABELS
 
 __all__ = ["save_figures"]
 
 
 def _save(fig, path: Path) -> None:
     """One figure through :func:`lfsim.common.io.output_file` (atomic; an OSError names the file)."""
-    from lfsim.common.io import output_file
-
     with output_file(path, what="figure") as tmp:
         fig.savefig(tmp, format="png", dpi=110)
 
@@ -24,11 +25,9 @@ def save_figures(out: Path, rep: dict, example, grid) -> None:
     """fig11.png (the panels of paper Fig. 11 from the report's rows), slices.png (x-z maximum
     projections of ``example`` = (C, id, target, {method: volume}), on ``grid``) and
     quality_time.png (the report's quality-against-time curve)."""
-    import matplotlib
+    from matplotlib.ticker import NullFormatter  # heavy: matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import NullFormatter
+    plt = pyplot()
 
     res = rep["results"]
     methods = [m for m in METHODS if any(r["method"] == m for r in res)]
@@ -83,8 +82,8 @@ def save_figures(out: Path, rep: dict, example, grid) -> None:
                 "o-",
                 label=f"{LABELS[m]} (1..{len(pts)} it.)",
             )
-    if curve.get("lfdnn"):
-        ax.plot([curve["lfdnn"]["seconds"]], [curve["lfdnn"]["q"]], "*", ms=14, label="LF-DNN")
+    if curve.get("lf-dnn"):
+        ax.plot([curve["lf-dnn"]["seconds"]], [curve["lf-dnn"]["q"]], "*", ms=14, label="LF-DNN")
     ax.set_xscale("log")
     ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("seconds per image")

@@ -40,12 +40,16 @@ from typing import Any, Literal
 
 import numpy as np
 
+from lfsim.camera.optics import Camera
 from lfsim.data.noise import PAPER_MU_LEVELS
+from lftrain.data.samples import noisy_image
 from lftrain.methods.mart import MartOperator, MartSettings, reprojection_residual
+from lftrain.methods.registry import METHODS as ALL_METHODS
+from lftrain.methods.registry import WeightCache, camera_match
 from lftrain.methods.weights import Basis
 
-METHODS: tuple[str, ...] = ("lfdnn", "mart", "pr-mart")
-LABELS = {"lfdnn": "LF-DNN", "mart": "MART", "pr-mart": "PR-MART"}
+#: the methods compared (:data:`lftrain.methods.registry.METHODS` but the truth, which scores them)
+METHODS: tuple[str, ...] = tuple(m for m in ALL_METHODS if m != "truth")
 METRICS = ("q", "recall", "ghost_rate", "precision", "ghosts_per_true", "elongation_z_mm")
 #: the localisers compared (lftrain.evaluate.positions.METHODS); the first gives the rows' errors
 LOCALIZERS: tuple[str, ...] = ("gauss3", "centroid")
@@ -68,7 +72,7 @@ def truth_label(spread: str, sigma: float) -> str:
     return f"Gaussian sigma {sigma:g}" if spread == "gaussian" else spread
 
 
-Method = Literal["lfdnn", "mart", "pr-mart"]
+Method = str  # one of METHODS
 Split = Literal["train", "val", "test"]
 
 
@@ -158,59 +162,6 @@ def _test_samples(
     return config_toml, out
 
 
-class WeightCache:
-    """The weight matrices of one camera and voxel grid (paper Eq. 2, :mod:`lftrain.methods.weights`):
-    loaded from a file when it holds the matrix asked for (checked: camera, grid, supersampling,
-    basis), else built (and saved to the file when one is given)."""
-
-    def __init__(
-        self, cfg, grid, basis: Basis, log: Callable[[str], None] = print, memory_check: bool = True
-    ):
-        from lfsim.camera.grids import sensor_shape
-
-        self.cfg, self.grid, self.basis, self.log = cfg, grid, basis, log
-        self.sensor = sensor_shape(cfg)
-        self.memory_check = memory_check
-
-    def check(self, supersamples: tuple[int, ...]) -> int:
-        """Refuse (:class:`lftrain.methods.weights.MemoryError_`) the matrices of ``supersamples``
-        together when their estimate exceeds the memory available (unless ``memory_check`` is
-        off). Returns the estimate in bytes."""
-        from lftrain.methods.weights import check_memory, estimate_weights
-
-        ests = [estimate_weights(self.cfg, basis=self.basis, supersample=k) for k in supersamples]
-        need = sum(e.bytes for e in ests)
-        if self.memory_check:
-            what = " and ".join(
-                f"the weight matrix ({self.basis} basis, supersample {k}: {e.voxels:,} voxels, "
-                f"~{e.nnz:,} non-zeros)" for k, e in zip(supersamples, ests, strict=True)
-            )  # fmt: skip
-            check_memory(need, what, override="--no-memory-check")
-        return need
-
-    def get(self, supersample: int, path: Path | None = None):
-        from lftrain.methods.weights import build_weights, load_weights
-
-        k, log = supersample, self.log
-        if path and path.exists():
-            w = load_weights(path)
-            want = tuple(n * k for n in self.grid.shape)
-            if (w.sensor, w.grid_shape, w.supersample, w.basis) != (self.sensor, want, k, self.basis):
-                raise ValueError(
-                    f"{path}: the weight matrix is for another camera, grid, supersampling or "
-                    f"basis (it has {w.grid_shape} voxels, supersample {w.supersample}, "
-                    f"basis {w.basis})"
-                )
-            log(f"weight matrix: loaded {path} ({w.nnz:,} non-zeros)")
-            return w
-        log(f"weight matrix ({self.basis} basis, supersample {k}): building ...")
-        w = build_weights(self.cfg, basis=self.basis, supersample=k, memory_check=False)  # checked
-        log(f"weight matrix: {w.nnz:,} non-zeros, {w.nbytes / 1e9:.2f} GB, {w.build_seconds:.1f} s")
-        if path:
-            w.save(path)
-        return w
-
-
 @dataclass
 class ProtocolResult:
     """What :func:`run_protocol` measured: ``rows`` (one per image, condition and method),
@@ -230,15 +181,6 @@ class ProtocolResult:
     record: Any = None  # the run's lftrain.lfdnn.run.RunRecord
 
 
-def noisy_image(raw: np.ndarray, mu: float, seed: int, sample_id: int) -> np.ndarray:
-    """The evaluation's noisy image of sample ``sample_id`` at level ``mu``: Gaussian noise
-    (:func:`lfsim.data.noise.gaussian_noise`) from the stream ``(seed, (id, round(mu * 1e6)))`` of the
-    one seeding rule (:func:`lfsim.data.noise.rng_for`)."""
-    from lfsim.data.noise import gaussian_noise, rng_for
-
-    return gaussian_noise(raw, mu, rng_for(seed, sample_id, int(round(mu * 1e6))))
-
-
 def run_protocol(
     run: str | Path,
     data: str | Path,
@@ -250,7 +192,6 @@ def run_protocol(
     from tqdm import tqdm
 
     from lfsim.camera.grids import VoxelGrid
-    from lfsim.camera.optics import Camera
     from lfsim.data.shards import open_shard
     from lftrain.data.shards import config_from_toml
     from lftrain.data.targets import TRUTHS, TargetSettings
@@ -269,9 +210,8 @@ def run_protocol(
     split = "all" if record.split.rule == "stream" else s.split
     config_toml, samples = _test_samples(data, split, record.split.seed)
     cfg = config_from_toml(config_toml, f"{data}:config_toml")
-    cam = Camera.from_config(cfg)
     grid = VoxelGrid.from_config(cfg)
-    if Camera.from_config(record.config) != cam or VoxelGrid.from_config(record.config) != grid:
+    if camera_match(record.config, cfg) != "same":
         raise ValueError(
             f"{run}: the run was trained on the camera {record.config.name or '?'!r} "
             f"({record.config.sensor.pixels[0]}^2 pixels, volume {record.config.volume.size_mm} mm); "
@@ -295,7 +235,7 @@ def run_protocol(
     W = weights.get(s.supersample, wpath)
     W_res = W if s.supersample == 1 else weights.get(1)
     op = MartOperator(W, s.device)
-    net = LFDNNReconstructor(ck, device=s.device) if "lfdnn" in s.methods else None
+    net = LFDNNReconstructor(ck, device=s.device) if "lf-dnn" in s.methods else None
 
     # ---- which samples, which conditions ---------------------------------------------------
     by_c: dict[float, list] = defaultdict(list)
@@ -337,7 +277,7 @@ def run_protocol(
         true_pos = true_positions(parts, grid.size, grid.voxel)
         vols = {}
         for m in s.methods:
-            if m == "lfdnn":
+            if m == "lf-dnn":
                 r = net(raw)
                 vol, sec, extra = r.volume, r.seconds, {}
                 if kind == "C":
@@ -369,7 +309,8 @@ def run_protocol(
 
     # ---- LF-DNN across renderers -----------------------------------------------------------
     cross: list[dict] = []
-    if s.cross_renderer and "lfdnn" in s.methods:
+    if s.cross_renderer and "lf-dnn" in s.methods:
+        cam = Camera.from_config(cfg)
         cross = _cross_renderer(cfg, cam, grid, headline, chosen, read, net, W_res, stored)
 
     # ---- quality against time: MART as its iterations grow, the LF-DNN's point -------------
@@ -456,5 +397,5 @@ def _quality_curve(op, s, smps, read, grid, truth, stored) -> dict:
         curve[name] = [{"iterations": a, "seconds": b, "q": q} for a, b, q in pts]
     if i in stored:  # the curve's sample is the first of its C: the network has seen it
         vol, sec = stored[i]
-        curve["lfdnn"] = {"seconds": sec, "q": quality(np.maximum(vol, 0), tgt)}
+        curve["lf-dnn"] = {"seconds": sec, "q": quality(np.maximum(vol, 0), tgt)}
     return curve

@@ -12,8 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
+from lfsim.common.io import write_bytes
+from lfsim.common.sysinfo import machine_name
+from lftrain.data.targets import TRUTHS
+from lftrain.evaluate.positions import position_errors
 from lftrain.evaluate.protocol import (
-    LABELS,
     LOCALIZERS,
     METHODS,
     METRICS,
@@ -21,6 +24,8 @@ from lftrain.evaluate.protocol import (
     truth_key,
     truth_label,
 )
+from lftrain.lfdnn.checkpoint import training_seconds
+from lftrain.methods.registry import LABELS
 
 #: depth bins of the position curves (71 voxels at the paper's depth: ~7 voxels a bin)
 DEPTH_BINS = 10
@@ -36,8 +41,6 @@ def mean(rows: list[dict], key: str) -> float:
 def _positions(matches: dict, grid) -> dict:
     """Pooled position errors (:func:`lftrain.evaluate.positions.position_errors`): per condition,
     method and localiser; and, for the noise-free images pooled, against depth per method."""
-    from lftrain.evaluate.positions import position_errors
-
     nz = grid.counts[2]
     table = []
     for (kind, value, m, loc), ms in sorted(matches.items(), key=lambda kv: str(kv[0])):
@@ -66,9 +69,6 @@ def build_report(s, cfg, W, op, run, data, rows, cross, curve, wall, matches=Non
     rows: means per condition and method (Q against every truth of
     :data:`lftrain.data.targets.TRUTHS`, the paper's detection metrics, position errors), the
     renderer comparison, Table 3's costs."""
-    from lfsim.common.sysinfo import machine_name
-    from lftrain.data.targets import TRUTHS
-
     qkeys = [truth_key(sp, sg) for sp, sg in TRUTHS]
 
     groups: dict[tuple, list] = defaultdict(list)
@@ -101,7 +101,6 @@ def build_report(s, cfg, W, op, run, data, rows, cross, curve, wall, matches=Non
         m: mean([r for r in rows if r["method"] == m], "seconds_iterations")
         for m in ("mart", "pr-mart")
     }
-    from lftrain.lfdnn.checkpoint import training_seconds
 
     train_s = training_seconds(run)  # the run's log.csv has each epoch's seconds
     w_s = W.build_seconds
@@ -113,7 +112,7 @@ def build_report(s, cfg, W, op, run, data, rows, cross, curve, wall, matches=Non
         "training_s": train_s,
         "seconds_per_image": per_image,
         "total_100_pairs_s": {
-            m: (train_s if m == "lfdnn" else w_s + op.setup_seconds) + 200 * per_image[m]
+            m: (train_s if m == "lf-dnn" else w_s + op.setup_seconds) + 200 * per_image[m]
             for m in s.methods
         },
         "training_note": "sum of the epochs' seconds in the run's log.csv (0 without one)",
@@ -242,7 +241,7 @@ def markdown(rep: dict) -> str:
         L.append(f"| {name} | " + " | ".join(vals) + " |")
 
     row(
-        "Weight matrix", [_fmt(t["weight_matrix_s"], 1) + " s" if m != "lfdnn" else "-" for m in ms]
+        "Weight matrix", [_fmt(t["weight_matrix_s"], 1) + " s" if m != "lf-dnn" else "-" for m in ms]
     )
     row(
         "Pre-recognition",
@@ -250,11 +249,11 @@ def markdown(rep: dict) -> str:
     )
     row(
         "MART iterations",
-        [_fmt(t["mart_iterations_s"][m], 2) + " s" if m != "lfdnn" else "-" for m in ms],
+        [_fmt(t["mart_iterations_s"][m], 2) + " s" if m != "lf-dnn" else "-" for m in ms],
     )
     row(
         "Model training",
-        [_fmt(t["training_s"] / 3600, 2) + " h" if m == "lfdnn" else "-" for m in ms],
+        [_fmt(t["training_s"] / 3600, 2) + " h" if m == "lf-dnn" else "-" for m in ms],
     )
     row("Reconstruction / image", [_fmt(t["seconds_per_image"][m], 2) + " s" for m in ms])
     row("Total for 100 image pairs", [_fmt(t["total_100_pairs_s"][m] / 3600, 3) + " h" for m in ms])
@@ -271,8 +270,6 @@ def markdown(rep: dict) -> str:
 
 def write_reports(out: Path, report: dict) -> None:
     """Write ``out/report.json`` and ``out/report.md``, each atomically."""
-    from lfsim.common.io import write_bytes
-
     for name, text in (("report.json", json.dumps(report, indent=1, default=float)),
                        ("report.md", markdown(report))):  # fmt: skip
         write_bytes(out / name, text.encode("utf-8"), what="report")

@@ -1,7 +1,6 @@
 """End-to-end velocimetry against a known flow (``lftrain evaluate --flows``; docs/piv.md, issue 12
 item 4): image pairs rendered by ``lfsim render --flow SPEC --dt S`` -> both frames reconstructed
-by every method (the truth volumes, the LF-DNN, MART, PR-MART: :class:`lftrain.piv.pairs.
-PairReconstructor`) -> the 3-D correlator (:func:`lftrain.piv.field.piv`) -> the errors of u, v
+by every method (the truth volumes, the LF-DNN, MART, PR-MART: :class:`lftrain.methods.registry.Reconstructors`) -> the 3-D correlator (:func:`lftrain.piv.field.piv`) -> the errors of u, v
 and w against the analytic flow at the vector positions.
 
 **The truth at a vector.** The correlator's symmetric deformation measures the displacement of
@@ -50,8 +49,9 @@ from pathlib import Path
 
 import numpy as np
 
+from lftrain.data.samples import noisy_image
+from lftrain.methods.registry import LABELS, METHODS, Reconstructors
 from lftrain.piv.core import FLAG_NO_PEAK, FLAG_OUTLIER, PIVSettings
-from lftrain.piv.pairs import METHODS
 
 __all__ = [
     "FlowEvalSettings",
@@ -332,13 +332,11 @@ def evaluate_flows(
     from lfsim.camera.grids import VoxelGrid
     from lfsim.common.errors import BadInput
     from lfsim.common.settings import ConfigError
-    from lfsim.data.noise import gaussian_noise, rng_for
     from lfsim.data.shards import open_shard
     from lfsim.fields.flows import parse_flow
     from lftrain.common.outputs import staged_folder
     from lftrain.data.shards import config_from_toml
     from lftrain.piv.field import Volume, piv
-    from lftrain.piv.pairs import PairReconstructor
 
     t_start = time.perf_counter()
     load0 = os.getloadavg()
@@ -369,7 +367,7 @@ def evaluate_flows(
     except ConfigError as exc:
         flag = {"window": "--window", "first_window": "--first-window"}.get(exc.field, exc.field)
         raise BadInput(f"{flag} {exc.message}") from None
-    rec = PairReconstructor(
+    rec = Reconstructors(
         cfg, grid, ins[0].path, run=s.run, weights=s.weights, device=s.device,
         iterations=s.iterations, log=log,
     )  # fmt: skip
@@ -430,8 +428,7 @@ def evaluate_flows(
             raws = [np.asarray(sm.raw, dtype=np.float32) for sm in smp]
             if mu > 0:
                 raws = [
-                    gaussian_noise(raw, mu, rng_for(s.seed, sm.id, int(round(mu * 1e6))))
-                    for raw, sm in zip(raws, smp, strict=True)
+                    noisy_image(raw, mu, s.seed, sm.id) for raw, sm in zip(raws, smp, strict=True)
                 ]
             for m in s.methods:
                 if m == "truth" and mu > 0:
@@ -609,7 +606,6 @@ def _csv_bytes(rows: list[dict], columns) -> bytes:
     return buf.getvalue().encode("utf-8")
 
 
-_NAMES = {"truth": "truth volumes", "lf-dnn": "LF-DNN", "mart": "MART", "pr-mart": "PR-MART"}
 
 
 def _write(stage, report, rows, summary, means, ins, truths, centres_mm, g, s) -> None:
@@ -666,7 +662,7 @@ def _mean_png(e, tv, keep, axis, centres_mm, pi, flow) -> bytes:
     from lfsim.common.plots import pyplot
 
     plt = pyplot()
-    fields = {"analytic truth": tv, **{_NAMES[m]: v for m, v in e["methods"].items()}}
+    fields = {"analytic truth": tv, **{LABELS[m]: v for m, v in e["methods"].items()}}
     x, y, z = centres_mm
     gz = len(z)
     ks = sorted({int(round(v)) for v in np.linspace(0, gz - 1, min(5, gz))})
@@ -741,7 +737,7 @@ def _profile_png(e, tv, keep, axis, centres_mm, pi, flow, voxel: float) -> bytes
     ax.plot(line, np.where(flow.solid(pts), np.nan, dense), "k-", lw=1, label="analytic")
     ax.plot(coords[jn], tv[axis][tuple(sl)], "ks", ms=4, label="analytic at the vectors")
     for m, v in e["methods"].items():
-        ax.plot(coords[jn], v[axis][tuple(sl)], "o-", ms=3, label=_NAMES[m])
+        ax.plot(coords[jn], v[axis][tuple(sl)], "o-", ms=3, label=LABELS[m])
     ax.set_xlabel(f"{'xyz'[jn]} (mm)")
     ax.set_ylabel(f"{'uvw'[axis]} (voxels per frame)")
     ax.set_title(f"{'xyz'[js]} = {coords[js][idx[js]]:.2f} mm ({(coords[js][idx[js]] - c0[js]) / flow.d_mm:.1f} d), "
@@ -764,7 +760,7 @@ def _curve_png(rows, key: str, label: str) -> bytes:
             if not rs:
                 continue
             xs = [r[key] for r in rs]
-            lab = _NAMES[m] + (f" (input {inp})" if len({r["input"] for r in rows}) > 1 else "")
+            lab = LABELS[m] + (f" (input {inp})" if len({r["input"] for r in rows}) > 1 else "")
             for k, comp in enumerate("uvw"):
                 axes[k].plot(xs, [r[f"rms_{comp}_vox"] for r in rs], "o-", ms=3, label=lab)
             axes[3].plot(xs, [r["valid_pct"] for r in rs], "o-", ms=3, label=lab)
@@ -814,7 +810,7 @@ def markdown(report: dict) -> str:
         for r in rs:
             L.append(
                 f"| {r['group']} (in {r['input']}) | {r['concentration_ppm']:g} | {r['mu']:g} | "
-                f"{_NAMES[r['method']]} | {r['pairs']} | "
+                f"{LABELS[r['method']]} | {r['pairs']} | "
                 + ", ".join(f"{r[f'bias_{c}_vox']:+.3f}" for c in "uvw") + " | "
                 + ", ".join(f"{r[f'rms_{c}_vox']:.3f}" for c in "uvw")
                 + f" | {r['flagged_pct']:.1f} | {r['outliers_before_pct']:.1f} / "

@@ -26,7 +26,7 @@ def test_evaluate_writes_report_tables_and_figures(tiny_run, tiny_shards, tmp_pa
     assert rc == 0
     rep = json.loads((out / "report.json").read_text())
     methods = {r["method"] for r in rep["results"]}
-    assert methods == {"lfdnn", "mart", "pr-mart"}
+    assert methods == {"lf-dnn", "mart", "pr-mart"}
     kinds = {(r["condition"], r["value"]) for r in rep["results"]}
     assert ("mu", 0.01) in kinds and ("mu", 0.2) in kinds and any(k == "C" for k, _ in kinds)
     for r in rep["results"]:
@@ -57,14 +57,14 @@ def test_evaluate_writes_report_tables_and_figures(tiny_run, tiny_shards, tmp_pa
     # positions: pooled per method and localiser, and against depth
     pos = rep["positions"]
     assert {(e["method"], e["localizer"]) for e in pos["noise_free"]} == {
-        (m, loc) for m in ("lfdnn", "mart", "pr-mart") for loc in ("gauss3", "centroid")
+        (m, loc) for m in ("lf-dnn", "mart", "pr-mart") for loc in ("gauss3", "centroid")
     }
     e = pos["noise_free"][0]
     assert e["true"] == sum(
         r["true"] for r in rep["samples"] if r["condition"] == "C" and r["method"] == e["method"]
     )
     assert e["recall"]["1"] <= e["recall"]["2"] and e["radius_vox"] == 2.0
-    assert len(pos["by_depth"]["lfdnn"]) == 10
+    assert len(pos["by_depth"]["lf-dnn"]) == 10
     assert "Particle positions" in md and "Gaussian sigma 0.75" in md
     # the saved matrix is reused
     rc = main(["evaluate", "--run", str(tiny_run), "--data", str(tiny_shards), "--out", str(out),
