@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 
+from lfsim.camera.optics import Camera
 from lftrain.cli.common import (
     INPUT_HELP,
     BadInput,
@@ -94,20 +95,18 @@ def _check_camera(ck, args, inp):
     misaligned MLA: its own sub-image grid is returned, to decode it with (None otherwise)."""
     if inp.config_toml is None or args.calibration is not None:
         return None
-    import dataclasses
-
-    from lfsim.camera.optics import Camera
     from lftrain.cli.common import config_from_text
     from lftrain.data.decode import SubimageGrid
+    from lftrain.methods.registry import camera_match  # heavy: torch (MART beside it)
 
     theirs = config_from_text(inp.config_toml, f"{inp.description}: config_toml")
     ours = ck["run"].config
-    cam = Camera.from_config(theirs)
-    run_cam = _run_camera(ck, args.run)
-    if cam == run_cam:
+    _run_camera(ck, args.run)  # a bad camera in the checkpoint is the checkpoint's fault
+    match = camera_match(ours, theirs)
+    if match == "same":
         return None
-    if dataclasses.replace(cam, mla_rotation=0.0, mla_offset=(0.0, 0.0)) == run_cam:
-        return SubimageGrid.from_camera(cam)
+    if match == "misaligned":
+        return SubimageGrid.from_camera(Camera.from_config(theirs))
     raise BadInput(
         f"{inp.description}: made with the camera {theirs.name or '?'!r}, the run "
         f"{args.run} was trained on the camera {ours.name or '?'!r}: use a run of that camera"
