@@ -26,6 +26,7 @@ on the aperture point.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -73,19 +74,10 @@ class Camera:
 
     @classmethod
     def from_config(cls, cfg: Config) -> Camera:
-        return cls(
-            focal_length=cfg.main_lens.focal_length_mm,
-            f_number=cfg.main_lens.f_number,
-            magnification=cfg.main_lens.magnification,
-            mla_pitch=um_to_mm(cfg.mla.pitch_um),
-            mla_focal_length=um_to_mm(cfg.mla.focal_length_um),
-            mla_distance=um_to_mm(cfg.mla.focal_length_um),
-            lenses=cfg.mla.lenses,
-            pixel=um_to_mm(cfg.sensor.pixel_um),
-            pixels=cfg.sensor.pixels,
-            mla_rotation=math.radians(cfg.mla.rotation_deg),
-            mla_offset=(um_to_mm(cfg.mla.offset_um[0]), um_to_mm(cfg.mla.offset_um[1])),
-        )
+        """The camera of ``cfg`` (lengths converted to mm once, here). Built once per config and
+        process: a camera is a frozen value, so every stage of a command that asks for the
+        camera of the same config shares one object (issue 23)."""
+        return _camera_of(cls, cfg)
 
     @property
     def mla_aligned(self) -> bool:
@@ -421,3 +413,21 @@ def _misalignment(cam: Camera) -> dict[str, Any]:
         * math.sin(cam.mla_rotation)
         / cam.pixel,
     }
+
+
+@functools.lru_cache(maxsize=64)
+def _camera_of(cls: type[Camera], cfg: Config) -> Camera:
+    """:meth:`Camera.from_config`, memoised (configs are frozen and hashable)."""
+    return cls(
+        focal_length=cfg.main_lens.focal_length_mm,
+        f_number=cfg.main_lens.f_number,
+        magnification=cfg.main_lens.magnification,
+        mla_pitch=um_to_mm(cfg.mla.pitch_um),
+        mla_focal_length=um_to_mm(cfg.mla.focal_length_um),
+        mla_distance=um_to_mm(cfg.mla.focal_length_um),
+        lenses=cfg.mla.lenses,
+        pixel=um_to_mm(cfg.sensor.pixel_um),
+        pixels=cfg.sensor.pixels,
+        mla_rotation=math.radians(cfg.mla.rotation_deg),
+        mla_offset=(um_to_mm(cfg.mla.offset_um[0]), um_to_mm(cfg.mla.offset_um[1])),
+    )

@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
+from lfsim.camera.load import load_config
 from lfsim.camera.optics import Camera, propagation, thin_lens, trace_rays
+from tests.helpers import CONFIGS
 
 
 def test_first_order_quantities(paper_cam):
@@ -110,3 +112,12 @@ def test_image_is_inverted_col_with_x_row_with_y(paper_cam):
     col, row = tr["pixel"]
     assert col < 1500 and row < 1500  # lands at -x, -y: smaller column and row
     assert col == cam.pixel_index(-2.0 * (1 + cam.mla_distance / cam.image_distance), 0)
+
+
+def test_the_camera_of_a_config_is_built_once():
+    """Issue 23: every stage asking for the camera of one config shares one object; an equal
+    config read again gives an equal camera, another config another one."""
+    tiny = load_config(CONFIGS / "tiny.toml")
+    assert Camera.from_config(tiny) is Camera.from_config(tiny)
+    assert Camera.from_config(load_config(CONFIGS / "tiny.toml")) == Camera.from_config(tiny)
+    assert Camera.from_config(load_config(CONFIGS / "small.toml")) != Camera.from_config(tiny)
