@@ -27,6 +27,8 @@ blocks in turn. Inside a block the rows are in sensor order. Per block the matri
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import math
 import time
 from collections import deque
@@ -39,13 +41,17 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 
 from lfsim.camera.grids import VoxelGrid
+from lfsim.camera.optics import Camera
+from lfsim.common.io import output_file
+from lfsim.common.sysinfo import available_memory_bytes, default_threads
 from lfsim.common.units import um_to_mm
+from lfsim.renderers.analytic import contributions
+from lftrain.data.decode import SubimageGrid
 
 if TYPE_CHECKING:  # pragma: no cover
     import scipy.sparse
 
     from lfsim.camera.config import Config
-    from lfsim.camera.optics import Camera
 
 __all__ = [
     "WeightMatrix",
@@ -72,8 +78,6 @@ def pixel_views(cam: Camera) -> np.ndarray:
     lens and the offset are taken along the lattice's rotated axes, as the decoder samples its
     views (``R(-rotation) (pixel - centre)``); the grouping only orders MART's sweeps, the
     weights themselves are the exact images of :func:`lfsim.renderers.analytic.contributions`."""
-    from lftrain.data.decode import SubimageGrid
-
     grid = SubimageGrid.from_camera(cam)
     half = int(math.ceil(max(grid.pitch_px) / 2))
     if not grid.is_axis_aligned:
@@ -179,7 +183,7 @@ class WeightMatrix:
 
     def csr(self) -> scipy.sparse.csr_matrix:
         """The kept rows as a scipy CSR matrix (R x voxels), no copy of the arrays."""
-        import scipy.sparse as sp
+        import scipy.sparse as sp  # heavy: scipy
 
         return sp.csr_matrix(
             (self.data, self.indices, self.indptr), shape=(self.pixel.size, self.n_voxels)
@@ -217,8 +221,6 @@ class WeightMatrix:
 
     def save(self, path: str | Path) -> None:
         """Write an ``.npz`` (uncompressed, atomically)."""
-        from lfsim.common.io import output_file
-
         with output_file(Path(path), what="--weights") as tmp, open(tmp, "wb") as f:
             np.savez(
                 f,
@@ -314,12 +316,8 @@ def estimate_weights(
     whichever is larger). The non-zeros come within 1 % of the built matrix's on the shipped
     cameras (tested); the paper camera's estimate is 14.3 GB against 11.8-14.3 GB measured
     (docs/mart.md). Milliseconds."""
-    from lfsim.camera.optics import Camera
-    from lfsim.renderers.analytic import contributions
-
     cam = Camera.from_config(cfg)
-    grid = VoxelGrid.from_config(cfg)
-    grid = VoxelGrid(grid.size, grid.voxel / supersample)
+    grid = _fine_grid(cfg, supersample)
     nz, ny, nx = grid.shape
     n_vox = nz * ny * nx
     rng = np.random.default_rng(0)  # fixed probe voxels: the estimate is reproducible
@@ -349,8 +347,6 @@ def check_memory(need: int, what: str, *, available: int | None = None, override
     """Refuse (:class:`MemoryError_`) ``need`` bytes for ``what`` when more than the memory
     available (:func:`lfsim.common.sysinfo.available_memory_bytes`, or ``available``); a machine that
     does not say is not checked. ``override``: the option that skips the check, for the message."""
-    from lfsim.common.sysinfo import available_memory_bytes
-
     avail = available_memory_bytes() if available is None else available
     if avail is not None and need > avail:
         raise MemoryError_(
@@ -365,9 +361,6 @@ def release_freed_memory() -> None:
 
     The build frees thousands of chunk-sized arrays; glibc keeps much of that memory in its heap,
     so the process's resident size would stay GBs above what it holds at paper scale."""
-    import ctypes
-    import ctypes.util
-
     try:
         ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim(0)
     except (OSError, AttributeError):  # pragma: no cover - not glibc
@@ -426,16 +419,7 @@ def build_weights(
     Returns:
         :class:`WeightMatrix`. The result does not depend on ``chunk`` or ``threads``.
     """
-    from lfsim.camera.optics import Camera
-    from lfsim.common.sysinfo import default_threads
-    from lfsim.renderers.analytic import contributions
-
-    if basis not in BASES:
-        raise ValueError(f"basis must be one of {', '.join(BASES)} (got {basis!r})")
-    if not (isinstance(supersample, int) and supersample >= 1):
-        raise ValueError(f"supersample must be an integer >= 1 (got {supersample!r})")
-    if box_samples < 1:
-        raise ValueError(f"box_samples must be >= 1 (got {box_samples})")
+    _check_build_options(basis, supersample, box_samples)
     if memory_check:
         est = estimate_weights(cfg, basis=basis, supersample=supersample, box_samples=box_samples)
         check_memory(
@@ -445,18 +429,73 @@ def build_weights(
         )
     t0 = time.perf_counter()
     cam = Camera.from_config(cfg)
-    grid = VoxelGrid.from_config(cfg)
-    grid = VoxelGrid(grid.size, grid.voxel / supersample)
+    grid = _fine_grid(cfg, supersample)
     cols, rows = cam.pixels
-    n_vox = int(np.prod(grid.shape))
     view = pixel_views(cam).reshape(-1)
+    tracer = _ChunkTracer(cfg, cam, grid, basis, box_samples, chunk)
+    columns = _trace_columns(tracer, threads or default_threads(), progress)
+    # rows: the pixels any voxel reaches, grouped by view, in sensor order inside a view
+    kept = np.nonzero(columns.seen)[0]
+    kept = kept[np.argsort(view[kept], kind="stable")]
+    indptr, indices, data = _csr_rows(columns, kept)
     n_blocks = int(view.max()) + 1
-    threads = threads or default_threads()
+    block_ptr = np.searchsorted(view[kept], np.arange(n_blocks + 1), side="left").astype(np.int64)
+    release_freed_memory()
+    return WeightMatrix(
+        sensor=(rows, cols),
+        grid_shape=grid.shape,
+        basis=basis,
+        supersample=supersample,
+        pixel=kept,
+        block_ptr=block_ptr,
+        indptr=indptr,
+        indices=indices,
+        data=data,
+        build_seconds=time.perf_counter() - t0,
+    )
 
-    def work(start: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        vox = np.arange(start, min(n_vox, start + chunk))
-        P = _sources(cfg, grid, vox, basis, box_samples)
-        c = contributions(cam, P)
+
+def _check_build_options(basis: str, supersample: int, box_samples: int) -> None:
+    """Refuse (ValueError) an unknown basis, a supersample that is not an integer >= 1 or
+    ``box_samples`` under 1."""
+    if basis not in BASES:
+        raise ValueError(f"basis must be one of {', '.join(BASES)} (got {basis!r})")
+    if not (isinstance(supersample, int) and supersample >= 1):
+        raise ValueError(f"supersample must be an integer >= 1 (got {supersample!r})")
+    if box_samples < 1:
+        raise ValueError(f"box_samples must be >= 1 (got {box_samples})")
+
+
+def _fine_grid(cfg: Config, supersample: int) -> VoxelGrid:
+    """The config's voxel grid refined ``supersample`` times per axis (W's grid)."""
+    grid = VoxelGrid.from_config(cfg)
+    return VoxelGrid(grid.size, grid.voxel / supersample)
+
+
+@dataclass(frozen=True)
+class _ChunkTracer:
+    """Traces the columns of W for one chunk of ``chunk`` consecutive voxels (:meth:`trace`)."""
+
+    cfg: Config
+    cam: Camera
+    grid: VoxelGrid
+    basis: str
+    box_samples: int
+    chunk: int
+
+    @property
+    def n_voxels(self) -> int:
+        return int(np.prod(self.grid.shape))
+
+    def trace(self, start: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The chunk of voxels from ``start``: its entries' pixels (int32, flat sensor index),
+        per voxel of the chunk its entry count, and the entries' values (float32), in voxel
+        order and, within a voxel, in pixel order; one entry per (voxel, pixel) with a weight
+        > 0."""
+        cols, rows = self.cam.pixels
+        vox = np.arange(start, min(self.n_voxels, start + self.chunk))
+        P = _sources(self.cfg, self.grid, vox, self.basis, self.box_samples)
+        c = contributions(self.cam, P)
         on = c.on((rows, cols))
         pix = c.row[on] * cols + c.col[on]
         n_sub = P.shape[0] // vox.size
@@ -474,57 +513,73 @@ def build_weights(
             val[keep],
         )
 
+
+@dataclass
+class _Columns:
+    """W's columns as traced (:func:`_trace_columns`), chunk by chunk in voxel order: each
+    part's entries' pixels and values, the entries per voxel (``counts``), and which pixels
+    any voxel reaches (``seen``)."""
+
+    pix_parts: list[np.ndarray]
+    val_parts: list[np.ndarray]
+    counts: np.ndarray
+    seen: np.ndarray
+
+
+def _trace_columns(
+    tracer: _ChunkTracer, threads: int, progress: Callable[[int], None] | None
+) -> _Columns:
+    """Trace every chunk on ``threads`` threads, at most 2 chunks per thread in flight,
+    collected in voxel order; ``progress`` is told each chunk's voxels."""
+    n_vox = tracer.n_voxels
+    cols, rows = tracer.cam.pixels
     # Memory: only the pixel (int32) and value (float32) of each entry are kept while tracing,
     # with at most 2 chunks per thread in flight; the rest is counts and masks of the sensor.
     # The chunks come in voxel order and, within a voxel, in pixel order: a CSC matrix, whose
     # conversion to CSR (scipy's counting sort) costs only the output. Peak: ~3x the matrix.
-    starts = list(range(0, n_vox, chunk))
-    pix_parts: list[np.ndarray] = []
-    val_parts: list[np.ndarray] = []
-    counts = np.zeros(n_vox, dtype=np.int64)
-    seen = np.zeros(rows * cols, dtype=bool)
+    starts = list(range(0, n_vox, tracer.chunk))
+    out = _Columns([], [], np.zeros(n_vox, dtype=np.int64), np.zeros(rows * cols, dtype=bool))
     with ThreadPoolExecutor(max_workers=threads) as pool:
         pending: deque = deque()
         todo = iter(starts)
         for start in todo:
-            pending.append((start, pool.submit(work, start)))
+            pending.append((start, pool.submit(tracer.trace, start)))
             if len(pending) >= 2 * threads:
                 break
         while pending:
             start, fut = pending.popleft()
             nxt = next(todo, None)
             if nxt is not None:
-                pending.append((nxt, pool.submit(work, nxt)))
+                pending.append((nxt, pool.submit(tracer.trace, nxt)))
             p, cnt, w = fut.result()
-            pix_parts.append(p)
-            val_parts.append(w)
-            counts[start : start + cnt.size] = cnt
-            seen[p] = True
+            out.pix_parts.append(p)
+            out.val_parts.append(w)
+            out.counts[start : start + cnt.size] = cnt
+            out.seen[p] = True
             if progress:
                 progress(cnt.size)
-    nnz = int(counts.sum())
+    return out
+
+
+def _csr_rows(columns: _Columns, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The traced columns as CSR rows over the ``kept`` pixels (row r is pixel ``kept[r]``):
+    (indptr int64, indices int32, data float32), each row's voxels sorted. The parts are
+    consumed (emptied) on the way, to bound the peak memory."""
+    n_vox = columns.counts.size
+    nnz = int(columns.counts.sum())
     # int32 offsets while they fit: scipy would otherwise copy the int32 row indices to int64
     ptr_t = np.int32 if nnz < np.iinfo(np.int32).max else np.int64
     col_ptr = np.zeros(n_vox + 1, dtype=ptr_t)
-    np.cumsum(counts, out=col_ptr[1:])
-
-    # rows: the pixels any voxel reaches, grouped by view, in sensor order inside a view
-    kept = np.nonzero(seen)[0]
-    kept = kept[np.argsort(view[kept], kind="stable")]
-    row_of = np.full(rows * cols, -1, dtype=np.int32)
+    np.cumsum(columns.counts, out=col_ptr[1:])
+    row_of = np.full(columns.seen.size, -1, dtype=np.int32)
     row_of[kept] = np.arange(kept.size, dtype=np.int32)
+    pix_parts = columns.pix_parts
     for k, part in enumerate(pix_parts):  # pixel -> row, in place, part by part
         pix_parts[k] = row_of[part]
     del row_of
-
-    def cat(parts: list, dtype) -> np.ndarray:
-        out = np.concatenate(parts) if parts else np.zeros(0, dtype)
-        parts.clear()
-        return out
-
-    r = cat(pix_parts, np.int32)
-    val = cat(val_parts, np.float32)
-    import scipy.sparse as sp
+    r = _concatenate(pix_parts, np.int32)
+    val = _concatenate(columns.val_parts, np.float32)
+    import scipy.sparse as sp  # heavy: scipy
 
     csr = sp.csc_matrix((val, r, col_ptr), shape=(kept.size, n_vox)).tocsr()
     del val, r, col_ptr
@@ -532,18 +587,11 @@ def build_weights(
     indptr = csr.indptr.astype(np.int64)
     indices = csr.indices.astype(np.int32, copy=False)
     data = csr.data.astype(np.float32, copy=False)
-    del csr
-    block_ptr = np.searchsorted(view[kept], np.arange(n_blocks + 1), side="left").astype(np.int64)
-    release_freed_memory()
-    return WeightMatrix(
-        sensor=(rows, cols),
-        grid_shape=grid.shape,
-        basis=basis,
-        supersample=supersample,
-        pixel=kept,
-        block_ptr=block_ptr,
-        indptr=indptr,
-        indices=indices,
-        data=data,
-        build_seconds=time.perf_counter() - t0,
-    )
+    return indptr, indices, data
+
+
+def _concatenate(parts: list, dtype) -> np.ndarray:
+    """The parts end to end (an empty ``dtype`` array for none), emptying ``parts``."""
+    out = np.concatenate(parts) if parts else np.zeros(0, dtype)
+    parts.clear()
+    return out
