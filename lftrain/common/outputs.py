@@ -4,8 +4,13 @@ not at all (docs/reliability.md). Single files go through :func:`lfsim.common.io
 from __future__ import annotations
 
 import contextlib
+import os
+import shutil
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+
+from lfsim.common.errors import EnvironmentFailure, environment_failure
 
 __all__ = ["staged_folder"]
 
@@ -17,12 +22,6 @@ def staged_folder(out: Path) -> Iterator[Path]:
     so a report is whole or absent. A failure while writing (disk full) is an
     :class:`lfsim.common.errors.EnvironmentFailure` naming the file under ``out``; the staging folder
     is removed either way."""
-    import os
-    import shutil
-    import tempfile
-
-    from lfsim.common.errors import EnvironmentFailure, environment_failure
-
     out = Path(out)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import io
 import os
 
 import numpy as np
 
-from lfsim.common.io import output_file
+from lfsim.common.plots import pyplot, save_figure
 
 __all__ = ["save_montage", "save_training_curve"]
 
@@ -31,8 +30,6 @@ def save_montage(
         title: a caption above the montage.
         gap: pixels between tiles.
     """
-    from lfsim.common.plots import pyplot
-
     views = np.asarray(views, dtype=np.float32)
     n_v, ny, nx = views.shape
     n = int(views_per_axis)
@@ -53,22 +50,12 @@ def save_montage(
         f"{title}\n{n_v} views (tile column jx = u, row jy = v), {ny} x {nx} lenses each",
         fontsize=8,
     )
-    fig.tight_layout()
-    try:
-        if isinstance(path, io.IOBase):  # an open file (a temporary one of lfsim.common.io.output_file)
-            fig.savefig(path, format="png")
-        else:
-            with output_file(path, what="--png") as tmp:
-                fig.savefig(tmp, format="png")
-    finally:
-        plt.close(fig)
+    save_figure(fig, path)
 
 
 def save_training_curve(path: str | os.PathLike[str], history: list[dict]) -> None:
     """The hybrid loss (train, validation) and the validation Q against the epoch
     (:func:`lftrain.lfdnn.fit.fit`'s ``curve.png``); ``history``: log.csv's rows."""
-    from lfsim.common.plots import pyplot
-
     plt = pyplot()
     ep = [r["epoch"] for r in history]
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5), dpi=100)
@@ -84,9 +71,4 @@ def save_training_curve(path: str | os.PathLike[str], history: list[dict]) -> No
     b.set_ylim(0, 1)
     for ax in (a, b):
         ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    try:
-        with output_file(path, what="curve") as tmp:
-            fig.savefig(tmp, format="png")
-    finally:
-        plt.close(fig)
+    save_figure(fig, path, what="curve")

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lfsim.common.io import write_bytes
+
 
 def write_vti(
     path: str | Path,
@@ -22,8 +24,6 @@ def write_vti(
 
     ``origin_mm`` is the centre of voxel (0, 0, 0) as (x, y, z); ``spacing_mm`` the voxel size.
     """
-    from lfsim.common.io import write_bytes
-
     write_bytes(path, vti_bytes(volume, origin_mm, spacing_mm, name), what="--vti")
 
 

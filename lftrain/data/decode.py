@@ -58,6 +58,8 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 from lfsim.camera.grids import sensor_shape
+from lfsim.common.io import hdf5_bytes, write_bytes
+from lfsim.common.units import um_to_mm
 
 if TYPE_CHECKING:  # pragma: no cover
     import torch
@@ -456,8 +458,6 @@ def volume_crop(cfg: Config, lenses: tuple[int, int] | None = None) -> Crop:
     (2.2 lenses at z = +-3.55 mm on the paper camera) beyond the crop in the outermost views; the
     crop drops it, as the paper's 141 x 141 sub-aperture images do.
     """
-    from lfsim.common.units import um_to_mm
-
     pitch = um_to_mm(cfg.mla.pitch_um)
     m = abs(cfg.main_lens.magnification)
     lenses = lenses or cfg.mla.lenses
@@ -853,7 +853,7 @@ class Decoder:
     # -- torch ------------------------------------------------------------------------------
 
     def _torch_taps(self, device: Any, dtype: Any) -> tuple[Any, ...]:
-        import torch
+        import torch  # heavy: torch
 
         key = (str(device), dtype)
         if key not in self._torch_cache and self._ax is None:
@@ -887,7 +887,7 @@ class Decoder:
             (..., V, ny, nx) tensor of the same dtype and device, equal to :meth:`__call__`
             up to rounding.
         """
-        import torch
+        import torch  # heavy: torch
 
         if not isinstance(raw, torch.Tensor) or not raw.is_floating_point():
             raise TypeError("raw must be a floating-point torch.Tensor")
@@ -952,8 +952,6 @@ def save_views(
     (e.g. ``input``, ``config_toml``, ``grid``, ``calibration``). Built in memory, then
     written atomically (:func:`lfsim.common.io.write_bytes`): a full disk is an
     :class:`lfsim.common.errors.EnvironmentFailure` naming ``path``, nothing half-written."""
-    from lfsim.common.io import hdf5_bytes, write_bytes
-
     g = decoder.grid
 
     def fill(f) -> None:

@@ -38,8 +38,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import h5py
 import numpy as np
+from PIL import Image
 
+from lfsim.common.errors import BadInput
 from lftrain.data.shards import InputError, RawInput, check_finite_raw, read_input_bytes, read_raw
 
 __all__ = [
@@ -140,7 +143,7 @@ def _tiff_pixels(
 ) -> tuple[tuple[int, int], np.dtype, Any]:
     """(shape, dtype, pixels or None) of a one-page grey TIFF; ``data``: its bytes, or None to
     read only what the header needs from ``path``."""
-    import tifffile
+    import tifffile  # heavy: tifffile
 
     try:
         with tifffile.TiffFile(io.BytesIO(data) if data is not None else path) as tf:
@@ -206,8 +209,6 @@ def read_image(path: str | os.PathLike[str], data: bytes | None = None) -> Image
             pixels = pixels.astype(pixels.dtype.newbyteorder("="))  # big-endian TIFF
         return ImageFile(pixels, "tiff", path, bits if pixels.dtype.kind == "u" else 0)
     if fmt == "png":
-        from PIL import Image
-
         _, _, depth, colour = _png_header(path, data)
         _check_png_header(path, depth, colour)
         try:
@@ -339,7 +340,7 @@ def fall_off(white: np.ndarray, period_px: float) -> np.ndarray:
     pixels, 3x shorter kernels) and is interpolated back bilinearly: the map is smooth over a
     pitch, and the sub-image harmonics that the block means alias into the passband are damped
     by the block mean itself (its response at the 6th harmonic, 3.04 px, is ~1 %)."""
-    from scipy.ndimage import gaussian_filter, uniform_filter, zoom
+    from scipy.ndimage import gaussian_filter, uniform_filter, zoom  # heavy: scipy
 
     w = white.astype(np.float32)
     rows, cols = w.shape
@@ -537,8 +538,6 @@ def load_raw(
 def _hdf5_unsigned_raw(path: Path, head: bytes, sample: int | None):
     """(pixels, config_toml) of an HDF5 file (not a shard) whose root ``raw`` is a 2-D array of
     unsigned integers (camera counts), or None for anything else (read_raw's business)."""
-    import h5py
-
     if sample is not None or head[:8] != b"\x89HDF\r\n\x1a\n":
         return None
     try:
@@ -588,8 +587,6 @@ def expand_input_args(texts: list[str] | str, what: str = "--input") -> list[Pat
     """:func:`expand_inputs` of ``--input``'s values: one value as there; several (a glob the
     shell expanded, or files named one by one) are a series of those files, naturally sorted,
     each of which must exist."""
-    from lfsim.common.errors import BadInput
-
     if isinstance(texts, str) or len(texts) == 1:
         return expand_inputs(texts if isinstance(texts, str) else texts[0], what)
     files = []
@@ -615,8 +612,6 @@ def expand_inputs(text: str, what: str = "--input") -> list[Path] | None:
     Raises:
         lfsim.common.errors.BadInput: a folder or glob with no such file (naming ``what``).
     """
-    from lfsim.common.errors import BadInput
-
     p = Path(text)
     if p.is_dir():
         files = [

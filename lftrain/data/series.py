@@ -31,7 +31,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from lfsim.common.errors import BadInput
+import h5py
+import numpy as np
+from tqdm import tqdm
+
+from lfsim.common.errors import BadInput, environment_failure
+from lfsim.common.io import hdf5_bytes, hold_lock, write_bytes
+from lftrain.data.images import options_digest, source_record
+from lftrain.data.shards import read_input_bytes
 
 __all__ = ["SINGLE_FILE_SUFFIXES", "SeriesPlan", "SeriesJob", "plan_series", "run_series"]
 
@@ -138,8 +145,6 @@ class SeriesJob:
 def _read_record(path: Path) -> dict[str, Any] | None:
     """The series record of an existing output (its attributes), or None when it holds none
     (not a series output of lftrain) or cannot be read as HDF5."""
-    import h5py
-
     try:
         with h5py.File(path, "r", locking=False) as f:
             a = f.attrs
@@ -168,14 +173,10 @@ def _verdict(
 
 @contextlib.contextmanager
 def _lock(plan: SeriesPlan, prog: str) -> Iterator[None]:
-    from lfsim.common.io import hold_lock
-
     where = plan.out.parent if plan.single_file else plan.out
     try:
         where.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        from lfsim.common.errors import environment_failure
-
         raise environment_failure(exc, exc.filename or where) from None
     name = f".{plan.out.name}.lock" if plan.single_file else ".lftrain-series.lock"
     with hold_lock(where / name, what=f"--out {plan.out}: another {prog} series is writing it"):
@@ -185,11 +186,6 @@ def _lock(plan: SeriesPlan, prog: str) -> Iterator[None]:
 def run_series(plan: SeriesPlan, job: SeriesJob, *, progress: bool | None = None) -> str:
     """Run ``job`` over the plan's sources (a tqdm bar on stderr; ``progress=None``: only on a
     terminal); returns the closing summary line. Finished outputs are kept (module docstring)."""
-    from tqdm import tqdm
-
-    from lftrain.data.images import options_digest, source_record
-    from lftrain.data.shards import read_input_bytes
-
     if plan.single_file and job.sides:
         raise BadInput(
             f"{', '.join('--' + s.lstrip('.') for s in job.sides)} with one HDF5 for the whole "
@@ -253,8 +249,6 @@ def run_series(plan: SeriesPlan, job: SeriesJob, *, progress: bool | None = None
 def _previous_rows(plan: SeriesPlan, job: SeriesJob) -> dict[str, tuple[str, str, int]]:
     """{source name: (source_sha256, options_sha256, row)} of an existing ALL.h5; refuses a
     file there that is not one (naming it)."""
-    import h5py
-
     if not plan.out.exists():
         return {}
     try:
@@ -282,11 +276,6 @@ def _combine(
     """Write ALL.h5 from the parts and the kept rows of the previous ALL.h5 (in memory, then
     atomically: :func:`lfsim.common.io.write_bytes`); then remove the parts folder. Nothing is written
     when every row is the previous file's, in the same order."""
-    import h5py
-    import numpy as np
-
-    from lfsim.common.io import hdf5_bytes, write_bytes
-
     if all(kind == "previous" for kind, _ in rows) and [r for _, r in rows] == list(
         range(len(rows))
     ):

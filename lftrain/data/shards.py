@@ -16,6 +16,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from lfsim.camera.load import parse_config
 from lfsim.data.shards import (
     PARTICLE_COLUMNS,
     SCHEMA_VERSION,
@@ -80,8 +81,6 @@ class RawInput:
 
 def config_from_toml(text: str, source: str):
     """Parse a config embedded in a file (a shard's ``config_toml``)."""
-    from lfsim.camera.load import parse_config
-
     return parse_config(tomllib.loads(text), source)
 
 

@@ -52,6 +52,7 @@ from typing import Literal
 import numpy as np
 
 from lfsim.camera.grids import VoxelGrid
+from lfsim.common.settings import ConfigError
 
 __all__ = ["Target", "TargetSettings", "voxelize", "Spread", "DEFAULT_SIGMA_VOX", "TRUTHS"]
 
@@ -85,8 +86,6 @@ class TargetSettings:
 
     def validate(self, source=None) -> None:
         """``FILE: target.sigma_vox: ...`` for a sigma that does not fit the spread."""
-        from lfsim.common.settings import ConfigError
-
         if self.spread == "gaussian":
             if not (math.isfinite(self.sigma_vox) and self.sigma_vox > 0):
                 raise ConfigError(
@@ -125,7 +124,7 @@ def _axis_weights(
     """Per particle, the voxels along one axis and their weights: (idx (P, T), w (P, T))."""
     f = (x - lo) / h  # position in voxel units from the face
     if spread == "gaussian":
-        from scipy.special import erf
+        from scipy.special import erf  # heavy: scipy
 
         k = int(math.ceil(5.0 * sigma))  # +-5 sigma: all but 6e-7 of the light
         i0 = np.floor(f)

@@ -59,7 +59,7 @@ def detect(
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Detected particles of a volume: ((N, 3) voxel coordinates iz, iy, ix (float: plateau
     centroids), labels of the connected components, number of components)."""
-    from scipy import ndimage
+    from scipy import ndimage  # heavy: scipy
 
     vol = np.asarray(volume, dtype=np.float64)
     nonzero = vol[vol > 0]
@@ -136,7 +136,7 @@ def score(
 ) -> Scores:
     """All metrics of a reconstruction against its ground truth (volume and particle table).
     ``detection``: :func:`detect`'s result for ``rec`` when the caller has it already."""
-    from scipy import ndimage
+    from scipy import ndimage  # heavy: scipy
 
     det, labels, n = detection if detection is not None else detect(rec, threshold)
     tv = true_voxels(particles, size_mm, voxel_mm)

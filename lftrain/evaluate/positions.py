@@ -139,6 +139,7 @@ def match(detected: np.ndarray, true: np.ndarray, radius: float) -> tuple[np.nda
         particle's index, and their (K,) distances. K is the largest number of disjoint pairs
         within the radius; among such pairings the summed distance is the smallest.
     """
+    # heavy: scipy
     from scipy.optimize import linear_sum_assignment
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components

@@ -49,13 +49,21 @@ This module never imports the training loop (:mod:`lftrain.lfdnn.fit`): ``lftrai
 
 from __future__ import annotations
 
+import csv
+import hashlib
+import io
+import json
 import random
+import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from lfsim.common.io import write_bytes
+from lftrain.common.outputs import staged_folder
+from lftrain.data.dataset import SPLIT_FRACTIONS, SPLIT_RULE
 from lftrain.lfdnn.model import LFDNN
 from lftrain.lfdnn.run import RECORD_KEY, RunRecord
 
@@ -110,10 +118,6 @@ def save_checkpoint(path: str | Path, state: dict[str, Any], record: RunRecord) 
     run record, atomically: serialised in memory, then written and flushed
     (:func:`lfsim.common.io.write_bytes`), so that a full disk is an
     :class:`lfsim.common.errors.EnvironmentFailure` naming ``path`` and the previous file stays whole."""
-    import io
-
-    from lfsim.common.io import write_bytes
-
     full = {"version": CHECKPOINT_VERSION, **state, RECORD_KEY: record.to_dict()}
     buf = io.BytesIO()
     torch.save(full, buf)
@@ -125,8 +129,6 @@ def verify_archive(path: str | Path) -> None:
     CRC-32 stored beside it (:meth:`zipfile.ZipFile.testzip`): ``torch.load`` does not, so a
     flipped bit in a weight would load silently. :class:`CheckpointError` names the file and the
     damaged member. Costs one read of the file (~1 ms per MB)."""
-    import zipfile
-
     path = Path(path)
     try:
         with zipfile.ZipFile(path) as z:
@@ -172,7 +174,6 @@ def upgrade_v1(ck: dict, path: str | Path) -> dict:
             "Python): its view orientation is unknown, so it cannot be upgraded to version "
             f"{CHECKPOINT_VERSION}; fit the run again"
         )
-    from lftrain.data.dataset import SPLIT_FRACTIONS, SPLIT_RULE
 
     run = {
         "camera_toml": ck["camera_toml"],
@@ -233,8 +234,6 @@ def load_run_checkpoint(run: str | Path, which: str = "best") -> dict:
 def training_seconds(run: str | Path) -> float:
     """The sum of the epochs' seconds in a run folder's ``log.csv`` (0 without one, or for a
     checkpoint file)."""
-    import csv
-
     log = Path(run) / "log.csv"
     if not log.is_file():
         return 0.0
@@ -243,8 +242,6 @@ def training_seconds(run: str | Path) -> float:
 
 
 def _sha256(path: Path) -> str:
-    import hashlib
-
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -269,8 +266,6 @@ def _card_summary(record: RunRecord) -> dict[str, Any]:
 def check_card(card_path: str | Path, ck_path: str | Path, ck: dict) -> dict:
     """The model card of ``card_path`` if it describes the checkpoint ``ck_path`` (loaded as
     ``ck``), else :class:`CheckpointError` naming what differs."""
-    import json
-
     card_path, ck_path = Path(card_path), Path(ck_path)
     try:
         card = json.loads(card_path.read_text())
@@ -301,11 +296,6 @@ def export_model(run: str | Path, out: str | Path, card: dict[str, Any] | None =
     """Write a model folder (module docstring) from a run's best checkpoint: ``out/best.pt``
     (weights, record, history), ``out/card.json`` (``card``'s fields plus what the checkpoint
     says) and ``out/README.md``. Returns the checkpoint's path."""
-    import json
-
-    from lfsim.common.io import write_bytes
-    from lftrain.common.outputs import staged_folder
-
     run, out = Path(run), Path(out)
     ck = load_run_checkpoint(run)
     record: RunRecord = ck[RECORD_KEY]
@@ -333,8 +323,6 @@ def export_model(run: str | Path, out: str | Path, card: dict[str, Any] | None =
 
 def _card_markdown(card: dict[str, Any]) -> str:
     """README.md of a model folder: the card for people (card.json is the one checked)."""
-    import json
-
     L = [f"# Model card: {card.get('name', 'LF-DNN')}", ""]
     if card.get("summary"):
         L += [card["summary"], ""]

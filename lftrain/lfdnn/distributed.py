@@ -6,6 +6,7 @@ import os
 from dataclasses import dataclass
 
 import torch
+import torch.distributed as tdist
 
 __all__ = ["Dist", "init_dist", "close_dist", "rank_batches", "DeviceError", "torch_device"]
 
@@ -28,8 +29,6 @@ def init_dist() -> Dist:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return Dist()
-    import torch.distributed as tdist
-
     backend = "nccl" if torch.cuda.is_available() else "gloo"
     tdist.init_process_group(backend)
     local = int(os.environ.get("LOCAL_RANK", "0"))
@@ -41,8 +40,6 @@ def init_dist() -> Dist:
 def close_dist(dist: Dist) -> None:
     """End the process group :func:`init_dist` started (nothing for one process)."""
     if dist.world > 1:
-        import torch.distributed as tdist
-
         tdist.destroy_process_group()
 
 

@@ -26,8 +26,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import h5py
 import numpy as np
 
+from lfsim.common.errors import BadInput
+from lfsim.common.io import hdf5_bytes, write_bytes
+from lfsim.common.plots import pyplot
 from lftrain.piv.core import FLAG_NO_PEAK, FLAG_OUTLIER, PIVSettings, correlate_volumes
 
 __all__ = [
@@ -67,10 +71,6 @@ def read_volume(path: str | os.PathLike[str], what: str = "--a") -> Volume:
     """VOLUME.h5 as ``lftrain reconstruct`` writes it (:func:`lftrain.lfdnn.reconstruct.write_volume`:
     dataset ``volume`` [iz, iy, ix], attributes ``origin_mm``, ``spacing_mm``); BadInput naming
     ``what`` and the file when it is not one, or has NaN or infinite voxels."""
-    import h5py
-
-    from lfsim.common.errors import BadInput
-
     p = Path(path)
     if not p.is_file():
         raise BadInput(f"{what} {p}: no such file")
@@ -106,8 +106,6 @@ def read_volume(path: str | os.PathLike[str], what: str = "--a") -> Volume:
 
 def check_pair(a: Volume, b: Volume) -> None:
     """BadInput naming both files when the volumes are not on one grid (shape, origin, spacing)."""
-    from lfsim.common.errors import BadInput
-
     def shape(v: Volume) -> str:
         nz, ny, nx = v.data.shape
         return f"{nx} x {ny} x {nz}"
@@ -204,8 +202,6 @@ def piv(
 
 def field_bytes(vf: VectorField) -> bytes:
     """FIELD.h5 (module docstring) as bytes, built in memory (:func:`lfsim.common.io.hdf5_bytes`)."""
-    from lfsim.common.io import hdf5_bytes
-
     s = vf.settings
 
     def fill(f) -> None:
@@ -249,15 +245,11 @@ def field_bytes(vf: VectorField) -> bytes:
 
 def write_field(path: str | os.PathLike[str], vf: VectorField, inputs=()) -> None:
     """FIELD.h5, atomically (:func:`lfsim.common.io.write_bytes`: nothing half-written)."""
-    from lfsim.common.io import write_bytes
-
     write_bytes(path, field_bytes(vf), inputs=inputs)
 
 
 def read_field(path: str | os.PathLike[str]) -> dict:
     """FIELD.h5 back as a dict: every dataset (numpy arrays) and ``attrs``."""
-    import h5py
-
     with h5py.File(path, "r") as f:
         out = {k: f[k][()] for k in f}
         out["attrs"] = {k: f.attrs[k] for k in f.attrs}
@@ -316,8 +308,6 @@ def slices_png_bytes(vf: VectorField, component: str = "v", slices: int = 5) -> 
     """A picture like the paper's Fig. 14: x–y slices at ``slices`` depths (evenly spread over the
     z grid), the colour one component (``u``, ``v``, ``w`` or ``mag``; mm/s with dt, else
     voxels), arrows the in-plane (u, v); flagged vectors are marked with a cross."""
-    from lfsim.common.plots import pyplot
-
     plt = pyplot()
     vel = vf.velocity_mm_s
     data = vel if vel is not None else vf.disp_vox
