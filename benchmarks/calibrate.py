@@ -40,7 +40,15 @@ from lfsim.tools.white import white_image
 
 ROOT = Path(__file__).resolve().parents[1]
 
-__all__ = ["faulty_white", "barrel_centres", "misaligned", "fully_lit", "CASES", "main"]
+__all__ = [
+    "faulty_white",
+    "barrel_centres",
+    "off_nominal",
+    "misaligned",
+    "fully_lit",
+    "CASES",
+    "main",
+]
 
 
 # ---- the faults ------------------------------------------------------------------------------
@@ -157,6 +165,20 @@ def barrel_centres(
     r_max = float(r[fully_lit(centres_px, radius_px, pixels)].max())
     k = corner_px / r_max**3
     return centres_px - k * (r**2)[..., None] * d
+
+
+def off_nominal(grid):
+    """A nominal grid a calibration starts from when the drawings are a little off: ``grid``
+    (a :class:`lftrain.data.decode.SubimageGrid`) with its pitch 2 % too long in x and 1.5 %
+    too short in y, its centre 4 px off in x and -3 px in y, an 18 px sub-image diameter and the
+    number of views left to the calibration."""
+    return dataclasses.replace(
+        grid,
+        pitch_px=(grid.pitch_px[0] * 1.02, grid.pitch_px[1] * 0.985),
+        centre_px=(grid.centre_px[0] + 4.0, grid.centre_px[1] - 3.0),
+        diameter_px=18.0,
+        views_per_axis=0,
+    )
 
 
 def misaligned(cfg: Config, rotation_deg: float, offset_px: tuple[float, float]) -> Config:

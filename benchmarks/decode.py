@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.calibrate import off_nominal
 from lfsim.camera.grids import sensor_shape
 from lfsim.camera.load import load_config
 from lfsim.camera.optics import Camera
@@ -199,13 +200,7 @@ def calibration_error() -> dict:
     white, _ = white_image(cam)
     t_white = time.perf_counter() - t0
     truth = SubimageGrid.from_camera(cam)
-    nominal = dataclasses.replace(
-        truth,
-        pitch_px=(truth.pitch_px[0] * 1.02, truth.pitch_px[1] * 0.985),
-        centre_px=(truth.centre_px[0] + 4, truth.centre_px[1] - 3),
-        diameter_px=18.0,
-        views_per_axis=0,
-    )
+    nominal = off_nominal(truth)
     t0 = time.perf_counter()
     cal = calibrate_white(white, nominal)
     t_cal = time.perf_counter() - t0

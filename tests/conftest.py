@@ -1,4 +1,5 @@
-"""Shared fixtures: the three configs and their cameras."""
+"""Shared fixtures: the shipped configs (paper, small, tiny, tiny-misaligned as ``mis``) and
+their cameras."""
 
 import os
 
@@ -7,27 +8,27 @@ import pytest
 from lfsim.camera.load import load_config
 from lfsim.camera.optics import Camera
 
-from .helpers import CONFIGS
+from .helpers import CONFIGS, config_argv
 
 
-@pytest.fixture(scope="session")
-def paper_cfg():
-    return load_config(CONFIGS / "paper.toml")
+def _camera_fixtures(config: str, prefix: str):
+    """Session fixtures ``PREFIX_cfg`` (configs/CONFIG.toml) and ``PREFIX_cam`` (its camera)."""
+
+    @pytest.fixture(scope="session", name=f"{prefix}_cfg")
+    def cfg():
+        return load_config(CONFIGS / f"{config}.toml")
+
+    @pytest.fixture(scope="session", name=f"{prefix}_cam")
+    def cam(request):
+        return Camera.from_config(request.getfixturevalue(f"{prefix}_cfg"))
+
+    return cfg, cam
 
 
-@pytest.fixture(scope="session")
-def paper_cam(paper_cfg):
-    return Camera.from_config(paper_cfg)
-
-
-@pytest.fixture(scope="session")
-def tiny_cfg():
-    return load_config(CONFIGS / "tiny.toml")
-
-
-@pytest.fixture(scope="session")
-def tiny_cam(tiny_cfg):
-    return Camera.from_config(tiny_cfg)
+paper_cfg, paper_cam = _camera_fixtures("paper", "paper")
+small_cfg, small_cam = _camera_fixtures("small", "small")
+tiny_cfg, tiny_cam = _camera_fixtures("tiny", "tiny")
+mis_cfg, mis_cam = _camera_fixtures("tiny-misaligned", "mis")
 
 
 @pytest.fixture(scope="session")
@@ -36,8 +37,8 @@ def tiny_shards(tmp_path_factory):
     from lfsim.cli import main as lfsim_main
 
     out = tmp_path_factory.mktemp("data") / "tiny"
-    rc = lfsim_main(["render", "--config", str(CONFIGS / "tiny.toml"), "--count", "24",
-                     "--samples-per-shard", "12", "--rays", "1024", "--out", str(out), "--quiet"])
+    argv = config_argv("render", "tiny", "--count", 24, "--samples-per-shard", 12, "--rays", 1024)
+    rc = lfsim_main([*argv, "--out", str(out), "--quiet"])
     assert rc == 0
     return out
 

@@ -16,6 +16,7 @@ from lfsim.camera.geometry import (
     particle_square_side,
 )
 from lfsim.renderers.analytic import render_image, render_psf
+from tests.helpers import particle_table
 
 R = 12.5  # paper aperture radius, mm
 D10 = 0.010  # 10 um particle
@@ -28,6 +29,13 @@ def grid_integral(a0, a1, b0, b1, radius, fn, n=2000):
     aa, bb = np.meshgrid(a, b)
     inside = aa**2 + bb**2 <= radius**2
     return float((fn(aa, bb) * inside).sum() * (a1 - a0) * (b1 - b0) / n**2)
+
+
+def random_rect(rng, half=15):
+    """A random rectangle [a0, a1] x [b0, b1] within +-``half`` (a's corners drawn first)."""
+    a0, a1 = np.sort(rng.uniform(-half, half, 2))
+    b0, b1 = np.sort(rng.uniform(-half, half, 2))
+    return a0, a1, b0, b1
 
 
 def test_disc_rect_area_known_values():
@@ -47,8 +55,7 @@ def test_disc_rect_area_known_values():
 def test_disc_rect_moments_against_brute_force():
     rng = np.random.default_rng(3)
     for _ in range(12):
-        a0, a1 = np.sort(rng.uniform(-15, 15, 2))
-        b0, b1 = np.sort(rng.uniform(-15, 15, 2))
+        a0, a1, b0, b1 = random_rect(rng)
         got = disc_rect_moments(a0, a1, b0, b1, R)
         fns = [lambda a, b: 1.0 + 0 * a, lambda a, b: a, lambda a, b: b, lambda a, b: a * b]
         for g, fn in zip(got, fns, strict=True):
@@ -60,8 +67,7 @@ def test_disc_rect_moments_against_brute_force():
 def test_disc_rect_bilinear_against_brute_force():
     rng = np.random.default_rng(5)
     for _ in range(8):
-        a0, a1 = np.sort(rng.uniform(-15, 15, 2))
-        b0, b1 = np.sort(rng.uniform(-15, 15, 2))
+        a0, a1, b0, b1 = random_rect(rng)
         wa, qa, wb, qb = rng.uniform(-1, 1, 4)
         am, bm = 0.5 * (a0 + a1), 0.5 * (b0 + b1)
         got = disc_rect_bilinear(a0, a1, b0, b1, R, wa, qa, wb, qb)
@@ -119,8 +125,7 @@ def test_linear_corner_integral_matches_the_moments():
 def test_linear_corner_integral_against_brute_force():
     rng = np.random.default_rng(13)
     for _ in range(6):
-        a0, a1 = np.sort(rng.uniform(-15, 15, 2))
-        b0, b1 = np.sort(rng.uniform(-15, 15, 2))
+        a0, a1, b0, b1 = random_rect(rng)
         ax, qx, ay, qy = rng.uniform(-1, 1, 4)
         got = float(_linear_rect(a0, a1, b0, b1, R, ax, qx, ay, qy))
 
@@ -188,32 +193,14 @@ def test_psf_flux_is_conserved_everywhere_in_the_volume(paper_cam):
 
 
 def test_image_flux_is_the_sum_of_intensities(paper_cam):
-    rng = np.random.default_rng(5)
-    n = 300
-    table = np.column_stack(
-        [
-            rng.uniform(-7, 7, (n, 2)),
-            rng.uniform(-3.55, 3.55, n),
-            np.full(n, D10),
-            rng.uniform(0.5, 2, n),
-        ]
-    )
+    table = particle_table(np.random.default_rng(5), 300, 7, D10)
     img, st = render_image(paper_cam, table)
     assert img.sum() == pytest.approx(table[:, 4].sum(), rel=1e-12)
     assert st.flux_off_sensor == 0.0 and st.flux_off_mla == pytest.approx(0.0, abs=1e-9)
 
 
 def test_image_is_the_sum_of_its_psfs_whatever_the_chunking(tiny_cam):
-    rng = np.random.default_rng(6)
-    n = 9
-    table = np.column_stack(
-        [
-            rng.uniform(-0.25, 0.25, (n, 2)),
-            rng.uniform(-3.55, 3.55, n),
-            np.full(n, D10),
-            rng.uniform(0.5, 2, n),
-        ]
-    )
+    table = particle_table(np.random.default_rng(6), 9, 0.25, D10)
     want = sum(render_psf(tiny_cam, *row[:4], flux=row[4]).full(tiny_cam) for row in table)
     for chunk, threads in ((1, 1), (4, 2), (512, 1)):
         img, _ = render_image(tiny_cam, table, chunk=chunk, threads=threads)

@@ -1,7 +1,5 @@
 """``python -m lfsim``: help, config, psf, exit status 2 for bad input with nothing written."""
 
-import subprocess
-import sys
 import tomllib
 
 import h5py
@@ -10,18 +8,12 @@ import pytest
 
 from lfsim.cli import main
 from lfsim.renderers.analytic import render_psf
-from tests.helpers import CONFIGS, ROOT
+from tests.helpers import CONFIGS, config_argv, python_m
 from tests.helpers import run_cli as _run_cli
 
 
 def test_help_lists_every_subcommand():
-    out = subprocess.run(
-        [sys.executable, "-m", "lfsim", "--help"],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        check=True,
-    ).stdout
+    out = python_m("lfsim", "--help", check=True).stdout
     for cmd in ("config", "psf"):
         assert cmd in out
 
@@ -52,21 +44,8 @@ def test_config_prints_resolved_config_and_derived(capsys):
 def test_psf_writes_the_exact_psf(tmp_path, paper_cam, capsys):
     out = tmp_path / "sub" / "psf.h5"
     png = tmp_path / "psf.png"
-    rc = main(
-        [
-            "psf",
-            "--config",
-            str(CONFIGS / "paper.toml"),
-            "--point",
-            "0.3,-0.2,1.5",
-            "--renderer",
-            "analytic",
-            "--out",
-            str(out),
-            "--png",
-            str(png),
-        ]
-    )
+    argv = config_argv("psf", "paper", "--point", "0.3,-0.2,1.5", "--renderer", "analytic")
+    rc = main([*argv, "--out", str(out), "--png", str(png)])
     assert rc == 0
     want = render_psf(paper_cam, 0.3, -0.2, 1.5, 0.010)
     with h5py.File(out) as f:
@@ -84,19 +63,7 @@ def test_psf_writes_the_exact_psf(tmp_path, paper_cam, capsys):
 
 def test_psf_ideal_point_and_off_field(tmp_path, capsys):
     out = tmp_path / "far.h5"
-    rc = main(
-        [
-            "psf",
-            "--config",
-            str(CONFIGS / "tiny.toml"),
-            "--point",
-            "30,0,0",
-            "--diameter-um",
-            "0",
-            "--out",
-            str(out),
-        ]
-    )
+    rc = main(config_argv("psf", "tiny", "--point", "30,0,0", "--diameter-um", "0", "--out", out))
     assert rc == 0
     assert "no light reaches the sensor" in capsys.readouterr().err
     with h5py.File(out) as f:
@@ -105,16 +72,7 @@ def test_psf_ideal_point_and_off_field(tmp_path, capsys):
 
 
 def test_psf_reports_light_leaving_the_sensor(tmp_path, capsys):
-    rc = main(
-        [
-            "psf",
-            "--config",
-            str(CONFIGS / "paper.toml"),
-            "--point=-8.2,0,0",
-            "--out",
-            str(tmp_path / "edge.h5"),
-        ]
-    )
+    rc = main(config_argv("psf", "paper", "--point=-8.2,0,0", "--out", tmp_path / "edge.h5"))
     assert rc == 0
     assert "misses the sensor" in capsys.readouterr().err
 
@@ -150,9 +108,7 @@ def test_bad_config_exits_2_naming_file_and_field(tmp_path):
         ["config", "--config", str(bad)],
         ["psf", "--config", str(bad), "--point", "0,0,0", "--out", str(out)],
     ):
-        r = subprocess.run(
-            [sys.executable, "-m", "lfsim", *cmd], capture_output=True, text=True, cwd=ROOT
-        )
+        r = python_m("lfsim", *cmd)
         assert r.returncode == 2
         assert str(bad) in r.stderr and "mla.pitch_um" in r.stderr and "> 0" in r.stderr
         assert "Traceback" not in r.stderr
@@ -171,8 +127,7 @@ def test_psf_and_white_files_read_back_as_written(tmp_path, tiny_cam):
     from lfsim.tools.white import read_white, white_image
 
     out = tmp_path / "psf.h5"
-    assert main(["psf", "--config", str(CONFIGS / "tiny.toml"), "--point", "0.1,0,0.5",
-                 "--out", str(out)]) == 0
+    assert main(config_argv("psf", "tiny", "--point", "0.1,0,0.5", "--out", out)) == 0
     got = read_psf(out)
     want = render_psf(tiny_cam, 0.1, 0.0, 0.5, 0.010)
     assert (got.row0, got.col0) == (want.row0, want.col0)

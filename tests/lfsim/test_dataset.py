@@ -321,44 +321,34 @@ def test_inspect_summarises_verifies_and_pictures(tmp_path, capsys):
     assert run_cli(["inspect", str(tmp_path / "nothing")]) == 2
 
 
-def test_small_scale_end_to_end(tmp_path):
-    out = tmp_path / "small"
+def _render_two(out, config, rays, sample):
+    """``lfsim render`` of two samples of ``config`` with ``rays`` rays a particle: sample
+    ``sample`` of the first shard."""
     args = [
         "render",
         "--config",
-        str(CONFIGS / "small.toml"),
+        str(CONFIGS / config),
         "--count",
         "2",
         "--out",
         str(out),
         "--rays",
-        "4096",
+        str(rays),
         "--quiet",
     ]
     assert run_cli(args) == 0
     with shards.open_shard(out / "shard-00000.h5") as r:
-        s = r.read(1)
+        return r.read(sample)
+
+
+def test_small_scale_end_to_end(tmp_path):
+    s = _render_two(tmp_path / "small", "small.toml", 4096, 1)
     assert s.raw.shape == (601, 601) and s.particles.shape[0] == round(0.2 * 625)
 
 
 @pytest.mark.slow
 def test_paper_scale_end_to_end(tmp_path):
-    out = tmp_path / "paper"
-    args = [
-        "render",
-        "--config",
-        str(CONFIGS / "paper.toml"),
-        "--count",
-        "2",
-        "--out",
-        str(out),
-        "--rays",
-        "1024",
-        "--quiet",
-    ]
-    assert run_cli(args) == 0
-    with shards.open_shard(out / "shard-00000.h5") as r:
-        s = r.read(0)
+    s = _render_two(tmp_path / "paper", "paper.toml", 1024, 0)
     assert s.raw.shape == (3001, 3001) and s.particles.shape[0] == 1988
 
 

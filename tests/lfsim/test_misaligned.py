@@ -13,27 +13,17 @@ import pytest
 
 from lfsim.camera.config import ConfigError, to_toml
 from lfsim.camera.grids import lens_centres_px
-from lfsim.camera.load import load_config, parse_config
+from lfsim.camera.load import parse_config
 from lfsim.camera.optics import Camera, trace_rays
 from lfsim.cli import main
 from lfsim.renderers.analytic import render_image, render_psf
-from lfsim.renderers.render import render_mitsuba, render_ptracer
+from lfsim.renderers.render import render_ptracer
 from lfsim.renderers.scene import load_scene, scene_dict, scene_xml, sensor_of
-from lfsim.tools.psf import comparison_window, render_point
+from lfsim.tools.psf import render_point
 from lfsim.tools.white import white_image
-from tests.helpers import CONFIGS, chi2_score
+from tests.helpers import CONFIGS, check_independent_psf, chi2_score
 
 D10 = 0.010
-
-
-@pytest.fixture(scope="module")
-def mis_cfg():
-    return load_config(CONFIGS / "tiny-misaligned.toml")
-
-
-@pytest.fixture(scope="module")
-def mis_cam(mis_cfg):
-    return Camera.from_config(mis_cfg)
 
 
 def _with_mla(cfg, **kw):
@@ -287,14 +277,8 @@ def test_mitsuba_psf_matches_analytic_on_a_misaligned_camera(mis_scene, mis_cam,
     and the aligned camera's exact PSF is rejected (where the misalignment shows)."""
     kind, a, b, z = HARD[name]
     x, y = _position(mis_cam, kind, a, b, z)
-    psf = render_psf(mis_cam, x, y, z, D10)
-    r0, c0, h, w = comparison_window(psf, mis_cam)
-    ref = psf.full(mis_cam)[r0 : r0 + h, c0 : c0 + w]
+    ind, _, _, (r0, c0, h, w) = check_independent_psf(mis_scene, mis_cam, x, y, z, D10)
     n = 1 << 18
-    table = np.array([[x, y, z, D10, 1.0]])
-    ind = render_mitsuba(mis_scene, table, n, seed=1, sampling="independent", crop=(r0, c0, h, w))
-    assert chi2_score(ind.image, ref, n)[0] < 5
-    assert ind.image.sum() == pytest.approx(ref.sum(), abs=1e-12)
     wrong = render_psf(tiny_cam, x, y, z, D10).full(tiny_cam)[r0 : r0 + h, c0 : c0 + w]
     assert chi2_score(ind.image, wrong, n)[0] > 50
 

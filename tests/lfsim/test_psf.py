@@ -12,7 +12,7 @@ from lfsim.renderers.analytic import render_image, render_psf
 from lfsim.renderers.render import render_mitsuba, render_ptracer
 from lfsim.renderers.scene import load_scene, sensor_of
 from lfsim.tools.psf import compare, comparison_window, parse_range, ssim
-from tests.helpers import CONFIGS, chi2_score
+from tests.helpers import CONFIGS, check_independent_psf, chi2_score, config_argv
 
 D10 = 0.010
 
@@ -65,19 +65,10 @@ HARD = {
 @pytest.mark.parametrize("name", list(HARD))
 def test_mitsuba_psf_matches_analytic_at_the_hard_cases(paper_scene, paper_cam, name):
     x, y, z = HARD[name]
-    psf = render_psf(paper_cam, x, y, z, D10)
-    r0, c0, h, w = comparison_window(psf, paper_cam)
-    ref = psf.full(paper_cam)[r0 : r0 + h, c0 : c0 + w]
-    n = 1 << 18
-    table = np.array([[x, y, z, D10, 1.0]])
-    ind = render_mitsuba(paper_scene, table, n, seed=1, sampling="independent", crop=(r0, c0, h, w))
-    # independent rays: a chi-square test against the exact PSF within binomial noise
-    assert chi2_score(ind.image, ref, n)[0] < 5
-    assert ind.image.sum() == pytest.approx(ref.sum(), abs=1e-12)  # all light in the window
+    # independent rays: a chi-square test against the exact PSF, all light in the window
+    ind, ref, table, window = check_independent_psf(paper_scene, paper_cam, x, y, z, D10)
     # the low-discrepancy sampler is closer at the same ray count
-    ld = render_mitsuba(
-        paper_scene, table, n, seed=1, sampling="lowdiscrepancy", crop=(r0, c0, h, w)
-    )
+    ld = render_mitsuba(paper_scene, table, 1 << 18, seed=1, sampling="lowdiscrepancy", crop=window)
     assert compare(ld.image, ref)["rel_l1"] < compare(ind.image, ref)["rel_l1"]
 
 
@@ -197,25 +188,9 @@ def test_ptracer_matches_at_a_hard_case(paper_cam):
 
 def test_sweep_command_writes_report_and_figures(tmp_path, capsys):
     out = tmp_path / "psf"
-    rc = main(
-        [
-            "psf",
-            "--config",
-            str(CONFIGS / "tiny.toml"),
-            "--sweep",
-            "--depths=-1:1:1",
-            "--positions",
-            "0,0;0.05,0",
-            "--rays",
-            "256,4096",
-            "--sampling",
-            "independent,lowdiscrepancy",
-            "--image-rays",
-            "256",
-            "--out",
-            str(out),
-        ]
-    )
+    argv = config_argv("psf", "tiny", "--sweep", "--depths=-1:1:1", "--positions", "0,0;0.05,0")
+    argv += ["--rays", "256,4096", "--sampling", "independent,lowdiscrepancy"]
+    rc = main([*argv, "--image-rays", "256", "--out", str(out)])
     assert rc == 0
     rows = json.loads((out / "report.json").read_text())
     need = {"depth_mm", "x_mm", "y_mm", "renderer", "rays", "sampler", "ssim", "rel_l1", "seconds"}

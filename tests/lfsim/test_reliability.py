@@ -25,7 +25,7 @@ import pytest
 from lfsim.cli import main
 from lfsim.common.io import hold_lock
 from lfsim.data import shards
-from tests.helpers import CONFIGS, ROOT, restore_sigint
+from tests.helpers import CONFIGS, ROOT, python_m, restore_sigint
 from tests.helpers import run_cli as _run_cli
 
 TINY = str(CONFIGS / "tiny.toml")
@@ -670,8 +670,7 @@ def test_full_disk_in_white_and_psf(full_disk, tmp_path, command):
         argv[argv.index("--out") + 1] = str(tmp_path / "x.h5")
         path = full_disk / "pic.png"
         argv += ["--png", str(path)]
-    r = subprocess.run([sys.executable, "-m", "lfsim", *argv], cwd=ROOT, capture_output=True,
-                       text=True, timeout=120)  # fmt: skip
+    r = python_m("lfsim", *argv, timeout=120)
     _assert_clean_failure(r.returncode, r.stderr, path, full_disk)
 
 
@@ -679,15 +678,13 @@ def test_full_disk_in_inspect_png(full_disk, tmp_path):
     data = tmp_path / "data"
     assert render(data, count=2) == 0
     path = full_disk / "sample.png"
-    r = subprocess.run([sys.executable, "-m", "lfsim", "inspect", str(data), "--png", str(path)],
-                       cwd=ROOT, capture_output=True, text=True, timeout=120)  # fmt: skip
+    r = python_m("lfsim", "inspect", str(data), "--png", str(path), timeout=120)
     _assert_clean_failure(r.returncode, r.stderr, path, full_disk)
 
 
 def test_full_disk_when_writing_run_toml(full_disk):
     out = full_disk / "run"
-    r = subprocess.run([sys.executable, "-m", "lfsim", *render_args(out), "--no-space-check"],
-                       cwd=ROOT, capture_output=True, text=True, timeout=120)  # fmt: skip
+    r = python_m("lfsim", *render_args(out), "--no-space-check", timeout=120)
     assert r.returncode == 1, r.stderr
     assert "run.toml" in r.stderr and "No space left" in r.stderr and "Traceback" not in r.stderr
     assert [p for p in listing(out) if not p.startswith(".lfsim-render")] == []

@@ -14,7 +14,14 @@ import h5py
 import numpy as np
 import pytest
 
-from benchmarks.calibrate import CASES, barrel_centres, case_image, faulty_white, fully_lit
+from benchmarks.calibrate import (
+    CASES,
+    barrel_centres,
+    case_image,
+    faulty_white,
+    fully_lit,
+    off_nominal,
+)
 from lfsim.camera.geometry import disc_rect_area
 from lfsim.camera.grids import lens_centres_px
 from lfsim.camera.load import load_config
@@ -146,16 +153,6 @@ def _lit(cfg, truth=None):
     return fully_lit(truth, cam.subimage_diameter / cam.pixel / 2, cam.pixels)
 
 
-@pytest.fixture(scope="module")
-def small_cfg():
-    return load_config(CONFIGS / "small.toml")
-
-
-@pytest.fixture(scope="module")
-def small_cam(small_cfg):
-    return Camera.from_config(small_cfg)
-
-
 # ---- calibration: exact images -----------------------------------------------------------
 
 
@@ -165,13 +162,7 @@ def test_calibration_of_the_paper_camera_matches_the_geometry(paper_cam, paper_c
     (and of the 141 x 141 the decoder uses) match the optics within the aligned target,
     0.002 px; the rotation comes out exactly 0 (snapped: it moves no lens by 5e-4 px)."""
     truth = SubimageGrid.from_camera(paper_cam)
-    nominal = dataclasses.replace(
-        truth,
-        pitch_px=(truth.pitch_px[0] * 1.02, truth.pitch_px[1] * 0.985),
-        centre_px=(truth.centre_px[0] + 4.0, truth.centre_px[1] - 3.0),
-        diameter_px=18.0,
-        views_per_axis=0,
-    )
+    nominal = off_nominal(truth)
     cal = calibrate_white(paper_white, nominal, source="white")
     g = cal.grid
     assert g.rotation_deg == 0.0 and g.residual_px is None and g.is_axis_aligned

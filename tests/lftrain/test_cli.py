@@ -1,8 +1,6 @@
 """``python -m lftrain {decode,calibrate,split}`` and ``python -m lfsim white``."""
 
 import json
-import subprocess
-import sys
 
 import h5py
 import numpy as np
@@ -15,7 +13,7 @@ from lfsim.data.shards import open_shard
 from lftrain.cli import main
 from lftrain.data.calibrate import load_calibration
 from lftrain.data.decode import SubimageGrid, decoder_for, volume_crop
-from tests.helpers import CONFIGS, ROOT
+from tests.helpers import CONFIGS, python_m
 
 TINY = str(CONFIGS / "tiny.toml")
 PAPER = str(CONFIGS / "paper.toml")
@@ -39,22 +37,10 @@ def tiny_run(tmp_path_factory):
 
 
 def test_help_lists_the_subcommands():
-    res = subprocess.run(
-        [sys.executable, "-m", "lftrain", "--help"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        check=True,
-    )
+    res = python_m("lftrain", "--help", check=True)
     for name in ("decode", "calibrate", "split"):
         assert name in res.stdout
-    res = subprocess.run(
-        [sys.executable, "-m", "lfsim", "white", "--help"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        check=True,
-    )
+    res = python_m("lfsim", "white", "--help", check=True)
     assert "--config" in res.stdout and "--out" in res.stdout
 
 
