@@ -190,7 +190,7 @@ def test_truth_at_a_vector_is_the_centred_chord_of_a_rotation():
     through x = (r, 0, z) is R(+1/2) x - R(-1/2) x = (0, 2 r sin(1/2), 0), 4 % shorter than
     the Eulerian u(x) dt = (0, r, 0) (and pointing the same way: no radial part)."""
     from lfsim.fields.flows import parse_flow
-    from lftrain.piv.evaluate import true_displacement_vox
+    from lftrain.piv.flows_protocol import true_displacement_vox
 
     flow = parse_flow("rotation:omega_rad_s=100,axis=z")
     dt, voxel = 0.01, 0.1
