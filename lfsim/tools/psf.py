@@ -18,20 +18,26 @@ from __future__ import annotations
 import csv
 import json
 import math
+import platform
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import h5py
 import numpy as np
 
 from lfsim.camera.config import Config, to_toml
 from lfsim.camera.optics import Camera
 from lfsim.common.io import hdf5_bytes, output_file, write_bytes
+from lfsim.common.plots import pyplot
 from lfsim.common.settings import ConfigError
-from lfsim.renderers.analytic import Psf, render_image, render_psf
-from lfsim.renderers.render import DEFAULT_RAYS, DEFAULT_SAMPLING, SAMPLINGS
+from lfsim.common.sysinfo import machine_name
+from lfsim.fields.particles import generate_particles
+from lfsim.renderers.analytic import Psf, RenderStats, render_image, render_psf
+from lfsim.renderers.render import DEFAULT_RAYS, DEFAULT_SAMPLING, SAMPLINGS, render_mitsuba
+from lfsim.renderers.scene import load_scene
 
 #: default lateral positions (object space, mm): on a lens's conjugate centre, edge and corner
 #: (x0 = 0.05 mm images onto the edge between two lenses at M = -1), and near the field's corner
@@ -251,10 +257,6 @@ def render_point(
     psf = render_psf(cam, x, y, z, diameter_mm, flux=flux)
     if renderer == "analytic" or not psf.image.size:
         return psf, 0
-    from lfsim.renderers.analytic import RenderStats
-    from lfsim.renderers.render import render_mitsuba
-    from lfsim.renderers.scene import load_scene
-
     res = render_mitsuba(
         load_scene(cfg),
         np.array([[x, y, z, diameter_mm, flux]]),
@@ -355,8 +357,6 @@ def write_psf(
 
 def read_psf(path: str | Path) -> PsfFile:
     """Read a file written by :func:`write_psf`."""
-    import h5py
-
     with h5py.File(path, "r") as f:
         image = f["psf"][...]
         attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in f.attrs.items()}
@@ -377,11 +377,7 @@ def comparison_window(psf, cam: Camera) -> tuple[int, int, int, int]:
 def sweep_meta(cfg: Config, st: SweepSettings, rows: list[dict]) -> dict:
     """``meta.json`` of a sweep: the config, the machine, the Mitsuba variant, the settings and
     :func:`summarise` of the rows."""
-    import platform
-
-    import mitsuba as mi
-
-    from lfsim.common.sysinfo import machine_name
+    import mitsuba as mi  # heavy: Mitsuba
 
     return {
         "config": cfg.source,
@@ -400,9 +396,6 @@ def sweep(cfg: Config, st: SweepSettings, progress=None) -> list[dict]:
     """PSF rows (``kind = "psf"``): every depth x position x (analytic, sampler x rays).
     The settings are checked first (:func:`check_sweep`)."""
     check_sweep(cfg, st)
-    from lfsim.renderers.render import render_mitsuba
-    from lfsim.renderers.scene import load_scene
-
     cam = Camera.from_config(cfg)
     scene = load_scene(cfg)
     rows: list[dict] = []
@@ -462,10 +455,6 @@ def sweep(cfg: Config, st: SweepSettings, progress=None) -> list[dict]:
 def image_pareto(cfg: Config, st: SweepSettings, log=print) -> list[dict]:
     """Image rows (``kind = "image"``): one field at C = ``image_concentration``, analytic and
     Mitsuba at each sampler x ``image_rays``, error against the analytic image, seconds."""
-    from lfsim.fields.particles import generate_particles
-    from lfsim.renderers.render import render_mitsuba
-    from lfsim.renderers.scene import load_scene
-
     cam = Camera.from_config(cfg)
     scene = load_scene(cfg)
     table = generate_particles(cfg, st.image_concentration, seed=st.seed)
@@ -569,61 +558,70 @@ def summarise(rows: list[dict]) -> dict:
 
 
 def figures(out: Path, rows: list[dict], cfg: Config, st: SweepSettings) -> list[Path]:
-    from lfsim.common.plots import pyplot
-    from lfsim.renderers.render import render_mitsuba
-    from lfsim.renderers.scene import load_scene
-
+    """The sweep's figures in ``out``: SSIM against depth (when there are Mitsuba PSF rows),
+    analytic and Mitsuba thumbnails per position, and the Pareto plot. Returns their paths."""
     plt = pyplot()
     made = []
     psf_rows = [r for r in rows if r["kind"] == "psf" and r["renderer"] == "mitsuba"]
-    # 1. SSIM against depth, one panel per position (paper Fig. 13)
     if psf_rows:
-        names = list(st.positions)
-        fig, axes = plt.subplots(
-            1, len(names), figsize=(4.2 * len(names), 3.6), dpi=80, squeeze=False
-        )
-        cmap = plt.get_cmap("viridis")
-        styles = {"independent": ":", "stratified": "--", "lowdiscrepancy": "-"}
-        for ax, name in zip(axes[0], names, strict=True):
-            for sampler in st.samplers:
-                for i, n in enumerate(st.rays):
-                    sel = [
-                        r
-                        for r in psf_rows
-                        if r["position"] == name and r["sampler"] == sampler and r["rays"] == n
-                    ]
-                    if not sel:
-                        continue
-                    ax.semilogy(
-                        [r["depth_mm"] for r in sel],
-                        [max(1e-5, 1.0 - r["ssim"]) for r in sel],
-                        styles.get(sampler, "-"),
-                        color=cmap(i / max(1, len(st.rays) - 1)),
-                        lw=1.0,
-                        label=f"2^{int(round(math.log2(n)))}"
-                        if sampler == st.samplers[0]
-                        else None,
-                    )
-            ax.axhline(0.01, color="k", lw=0.6)
-            ax.set_title(name, fontsize=9)
-            ax.set_xlabel("depth z (mm)")
-            ax.grid(True, which="major", alpha=0.3)
-        axes[0][0].set_ylabel("1 - SSIM vs analytic PSF")
-        handles, labels = axes[0][-1].get_legend_handles_labels()
-        for sampler in st.samplers:
-            handles.append(plt.Line2D([], [], color="k", ls=styles.get(sampler, "-")))
-            labels.append(sampler)
-        axes[0][-1].legend(
-            handles, labels, fontsize=6, loc="lower right", title="rays, sampler", title_fontsize=6
-        )
-        fig.suptitle(
-            "Mitsuba PSF against the analytic PSF: 1 - SSIM, lower is better (black line: SSIM = 0.99)",
-            fontsize=10,
-        )
-        fig.tight_layout()
-        made.append(_save(fig, out / "ssim_vs_depth.png", plt))
+        made.append(_ssim_figure(out, psf_rows, st, plt))
+    made += _thumbnail_figures(out, cfg, st, plt)
+    made.append(_pareto_figure(out, rows, st, plt))
+    return made
 
-    # 2. thumbnails: analytic beside rendered (highest ray count, first sampler), by depth
+
+#: line style per sampler in the SSIM figure
+_SAMPLER_STYLES = {"independent": ":", "stratified": "--", "lowdiscrepancy": "-"}
+
+
+def _ssim_figure(out: Path, psf_rows: list[dict], st: SweepSettings, plt) -> Path:
+    """1. SSIM against depth, one panel per position (paper Fig. 13): ``ssim_vs_depth.png``."""
+    names = list(st.positions)
+    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.6), dpi=80, squeeze=False)
+    cmap = plt.get_cmap("viridis")
+    styles = _SAMPLER_STYLES
+    for ax, name in zip(axes[0], names, strict=True):
+        for sampler in st.samplers:
+            for i, n in enumerate(st.rays):
+                sel = [
+                    r
+                    for r in psf_rows
+                    if r["position"] == name and r["sampler"] == sampler and r["rays"] == n
+                ]
+                if not sel:
+                    continue
+                ax.semilogy(
+                    [r["depth_mm"] for r in sel],
+                    [max(1e-5, 1.0 - r["ssim"]) for r in sel],
+                    styles.get(sampler, "-"),
+                    color=cmap(i / max(1, len(st.rays) - 1)),
+                    lw=1.0,
+                    label=f"2^{int(round(math.log2(n)))}" if sampler == st.samplers[0] else None,
+                )
+        ax.axhline(0.01, color="k", lw=0.6)
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("depth z (mm)")
+        ax.grid(True, which="major", alpha=0.3)
+    axes[0][0].set_ylabel("1 - SSIM vs analytic PSF")
+    handles, labels = axes[0][-1].get_legend_handles_labels()
+    for sampler in st.samplers:
+        handles.append(plt.Line2D([], [], color="k", ls=styles.get(sampler, "-")))
+        labels.append(sampler)
+    axes[0][-1].legend(
+        handles, labels, fontsize=6, loc="lower right", title="rays, sampler", title_fontsize=6
+    )
+    fig.suptitle(
+        "Mitsuba PSF against the analytic PSF: 1 - SSIM, lower is better (black line: SSIM = 0.99)",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    return _save(fig, out / "ssim_vs_depth.png", plt)
+
+
+def _thumbnail_figures(out: Path, cfg: Config, st: SweepSettings, plt) -> list[Path]:
+    """2. Thumbnails: analytic beside rendered (highest ray count, first sampler), by depth
+    (the paper's depths within the sweep's, else its first nine), one figure per position:
+    ``psf_thumbnails_POSITION.png``."""
     cam = Camera.from_config(cfg)
     scene = load_scene(cfg)
     depths = [
@@ -631,6 +629,7 @@ def figures(out: Path, rows: list[dict], cfg: Config, st: SweepSettings) -> list
         for z in (-10.0, -5.0, -3.55, -1.7, 0.0, 1.7, 3.55, 5.0, 10.0)
         if min(st.depths_mm) - 1e-9 <= z <= max(st.depths_mm) + 1e-9
     ] or list(st.depths_mm)[:9]
+    made = []
     for name, (x, y) in st.positions.items():
         fig, axes = plt.subplots(
             2, len(depths), figsize=(1.6 * len(depths), 3.6), dpi=110, squeeze=False
@@ -660,8 +659,11 @@ def figures(out: Path, rows: list[dict], cfg: Config, st: SweepSettings) -> list
         fig.suptitle(f"PSF at the {name} ({x:g}, {y:g}) mm", fontsize=9)
         fig.tight_layout()
         made.append(_save(fig, out / f"psf_thumbnails_{name.replace(' ', '_')}.png", plt))
+    return made
 
-    # 3. Pareto: error against seconds, per PSF and per paper-scale image
+
+def _pareto_figure(out: Path, rows: list[dict], st: SweepSettings, plt) -> Path:
+    """3. Pareto: error against seconds, per PSF and per paper-scale image: ``pareto.png``."""
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), dpi=110)
     for ax, kind, title in (
         (axes[0], "psf", "per PSF (median over depths and positions)"),
@@ -671,46 +673,51 @@ def figures(out: Path, rows: list[dict], cfg: Config, st: SweepSettings) -> list
         if not sel:
             ax.set_visible(False)
             continue
-        for sampler in st.samplers:
-            pts = {}
-            for r in sel:
-                if r["renderer"] == "mitsuba" and r["sampler"] == sampler:
-                    pts.setdefault(r["rays"], []).append((r["seconds"], r["rel_l1"]))
-            if not pts:
-                continue
-            ns = sorted(pts)
-            t = [np.median([p[0] for p in pts[n]]) for n in ns]
-            e = [np.median([p[1] for p in pts[n]]) for n in ns]
-            ax.loglog(t, e, "o-", label=sampler)
-            for n, ti, ei in zip(ns, t, e, strict=True):
-                ax.annotate(
-                    f"2^{int(round(math.log2(n)))}",
-                    (ti, ei),
-                    fontsize=6,
-                    xytext=(3, 3),
-                    textcoords="offset points",
-                )
-        an = [r["seconds"] for r in sel if r["renderer"] == "analytic"]
-        if an:
-            floor = ax.get_ylim()[0]
-            ax.scatter(
-                [np.median(an)],
-                [floor],
-                marker="*",
-                s=160,
-                color="k",
-                zorder=5,
-                label="analytic (exact: error 0)",
-                clip_on=False,
-            )
-        ax.set_xlabel("seconds")
-        ax.set_ylabel("relative L1 error vs analytic")
-        ax.set_title(title, fontsize=9)
-        ax.legend(fontsize=7)
-        ax.grid(True, which="both", alpha=0.3)
+        _pareto_panel(ax, sel, st.samplers, title)
     fig.tight_layout()
-    made.append(_save(fig, out / "pareto.png", plt))
-    return made
+    return _save(fig, out / "pareto.png", plt)
+
+
+def _pareto_panel(ax, sel: list[dict], samplers: Sequence[str], title: str) -> None:
+    """One Pareto panel: per sampler the median (seconds, relative L1) of each ray count,
+    and the analytic renderer's median seconds as a star on the axis (its error is 0)."""
+    for sampler in samplers:
+        pts = {}
+        for r in sel:
+            if r["renderer"] == "mitsuba" and r["sampler"] == sampler:
+                pts.setdefault(r["rays"], []).append((r["seconds"], r["rel_l1"]))
+        if not pts:
+            continue
+        ns = sorted(pts)
+        t = [np.median([p[0] for p in pts[n]]) for n in ns]
+        e = [np.median([p[1] for p in pts[n]]) for n in ns]
+        ax.loglog(t, e, "o-", label=sampler)
+        for n, ti, ei in zip(ns, t, e, strict=True):
+            ax.annotate(
+                f"2^{int(round(math.log2(n)))}",
+                (ti, ei),
+                fontsize=6,
+                xytext=(3, 3),
+                textcoords="offset points",
+            )
+    an = [r["seconds"] for r in sel if r["renderer"] == "analytic"]
+    if an:
+        floor = ax.get_ylim()[0]
+        ax.scatter(
+            [np.median(an)],
+            [floor],
+            marker="*",
+            s=160,
+            color="k",
+            zorder=5,
+            label="analytic (exact: error 0)",
+            clip_on=False,
+        )
+    ax.set_xlabel("seconds")
+    ax.set_ylabel("relative L1 error vs analytic")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    ax.grid(True, which="both", alpha=0.3)
 
 
 def _save(fig, path: Path, plt) -> Path:
