@@ -3,7 +3,7 @@ validation every epoch, best and last checkpoints, exact resume.
 
 Checkpoints (:mod:`lftrain.lfdnn.checkpoint`) hold the model, optimiser, scheduler, step, RNG states
 and the run record (:class:`lftrain.lfdnn.run.RunRecord`: camera, decoder, target model, split,
-network, these settings), which the training dataset fills (``train_ds.run_record``), so a run
+network, these settings), which the training dataset says (``train_ds.provenance()``), so a run
 describes itself. DDP helpers: :mod:`lftrain.lfdnn.distributed`; the curve: :mod:`lftrain.common.plots`.
 
 Learning rate. Epoch e (0-based) of a run of E epochs trains at the cosine
@@ -59,6 +59,7 @@ from lftrain.lfdnn.checkpoint import load_checkpoint, rng_state, save_checkpoint
 from lftrain.lfdnn.distributed import DeviceError, close_dist, init_dist, rank_batches, torch_device
 from lftrain.lfdnn.loss import hybrid_loss, quality
 from lftrain.lfdnn.model import LFDNN, model_size_mb, parameter_count
+from lftrain.lfdnn.run import RunRecord
 from lftrain.lfdnn.settings import FitConfig
 
 
@@ -258,8 +259,8 @@ def fit(
     """Train on ``train_ds`` (indexed by (epoch, i); items: dict with ``views`` (V, H, W),
     ``target`` (K, fH, fW), ``concentration_ppm``; None for a skipped sample),
     validate on ``val_ds`` every epoch, write ``out/{last,best}.pt``, ``log.csv``, ``curve.png``.
-    ``train_ds.run_record(cfg, model_config)`` gives the run record
-    (:meth:`lftrain.data.dataset.ShardDataset.run_record`) written into every checkpoint.
+    ``train_ds.provenance()`` gives the run record written into every checkpoint
+    (:meth:`lftrain.lfdnn.run.RunRecord.for_training`).
     ``stop_after``: stop after that many epochs of this call (an interruption, for tests).
     ``side_files``: name -> text of files written into ``out`` with the first checkpoint of
     the call (the CLI's ``split.json``), like ``fit.json``: a call that fails before its first
@@ -270,9 +271,12 @@ def fit(
     dev, dist = _devices(device)
     torch.manual_seed(cfg.seed)
     model = _new_model(cfg, train_ds, dev)
-    if not callable(getattr(train_ds, "run_record", None)):
-        raise FitError("the training dataset gives no run record (a run_record(cfg, model) method)")
-    record = train_ds.run_record(cfg, model.config())
+    if not callable(getattr(train_ds, "provenance", None)):
+        raise FitError(
+            "the training dataset gives no run record (a provenance() method: its camera, "
+            "decoder, target and split)"
+        )
+    record = RunRecord.for_training(train_ds.provenance(), cfg, model.config())
     if dev.type == "cuda":
         model = model.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
