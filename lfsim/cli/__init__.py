@@ -12,8 +12,8 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 
-from lfsim.cli import config, inspect, psf, render, white
-from lfsim.common.errors import EXIT_BAD_INPUT, run_command
+from lfsim.cli import common, config, inspect, psf, render, white
+from lfsim.common.errors import EXIT_BAD_INPUT
 
 __all__ = ["main", "build_parser", "EXIT_BAD_INPUT"]
 
@@ -22,25 +22,16 @@ COMMANDS = (config, psf, render, inspect, white)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m lfsim",
-        description="Simulate a plenoptic 1.0 (unfocused light-field) camera imaging tracer particles.",
+    return common.build_parser(
+        "python -m lfsim",
+        "Simulate a plenoptic 1.0 (unfocused light-field) camera imaging tracer particles.",
+        COMMANDS,
         epilog="Exit status: 0 done; 1 the environment failed (disk full, permission, read-only "
         "folder: the message names the file); 2 refused before writing anything (a bad option, "
         "config or input: the message names it); 130 / 143 stopped by Ctrl-C / SIGTERM, "
         "finished work kept whole (docs/reliability.md).",
     )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for command in COMMANDS:
-        command.add_parser(sub)
-    return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    from lfsim.data.shards import CorruptShardError, MissingFilterError
-
-    return run_command(
-        f"lfsim {args.command}", args.func, args, bad_input=(CorruptShardError, MissingFilterError)
-    )
+    return common.run_main(build_parser(), "lfsim", argv)

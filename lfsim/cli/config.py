@@ -7,7 +7,7 @@ import json
 
 from lfsim.camera.config import to_toml
 from lfsim.camera.optics import derived_quantities
-from lfsim.cli.common import read_config
+from lfsim.cli.common import add_config_option, read_config
 
 
 def add_parser(sub) -> None:
@@ -18,7 +18,7 @@ def add_parser(sub) -> None:
         "optics: s_o, s_i, aperture, f-numbers, sub-image pitch and diameter, n_p, lens and "
         "voxel grids, particles per ppm, depth range, defocus blur at the depth limits.",
     )
-    p.add_argument("--config", required=True, metavar="FILE", help="TOML config (see configs/)")
+    add_config_option(p)
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.set_defaults(func=run)
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from lfsim.tools.inspect import inspect_path
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
@@ -21,6 +23,4 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lfsim.tools.inspect import inspect_path
-
     return inspect_path(args.path, png=args.png, sample=args.sample)

@@ -8,25 +8,38 @@ import math
 import sys
 from pathlib import Path
 
-from lfsim.cli.common import BadInput, read_config
-from lfsim.common.io import check_output
+from tqdm import tqdm
+
+from lfsim.camera.optics import Camera
+from lfsim.cli.common import (
+    BadInput,
+    add_config_option,
+    check_memory,
+    check_out_and_png,
+    option_names,
+    read_config,
+)
+from lfsim.common.plots import save_psf_png
 from lfsim.common.settings import ConfigError
 from lfsim.common.units import um_to_mm
+from lfsim.renderers.analytic import render_psf
+from lfsim.renderers.render import DEFAULT_RAYS, DEFAULT_SAMPLING, SAMPLINGS
+from lfsim.tools import psf as psfmod
 
 #: SweepSettings / check_point field -> the option that sets it (for error messages)
-OPTION_OF_FIELD = {
-    "rays": "--rays",
-    "image_rays": "--image-rays",
-    "samplers": "--sampling",
-    "depths_mm": "--depths",
-    "positions": "--positions",
-    "image_concentration": "--image-concentration",
-    "diameter_mm": "--diameter-um",
-    "seed": "--seed",
-    "point": "--point",
-    "diameter_um": "--diameter-um",
-    "flux": "--flux",
-}
+OPTION_OF_FIELD = option_names(
+    "rays",
+    "image_rays",
+    "positions",
+    "image_concentration",
+    "seed",
+    "point",
+    "diameter_um",
+    "flux",
+    samplers="--sampling",
+    depths_mm="--depths",
+    diameter_mm="--diameter-um",
+)
 
 
 def _option_error(exc: ConfigError) -> BadInput:
@@ -57,7 +70,7 @@ def add_parser(sub) -> None:
         "flux, peak/centroid offsets, seconds), plus speed against error for a paper-scale "
         "image; writes report.json, report.csv, meta.json and figures into --out DIR.",
     )
-    p.add_argument("--config", required=True, metavar="FILE", help="TOML config (see configs/)")
+    add_config_option(p)
     p.add_argument(
         "--point",
         type=point,
@@ -152,9 +165,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _point(args, cfg, diameter_um: float) -> int:
-    from lfsim.renderers.render import DEFAULT_RAYS, DEFAULT_SAMPLING, SAMPLINGS
-    from lfsim.tools import psf as psfmod
-
     if args.renderer == "analytic" and (args.rays is not None or args.sampling is not None):
         raise BadInput("--rays and --sampling apply to --renderer mitsuba only")
     given = _int_list(args.rays, "--rays") if args.rays else [DEFAULT_RAYS]
@@ -171,22 +181,12 @@ def _point(args, cfg, diameter_um: float) -> int:
         )
     except ConfigError as exc:
         raise _option_error(exc) from None
-    # every output refused before anything is rendered or written
-    out = check_output(args.out, what="--out")
-    if args.png:
-        check_output(args.png, inputs=[out], what="--png")
-        if Path(args.png).resolve() == out.resolve():
-            raise BadInput(f"--png {args.png} is the --out file")
+    out = check_out_and_png(args.out, args.png)  # before anything is rendered or written
     if args.renderer == "mitsuba":  # rendered on the whole sensor: a uint64 and two float64 images
-        from lfsim.common.sysinfo import available_memory_bytes, format_bytes
-
         cols, rows = cfg.sensor.pixels
-        need, avail = 3 * 8.0 * rows * cols + 700e6, available_memory_bytes()
-        if avail is not None and need > avail:
-            raise BadInput(
-                f"{cfg.source}: a Mitsuba PSF on {rows} x {cols} px needs about "
-                f"{format_bytes(need)} of memory, {format_bytes(avail)} are available"
-            )
+        check_memory(
+            3 * 8.0 * rows * cols + 700e6, f"{cfg.source}: a Mitsuba PSF on {rows} x {cols} px"
+        )
     psf, rays_used = psfmod.render_point(
         cfg,
         x,
@@ -200,9 +200,6 @@ def _point(args, cfg, diameter_um: float) -> int:
         seed=args.seed,
     )
     if args.renderer != "analytic" and psf.image.size:
-        from lfsim.camera.optics import Camera
-        from lfsim.renderers.analytic import render_psf
-
         cam = Camera.from_config(cfg)
         exact = render_psf(cam, x, y, z, um_to_mm(diameter_um), flux=args.flux)
         outside = psfmod.exact_outside(psf, exact, cam)
@@ -225,8 +222,6 @@ def _point(args, cfg, diameter_um: float) -> int:
         rays_per_particle=rays_used,
     )
     if args.png:
-        from lfsim.common.plots import save_psf_png
-
         save_psf_png(
             args.png, psf, title=f"PSF at ({x:g}, {y:g}, {z:g}) mm, d = {diameter_um:g} um"
         )
@@ -251,8 +246,6 @@ def _point(args, cfg, diameter_um: float) -> int:
 
 
 def _sweep(args, cfg, diameter_um: float) -> int:
-    from lfsim.tools import psf as psfmod
-
     if args.png or args.renderer != "analytic":
         raise BadInput("--png and --renderer apply to --point only (the sweep renders all)")
     try:
@@ -292,8 +285,6 @@ def _sweep(args, cfg, diameter_um: float) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise BadInput(f"--out {out}: exists and is not a folder (the sweep writes a folder)")
-    from tqdm import tqdm
-
     bar = tqdm(total=len(depths) * len(positions), unit="psf", desc="psf sweep", file=sys.stderr)
     rows = psfmod.sweep(cfg, st, progress=bar.update)
     bar.close()

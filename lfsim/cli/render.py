@@ -7,23 +7,35 @@ import argparse
 import sys
 from pathlib import Path
 
-from lfsim.cli.common import DEFAULT_CONFIG, BadInput, read_config
+from lfsim.cli.common import (
+    DEFAULT_CONFIG,
+    BadInput,
+    add_skip_check_options,
+    option_names,
+    read_config,
+)
+from lfsim.common.errors import Terminated
+from lfsim.common.settings import ConfigError
+from lfsim.data.dataset import RunError, RunSettings, render_dataset
+from lfsim.fields import flows
+from lfsim.renderers.mitsuba_env import use_variant
+from lfsim.renderers.render import DEFAULT_RAYS, DEFAULT_SAMPLING
 
 #: RunSettings field -> the option that sets it: the one map from a settings error to an option
-OPTION_OF_FIELD = {
-    "count": "--count",
-    "seed": "--seed",
-    "renderer": "--renderer",
-    "rays_per_particle": "--rays",
-    "sampling": "--sampling",
-    "concentration_ppm": "--concentration",
-    "samples_per_shard": "--samples-per-shard",
-    "format": "--format",
-    "noise": "--noise",
-    "diffraction_nm": "--diffraction-nm",
-    "flow": "--flow",
-    "dt_s": "--dt",
-}
+OPTION_OF_FIELD = option_names(
+    "count",
+    "seed",
+    "renderer",
+    "sampling",
+    "samples_per_shard",
+    "format",
+    "noise",
+    "diffraction_nm",
+    "flow",
+    rays_per_particle="--rays",
+    concentration_ppm="--concentration",
+    dt_s="--dt",
+)
 
 
 def add_parser(sub) -> None:
@@ -125,17 +137,12 @@ def add_parser(sub) -> None:
         choices=["llvm_ad_mono", "cuda_ad_mono"],
         help="Mitsuba variant (default: cuda_ad_mono when CUDA works, else llvm_ad_mono)",
     )
-    p.add_argument(
-        "--no-space-check",
-        action="store_true",
-        help="render even when the shards still to render look larger than the free space of "
+    add_skip_check_options(
+        p,
+        space="render even when the shards still to render look larger than the free space of "
         "--out (the estimate: the size per sample of the shards kept, else a lower bound; a "
         "full disk then stops the run with exit status 1, finished shards whole)",
-    )
-    p.add_argument(
-        "--no-memory-check",
-        action="store_true",
-        help="render even when --workers x the memory a worker needs (a whole shard of "
+        memory="render even when --workers x the memory a worker needs (a whole shard of "
         "--samples-per-shard images, in memory before it is written) exceeds the available memory",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -145,10 +152,6 @@ def add_parser(sub) -> None:
 def run_settings(args: argparse.Namespace):
     """The :class:`lfsim.data.dataset.RunSettings` of the command line, validated; a bad value is a
     :class:`BadInput` naming its option."""
-    from lfsim.common.settings import ConfigError
-    from lfsim.data.dataset import RunSettings
-    from lfsim.renderers.render import DEFAULT_RAYS, DEFAULT_SAMPLING
-
     # options given where they do nothing (the settings hold a value either way)
     if args.renderer == "analytic" and (args.rays is not None or args.sampling is not None):
         raise BadInput("--rays and --sampling do not apply to --renderer analytic (it is exact)")
@@ -193,9 +196,6 @@ def run_settings(args: argparse.Namespace):
 
 def _flow_spec(text: str) -> str:
     """The canonical spec of ``--flow``: a spec, or a TOML file with a [flow] table."""
-    from lfsim.common.settings import ConfigError
-    from lfsim.fields import flows
-
     try:
         if text.endswith(".toml"):
             flow = flows.load_flow(text)
@@ -208,9 +208,6 @@ def _flow_spec(text: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lfsim.common.errors import Terminated
-    from lfsim.data.dataset import RunError, render_dataset
-
     settings = run_settings(args)
     if args.workers < 1:
         raise BadInput(f"--workers must be >= 1 (got {args.workers})")
@@ -229,8 +226,6 @@ def run(args: argparse.Namespace) -> int:
     cfg = read_config(args.config)
     out = Path(args.out) if args.out else Path("data") / (cfg.name or Path(cfg.source).stem)
     if args.variant:
-        from lfsim.renderers.mitsuba_env import use_variant
-
         try:
             use_variant(args.variant)
         except ValueError as exc:

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
-from lfsim.cli.common import BadInput, read_config
+from lfsim.camera.optics import Camera
+from lfsim.cli.common import add_config_option, check_memory, check_out_and_png, read_config
+from lfsim.common.plots import save_white_png
+from lfsim.tools.white import white_image, white_memory_bytes, write_white
 
 
 def add_parser(sub) -> None:
@@ -18,7 +20,7 @@ def add_parser(sub) -> None:
         "(float32, rows x cols, 1 = a fully lit pixel) at the root of an HDF5 file, for "
         "'python -m lftrain calibrate'.",
     )
-    p.add_argument("--config", required=True, metavar="FILE", help="TOML config (see configs/)")
+    add_config_option(p)
     p.add_argument("--out", required=True, metavar="WHITE.h5", help="output HDF5 file")
     p.add_argument(
         "--sharp",
@@ -30,29 +32,16 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lfsim.camera.optics import Camera
-    from lfsim.common.io import check_output
-    from lfsim.common.sysinfo import available_memory_bytes, format_bytes
-    from lfsim.tools.white import white_image, white_memory_bytes, write_white
-
     cfg = read_config(args.config)
-    out = check_output(args.out, what="--out")
-    if args.png:  # both refused before anything is rendered or written
-        check_output(args.png, inputs=[out], what="--png")
-        if Path(args.png).resolve() == out.resolve():
-            raise BadInput(f"--png {args.png} is the --out file")
+    out = check_out_and_png(args.out, args.png)
     cam = Camera.from_config(cfg)
-    need, avail = white_memory_bytes(cam), available_memory_bytes()
-    if avail is not None and need > avail:
-        raise BadInput(
-            f"{cfg.source}: a white image of {cam.pixels[1]} x {cam.pixels[0]} px needs about "
-            f"{format_bytes(need)} of memory, {format_bytes(avail)} are available"
-        )
+    check_memory(
+        white_memory_bytes(cam),
+        f"{cfg.source}: a white image of {cam.pixels[1]} x {cam.pixels[0]} px",
+    )
     raw, scale = white_image(cam, lens_cell=not args.sharp)
     write_white(out, cfg, raw, scale, lens_cell=not args.sharp)
     if args.png:
-        from lfsim.common.plots import save_white_png
-
         save_white_png(args.png, raw)
     print(
         f"white image {raw.shape[0]}x{raw.shape[1]}: sub-images {cam.subimage_diameter / cam.pixel:.4f} px "

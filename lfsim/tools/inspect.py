@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lfsim.common.io import check_output, output_file
+from lfsim.common.io import check_output
+from lfsim.common.plots import pyplot, save_figure
 from lfsim.data import shards
 
 
@@ -116,8 +117,6 @@ def _difference(a: tuple, b: tuple) -> str:
 
 def save_sample_png(path: str | Path, s: shards.Sample, cfg: dict) -> None:
     """The whole raw image beside a zoom on 5 x 5 lenses around its brightest lens."""
-    from lfsim.common.plots import pyplot
-
     plt = pyplot()
     raw = s.raw
     try:
@@ -148,9 +147,4 @@ def save_sample_png(path: str | Path, s: shards.Sample, cfg: dict) -> None:
     axes[1].set_title("zoom: 5 x 5 lenses around the brightest pixel", fontsize=9)
     axes[1].set_xlabel("column (px)")
     fig.colorbar(im2, ax=axes[1], fraction=0.046, label="raw")
-    fig.tight_layout()
-    try:
-        with output_file(path, what="--png") as tmp:
-            fig.savefig(tmp, format="png")
-    finally:
-        plt.close(fig)
+    save_figure(fig, path)

@@ -15,8 +15,12 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from lfsim.camera.config import ConfigError
+from lfsim.cli import common as shared
 from lftrain.cli import calibrate, decode, evaluate, export, fit, piv, reconstruct, split
 from lftrain.cli.common import EXIT_BAD_INPUT, BadInput
+from lftrain.data.calibrate import CalibrationError
+from lftrain.data.shards import InputError
 
 __all__ = ["main", "build_parser", "BadInput", "EXIT_BAD_INPUT"]
 
@@ -24,42 +28,36 @@ SUBCOMMANDS = (decode, calibrate, split, fit, reconstruct, evaluate, export, piv
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m lftrain",
-        description="Decode raw light-field images, calibrate sub-image centres, prepare "
+    return shared.build_parser(
+        "python -m lftrain",
+        "Decode raw light-field images, calibrate sub-image centres, prepare "
         "datasets, train the LF-DNN, reconstruct particle volumes, evaluate them against "
         "MART / PR-MART and export a trained model with its model card (docs/decode.md, "
         "docs/model.md, docs/mart.md).",
+        SUBCOMMANDS,
     )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module in SUBCOMMANDS:
-        module.add_parser(sub)
-    return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Parse ``argv`` and run the subcommand under the one policy of both CLIs
-    (:func:`lfsim.common.errors.run_command`): bad input exits 2, the environment failing (disk full,
+    (:func:`lfsim.cli.common.run_main`): bad input exits 2, the environment failing (disk full,
     permission denied) 1 naming the file, Ctrl-C 130, SIGTERM 143; no tracebacks."""
-    from lfsim.camera.config import ConfigError
-    from lfsim.common.errors import run_command
-    from lfsim.data.shards import CorruptShardError, MissingFilterError
-    from lftrain.data.calibrate import CalibrationError
-    from lftrain.data.shards import InputError
-    from lftrain.lfdnn.checkpoint import CheckpointError
+    return shared.run_main(build_parser(), "lftrain", argv, _bad_input)
 
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    bad_input = (
+
+def _bad_input() -> tuple[type[BaseException], ...]:
+    """The errors that are bad input (exit status 2), besides lfsim's: called once the arguments
+    are parsed, so that --help loads no torch."""
+    from lftrain.lfdnn.checkpoint import CheckpointError  # heavy: torch
+
+    return (
         ConfigError,
         InputError,
         CalibrationError,
         CheckpointError,
-        CorruptShardError,
-        MissingFilterError,
+        *shared.SHARD_ERRORS,
         BadInput,
     )
-    return run_command(f"lftrain {args.command}", args.func, args, bad_input=bad_input)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -6,7 +6,13 @@ import argparse
 import dataclasses
 import sys
 
+import numpy as np
+
+from lfsim.camera.optics import Camera
 from lftrain.cli.common import check_out, load_config
+from lftrain.data.calibrate import calibrate_white
+from lftrain.data.decode import SubimageGrid
+from lftrain.data.images import load_raw
 
 
 def add_parser(sub) -> None:
@@ -43,13 +49,6 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from lfsim.camera.optics import Camera
-    from lftrain.data.calibrate import calibrate_white
-    from lftrain.data.decode import SubimageGrid
-    from lftrain.data.images import load_raw
-
     out = check_out(args.out, inputs=(args.input, args.config))
     cfg = load_config(args.config)
     cam = Camera.from_config(cfg)

@@ -1,10 +1,27 @@
-"""What the lftrain subcommands share: bad input (exit status 2), config loading, output checks."""
+"""What the lftrain subcommands share: bad input (exit status 2), config loading, output checks
+(what both command lines share is :mod:`lfsim.cli.common`'s)."""
 
 from __future__ import annotations
 
+import hashlib
+import os
 from pathlib import Path
+from typing import get_args
 
+from lfsim.camera.load import printed_warnings
+from lfsim.cli.common import read_config
 from lfsim.common.errors import EXIT_BAD_INPUT, BadInput
+from lfsim.common.io import check_output
+from lftrain.data.decode import Views
+from lftrain.data.images import (
+    DEFAULT_WHITE_FLOOR,
+    LIT_PERCENTILE,
+    WHITE_MODES,
+    Normalisation,
+    expand_input_args,
+    load_frame,
+)
+from lftrain.data.shards import config_from_toml
 
 __all__ = [
     "EXIT_BAD_INPUT",
@@ -13,24 +30,18 @@ __all__ = [
     "config_from_text",
     "check_out",
     "parse_device",
+    "add_views_option",
 ]
 
 
 def load_config(path: str):
     """A camera config file (or a shipped config's short name: tiny, small, paper), its
     warnings printed."""
-    from lfsim.camera.load import load_config, printed_warnings
-    from lfsim.common.resources import config_path
-
-    with printed_warnings("lftrain"):
-        return load_config(config_path(path))
+    return read_config(path, "lftrain")
 
 
 def config_from_text(text: str, source: str):
     """A config embedded in a file (a shard's ``config_toml``), its warnings printed."""
-    from lfsim.camera.load import printed_warnings
-    from lftrain.data.shards import config_from_toml
-
     with printed_warnings("lftrain"):
         return config_from_toml(text, source)
 
@@ -39,10 +50,6 @@ def check_out(path: str, *, what: str = "--out", inputs=(), outputs=()) -> Path:
     """An output file path that can be one (:func:`lfsim.common.io.check_output`: not a folder, not
     one of the command's ``inputs``) and is not one of its other ``outputs`` (which need not
     exist yet); call it for every output before any work."""
-    import os
-
-    from lfsim.common.io import check_output
-
     for other in (o for o in outputs if o):
         if os.path.abspath(path) == os.path.abspath(other):
             raise BadInput(f"{what} {path}: the same file as another output of the command")
@@ -51,12 +58,18 @@ def check_out(path: str, *, what: str = "--out", inputs=(), outputs=()) -> Path:
 
 def parse_device(text: str | None, what: str = "--device"):
     """A torch device the machine has (None: cuda when available, else cpu), else BadInput."""
-    from lftrain.lfdnn.distributed import DeviceError, torch_device
+    from lftrain.lfdnn.distributed import DeviceError, torch_device  # heavy: torch
 
     try:
         return torch_device(text, what)
     except DeviceError as exc:
         raise BadInput(str(exc)) from None
+
+
+def add_views_option(p, help: str) -> None:
+    """--views all|aperture (:data:`lftrain.data.decode.Views`, default all): every sub-aperture
+    view, or those inside the sub-image disc."""
+    p.add_argument("--views", default="all", choices=get_args(Views), help=help)
 
 
 # --------------------------------------------------------------------------------------------
@@ -72,8 +85,6 @@ INPUT_HELP = (
 
 def add_image_options(p) -> None:
     """--bit-depth, --dark, --white, --white-floor (the normalisation of docs/images.md)."""
-    from lftrain.data.images import DEFAULT_WHITE_FLOOR, LIT_PERCENTILE, WHITE_MODES
-
     g = p.add_argument_group(
         "raw image normalisation (docs/images.md)",
         "An integer TIFF/PNG (or HDF5 'raw' of unsigned integers) is divided by its full scale "
@@ -125,13 +136,11 @@ def add_image_options(p) -> None:
 def normalisation_from_args(args):
     """The :class:`lftrain.data.images.Normalisation` of the options, the frames read and checked
     (BadInput / InputError naming the option and the file)."""
-    from lftrain.data.images import Normalisation, load_frame
-
     if args.bit_depth is not None and not 1 <= args.bit_depth <= 32:
         raise BadInput(f"--bit-depth must lie in 1 ... 32 (got {args.bit_depth})")
     if not 0 < args.white_floor < 1:
         raise BadInput(f"--white-floor must lie in (0, 1) (got {args.white_floor:g})")
-    if args.white is None and args.white_floor != _default_floor():
+    if args.white is None and args.white_floor != DEFAULT_WHITE_FLOOR:
         raise BadInput("--white-floor applies with --white only")
     if args.white is None and args.white_mode != "lens":
         raise BadInput("--white-mode applies with --white only")
@@ -160,16 +169,8 @@ def normalisation_attrs(norm) -> dict:
     return {f"normalisation_{k}": ("" if v is None else v) for k, v in rec.items()}
 
 
-def _default_floor() -> float:
-    from lftrain.data.images import DEFAULT_WHITE_FLOOR
-
-    return DEFAULT_WHITE_FLOOR
-
-
 def file_sha256(path) -> str:
     """SHA-256 of a file's bytes ('' for None): an input a series' outputs record."""
-    import hashlib
-
     if not path:
         return ""
     h = hashlib.sha256()
@@ -186,8 +187,6 @@ def series_and_outputs(args, other_inputs: tuple, side: tuple[str, str]):
     output's path (:func:`side_path`) and, for one image, ``--out`` and the side output checked
     before any work (:func:`check_out`: neither may be one of the inputs, ``--input`` and
     ``other_inputs``). Returns (series, out or None, side path)."""
-    from lftrain.data.images import expand_input_args
-
     series = expand_input_args(args.input)
     args.input = args.input[0] if len(args.input) == 1 else " ".join(args.input)
     inputs = (args.input, *other_inputs)
@@ -206,8 +205,6 @@ def side_path(value, out, suffix: str, what: str, series: bool):
     """The path of a side output (--png, --vti) given as ``value`` (None: not asked; "": the
     bare flag). One image: the path given, or ``out`` with ``suffix`` for the bare flag. A
     series: only the bare flag (one side file per image, ``<stem><suffix>``): returns True."""
-    from pathlib import Path
-
     if value is None:
         return None
     if series:

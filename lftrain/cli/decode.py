@@ -7,10 +7,15 @@ from __future__ import annotations
 import argparse
 import contextlib
 
+from lfsim.camera.config import to_toml
+from lfsim.camera.grids import sensor_shape
+from lfsim.camera.optics import Camera
+from lfsim.common.io import output_file
 from lftrain.cli.common import (
     INPUT_HELP,
     BadInput,
     add_image_options,
+    add_views_option,
     config_from_text,
     file_sha256,
     load_config,
@@ -18,6 +23,11 @@ from lftrain.cli.common import (
     normalisation_from_args,
     series_and_outputs,
 )
+from lftrain.common.plots import save_montage
+from lftrain.data.calibrate import check_calibration, load_calibration
+from lftrain.data.decode import SubimageGrid, decoder_for, save_views, volume_crop
+from lftrain.data.images import load_raw, probe_image
+from lftrain.data.series import SeriesJob, plan_series, run_series
 
 
 def add_parser(sub) -> None:
@@ -59,12 +69,7 @@ def add_parser(sub) -> None:
         metavar="CAL.json",
         help="sub-image grid from 'lftrain calibrate' instead of the geometry",
     )
-    p.add_argument(
-        "--views",
-        choices=["all", "aperture"],
-        default="all",
-        help="all n_p^2 views (default) or those inside the sub-image disc",
-    )
+    add_views_option(p, "all n_p^2 views (default) or those inside the sub-image disc")
     p.add_argument(
         "--orientation",
         choices=["sensor", "object"],
@@ -87,10 +92,6 @@ def add_parser(sub) -> None:
 
 def _decode(args, inp, cfg_given, grid_given):
     """(views, decoder, camera, config, grid) of one raw image (``inp``: a RawInput)."""
-    from lfsim.camera.grids import sensor_shape
-    from lfsim.camera.optics import Camera
-    from lftrain.data.decode import SubimageGrid, decoder_for, volume_crop
-
     if cfg_given is not None:
         cfg = cfg_given
     elif inp.config_toml:
@@ -99,8 +100,6 @@ def _decode(args, inp, cfg_given, grid_given):
         raise BadInput(f"{inp.description} carries no config: give --config")
     cam = Camera.from_config(cfg)
     if grid_given is not None:  # a calibration of another camera: exit 2 naming the field
-        from lftrain.data.calibrate import check_calibration
-
         check_calibration(grid_given, cam, args.calibration)
     grid = grid_given or SubimageGrid.from_camera(cam)
     want = sensor_shape(grid.pixels)
@@ -117,14 +116,8 @@ def _decode(args, inp, cfg_given, grid_given):
 
 def _write(args, out, png, inp, views, dec, cam, cfg, grid, **extra) -> None:
     """VIEWS.h5 (and the montage ``png``, renamed into place after it: both or none)."""
-    from lfsim.camera.config import to_toml
-    from lfsim.common.io import output_file
-    from lftrain.data.decode import save_views
-
     with contextlib.ExitStack() as stack:
         if png:  # the montage first, renamed into place only after VIEWS.h5: both or none
-            from lftrain.common.plots import save_montage
-
             tmp = stack.enter_context(output_file(png, what="--png"))
             with open(tmp, "wb") as fh:
                 save_montage(fh, views, dec.view_index, grid.views_per_axis, title=inp.description)
@@ -142,9 +135,6 @@ def _write(args, out, png, inp, views, dec, cam, cfg, grid, **extra) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lftrain.data.calibrate import load_calibration
-    from lftrain.data.images import load_raw
-
     others = (args.calibration, args.config, args.dark, args.white)
     series, out, png = series_and_outputs(args, others, ("png", ".png"))
     if args.sample is not None and args.sample < 0:
@@ -173,11 +163,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_series(args, sources, norm, cfg, grid) -> int:
-    from lfsim.camera.config import to_toml
-    from lfsim.camera.grids import sensor_shape
-    from lftrain.data.images import load_raw, probe_image
-    from lftrain.data.series import SeriesJob, plan_series, run_series
-
     plan = plan_series(sources, args.out, (args.calibration, args.config, args.dark, args.white))
     for src in sources:  # every header before the first output: format, channels, size
         shape = probe_image(src)

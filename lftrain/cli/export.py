@@ -7,6 +7,7 @@ import argparse
 import json
 from pathlib import Path
 
+from lfsim.common.sysinfo import machine_name
 from lftrain.cli.common import BadInput
 
 
@@ -31,14 +32,13 @@ def add_parser(sub) -> None:
 
 
 def _training(run: Path) -> dict:
-    from lfsim.common.sysinfo import machine_name
-    from lftrain.lfdnn.checkpoint import training_seconds
+    from lftrain.lfdnn.checkpoint import training_seconds  # heavy: torch
 
     return {"seconds": round(training_seconds(run), 1), "machine": machine_name()}
 
 
 def run(args: argparse.Namespace) -> int:
-    from lftrain.lfdnn.checkpoint import export_model, load_run_checkpoint
+    from lftrain.lfdnn.checkpoint import export_model, load_run_checkpoint  # heavy: torch
 
     run_dir, out = Path(args.run), Path(args.out)
     if not run_dir.is_dir():

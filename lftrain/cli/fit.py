@@ -11,7 +11,19 @@ import os
 import sys
 from pathlib import Path
 
-from lftrain.cli.common import BadInput
+from lfsim.camera.config import ConfigError
+from lfsim.cli.common import add_skip_check_options
+from lfsim.common.resources import config_path, shipped_configs
+from lfsim.data.noise import PAPER_MU_RANGE
+from lfsim.data.shards import CorruptShardError, open_shard
+from lftrain.cli.common import (
+    BadInput,
+    add_views_option,
+    config_from_text,
+    load_config,
+    parse_device,
+)
+from lftrain.data.shards import InputError, shard_files
 
 
 def add_parser(sub) -> None:
@@ -56,22 +68,16 @@ def add_parser(sub) -> None:
     p.add_argument("--resume", action="store_true", help="continue RUN from RUN/last.pt")
     p.add_argument("--device", help="cpu, cuda, cuda:1 ... (default: cuda when available)")
     p.add_argument("--workers", type=int, help="DataLoader workers (default: the config's)")
-    p.add_argument(
-        "--views",
-        default="all",
-        choices=["all", "aperture"],
-        help="all n_p^2 views, or only those inside the circular aperture",
-    )
+    add_views_option(p, "all n_p^2 views, or only those inside the circular aperture")
     p.add_argument(
         "--on-corrupt",
         default="raise",
         choices=["raise", "skip"],
         help="a corrupt sample stops the run (default) or is skipped with a warning",
     )
-    p.add_argument(
-        "--no-space-check",
-        action="store_true",
-        help="train even when the free space of --out is below what the checkpoints need "
+    add_skip_check_options(
+        p,
+        space="train even when the free space of --out is below what the checkpoints need "
         "(by default refused before training, with both figures)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -83,10 +89,6 @@ DEFAULT_DATA = "data/paper"
 
 def _shards_camera_name(data: str) -> str:
     """The camera name recorded in the first shard under ``data`` (BadInput when none)."""
-    from lfsim.data.shards import CorruptShardError, open_shard
-    from lftrain.cli.common import config_from_text
-    from lftrain.data.shards import InputError, shard_files
-
     try:
         first = shard_files(data)[0]
         reader = open_shard(first)
@@ -106,8 +108,6 @@ def _shards_camera_name(data: str) -> str:
 
 
 def _fit_config_for(name: str) -> str:
-    from lfsim.common.resources import shipped_configs
-
     shipped = shipped_configs()
     if f"fit-{name}" not in shipped:
         raise BadInput(
@@ -118,10 +118,7 @@ def _fit_config_for(name: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lfsim.camera.config import ConfigError
-    from lfsim.common.resources import config_path
-    from lfsim.data.noise import PAPER_MU_RANGE
-    from lftrain.cli.common import load_config
+    # heavy: torch
     from lftrain.data.dataset import ShardDataset, split_json
     from lftrain.data.synthetic import TRAIN, VALIDATION, FieldStream
     from lftrain.lfdnn.fit import FitError, fit
@@ -132,8 +129,6 @@ def run(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 0:
         raise BadInput(f"--workers must be >= 0 (got {args.workers})")
     if args.device is not None:
-        from lftrain.cli.common import parse_device
-
         parse_device(args.device)
     if args.camera and args.data:
         raise BadInput("--camera (fields rendered on the fly) and --data (shards) exclude each other")

@@ -7,18 +7,30 @@ import argparse
 import contextlib
 import math
 
-from lftrain.cli.common import BadInput, check_out
+from lfsim.cli.common import option_names
+from lfsim.common.io import output_file
+from lfsim.common.settings import ConfigError
+from lftrain.cli.common import BadInput, check_out, parse_device
+from lftrain.piv.core import PIVSettings
+from lftrain.piv.field import (
+    check_pair,
+    field_vti_bytes,
+    piv,
+    read_volume,
+    slices_png_bytes,
+    write_field,
+)
 
 #: PIVSettings fields -> the options that set them (for messages)
-_FLAGS = {
-    "window": "--window",
-    "first_window": "--first-window",
-    "overlap": "--overlap",
-    "passes": "--passes",
-    "interpolation": "--interpolation",
-    "median_threshold": "--median-threshold",
-    "median_eps_vox": "--median-eps",
-}
+_FLAGS = option_names(
+    "window",
+    "first_window",
+    "overlap",
+    "passes",
+    "interpolation",
+    "median_threshold",
+    median_eps_vox="--median-eps",
+)
 
 
 def add_parser(sub) -> None:
@@ -123,18 +135,6 @@ def parse_window(text: str | None, flag: str):
 
 
 def run(args: argparse.Namespace) -> int:
-    from lfsim.common.io import output_file
-    from lfsim.common.settings import ConfigError
-    from lftrain.piv.core import PIVSettings
-    from lftrain.piv.field import (
-        check_pair,
-        field_vti_bytes,
-        piv,
-        read_volume,
-        slices_png_bytes,
-        write_field,
-    )
-
     pair_mode = args.input is not None or args.pair is not None
     if pair_mode:
         if args.a or args.b:
@@ -187,12 +187,11 @@ def run(args: argparse.Namespace) -> int:
     meta: dict = {}
     dt = args.dt
     if pair_mode:
-        from lftrain.cli.common import parse_device
-        from lftrain.piv.pairs import pair_volumes
+        from lftrain.piv.pairs import pair_volumes  # heavy: torch (lftrain.methods.registry)
 
         device = str(parse_device(args.device))
         if device == "cpu":
-            import torch
+            import torch  # heavy: torch
 
             torch.set_num_threads(args.torch_threads)
         a, b, pair = pair_volumes(

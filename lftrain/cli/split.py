@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 
+from lfsim.data.shards import CorruptShardError, open_shard
 from lftrain.cli.common import BadInput, check_out
+from lftrain.data.shards import shard_files
 
 
 def add_parser(sub) -> None:
@@ -22,9 +24,7 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lfsim.data.shards import CorruptShardError, open_shard
-    from lftrain.data.dataset import save_split, split_record
-    from lftrain.data.shards import shard_files
+    from lftrain.data.dataset import save_split, split_record  # heavy: torch
 
     out = check_out(args.out, inputs=(args.data,))
     if not 0 <= args.seed < 2**32:
