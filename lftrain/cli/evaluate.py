@@ -8,12 +8,15 @@ import argparse
 from pathlib import Path
 
 from lfsim.cli.common import add_skip_check_options
-from lftrain.cli.common import BadInput
+from lfsim.common.errors import is_environment_error
+from lfsim.common.settings import ConfigError
+from lfsim.data.noise import PAPER_MU_LEVELS
+from lftrain.cli.common import BadInput, parse_device
+from lftrain.cli.piv import parse_window
+from lftrain.piv.core import PIVSettings
 
 
 def add_parser(sub) -> None:
-    from lfsim.data.noise import PAPER_MU_LEVELS
-
     p = sub.add_parser(
         "evaluate",
         help="compare the LF-DNN with MART and PR-MART on a run's test split",
@@ -177,8 +180,7 @@ def _floats(text: str, flag: str) -> tuple[float, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lfsim.data.noise import PAPER_MU_LEVELS
-    from lftrain.cli.common import parse_device
+    # heavy: torch
     from lftrain.methods.mart import MartSettings
     from lftrain.methods.registry import method_name
 
@@ -190,7 +192,7 @@ def run(args: argparse.Namespace) -> int:
         args.methods = "lf-dnn,mart,pr-mart"
     if args.noise is None:
         args.noise = ",".join(f"{mu:g}" for mu in PAPER_MU_LEVELS)
-    from lftrain.evaluate import EvalSettings, evaluate
+    from lftrain.evaluate import EvalSettings, evaluate  # heavy: torch
 
     if Path(args.out).exists() and not Path(args.out).is_dir():
         raise BadInput(f"--out {args.out} is a file, not a folder")
@@ -198,8 +200,6 @@ def run(args: argparse.Namespace) -> int:
         if Path(args.out).exists() and Path(given).exists() and Path(args.out).samefile(given):
             raise BadInput(f"--out {args.out} is the command's own input ({what}): write elsewhere")
     parse_device(args.device)
-    from lfsim.common.settings import ConfigError
-
     noise = _floats(args.noise, "--noise")
     radii = _floats(args.radii, "--radii")
     try:
@@ -221,7 +221,6 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:  # name the option, not the settings field
         flag = _FLAGS.get(exc.field, "--" + exc.field.replace("_", "-"))
         raise BadInput(f"{flag}: {exc.message}") from None
-    from lfsim.common.errors import is_environment_error
 
     try:
         evaluate(args.run, args.data, args.out, s)
@@ -243,11 +242,8 @@ _FLOW_FLAGS = {
 
 def _run_flows(args: argparse.Namespace) -> int:
     """``lftrain evaluate --flows PAIRS ...`` (:func:`lftrain.piv.evaluate.evaluate_flows`)."""
-    from lfsim.common.settings import ConfigError
-    from lftrain.cli.common import parse_device
-    from lftrain.cli.piv import parse_window
+    # heavy: torch
     from lftrain.methods.registry import method_name
-    from lftrain.piv.core import PIVSettings
     from lftrain.piv.evaluate import FlowEvalSettings, evaluate_flows
 
     if args.data:

@@ -6,25 +6,36 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+from pathlib import Path
 
+import numpy as np
+
+from lfsim.camera.grids import sensor_shape
 from lfsim.camera.optics import Camera
+from lfsim.common.io import output_file
+from lfsim.common.units import mm_to_um
 from lftrain.cli.common import (
     INPUT_HELP,
     BadInput,
     add_image_options,
+    config_from_text,
     file_sha256,
     normalisation_attrs,
     normalisation_from_args,
     parse_device,
     series_and_outputs,
 )
+from lftrain.common.vtk import vti_bytes
+from lftrain.data.calibrate import check_calibration, load_calibration
+from lftrain.data.decode import SubimageGrid
+from lftrain.data.images import load_raw, probe_image
+from lftrain.data.series import SeriesJob, plan_series, run_series
 
 
 def _run_camera(ck: dict, run: str):
     """The camera of a checkpoint's record; a record whose camera config does not make a camera
     is refused naming the checkpoint (not the input image)."""
-    from lfsim.camera.optics import Camera
-    from lftrain.lfdnn.checkpoint import CheckpointError
+    from lftrain.lfdnn.checkpoint import CheckpointError  # heavy: torch
 
     try:
         return Camera.from_config(ck["run"].config)
@@ -95,8 +106,6 @@ def _check_camera(ck, args, inp):
     misaligned MLA: its own sub-image grid is returned, to decode it with (None otherwise)."""
     if inp.config_toml is None or args.calibration is not None:
         return None
-    from lftrain.cli.common import config_from_text
-    from lftrain.data.decode import SubimageGrid
     from lftrain.methods.registry import camera_match  # heavy: torch (MART beside it)
 
     theirs = config_from_text(inp.config_toml, f"{inp.description}: config_toml")
@@ -114,8 +123,6 @@ def _check_camera(ck, args, inp):
 
 
 def _reconstruct(rec, inp):
-    import numpy as np
-
     try:
         return rec(np.asarray(inp.raw, dtype=np.float32))
     except ValueError as exc:
@@ -123,21 +130,17 @@ def _reconstruct(rec, inp):
 
 
 def _write(out, vti, result, meta) -> None:
-    from lfsim.common.io import output_file
-    from lftrain.lfdnn.reconstruct import write_volume
+    from lftrain.lfdnn.reconstruct import write_volume  # heavy: torch
 
     with contextlib.ExitStack() as stack:
         if vti:  # written first, renamed into place after VOLUME.h5: both or none
-            from lftrain.common.vtk import vti_bytes
-
             tmp = stack.enter_context(output_file(vti, what="--vti"))
             tmp.write_bytes(vti_bytes(result.volume, result.origin_mm, result.spacing_mm))
         write_volume(out, result, meta)
 
 
 def run(args: argparse.Namespace) -> int:
-    from lfsim.common.units import mm_to_um
-    from lftrain.data.images import load_raw
+    # heavy: torch
     from lftrain.lfdnn.checkpoint import load_run_checkpoint
     from lftrain.lfdnn.reconstruct import LFDNNReconstructor
 
@@ -175,8 +178,6 @@ def run(args: argparse.Namespace) -> int:
 def _calibration(args, ck):
     """The calibration's grid, checked against the run's camera (pixels, lenses, pitch,
     diameter: a calibration of another camera exits 2 naming the file and the field)."""
-    from lftrain.data.calibrate import check_calibration, load_calibration
-
     cam = _run_camera(ck, args.run)  # a bad camera in the checkpoint is the checkpoint's fault
     if not args.calibration:
         return None
@@ -198,17 +199,12 @@ def _frame_note(rec) -> str:
 
 
 def _checkpoint_path(args):
-    from pathlib import Path
-
     run = Path(args.run)
     return run / f"{args.checkpoint}.pt" if run.is_dir() else run
 
 
 def _run_series(args, sources, ck, norm, device) -> int:
-    from lfsim.camera.grids import sensor_shape
-    from lftrain.data.images import load_raw, probe_image
-    from lftrain.data.series import SeriesJob, plan_series, run_series
-    from lftrain.lfdnn.reconstruct import LFDNNReconstructor
+    from lftrain.lfdnn.reconstruct import LFDNNReconstructor  # heavy: torch
 
     plan = plan_series(sources, args.out, (args.run, args.calibration, args.dark, args.white))
     cal = _calibration(args, ck)

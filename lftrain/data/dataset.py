@@ -44,9 +44,11 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from torch.utils.data import default_collate
 
 from lfsim.camera.grids import sensor_shape
 from lfsim.camera.optics import Camera
+from lfsim.common.io import write_bytes
 from lfsim.data.noise import PAPER_MU_RANGE, NoiseSpec, rng_for
 from lfsim.data.shards import CorruptShardError, ShardReader, open_shard
 from lftrain.data.decode import (
@@ -132,8 +134,6 @@ def split_json(record: dict[str, Any]) -> str:
 def save_split(path: str | os.PathLike[str], record: dict[str, Any]) -> None:
     """Write a split record as JSON, atomically (:func:`lfsim.common.io.write_bytes`: a full disk is
     an :class:`lfsim.common.errors.EnvironmentFailure` naming the file)."""
-    from lfsim.common.io import write_bytes
-
     write_bytes(path, split_json(record).encode("utf-8"))
 
 
@@ -366,7 +366,5 @@ class ShardDataset(SampleSource):
 
 def collate(items: list[dict[str, Any] | None]) -> dict[str, Any] | None:
     """``default_collate`` without the skipped (``None``) items; None when all were skipped."""
-    from torch.utils.data import default_collate
-
     kept = [it for it in items if it is not None]
     return default_collate(kept) if kept else None

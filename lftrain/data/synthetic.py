@@ -44,7 +44,11 @@ import torch.utils.data
 
 from lfsim.camera.config import Config
 from lfsim.camera.optics import Camera
+from lfsim.common.settings import ConfigError
 from lfsim.data.noise import PAPER_MU_RANGE, rng_for, seed_sequence
+from lfsim.fields.particles import generate_particles
+from lfsim.renderers.analytic import render_image
+from lfsim.renderers.render import normalise
 from lftrain.data.samples import Provenance, SampleSource, SplitInfo
 from lftrain.data.targets import TargetSettings
 
@@ -115,8 +119,6 @@ class FieldStream(SampleSource):
         if not camera.mla_aligned:  # mirroring a raw image is no symmetry of a rotated
             # or shifted lattice, and the views would be in the MLA's frame: train on the
             # aligned camera, whose model reconstructs a misaligned one too (docs/decode.md)
-            from lfsim.common.settings import ConfigError
-
             field = "mla.rotation_deg" if camera.mla_rotation else "mla.offset_um"
             raise ConfigError(
                 config.name or "the camera config",
@@ -157,8 +159,6 @@ class FieldStream(SampleSource):
     def field(self, r: int) -> tuple[float, np.ndarray]:
         """(concentration_ppm, particle table (P, 5) float64) of render ``r`` (= the global
         sample number when ``symmetries`` is 1)."""
-        from lfsim.fields.particles import generate_particles
-
         levels = self.config.particles.concentration_ppm
         c = float(levels[r % len(levels)])
         return c, generate_particles(self.config, c, seed_sequence(self.seed, self.stream, r, 0))
@@ -173,9 +173,6 @@ class FieldStream(SampleSource):
 
     def raw(self, table: np.ndarray) -> tuple[np.ndarray, float]:
         """The exact raw image of a particle table, normalised to [0, 1]: (raw float32, scale)."""
-        from lfsim.renderers.analytic import render_image
-        from lfsim.renderers.render import normalise
-
         image, _ = render_image(self.camera, table, threads=1)
         return normalise(image)
 

@@ -39,10 +39,23 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from tqdm import tqdm
 
+from lfsim.camera.grids import VoxelGrid
 from lfsim.camera.optics import Camera
+from lfsim.common.settings import ConfigError
 from lfsim.data.noise import PAPER_MU_LEVELS
+from lfsim.data.shards import open_shard
+from lfsim.renderers.render import normalise, render_analytic, render_mitsuba
+from lfsim.renderers.scene import load_scene
+from lftrain.data.dataset import split_of
 from lftrain.data.samples import noisy_image
+from lftrain.data.shards import InputError, check_finite_raw, config_from_toml, shard_files
+from lftrain.data.targets import TRUTHS, TargetSettings
+from lftrain.evaluate.metrics import detect, quality, score
+from lftrain.evaluate.positions import localize, match_sample, position_errors, true_positions
+from lftrain.lfdnn.checkpoint import load_run_checkpoint
+from lftrain.lfdnn.reconstruct import LFDNNReconstructor
 from lftrain.methods.mart import MartOperator, MartSettings, reprojection_residual
 from lftrain.methods.registry import METHODS as ALL_METHODS
 from lftrain.methods.registry import WeightCache, camera_match
@@ -108,8 +121,6 @@ class EvalSettings:
         self.validate(None)
 
     def validate(self, source: str | None) -> None:
-        from lfsim.common.settings import ConfigError
-
         def bad(name: str, message: str) -> ConfigError:
             return ConfigError(source or "<settings>", name, message)
 
@@ -145,10 +156,6 @@ def _test_samples(
 ) -> tuple[str, list[tuple[Path, int, float]]]:
     """(config TOML, [(shard, id, C)]) of the split's samples (``"all"``: every sample), in id
     order."""
-    from lfsim.data.shards import open_shard
-    from lftrain.data.dataset import split_of
-    from lftrain.data.shards import shard_files
-
     out, config_toml = [], ""
     for f in shard_files(data):
         with open_shard(f) as r:
@@ -189,26 +196,62 @@ def run_protocol(
     log: Callable[[str], None] = print,
 ) -> ProtocolResult:
     """Reconstruct and score the samples of every condition (module docstring)."""
-    from tqdm import tqdm
-
-    from lfsim.camera.grids import VoxelGrid
-    from lfsim.data.shards import open_shard
-    from lftrain.data.shards import config_from_toml
-    from lftrain.data.targets import TRUTHS, TargetSettings
-    from lftrain.evaluate.metrics import detect, quality, score
-    from lftrain.evaluate.positions import localize, match_sample, true_positions
-    from lftrain.lfdnn.checkpoint import load_run_checkpoint
-    from lftrain.lfdnn.reconstruct import LFDNNReconstructor
-
-    ck = load_run_checkpoint(run)
+    ck = _load_run(run, s)
     record = ck["run"]  # the camera, split and target model the run was trained with
+    split = "all" if record.split.rule == "stream" else s.split
+    config_toml, samples = _test_samples(data, split, record.split.seed)
+    cfg, grid = _data_camera(run, data, record, config_toml)
+    if not samples:
+        raise ValueError(f"{data}: no {split} samples")
+    truth_models = {truth_key(sp, sg): TargetSettings(sp, sg) for sp, sg in TRUTHS}
+    headline = next(iter(truth_models.values()))
+
+    W, W_res = _weight_matrices(cfg, grid, s, log)
+    op = MartOperator(W, s.device)
+    net = LFDNNReconstructor(ck, device=s.device) if "lf-dnn" in s.methods else None
+
+    chosen, noise_set, jobs = _conditions(samples, s)
+    reader = _SampleReader()
+    scorer = _ImageScorer(s, grid, truth_models, net, op, W_res)
+    for kind, value, (f, i, c) in tqdm(jobs, desc="evaluate", unit="image", disable=None):
+        scorer.score(kind, value, i, c, reader.read(f, i))
+
+    # ---- LF-DNN across renderers -----------------------------------------------------------
+    cross: list[dict] = []
+    if s.cross_renderer and "lf-dnn" in s.methods:
+        cam = Camera.from_config(cfg)
+        cross = _cross_renderer(
+            cfg, cam, grid, headline, chosen, reader.read, net, W_res, scorer.stored
+        )
+
+    # ---- quality against time: MART as its iterations grow, the LF-DNN's point -------------
+    curve = _quality_curve(
+        op, s, noise_set or next(iter(chosen.values())), reader.read, grid, headline, scorer.stored
+    )
+    reader.close()
+
+    return ProtocolResult(
+        rows=scorer.rows, matches=dict(scorer.matches), cross=cross, curve=curve,
+        example=scorer.examples.get("slices"), cfg=cfg, grid=grid, weights=W, operator=op,
+        record=record,
+    )  # fmt: skip
+
+
+def _load_run(run: str | Path, s: EvalSettings) -> dict:
+    """The run's checkpoint; a run trained against another target than ``s.expect_target`` is
+    refused."""
+    ck = load_run_checkpoint(run)
+    record = ck["run"]
     if s.expect_target and record.target.name != s.expect_target:
         raise ValueError(
             f"{run}: the run was trained against the target {record.target.name!r}, "
             f"not {s.expect_target!r} as asked"
         )
-    split = "all" if record.split.rule == "stream" else s.split
-    config_toml, samples = _test_samples(data, split, record.split.seed)
+    return ck
+
+
+def _data_camera(run, data, record, config_toml: str) -> tuple[Any, VoxelGrid]:
+    """(camera config, voxel grid) of the data; a camera that is not the run's is refused."""
     cfg = config_from_toml(config_toml, f"{data}:config_toml")
     grid = VoxelGrid.from_config(cfg)
     if camera_match(record.config, cfg) != "same":
@@ -218,26 +261,25 @@ def run_protocol(
             f"{data} holds the camera {cfg.name or '?'!r} ({cfg.sensor.pixels[0]}^2 pixels, "
             f"volume {cfg.volume.size_mm} mm)"
         )
-    if not samples:
-        raise ValueError(f"{data}: no {split} samples")
-    truth_models = {truth_key(sp, sg): TargetSettings(sp, sg) for sp, sg in TRUTHS}
-    headline = next(iter(truth_models.values()))
+    return cfg, grid
 
-    def truths(parts: np.ndarray) -> dict[str, np.ndarray]:
-        """The fixed truths of one particle table (the first is the headline)."""
-        return {k: t.voxelize(parts, grid).volume for k, t in truth_models.items()}
 
-    # ---- the weight matrices: MART's (maybe supersampled), and the config grid's for the
-    # reprojection residual of every method (the same matrix unless supersampled) ----------
+def _weight_matrices(cfg, grid, s: EvalSettings, log: Callable[[str], None]) -> tuple[Any, Any]:
+    """(W, W_res): MART's weight matrix (maybe supersampled), and the config grid's for the
+    reprojection residual of every method (the same matrix unless supersampled)."""
     weights = WeightCache(cfg, grid, s.basis, log, s.memory_check)
     weights.check((s.supersample,) if s.supersample == 1 else (s.supersample, 1))
     wpath = Path(s.weights) if s.weights else None
     W = weights.get(s.supersample, wpath)
     W_res = W if s.supersample == 1 else weights.get(1)
-    op = MartOperator(W, s.device)
-    net = LFDNNReconstructor(ck, device=s.device) if "lf-dnn" in s.methods else None
+    return W, W_res
 
-    # ---- which samples, which conditions ---------------------------------------------------
+
+def _conditions(
+    samples: list[tuple[Path, int, float]], s: EvalSettings
+) -> tuple[dict[float, list], list, list[tuple[str, float, tuple]]]:
+    """Which samples, which conditions: (``per_c`` samples of every C, the noise samples (those
+    of the C nearest ``noise_c``), the jobs ``(condition, value, (shard, id, C))``)."""
     by_c: dict[float, list] = defaultdict(list)
     for f, i, c in samples:
         by_c[round(c, 6)].append((f, i, c))
@@ -246,89 +288,103 @@ def run_protocol(
     noise_set = by_c[c_noise][: s.noise_samples]
     jobs: list[tuple[str, float, tuple]] = [("C", c, smp) for c, v in chosen.items() for smp in v]
     jobs += [("mu", mu, smp) for mu in s.noise_levels for smp in noise_set]
+    return chosen, noise_set, jobs
 
-    readers: dict[Path, Any] = {}
 
-    def read(f: Path, i: int):
-        from lftrain.data.shards import InputError, check_finite_raw
+class _SampleReader:
+    """Samples read from their shards (each opened once, until :meth:`close`), their raw images
+    and particle tables checked finite."""
 
-        if f not in readers:
-            readers[f] = open_shard(f)
-        smp = readers[f].read(i)
+    def __init__(self) -> None:
+        self._readers: dict[Path, Any] = {}
+
+    def read(self, f: Path, i: int):
+        if f not in self._readers:
+            self._readers[f] = open_shard(f)
+        smp = self._readers[f].read(i)
         check_finite_raw(smp.raw, f, f"sample {i}: raw")
         if not np.all(np.isfinite(smp.particles)):
             raise InputError(f, f"sample {i}: particles", "has NaN or infinite values")
         return smp
 
-    rows: list[dict] = []
-    matches: dict[tuple, list] = defaultdict(list)
-    examples: dict[str, Any] = {}
-    # the LF-DNN on the stored images (id -> (volume, seconds)), reused by the renderer
-    # comparison and the quality-time point instead of running the network again
-    stored: dict[int, tuple[np.ndarray, float]] = {}
-    for kind, value, (f, i, c) in tqdm(jobs, desc="evaluate", unit="image", disable=None):
-        smp = read(f, i)
+    def close(self) -> None:
+        for r in self._readers.values():
+            r.close()
+
+
+@dataclass
+class _ImageScorer:
+    """Reconstructs one image of a condition by every method and scores it against the truths:
+    the rows, the matches, the first noise-free example and the LF-DNN's volumes of the stored
+    images are collected here."""
+
+    s: EvalSettings
+    grid: Any
+    truth_models: dict[str, TargetSettings]
+    net: Any
+    op: MartOperator
+    W_res: Any
+    rows: list[dict] = field(default_factory=list)
+    matches: dict[tuple, list] = field(default_factory=lambda: defaultdict(list))
+    examples: dict[str, Any] = field(default_factory=dict)
+    #: the LF-DNN on the stored images (id -> (volume, seconds)), reused by the renderer
+    #: comparison and the quality-time point instead of running the network again
+    stored: dict[int, tuple[np.ndarray, float]] = field(default_factory=dict)
+
+    def truths(self, parts: np.ndarray) -> dict[str, np.ndarray]:
+        """The fixed truths of one particle table (the first is the headline)."""
+        return {k: t.voxelize(parts, self.grid).volume for k, t in self.truth_models.items()}
+
+    def score(self, kind: str, value: float, i: int, c: float, smp) -> None:
+        """Every method on sample ``i`` (C = ``c``) under the condition ``kind`` = ``value``."""
         raw = smp.raw.astype(np.float32)
         if kind == "mu":
-            raw = noisy_image(raw, value, s.seed, i)
+            raw = noisy_image(raw, value, self.s.seed, i)
         parts = smp.particles.astype(np.float64)
-        tvols = truths(parts)
+        tvols = self.truths(parts)
         tgt = next(iter(tvols.values()))  # the headline truth
-        true_pos = true_positions(parts, grid.size, grid.voxel)
+        true_pos = true_positions(parts, self.grid.size, self.grid.voxel)
         vols = {}
-        for m in s.methods:
-            if m == "lf-dnn":
-                r = net(raw)
-                vol, sec, extra = r.volume, r.seconds, {}
-                if kind == "C":
-                    stored[i] = (vol, sec)
-            else:
-                st = s.mart if m == "mart" else s.pr_mart
-                r = op.reconstruct(raw, st)
-                vol, sec = r.volume, MartOperator.total(r.seconds)
-                extra = {f"seconds_{k}": v for k, v in r.seconds.items()}
-                extra["kept_voxels"] = r.kept_voxels
+        for m in self.s.methods:
+            vol, sec, extra = self._reconstruct(m, raw, kind, i)
             pos_vol = np.maximum(vol, 0)
             detection = detect(pos_vol)
             peaks, labels, _ = detection
-            sc = score(pos_vol, tgt, parts, grid.size, grid.voxel, detection=detection)
+            sc = score(pos_vol, tgt, parts, self.grid.size, self.grid.voxel, detection=detection)
+            key = (kind, value, m)
             for loc in LOCALIZERS:
                 found = localize(pos_vol, peaks, loc, labels)
-                matches[(kind, value, m, loc)].append(match_sample(found, true_pos, s.radii))
+                self.matches[(*key, loc)].append(match_sample(found, true_pos, self.s.radii))
             row = {
                 "condition": kind, "value": value, "id": i, "concentration_ppm": c,
                 "method": m, "seconds": sec, **sc.to_dict(), **extra,
                 **{k: quality(pos_vol, t) for k, t in tvols.items()},
-                **_image_positions(matches[(kind, value, m, LOCALIZERS[0])][-1], grid),
-                "residual": reprojection_residual(W_res, pos_vol, raw),
+                **_image_positions(self.matches[(*key, LOCALIZERS[0])][-1], self.grid),
+                "residual": reprojection_residual(self.W_res, pos_vol, raw),
             }  # fmt: skip
-            rows.append(row)
+            self.rows.append(row)
             vols[m] = vol
-        if kind == "C" and "slices" not in examples:
-            examples["slices"] = (c, i, tgt, vols)
+        if kind == "C" and "slices" not in self.examples:
+            self.examples["slices"] = (c, i, tgt, vols)
 
-    # ---- LF-DNN across renderers -----------------------------------------------------------
-    cross: list[dict] = []
-    if s.cross_renderer and "lf-dnn" in s.methods:
-        cam = Camera.from_config(cfg)
-        cross = _cross_renderer(cfg, cam, grid, headline, chosen, read, net, W_res, stored)
-
-    # ---- quality against time: MART as its iterations grow, the LF-DNN's point -------------
-    curve = _quality_curve(
-        op, s, noise_set or next(iter(chosen.values())), read, grid, headline, stored
-    )
-    for r in readers.values():
-        r.close()
-
-    return ProtocolResult(
-        rows, dict(matches), cross, curve, examples.get("slices"), cfg, grid, W, op, record
-    )
+    def _reconstruct(
+        self, m: Method, raw: np.ndarray, kind: str, i: int
+    ) -> tuple[np.ndarray, float, dict]:
+        """(volume, seconds, extra columns) of method ``m`` on one image."""
+        if m == "lf-dnn":
+            r = self.net(raw)
+            if kind == "C":
+                self.stored[i] = (r.volume, r.seconds)
+            return r.volume, r.seconds, {}
+        st = self.s.mart if m == "mart" else self.s.pr_mart
+        r = self.op.reconstruct(raw, st)
+        extra = {f"seconds_{k}": v for k, v in r.seconds.items()}
+        extra["kept_voxels"] = r.kept_voxels
+        return r.volume, MartOperator.total(r.seconds), extra
 
 
 def _image_positions(m, grid) -> dict[str, float]:
     """One image's position metrics (:data:`POSITION_METRICS` for the default radii)."""
-    from lftrain.evaluate.positions import position_errors
-
     e = position_errors([m], grid.voxel, grid.counts[2])
     out = {}
     for r in m.radii:
@@ -341,10 +397,6 @@ def _image_positions(m, grid) -> dict[str, float]:
 
 def _cross_renderer(cfg, cam, grid, truth, chosen, read, net, W, stored) -> list[dict]:
     """``truth``: the headline truth model (:class:`lftrain.data.targets.TargetSettings`)."""
-    from lfsim.renderers.render import normalise, render_analytic, render_mitsuba
-    from lfsim.renderers.scene import load_scene
-    from lftrain.evaluate.metrics import quality, score
-
     scene = None
     rows = []
     for c, smps in chosen.items():
@@ -380,8 +432,6 @@ def _cross_renderer(cfg, cam, grid, truth, chosen, read, net, W, stored) -> list
 
 
 def _quality_curve(op, s, smps, read, grid, truth, stored) -> dict:
-    from lftrain.evaluate.metrics import quality
-
     f, i, c = smps[0]
     smp = read(f, i)
     tgt = truth.voxelize(smp.particles.astype(np.float64), grid).volume

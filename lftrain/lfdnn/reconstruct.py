@@ -19,17 +19,17 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 import numpy as np
 import torch
 
+from lfsim.camera.grids import VoxelGrid, sensor_shape
+from lfsim.camera.optics import Camera
+from lfsim.common.io import hdf5_bytes, write_bytes
+from lftrain.data.decode import MlaFrame, SubimageGrid, decoder_for, volume_crop
 from lftrain.lfdnn.checkpoint import load_run_checkpoint, model_from_checkpoint
 from lftrain.lfdnn.run import RECORD_KEY
-
-if TYPE_CHECKING:  # pragma: no cover
-    from lfsim.camera.grids import VoxelGrid
-    from lftrain.data.decode import MlaFrame
 
 __all__ = [
     "Reconstruction",
@@ -96,7 +96,7 @@ def volume_to_world(volume: np.ndarray, frame: MlaFrame, vox: VoxelGrid) -> np.n
         (nz, ny, nx) float32 in the world's frame (``volume`` itself when the frame is the
         identity).
     """
-    from scipy.ndimage import map_coordinates
+    from scipy.ndimage import map_coordinates  # heavy: scipy
 
     volume = np.asarray(volume)
     if volume.shape != vox.shape:
@@ -135,10 +135,6 @@ class LFDNNReconstructor:
         amp: str = "off",
         frame: Frame = "world",
     ):
-        from lfsim.camera.grids import VoxelGrid, sensor_shape
-        from lfsim.camera.optics import Camera
-        from lftrain.data.decode import MlaFrame, SubimageGrid, decoder_for, volume_crop
-
         if frame not in _FRAMES:
             raise ValueError(f"frame must be one of {', '.join(_FRAMES)} (got {frame!r})")
 
@@ -213,8 +209,6 @@ def write_volume(path: str | Path, rec: Reconstruction, meta: dict) -> None:
     file is built in memory and written atomically (:func:`lfsim.common.io.write_bytes`): a full disk
     is an :class:`lfsim.common.errors.EnvironmentFailure` naming ``path``, nothing half-written (h5py
     writing straight to a full disk crashed the process)."""
-    from lfsim.common.io import hdf5_bytes, write_bytes
-
     frame = {"frame": rec.frame}
     if rec.mla_frame is not None:  # the MLA's frame against the world's (docs/conventions.md)
         frame["mla_rotation_deg"] = rec.mla_frame.rotation_deg

@@ -28,10 +28,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from lfsim.camera.config import Config
+from lfsim.camera.config import Config, to_toml
+from lfsim.camera.load import printed_warnings
 from lfsim.common.settings import ConfigError, build, internal
 from lftrain.data.decode import DecoderSettings
 from lftrain.data.samples import Provenance, SplitInfo
+from lftrain.data.shards import config_from_toml
 from lftrain.data.targets import TargetSettings
 from lftrain.lfdnn.settings import FitConfig
 
@@ -73,9 +75,6 @@ class RunRecord:
     def validate(self, source: str | Path | None) -> None:
         """Parse the camera config (errors name ``source`` and ``run.camera_toml``)."""
         if self.config is None:
-            from lfsim.camera.load import printed_warnings
-            from lftrain.data.shards import config_from_toml
-
             where = f"{RECORD_KEY}.camera_toml"
             try:
                 with printed_warnings("lftrain"):
@@ -89,8 +88,6 @@ class RunRecord:
     @classmethod
     def create(cls, config: Config, **fields: Any) -> RunRecord:
         """A record of ``config`` (the parsed camera) and the other fields."""
-        from lfsim.camera.config import to_toml
-
         return cls(camera_toml=to_toml(config), config=config, **fields)
 
     @classmethod

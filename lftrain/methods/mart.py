@@ -53,6 +53,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from lfsim.common.settings import ConfigError
 from lftrain.methods.weights import WeightMatrix, release_freed_memory
 
 __all__ = ["MartSettings", "MartOperator", "MartResult", "INITS"]
@@ -79,7 +80,6 @@ class MartSettings:
 
     def validate(self, source: str | None, prefix: str = "") -> None:
         """Check the fields; errors name ``source`` and the field (``prefix`` + name)."""
-        from lfsim.common.settings import ConfigError
 
         def bad(name: str, message: str) -> ConfigError:
             return ConfigError(source or "<settings>", prefix + name, message)
@@ -136,7 +136,7 @@ class MartOperator:
     """
 
     def __init__(self, weights: WeightMatrix, device: str | torch.device = "cpu"):
-        import scipy.sparse as sp
+        import scipy.sparse as sp  # heavy: scipy
 
         t0 = time.perf_counter()
         self.weights = weights
@@ -203,7 +203,7 @@ class MartOperator:
         self, image: np.ndarray, threshold: float | None, dilate_px: int
     ) -> torch.Tensor:
         """(nv,) bool: voxels whose footprint meets a dark pixel (the pre-recognition)."""
-        from scipy import ndimage
+        from scipy import ndimage  # heavy: scipy
 
         img = np.asarray(image, dtype=np.float64)
         lit = img > self.dark_level(img, threshold)

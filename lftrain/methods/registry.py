@@ -32,6 +32,8 @@ from lfsim.camera.grids import VoxelGrid, sensor_shape
 from lfsim.camera.optics import Camera
 from lfsim.common.errors import BadInput
 from lftrain.data.targets import DEFAULT_SIGMA_VOX, TargetSettings
+from lftrain.lfdnn.checkpoint import load_run_checkpoint
+from lftrain.lfdnn.reconstruct import LFDNNReconstructor
 from lftrain.methods.mart import MartOperator, MartSettings
 from lftrain.methods.weights import (
     Basis,
@@ -157,10 +159,6 @@ class Reconstructors:
     def net(self):
         """The LF-DNN of ``run`` (loaded once)."""
         if self._net is None:
-            # heavy: torch (the checkpoint and the network)
-            from lftrain.lfdnn.checkpoint import load_run_checkpoint
-            from lftrain.lfdnn.reconstruct import LFDNNReconstructor
-
             if self.run is None:
                 raise BadInput("--method lf-dnn needs --run RUN (a trained run or model folder)")
             t0 = time.perf_counter()

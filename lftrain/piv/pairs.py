@@ -20,6 +20,7 @@ from lfsim.common.errors import BadInput, is_environment_error
 from lfsim.common.settings import ConfigError
 from lfsim.data.shards import PairNotFoundError, read_pair
 from lftrain.data.shards import InputError, config_from_toml
+from lftrain.lfdnn.checkpoint import CheckpointError
 from lftrain.methods.registry import METHODS, Reconstructors
 from lftrain.piv.field import Volume
 
@@ -45,8 +46,6 @@ def pair_volumes(
 
     Raises BadInput naming the option (``--pair``, ``--input``, ``--run``, ``--method``) for a
     pair that is not there, a run of another camera, or a method without what it needs."""
-    from lftrain.lfdnn.checkpoint import CheckpointError  # heavy: torch
-
     if method not in METHODS:
         raise BadInput(f"--method {method}: one of {', '.join(METHODS)}")
     try:
