@@ -30,6 +30,8 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 
+from lfsim.common.finite import nonfinite
+
 __all__ = [
     "gaussian_noise",
     "sample_mu",
@@ -211,8 +213,9 @@ def camera_noise(
         full_well_e, photons_per_unit, read_noise_e, bits
     )
     flux = flux_image.astype(np.float64)
-    if not np.all(np.isfinite(flux)):
-        raise ValueError("flux_image must be finite (found NaN or Inf)")
+    why = nonfinite(flux, "pixels")
+    if why:
+        raise ValueError(f"flux_image: {why}")
     if flux.size and flux.min() < 0:
         raise ValueError(f"flux_image must be >= 0 (min {flux.min()!r})")
     lam = flux * photons_per_unit

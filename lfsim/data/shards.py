@@ -49,6 +49,7 @@ import h5py
 import numpy as np
 import OpenEXR
 
+from lfsim.common.finite import nonfinite
 from lfsim.common.io import atomic_output
 from lfsim.fields.particles import COLUMNS as PARTICLE_COLUMNS  # the particle table's columns
 
@@ -249,13 +250,15 @@ class Sample:
 def _check_values(sample: Sample) -> str | None:
     """Why the sample's values are unusable, or None."""
     raw = sample.raw
-    if not np.all(np.isfinite(raw)):
-        return f"raw has {int(np.count_nonzero(~np.isfinite(raw)))} NaN/Inf values"
+    why = nonfinite(raw, "pixels")
+    if why:
+        return f"raw: {why}"
     lo, hi = float(raw.min()), float(raw.max())
     if lo < 0.0 or hi > 1.0:
         return f"raw values outside [0, 1] (min {lo!r}, max {hi!r})"
-    if not np.all(np.isfinite(sample.particles)):
-        return "particles has NaN/Inf values"
+    why = nonfinite(sample.particles)
+    if why:
+        return f"particles: {why}"
     return None
 
 

@@ -48,6 +48,7 @@ from torch.utils.data import default_collate
 
 from lfsim.camera.grids import sensor_shape
 from lfsim.camera.optics import Camera
+from lfsim.common.finite import nonfinite
 from lfsim.common.io import write_bytes
 from lfsim.data.noise import PAPER_MU_RANGE, NoiseSpec, rng_for
 from lfsim.data.shards import CorruptShardError, ShardReader, open_shard
@@ -335,13 +336,15 @@ class ShardDataset(SampleSource):
             want = sensor_shape(self.grid.pixels)
             if raw.shape != want:
                 raise CorruptShardError(reader.path, sid, f"raw is {raw.shape}, the camera {want}")
-            if not np.all(np.isfinite(raw)):
-                raise CorruptShardError(reader.path, sid, "raw has NaN/Inf values")
+            why = nonfinite(raw, "pixels")
+            if why:
+                raise CorruptShardError(reader.path, sid, f"raw: {why}")
             lo, hi = float(raw.min()), float(raw.max())
             if lo < 0.0 or hi > 1.0:
                 raise CorruptShardError(reader.path, sid, f"raw outside [0, 1] ({lo}, {hi})")
-            if not np.all(np.isfinite(sample.particles)):
-                raise CorruptShardError(reader.path, sid, "particles has NaN/Inf values")
+            why = nonfinite(sample.particles)
+            if why:
+                raise CorruptShardError(reader.path, sid, f"particles: {why}")
             baked = NoiseSpec.from_attrs(sample.attrs).kind != "none"
         except CorruptShardError as exc:
             self._corrupt(exc)

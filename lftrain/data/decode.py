@@ -58,6 +58,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 from lfsim.camera.grids import sensor_shape
+from lfsim.common.finite import nonfinite
 from lfsim.common.io import hdf5_bytes, write_bytes
 from lfsim.common.units import um_to_mm
 
@@ -205,12 +206,9 @@ class SubimageGrid:
                     f"residual_px must have shape (ny, nx, 2) = ({ny}, {nx}, 2) for "
                     f"{nx} x {ny} lenses (got {res.shape})"
                 )
-            if not np.isfinite(res).all():
-                bad = np.argwhere(~np.isfinite(res))[0]
-                raise ValueError(
-                    f"residual_px must be finite (lens kx={bad[1]}, ky={bad[0]} is "
-                    f"{res[tuple(bad)]})"
-                )
+            why = nonfinite(res)
+            if why:  # the index is (ky, kx, axis)
+                raise ValueError(f"residual_px must be finite: {why}, index (ky, kx, axis)")
             res.setflags(write=False)
             set_(self, "residual_px", res)
         n_p = self.views_per_axis or int(math.floor(self.diameter_px + 1e-9))
@@ -783,11 +781,9 @@ class Decoder:
             raise ValueError(f"raw must be a 2-D (rows, cols) image (got shape {raw.shape})")
         self._check_shape(raw.shape)
         block = raw[self.footprint].astype(np.float32, copy=False)
-        if not np.isfinite(block).all():  # ~2.5 ms at paper scale: NaN views would pass silently
-            n = int((~np.isfinite(block)).sum())
-            raise ValueError(
-                f"the raw image has {n} NaN or infinite pixels where the decoder reads"
-            )
+        why = nonfinite(block, "pixels the decoder reads")  # NaN views would pass silently
+        if why:
+            raise ValueError(f"the raw image: {why}")
         if self._ax is None:
             return self._gather(block)
         ax, ay = self._ax

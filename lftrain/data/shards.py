@@ -17,6 +17,7 @@ import h5py
 import numpy as np
 
 from lfsim.camera.load import parse_config
+from lfsim.common.finite import nonfinite
 from lfsim.data.shards import (
     PARTICLE_COLUMNS,
     SCHEMA_VERSION,
@@ -110,13 +111,9 @@ def check_finite_raw(raw: np.ndarray, path: str | os.PathLike[str], what: str) -
     """A raw image with no NaN or Inf pixel, else :class:`InputError` naming the file, the
     sample (``what``) and how many pixels are bad: decode, reconstruct, calibrate and MART would
     otherwise give NaN views, an all-NaN volume or all-zero views without a word."""
-    bad = ~np.isfinite(raw)
-    if bad.any():
-        r, c = (int(v) for v in np.argwhere(bad)[0])
-        raise InputError(
-            path, what, f"{int(bad.sum())} of {raw.size} pixels are NaN or infinite (the first at "
-            f"row {r}, col {c}): a damaged image"
-        )  # fmt: skip
+    why = nonfinite(raw, "pixels")
+    if why:
+        raise InputError(path, what, f"{why}: a damaged image")
 
 
 def read_raw(path: str | os.PathLike[str], sample: int | None = None) -> RawInput:

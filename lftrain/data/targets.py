@@ -52,6 +52,7 @@ from typing import Literal
 import numpy as np
 
 from lfsim.camera.grids import VoxelGrid
+from lfsim.common.finite import nonfinite
 from lfsim.common.settings import ConfigError
 
 __all__ = ["Target", "TargetSettings", "voxelize", "Spread", "DEFAULT_SIGMA_VOX", "TRUTHS"]
@@ -184,8 +185,9 @@ def voxelize(
         if np.size(particles)
         else np.zeros((0, 5))
     )
-    if not np.all(np.isfinite(P)):
-        raise ValueError("particle table has NaN/Inf values")
+    why = nonfinite(P)
+    if why:
+        raise ValueError(f"particle table: {why}")
     nx, ny, nz = grid.counts
     half = 0.5 * np.asarray(grid.size)
     pos = P[:, :3]

@@ -43,6 +43,7 @@ from tqdm import tqdm
 
 from lfsim.camera.grids import VoxelGrid
 from lfsim.camera.optics import Camera
+from lfsim.common.finite import nonfinite
 from lfsim.common.settings import ConfigError
 from lfsim.data.noise import PAPER_MU_LEVELS
 from lfsim.data.shards import open_shard
@@ -303,8 +304,9 @@ class _SampleReader:
             self._readers[f] = open_shard(f)
         smp = self._readers[f].read(i)
         check_finite_raw(smp.raw, f, f"sample {i}: raw")
-        if not np.all(np.isfinite(smp.particles)):
-            raise InputError(f, f"sample {i}: particles", "has NaN or infinite values")
+        why = nonfinite(smp.particles)
+        if why:
+            raise InputError(f, f"sample {i}: particles", why)
         return smp
 
     def close(self) -> None:

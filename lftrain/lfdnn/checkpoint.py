@@ -61,6 +61,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from lfsim.common.finite import nonfinite
 from lfsim.common.io import write_bytes
 from lftrain.common.outputs import staged_folder
 from lftrain.data.dataset import SPLIT_FRACTIONS, SPLIT_RULE
@@ -157,11 +158,11 @@ def check_finite(path: str | Path, state: Any, key: str = "model") -> None:
     for name, v in state.items():
         if not isinstance(v, torch.Tensor):
             raise CheckpointError(f"{path}: {key}.{name}: not a tensor (got {type(v).__name__})")
-        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
-            n = int((~torch.isfinite(v)).sum())
+        why = nonfinite(v.detach().float().cpu()) if v.is_floating_point() else None
+        if why:
             raise CheckpointError(
-                f"{path}: {key}.{name}: {n} of {v.numel()} values are NaN or infinite (a diverged "
-                "run, or damaged weights): the network cannot be used"
+                f"{path}: {key}.{name}: {why} (a diverged run, or damaged weights): the network "
+                "cannot be used"
             )
 
 

@@ -26,6 +26,7 @@ import torch
 
 from lfsim.camera.grids import VoxelGrid, sensor_shape
 from lfsim.camera.optics import Camera
+from lfsim.common.finite import nonfinite
 from lfsim.common.io import hdf5_bytes, write_bytes
 from lftrain.data.decode import MlaFrame, SubimageGrid, decoder_for, volume_crop
 from lftrain.lfdnn.checkpoint import load_run_checkpoint, model_from_checkpoint
@@ -165,9 +166,9 @@ class LFDNNReconstructor:
                 f"the raw image is {raw.shape[0]} x {raw.shape[1]}, "
                 f"the run's camera {self.sensor[0]} x {self.sensor[1]}"
             )
-        if not np.all(np.isfinite(raw)):
-            n = int((~np.isfinite(raw)).sum())
-            raise ValueError(f"the raw image has {n} NaN or infinite pixels (a damaged image)")
+        why = nonfinite(raw, "pixels")
+        if why:
+            raise ValueError(f"the raw image: {why} (a damaged image)")
         dev = self.device
         t0 = time.perf_counter()
         views = self.decoder(

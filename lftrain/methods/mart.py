@@ -53,6 +53,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from lfsim.common.finite import nonfinite
 from lfsim.common.settings import ConfigError
 from lftrain.methods.weights import WeightMatrix, release_freed_memory
 
@@ -231,9 +232,9 @@ class MartOperator:
         w = self.weights
         full = np.asarray(image)
         I_np = w.rows_of(full)  # ValueError for another sensor's image
-        if not np.all(np.isfinite(full)):
-            n = int((~np.isfinite(full)).sum())
-            raise ValueError(f"the image has {n} NaN or infinite pixels: MART needs a finite image")
+        why = nonfinite(full, "pixels")
+        if why:
+            raise ValueError(f"the image: {why}: MART needs a finite image")
         if (full < 0).any():
             raise ValueError(f"the image has negative pixels (down to {float(full.min()):g}): MART needs I >= 0")
         seconds = {"pre_recognition": 0.0, "init": 0.0, "iterations": 0.0}

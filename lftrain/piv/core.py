@@ -35,6 +35,7 @@ from typing import Literal
 
 import numpy as np
 
+from lfsim.common.finite import nonfinite
 from lfsim.common.settings import ConfigError
 
 __all__ = [
@@ -614,10 +615,9 @@ def correlate_volumes(
     if a.shape != b.shape:
         raise ValueError(f"the volumes differ in shape: {a.shape} and {b.shape} (z, y, x)")
     for name, v in (("A", a), ("B", b)):
-        if not np.all(np.isfinite(v)):
-            raise ValueError(
-                f"volume {name} has {int((~np.isfinite(v)).sum())} NaN or infinite voxels"
-            )
+        why = nonfinite(v, "voxels")
+        if why:
+            raise ValueError(f"volume {name}: {why}")
     order = _ORDERS[settings.interpolation]
     # a window is flat (no correlation) when its standard deviation is below this share of the
     # volume's: the spline's ringing leaves ~1e-4 of a particle's peak a few voxels away

@@ -30,6 +30,7 @@ import h5py
 import numpy as np
 
 from lfsim.common.errors import BadInput
+from lfsim.common.finite import nonfinite
 from lfsim.common.io import hdf5_bytes, write_bytes
 from lfsim.common.plots import pyplot
 from lftrain.piv.core import FLAG_NO_PEAK, FLAG_OUTLIER, PIVSettings, correlate_volumes
@@ -70,7 +71,7 @@ class Volume:
 def read_volume(path: str | os.PathLike[str], what: str = "--a") -> Volume:
     """VOLUME.h5 as ``lftrain reconstruct`` writes it (:func:`lftrain.lfdnn.reconstruct.write_volume`:
     dataset ``volume`` [iz, iy, ix], attributes ``origin_mm``, ``spacing_mm``); BadInput naming
-    ``what`` and the file when it is not one, or has NaN or infinite voxels."""
+    ``what`` and the file when it is not one, or has a voxel that is not finite."""
     p = Path(path)
     if not p.is_file():
         raise BadInput(f"{what} {p}: no such file")
@@ -98,9 +99,9 @@ def read_volume(path: str | os.PathLike[str], what: str = "--a") -> Volume:
         grid.append(tuple(float(x) for x in v))
     if any(s <= 0 for s in grid[1]):
         raise BadInput(f"{what} {p}: 'spacing_mm' must be > 0, got {list(grid[1])}")
-    bad = int((~np.isfinite(data)).sum())
-    if bad:
-        raise BadInput(f"{what} {p}: {bad} NaN or infinite voxels (a damaged volume)")
+    why = nonfinite(data, "voxels")
+    if why:
+        raise BadInput(f"{what} {p}: {why} (a damaged volume)")
     return Volume(data, grid[0], grid[1], str(p))  # type: ignore[arg-type]
 
 

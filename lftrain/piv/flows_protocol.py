@@ -54,6 +54,7 @@ from tqdm import tqdm
 
 from lfsim.camera.grids import VoxelGrid
 from lfsim.common.errors import BadInput
+from lfsim.common.finite import nonfinite
 from lfsim.common.settings import ConfigError
 from lfsim.data.shards import CorruptShardError, open_shard
 from lfsim.fields.flows import advect, parse_flow
@@ -518,8 +519,9 @@ def _frames(r, f: Path, pid: int, mu: float, s: FlowEvalSettings):
     """(samples, images) of pair ``pid``'s frames A and B, noise of level ``mu`` added."""
     smp = [r.read(2 * pid), r.read(2 * pid + 1)]  # type: ignore[attr-defined]
     for k, sm in enumerate(smp):
-        if not np.all(np.isfinite(sm.raw)):
-            raise BadInput(f"--flows {f}: pair {pid} frame {'AB'[k]}: NaN or infinite pixels")
+        why = nonfinite(sm.raw, "pixels")
+        if why:
+            raise BadInput(f"--flows {f}: pair {pid} frame {'AB'[k]}: {why}")
     raws = [np.asarray(sm.raw, dtype=np.float32) for sm in smp]
     if mu > 0:
         raws = [noisy_image(raw, mu, s.seed, sm.id) for raw, sm in zip(raws, smp, strict=True)]

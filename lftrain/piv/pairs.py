@@ -17,6 +17,7 @@ import numpy as np
 
 from lfsim.camera.grids import VoxelGrid
 from lfsim.common.errors import BadInput, is_environment_error
+from lfsim.common.finite import nonfinite
 from lfsim.common.settings import ConfigError
 from lfsim.data.shards import PairNotFoundError, read_pair
 from lftrain.data.shards import InputError, config_from_toml
@@ -60,8 +61,9 @@ def pair_volumes(
         check(grid.shape)
     where = f"{pair['path']} pair {pair_id}"
     for frame in ("a", "b"):
-        if not np.all(np.isfinite(pair[f"raw_{frame}"])):
-            raise BadInput(f"--input {where}: frame {frame.upper()} has NaN or infinite pixels")
+        why = nonfinite(pair[f"raw_{frame}"], "pixels")
+        if why:
+            raise BadInput(f"--input {where}: frame {frame.upper()}: {why}")
     spacing = (grid.voxel,) * 3
     try:
         vols = _reconstruct(pair, cfg, grid, where, method, run, weights, device, iterations, log)

@@ -347,7 +347,7 @@ def test_verify_catches_bad_raw_values(tmp_path, monkeypatch, fmt, bad):
         write_shard(
             path, [make_sample(8, 1), Sample(**{**s.__dict__, "raw": raw})], config_toml="", fmt=fmt
         )
-    with pytest.raises(CorruptShardError, match="NaN/Inf|outside") as err:
+    with pytest.raises(CorruptShardError, match=r"raw: 1 of \d+ pixels are NaN or infinite \(the first at row 10, col 10\)|outside") as err:
         verify_shard(path)
     assert err.value.sample_id == 9
 

@@ -291,7 +291,7 @@ def _bad_volume(d, name, vol, **kw):
     [
         ("shape", "--b .*48 x 48 x 24 voxels"),
         ("spacing", "--b .*spacing_mm"),
-        ("nan", "--b .*NaN or infinite voxels"),
+        ("nan", r"--b .*: 1 of \d+ voxels are NaN or infinite"),
         ("missing", "--b .*no such file"),
         ("not_volume", "--b .*no 'volume' dataset"),
         ("window", "--window 64,64,64 is larger than the volume"),

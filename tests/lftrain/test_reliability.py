@@ -181,13 +181,13 @@ def test_a_nan_sample_is_refused_by_decode_reconstruct_and_mart(data, trained, t
     # the library refuses it too (Python callers)
     raw = np.full((201, 201), 0.5, np.float32)
     raw[100, 100] = np.inf
-    with pytest.raises(ValueError, match="1 NaN or infinite"):
+    with pytest.raises(ValueError, match="1 of 40401 pixels are NaN or infinite"):
         reconstruct(load_checkpoint(trained / "last.pt"), raw)
     op = MartOperator(build_weights(load_config(CONFIGS / "tiny.toml")))
-    with pytest.raises(ValueError, match="1 NaN or infinite pixels: MART"):
+    with pytest.raises(ValueError, match=r"1 of 40401 pixels are NaN or infinite \(the first at row 100, col 100\): MART"):
         op.reconstruct(raw)
     decoder = ShardDataset(data).decoder()
-    with pytest.raises(ValueError, match="NaN or infinite pixels where the decoder reads"):
+    with pytest.raises(ValueError, match="pixels the decoder reads are NaN or infinite"):
         decoder(raw)
 
 
