@@ -172,9 +172,9 @@ def run(args: argparse.Namespace) -> int:
         raise BadInput(f"--out {out}: holds a run already (last.pt); add --resume to continue it")
     if args.resume and not (out / "last.pt").exists():
         raise BadInput(f"--resume: {out / 'last.pt'} does not exist")
-    noise = PAPER_MU_RANGE if cfg.augment else None
+    noise = (PAPER_MU_RANGE[0], cfg.augment_mu_max) if cfg.augment else None
     if camera is not None:
-        common = {"seed": cfg.seed, "views": args.views, "target": cfg.target}
+        common = {"seed": cfg.seed, "views": args.views, "target": cfg.target, "window": cfg.window}
         train = FieldStream(
             camera, cfg.samples_per_epoch, stream=TRAIN, noise_mu=noise,
             symmetries=cfg.symmetries, **common,
@@ -183,7 +183,8 @@ def run(args: argparse.Namespace) -> int:
             camera, cfg.val_samples, stream=VALIDATION, noise_mu=None, fixed=True, **common
         )
     else:
-        common = {"views": args.views, "on_corrupt": args.on_corrupt, "target": cfg.target}
+        common = {"views": args.views, "on_corrupt": args.on_corrupt, "target": cfg.target,
+                  "window": cfg.window}  # fmt: skip
         try:
             train = ShardDataset(args.data, split="train", noise_mu=noise, seed=cfg.seed, **common)
             val = ShardDataset(args.data, split="val", noise_mu=None, **common)

@@ -50,7 +50,7 @@ from lfsim.camera.grids import sensor_shape
 from lfsim.camera.optics import Camera
 from lfsim.common.finite import nonfinite
 from lfsim.common.io import write_bytes
-from lfsim.data.noise import PAPER_MU_RANGE, NoiseSpec, rng_for
+from lfsim.data.noise import PAPER_MU_RANGE, NoiseSpec, rng_for, seed_sequence
 from lfsim.data.shards import CorruptShardError, ShardReader, open_shard
 from lftrain.data.decode import (
     Interpolation,
@@ -215,6 +215,7 @@ class ShardDataset(SampleSource):
         spread: Spread = "trilinear",
         on_corrupt: Literal["raise", "skip"] = "raise",
         target: TargetSettings | None = None,
+        window: int = 0,
     ):
         if split not in (*SPLITS, "all"):
             raise ValueError(f"split must be one of train, val, test, all (got {split!r})")
@@ -276,6 +277,7 @@ class ShardDataset(SampleSource):
         self.mla_frame = MlaFrame.from_grid(self.grid, self.camera)
         self.spread = self.target_settings.spread
         self.source = sources[0] if len(sources) == 1 else sources
+        self._set_window(window, orientation)
         self._check_decoder()
         seen: dict[int, str] = {}
         entries = []
@@ -352,19 +354,31 @@ class ShardDataset(SampleSource):
         except ValueError as exc:  # unreadable noise attributes
             self._corrupt(CorruptShardError(reader.path, sid, str(exc)))
             return None
-        decoder = self.decoder()
+        window = self._window_of(sid, epoch) if self.window else None
+        decoder = self.window_decoder(*window) if window else self.decoder()
         mu = 0.0
         if not baked:
             raw, mu = self.augmented(raw, decoder, rng_for(self.seed, epoch, sid))  # the one seeding rule
         particles = sample.particles
         if not self.mla_frame.is_identity:
             particles = self.mla_frame.particles_to_mla(particles)
-        return self.item(
-            raw, particles, decoder, id=sid, epoch=epoch, shard=str(reader.path),
-            concentration_ppm=sample.concentration_ppm, noise_mu=mu,
-            particles=int(sample.particles.shape[0]),
+        meta = dict(
+            id=sid, epoch=epoch, shard=str(reader.path), concentration_ppm=sample.concentration_ppm,
+            noise_mu=mu, particles=int(sample.particles.shape[0]),
             raw_scale=float(sample.attrs.get("raw_scale", 1.0)),
         )  # fmt: skip
+        if window:
+            return {**self.window_item(raw, particles, decoder, *window, **meta), "window": window}
+        return self.item(raw, particles, decoder, **meta)
+
+    def _window_of(self, sid: int, epoch: int) -> tuple[int, int]:
+        """(j0, i0) of sample ``sid``'s window: drawn anew every epoch in the training split,
+        the same in every epoch in the others (a fixed validation set)."""
+        e = epoch if self.split == "train" else 0
+        rng = np.random.default_rng(seed_sequence(self.seed, e, sid, 2))
+        nx, ny, _ = self.voxels.counts
+        n = self.window
+        return int(rng.integers(0, nx - n + 1)), int(rng.integers(0, ny - n + 1))
 
 
 def collate(items: list[dict[str, Any] | None]) -> dict[str, Any] | None:

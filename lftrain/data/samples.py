@@ -27,7 +27,9 @@ import torch.utils.data
 from lfsim.camera.config import Config
 from lfsim.camera.grids import VoxelGrid
 from lfsim.camera.optics import Camera
+from lfsim.common.settings import ConfigError
 from lfsim.data.noise import gaussian_noise, rng_for, sample_mu
+from lftrain.data.chiefray import to_chief_ray
 from lftrain.data.decode import DecoderSettings, SubimageGrid, decoder_for, volume_crop
 from lftrain.data.targets import TargetSettings
 
@@ -82,7 +84,15 @@ class SampleSource(torch.utils.data.Dataset):
     """What both sources share: the camera (``config``, ``camera``), the sub-image ``grid``, the
     lens ``crop`` of the volume, the voxel grid ``voxels``, the decoder (``decoder_settings``,
     :meth:`decoder`, ``views_shape``, ``uv``), the target model ``target_settings``, the
-    augmentation range ``noise_mu`` and the ``epoch`` (:meth:`set_epoch`)."""
+    augmentation range ``noise_mu`` and the ``epoch`` (:meth:`set_epoch`). A source of
+    windows (``window`` n > 0 lenses a side) makes its items with :meth:`window_decoder` and
+    :meth:`window_item`."""
+
+    #: lenses a side of the windows the items are cut to (0: the whole volume)
+    window = 0
+    #: voxels of target beyond each window edge voxelised before the crop (> 5 sigma of the
+    #: widest Gaussian truth: a particle just outside still gives the window its tail)
+    WINDOW_PAD = 6
 
     def _set_camera(
         self,
@@ -129,10 +139,74 @@ class SampleSource(torch.utils.data.Dataset):
         """One item of ``raw`` (rows, cols) and its particle ``table`` (P, 5): ``views``
         (V, ny, nx) and ``target`` (nz, ny, nx) float32 tensors, the metadata ``meta`` and the
         target's ``target_scale``."""
+        if self.target_settings.frame == "chief-ray":
+            table = to_chief_ray(table, self.camera.object_distance)
         target = self.target_settings.voxelize(table, self.voxels)
         return {
             "views": torch.from_numpy(decoder(raw)),
             "target": torch.from_numpy(target.volume),
+            **meta,
+            "target_scale": target.scale,
+        }
+
+    def _set_window(self, window: int, orientation: str) -> None:
+        """Sets ``window`` (0: none) after checking it; the margin (mm) within which a particle
+        can light a window (its chief ray within the largest blur radius plus 2 lenses)."""
+        self.window = n = int(window)
+        if not n:
+            return
+        (_, cx), (_, cy) = self.crop
+        nx, ny, _ = self.voxels.counts
+        name = self.config.name or "the camera config"
+        if n < 1 or n % 2 == 0 or n > min(cx, cy):
+            raise ConfigError(
+                name, "data.window", f"must be an odd number of lenses up to {min(cx, cy)} (got {n})"
+            )
+        if (nx, ny) != (cx, cy) or orientation != "object":
+            raise ConfigError(
+                name, "data.window", "windows need one voxel per lens and object-oriented views "
+                f"(the volume has {nx} x {ny} voxels over {cx} x {cy} lenses, views {orientation!r})",
+            )  # fmt: skip
+        cam = self.camera
+        half_depth = 0.5 * self.config.volume.size_mm[2]
+        blur = max(float(cam.blur_diameter(z)) for z in (-half_depth, half_depth))
+        m = abs(cam.magnification)
+        self._margin_mm = (0.5 * blur / m) + 2.0 * cam.mla_pitch / m
+
+    def window_decoder(self, j0: int, i0: int):
+        """The decoder of the window of ``window`` x ``window`` lenses whose first voxel column
+        (x) is ``j0`` and row (y) ``i0``: its views are those of the whole decoder's
+        ``[:, i0:i0 + n, j0:j0 + n]`` (tested). Object-oriented views run against the lens
+        index when the camera inverts (M < 0), so the lens crop is counted from the far end."""
+        n = self.window
+        (x0, nx), (y0, ny) = self.crop
+        if self.camera.magnification < 0:
+            crop = ((x0 + nx - n - j0, n), (y0 + ny - n - i0, n))
+        else:
+            crop = ((x0 + j0, n), (y0 + i0, n))
+        grid, _, views, orientation, interpolation = self._decoder_args
+        return decoder_for(grid, crop, views, orientation, interpolation)
+
+    def window_item(
+        self, raw: np.ndarray, table: np.ndarray, decoder, j0: int, i0: int, **meta: Any
+    ) -> dict[str, Any]:
+        """:meth:`item` of the window (j0, i0): views (V, n, n) by ``decoder``
+        (:meth:`window_decoder`), target (nz, n, n) the voxels ``[:, i0:i0 + n, j0:j0 + n]`` of
+        the whole volume's (voxelised on the window padded by :attr:`WINDOW_PAD`, then cut)."""
+        n, pad = self.window, self.WINDOW_PAD
+        vox = self.voxels
+        if self.target_settings.frame == "chief-ray":
+            table = to_chief_ray(table, self.camera.object_distance)
+        t = np.array(table, dtype=np.float64, copy=True).reshape(-1, 5)
+        t[:, 0] -= vox.centres(0)[j0 + n // 2]
+        t[:, 1] -= vox.centres(1)[i0 + n // 2]
+        side = (n + 2 * pad) * vox.voxel
+        padded = VoxelGrid((side, side, vox.size[2]), vox.voxel)
+        target = self.target_settings.voxelize(t, padded)
+        volume = np.ascontiguousarray(target.volume[:, pad : pad + n, pad : pad + n])
+        return {
+            "views": torch.from_numpy(decoder(raw)),
+            "target": torch.from_numpy(volume),
             **meta,
             "target_scale": target.scale,
         }

@@ -25,6 +25,17 @@ its field under the first K elements of the dihedral group (identity, flip x, fl
 then the same after the transpose), each with its own noise. One render then feeds K training
 samples: K times less rendering per sample, at the price of K related samples in a batch.
 The worker keeps the last render, so consecutive items of a batch render once.
+**Windows** (``window`` n > 0, issue 22): each render is a window of n x n lenses of the whole
+camera, drawn uniformly anywhere over the volume's lens crop (its first voxel column and row
+from ``seed_sequence(seed, stream, r, 2)``). The field is the whole camera's (the same table
+:func:`lfsim.fields.particles.generate_particles` gives), of which only the particles whose
+light can reach the window are rendered: those whose chief-ray position (Eq. 1 of
+:mod:`lftrain.data.chiefray`) lies within the window widened by the largest defocus blur radius
+over the volume's depth plus 2 lenses. So the window's pixels are exactly those of the whole
+field's render (tested), with the light from outside its edges, at the cost of the few
+particles near it. The views are the window's lenses (V, n, n), the target the voxels under
+them (nz, n, n); with a ``chief-ray`` target the network never needs to know where the window
+is. Mirroring maps the window with the field.
 Streams keep data apart: :data:`TRAIN` for training, :data:`VALIDATION` for the fixed
 validation set (its first ``n`` items, the same in every run with the same seed);
 ``lftrain evaluate`` and the benchmarks use fresh seeds of their own.
@@ -49,10 +60,11 @@ from lfsim.data.noise import PAPER_MU_RANGE, rng_for, seed_sequence
 from lfsim.fields.particles import generate_particles
 from lfsim.renderers.analytic import render_image
 from lfsim.renderers.render import normalise
+from lftrain.data.chiefray import to_chief_ray
 from lftrain.data.samples import Provenance, SampleSource, SplitInfo
 from lftrain.data.targets import TargetSettings
 
-__all__ = ["TRAIN", "VALIDATION", "FieldStream", "mirrored"]
+__all__ = ["TRAIN", "VALIDATION", "FieldStream", "mirrored", "mirrored_window"]
 
 #: the largest in-memory cache of a fixed set (bytes): the small camera's 256 validation fields
 #: take 0.25 GB; at paper scale (31 MB a sample) only the first 32 are kept
@@ -79,6 +91,8 @@ class FieldStream(SampleSource):
             moves with the epoch.
         with_table: add the particle table to each item (evaluation).
         symmetries: K, mirrored copies per render (module docstring).
+        window: n > 0: windows of n x n lenses drawn anywhere (module docstring; n odd, one
+            voxel per lens, ``orientation="object"``); 0: the whole volume.
     """
 
     #: the fields are fresh every epoch: the training loop keeps their order (items that share a
@@ -100,6 +114,7 @@ class FieldStream(SampleSource):
         fixed: bool = False,
         with_table: bool = False,
         symmetries: int = 1,
+        window: int = 0,
     ):
         if length < 1:
             raise ValueError(f"length must be >= 1 samples (got {length})")
@@ -135,15 +150,41 @@ class FieldStream(SampleSource):
         self._set_camera(
             config, camera, None, views, orientation, interpolation, target or TargetSettings()
         )
+        self._set_window(window, orientation)
         self._check_decoder()
+
+    def window_at(self, r: int) -> tuple[int, int]:
+        """(j0, i0): the first voxel column (x) and row (y) of render ``r``'s window (before
+        mirroring)."""
+        rng = np.random.default_rng(seed_sequence(self.seed, self.stream, r, 2))
+        nx, ny, _ = self.voxels.counts
+        n = self.window
+        return int(rng.integers(0, nx - n + 1)), int(rng.integers(0, ny - n + 1))
+
+    def _window_bounds_mm(self, j0: int, i0: int) -> tuple[float, float, float, float]:
+        """(x_lo, x_hi, y_lo, y_hi) of the window's voxels, mm (faces)."""
+        h = self.voxels.voxel
+        x_lo = -0.5 * self.voxels.size[0] + j0 * h
+        y_lo = -0.5 * self.voxels.size[1] + i0 * h
+        return x_lo, x_lo + self.window * h, y_lo, y_lo + self.window * h
+
+    def reaching(self, table: np.ndarray, j0: int, i0: int) -> np.ndarray:
+        """The rows of ``table`` whose light can reach window (j0, i0) (module docstring)."""
+        x_lo, x_hi, y_lo, y_hi = self._window_bounds_mm(j0, i0)
+        c = to_chief_ray(table[:, :3], self.camera.object_distance)
+        g = self._margin_mm
+        keep = (c[:, 0] > x_lo - g) & (c[:, 0] < x_hi + g) & (c[:, 1] > y_lo - g) & (c[:, 1] < y_hi + g)
+        return table[keep]
 
     def provenance(self) -> Provenance:
         """Split rule ``"stream"`` (training stream :data:`TRAIN`, validation
-        :data:`VALIDATION`, the seed), data ``analytic:NAME`` (the camera's name)."""
+        :data:`VALIDATION`, the seed), data ``analytic:NAME`` (the camera's name; with windows
+        ``analytic:NAME:window=N``)."""
+        data = f"analytic:{self.config.name or self.config.source}"
         return Provenance(
             self.config, self.decoder_settings, self.target_settings,
             SplitInfo("stream", self.seed, (1.0, 0.0, 0.0)),
-            f"analytic:{self.config.name or self.config.source}",
+            data + (f":window={self.window}" if self.window else ""),
         )  # fmt: skip
 
     def __len__(self) -> int:
@@ -164,9 +205,12 @@ class FieldStream(SampleSource):
         return c, generate_particles(self.config, c, seed_sequence(self.seed, self.stream, r, 0))
 
     def _render(self, r: int) -> tuple[float, np.ndarray, np.ndarray, float]:
-        """(C, table, raw, raw_scale) of render r, kept for the next item of the same render."""
+        """(C, table, raw, raw_scale) of render r, kept for the next item of the same render
+        (with windows: the particles that reach render r's window only)."""
         if self._last is None or self._last[0] != r:
             c, table = self.field(r)
+            if self.window:
+                table = self.reaching(table, *self.window_at(r))
             raw, scale = self.raw(table)
             self._last = (r, c, table, raw, scale)
         return self._last[1:]
@@ -184,14 +228,23 @@ class FieldStream(SampleSource):
         g = self.sample_id(int(index), epoch)
         if self._cache is not None and g in self._cache:
             return {**self._cache[g], "epoch": epoch}
-        c, table, raw, scale = self._render(g // self.symmetries)
-        raw, table = mirrored(raw, table, g % self.symmetries)
-        decoder = self.decoder()
-        raw, mu = self.augmented(raw, decoder, rng_for(self.seed, self.stream, g, 1))
-        item = self.item(
-            raw, table, decoder, id=g, epoch=epoch, shard=f"analytic:{self.seed}:{self.stream}",
-            concentration_ppm=c, noise_mu=mu, particles=int(table.shape[0]), raw_scale=float(scale),
+        r, k = divmod(g, self.symmetries)
+        c, table, raw, scale = self._render(r)
+        raw, table = mirrored(raw, table, k)
+        meta = dict(
+            id=g, epoch=epoch, shard=f"analytic:{self.seed}:{self.stream}", concentration_ppm=c,
+            particles=int(table.shape[0]), raw_scale=float(scale),
         )  # fmt: skip
+        if self.window:
+            j0, i0 = mirrored_window(self.window_at(r), k, self.voxels.counts, self.window)
+            decoder = self.window_decoder(j0, i0)
+            raw, mu = self.augmented(raw, decoder, rng_for(self.seed, self.stream, g, 1))
+            item = self.window_item(raw, table, decoder, j0, i0, noise_mu=mu, **meta)
+            item["window"] = (j0, i0)
+        else:
+            decoder = self.decoder()
+            raw, mu = self.augmented(raw, decoder, rng_for(self.seed, self.stream, g, 1))
+            item = self.item(raw, table, decoder, noise_mu=mu, **meta)
         if self.with_table:
             item["table"] = torch.from_numpy(table)  # float64, as generated
         if self._cache is not None:
@@ -199,6 +252,22 @@ class FieldStream(SampleSource):
             if (len(self._cache) + 1) * per_item <= CACHE_BYTES:
                 self._cache[g] = item
         return item
+
+
+def mirrored_window(
+    start: tuple[int, int], k: int, counts: tuple[int, ...], n: int
+) -> tuple[int, int]:
+    """Window ``start`` (j0, i0) under element ``k`` of :func:`mirrored` (flips, then the
+    transpose), on a grid of ``counts`` (nx, ny, ...) voxels."""
+    j0, i0 = start
+    nx, ny = counts[0], counts[1]
+    if k & 1:
+        j0 = nx - n - j0
+    if k & 2:
+        i0 = ny - n - i0
+    if k & 4:
+        j0, i0 = i0, j0
+    return j0, i0
 
 
 def mirrored(raw: np.ndarray, table: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:

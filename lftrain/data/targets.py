@@ -54,6 +54,7 @@ import numpy as np
 from lfsim.camera.grids import VoxelGrid
 from lfsim.common.finite import nonfinite
 from lfsim.common.settings import ConfigError
+from lftrain.data.chiefray import FRAMES, TargetFrame
 
 __all__ = ["Target", "TargetSettings", "voxelize", "Spread", "DEFAULT_SIGMA_VOX", "TRUTHS"]
 
@@ -76,14 +77,20 @@ _FACE_TOL_MM = 1e-6
 @dataclass(frozen=True)
 class TargetSettings:
     """The target model of a run (:class:`lftrain.lfdnn.run.RunRecord`, the fit config's [target]
-    table): the intensity model and, for ``"gaussian"``, its sigma in voxels (0 otherwise)."""
+    table): the intensity model, for ``"gaussian"`` its sigma in voxels (0 otherwise), and the
+    voxel frame (``"world"``, or ``"chief-ray"``: :mod:`lftrain.data.chiefray`)."""
 
     spread: Spread = "trilinear"
     sigma_vox: float = 0.0
+    #: the grid the target is voxelised in: the world's, or the camera's chief-ray grid
+    #: (:mod:`lftrain.data.chiefray`, issue 22), which reconstruction resamples into the world's
+    frame: TargetFrame = "world"
 
     def __post_init__(self) -> None:
         if self.spread not in _SPREADS:
             raise ValueError(f"spread must be one of {', '.join(_SPREADS)} (got {self.spread!r})")
+        if self.frame not in FRAMES:
+            raise ValueError(f"frame must be one of {', '.join(FRAMES)} (got {self.frame!r})")
 
     def validate(self, source=None) -> None:
         """``FILE: target.sigma_vox: ...`` for a sigma that does not fit the spread."""

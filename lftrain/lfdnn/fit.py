@@ -55,7 +55,14 @@ from lfsim.common.errors import environment_failure, raise_if_signalled
 from lfsim.common.io import hold_lock, output_file, write_bytes
 from lfsim.common.sysinfo import free_disk_bytes
 from lftrain.common.plots import save_training_curve
-from lftrain.lfdnn.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from lftrain.lfdnn.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    load_run_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
 from lftrain.lfdnn.distributed import DeviceError, close_dist, init_dist, rank_batches, torch_device
 from lftrain.lfdnn.loss import hybrid_loss, quality
 from lftrain.lfdnn.model import LFDNN, model_size_mb, parameter_count
@@ -283,6 +290,8 @@ def fit(
     state = _RunState(0, 0, math.inf, [], [{"from_epoch": 0, "epochs": cfg.epochs}])
     if resume:
         state = _resume(cfg, out, dev, model, opt, record, log)
+    elif cfg.init:
+        _warm_start(cfg.init, model, log)
     elif (out / "last.pt").exists():
         raise FitError(
             f"--out {out}: holds a run already (last.pt); use --resume or another folder"
@@ -350,6 +359,23 @@ def _new_model(cfg: FitConfig, train_ds, dev: torch.device) -> LFDNN:
             f"voxel grid {vrows}x{vcols} is not a whole multiple of the lens grid {rows}x{cols}"
         )
     return LFDNN(views, slices, cfg.spec(), upsample=vrows // rows).to(dev)
+
+
+def _warm_start(init: str, model, log) -> None:
+    """The weights of checkpoint ``init`` (train.init: a file, run or model folder) into
+    ``model``, refused (:class:`FitError`) when its network has another shape. Only the weights:
+    the optimiser, schedule and step start afresh, and the run records ``init``."""
+    try:
+        ck = load_run_checkpoint(init)
+    except CheckpointError as exc:
+        raise FitError(f"train.init: {exc}") from None
+    if ck["run"].model.config() != model.config():
+        raise FitError(
+            f"train.init {init}: its network {ck['run'].model.config()} differs from this "
+            f"run's {model.config()}"
+        )
+    model.load_state_dict(ck["model"])
+    log(f"lftrain fit: starting from the weights of {init} ({ck['run'].config.name or 'its camera'})")
 
 
 def _resume(cfg: FitConfig, out: Path, dev, model, opt, record, log) -> _RunState:

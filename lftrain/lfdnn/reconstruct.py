@@ -12,6 +12,11 @@ calibration) its volume is the world turned by -rotation about the optical axis 
 :func:`volume_to_world`, linear interpolation per depth slice) or the network's own
 (``frame="mla"``); :attr:`Reconstruction.frame` says which. For an aligned grid the two are
 the same volume and nothing is resampled.
+
+A network trained in the camera's **chief-ray grid** (its record's ``target.frame``,
+:mod:`lftrain.data.chiefray`) is resampled from that grid into the world's first
+(:func:`lftrain.data.chiefray.chief_ray_to_world`) when ``frame="world"``; ``frame="mla"`` keeps
+the network's own volume, in the chief-ray grid.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from lfsim.camera.grids import VoxelGrid, sensor_shape
 from lfsim.camera.optics import Camera
 from lfsim.common.finite import nonfinite
 from lfsim.common.io import hdf5_bytes, write_bytes
+from lftrain.data.chiefray import chief_ray_to_world
 from lftrain.data.decode import MlaFrame, SubimageGrid, decoder_for, volume_crop
 from lftrain.lfdnn.checkpoint import load_run_checkpoint, model_from_checkpoint
 from lftrain.lfdnn.run import RECORD_KEY
@@ -154,6 +160,7 @@ class LFDNNReconstructor:
         self.frame = frame
         #: the frame the network's volume is in (the decoder's grid against the record's optics)
         self.mla_frame = MlaFrame.from_grid(grid, cam)
+        self.object_distance = cam.object_distance
         vox = VoxelGrid.from_config(cfg)
         self.voxel_grid = vox
         self.shape = vox.shape
@@ -184,6 +191,8 @@ class LFDNNReconstructor:
         if vol.shape != self.shape:
             raise ValueError(f"the network gives {vol.shape}, the voxel grid is {self.shape}")
         if self.frame == "world":
+            if self.record.target.frame == "chief-ray":  # a network trained in that grid
+                vol = chief_ray_to_world(vol, self.voxel_grid, self.object_distance)
             vol = volume_to_world(vol, self.mla_frame, self.voxel_grid)
         seconds = time.perf_counter() - t0
         mla = None if self.mla_frame.is_identity else self.mla_frame

@@ -110,6 +110,12 @@ class TrainSettings:
     seed: int = 0
     workers: int = 0
     augment: bool = True  # the paper's Gaussian noise, lfsim.data.noise.PAPER_MU_RANGE
+    #: the augmentation's largest mu (log-uniform from PAPER_MU_RANGE[0] = 0.002 up to it); the
+    #: paper's 0.02, or up to its noise study's 0.2 (issue 22)
+    augment_mu_max: float = 0.02
+    #: a checkpoint (file, run or model folder) whose weights start the run (fine-tuning); the
+    #: network's shape must be the same. "" starts from random weights
+    init: str = ""
     amp: Amp = "auto"
     max_train_samples: int = 0  # 0: all of the training split
     #: the loss weight rule (paper Eq. 4): target voxels above this value get the weight w_n;
@@ -134,6 +140,9 @@ class TrainSettings:
                 source, "train.nonzero_threshold", f"must be < 1 (got {self.nonzero_threshold})"
             )
         _number(source, "train.nonzero_weight", self.nonzero_weight, 0.0)
+        _number(source, "train.augment_mu_max", self.augment_mu_max, 0.002, 1.0)
+        if not isinstance(self.init, str):
+            raise ConfigError(source, "train.init", f"must be a path string (got {self.init!r})")
         if not isinstance(self.augment, bool):
             raise ConfigError(source, "train.augment", f"must be true or false (got {self.augment!r})")
         if self.amp not in typing.get_args(Amp):
@@ -152,6 +161,9 @@ class DataSettings:
     val_samples: int = 256
     #: on the fly: mirrored copies per render, 1 (every sample a fresh field), 2, 4 or 8
     symmetries: int = 1
+    #: on the fly: windows of this many lenses a side drawn anywhere on the sensor (odd; 0: the
+    #: whole volume; lftrain.data.synthetic)
+    window: int = 0
 
     def validate(self, source: str | Path | None) -> None:
         if self.source not in typing.get_args(DataSource):
@@ -160,6 +172,9 @@ class DataSettings:
             raise ConfigError(source, "data.camera", f"must be a string (got {self.camera!r})")
         for name in ("samples_per_epoch", "val_samples"):
             _integer(source, f"data.{name}", getattr(self, name), 1)
+        _integer(source, "data.window", self.window, 0)
+        if self.window and self.window % 2 == 0:
+            raise ConfigError(source, "data.window", f"must be odd or 0 (got {self.window})")
         if self.symmetries not in (1, 2, 4, 8) or isinstance(self.symmetries, bool):
             raise ConfigError(
                 source, "data.symmetries", f"must be 1, 2, 4 or 8 (got {self.symmetries})"
@@ -186,7 +201,7 @@ class FitConfig(DataSettings, TargetSettings, TrainSettings, ModelSettings):
     @property
     def target(self) -> TargetSettings:
         """The [target] table as its own object (what the dataset and the record hold)."""
-        return TargetSettings(self.spread, self.sigma_vox)
+        return TargetSettings(self.spread, self.sigma_vox, self.frame)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str | Path | None) -> FitConfig:

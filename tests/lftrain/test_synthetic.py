@@ -113,7 +113,7 @@ def test_fit_cli_camera_trains_and_records_the_target(tmp_path):
                "--epochs", "1", "--quiet"])  # fmt: skip
     assert rc == 0
     run = json.loads((out / "fit.json").read_text())["run"]
-    assert run["target"] == {"spread": "gaussian", "sigma_vox": 0.75}
+    assert run["target"] == {"spread": "gaussian", "sigma_vox": 0.75, "frame": "world"}
     assert run["fit"]["samples_per_epoch"] == 64 and run["split"]["rule"] == "stream"
 
 
