@@ -192,6 +192,7 @@ def run(args: argparse.Namespace) -> int:
             raise BadInput(f"--data {args.data}: {exc}") from None
         if len(train) == 0:
             raise BadInput(f"--data {args.data}: the training split is empty")
+    train.camera_share = cfg.augment_camera if cfg.augment else 0.0
     side = {}
     if int(os.environ.get("RANK", "0")) == 0 and camera is None:
         side["split.json"] = split_json(train.split_record())

@@ -17,6 +17,7 @@ same noisy image in both.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -28,12 +29,18 @@ from lfsim.camera.config import Config
 from lfsim.camera.grids import VoxelGrid
 from lfsim.camera.optics import Camera
 from lfsim.common.settings import ConfigError
-from lfsim.data.noise import gaussian_noise, rng_for, sample_mu
+from lfsim.data.noise import (
+    DEFAULT_FULL_WELL_E,
+    camera_noise,
+    gaussian_noise,
+    rng_for,
+    sample_mu,
+)
 from lftrain.data.chiefray import to_chief_ray
 from lftrain.data.decode import DecoderSettings, SubimageGrid, decoder_for, volume_crop
 from lftrain.data.targets import TargetSettings
 
-__all__ = ["SplitInfo", "Provenance", "SampleSource", "augment", "noisy_image"]
+__all__ = ["SplitInfo", "Provenance", "SampleSource", "augment", "augment_camera", "noisy_image"]
 
 
 @dataclass(frozen=True)
@@ -71,6 +78,27 @@ def augment(
     raw = raw.copy()
     raw[rows, cols] = gaussian_noise(raw[rows, cols], mu, rng)
     return raw, mu
+
+
+#: the physical camera's exposure range of the augmentation (photo-electrons at the brightest
+#: pixel, log-uniform): from a dim 200 e- to the full well of lfsim.data.noise's default sensor
+CAMERA_PEAK_E_RANGE = (200.0, DEFAULT_FULL_WELL_E)
+
+
+def augment_camera(
+    raw: np.ndarray, footprint: tuple[Any, Any], rng: np.random.Generator
+) -> tuple[np.ndarray, float]:
+    """The physical camera's noise (:func:`lfsim.data.noise.camera_noise`: shot noise, 5 e- read
+    noise, 12-bit ADC, full well 20000 e-) at an exposure drawn log-uniform in
+    :data:`CAMERA_PEAK_E_RANGE` (photo-electrons at the image's brightest pixel), on the pixels
+    the decoder reads, renormalised to the brightest of them. Returns (a noisy copy, peak_e)."""
+    lo, hi = CAMERA_PEAK_E_RANGE
+    peak_e = float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
+    rows, cols = footprint
+    raw = raw.copy()
+    block = camera_noise(raw[rows, cols], rng, photons_per_unit=peak_e)
+    raw[rows, cols] = block / max(float(block.max()), 1e-12)
+    return raw, peak_e
 
 
 def noisy_image(raw: np.ndarray, mu: float, seed: int, sample_id: int) -> np.ndarray:
@@ -128,11 +156,18 @@ class SampleSource(torch.utils.data.Dataset):
         """The epoch the next items belong to (it seeds the augmentation noise)."""
         self.epoch = int(epoch)
 
+    #: the share of augmented samples that get the physical camera's noise
+    #: (:func:`augment_camera`) instead of the paper's Gaussian noise
+    camera_share = 0.0
+
     def augmented(self, raw: np.ndarray, decoder, rng: np.random.Generator) -> tuple[np.ndarray, float]:
-        """``raw`` with this source's augmentation noise (:func:`augment`), or as it is (mu 0)
-        when ``noise_mu`` is None."""
+        """``raw`` with this source's augmentation noise (:func:`augment`; with
+        ``camera_share`` > 0 that share of samples gets :func:`augment_camera` instead, and
+        reports mu 0), or as it is (mu 0) when ``noise_mu`` is None."""
         if self.noise_mu is None:
             return raw, 0.0
+        if self.camera_share > 0 and rng.random() < self.camera_share:
+            return augment_camera(raw, decoder.footprint, rng)[0], 0.0
         return augment(raw, decoder.footprint, self.noise_mu, rng)
 
     def item(self, raw: np.ndarray, table: np.ndarray, decoder, **meta: Any) -> dict[str, Any]:

@@ -116,6 +116,9 @@ class TrainSettings:
     #: a checkpoint (file, run or model folder) whose weights start the run (fine-tuning); the
     #: network's shape must be the same. "" starts from random weights
     init: str = ""
+    #: the share of augmented samples given the physical camera's noise (shot, read, 12-bit
+    #: ADC at a random exposure: lftrain.data.samples.augment_camera) instead of Gaussian noise
+    augment_camera: float = 0.0
     amp: Amp = "auto"
     max_train_samples: int = 0  # 0: all of the training split
     #: the loss weight rule (paper Eq. 4): target voxels above this value get the weight w_n;
@@ -141,6 +144,7 @@ class TrainSettings:
             )
         _number(source, "train.nonzero_weight", self.nonzero_weight, 0.0)
         _number(source, "train.augment_mu_max", self.augment_mu_max, 0.002, 1.0)
+        _number(source, "train.augment_camera", self.augment_camera, 0.0, 1.0)
         if not isinstance(self.init, str):
             raise ConfigError(source, "train.init", f"must be a path string (got {self.init!r})")
         if not isinstance(self.augment, bool):
