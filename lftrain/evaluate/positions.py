@@ -202,6 +202,9 @@ class SampleMatch:
     true_hit: dict[float, np.ndarray]
     detected_hit: dict[float, np.ndarray]
     errors: np.ndarray
+    #: (P, 2) and (N, 2) lateral coordinates (iy, ix) of the truths and of the detections
+    true_yx: np.ndarray | None = None
+    detected_yx: np.ndarray | None = None
 
 
 def match_sample(
@@ -223,7 +226,9 @@ def match_sample(
         true_hit[float(r)], det_hit[float(r)] = th, dh
         if k == 0:
             errors[pairs[:, 1]] = d[pairs[:, 0]] - t[pairs[:, 1]]
-    return SampleMatch(tuple(float(r) for r in radii), t[:, 0], d[:, 0], true_hit, det_hit, errors)
+    return SampleMatch(
+        tuple(float(r) for r in radii), t[:, 0], d[:, 0], true_hit, det_hit, errors, t[:, 1:], d[:, 1:]
+    )
 
 
 @dataclass
@@ -249,6 +254,11 @@ class PositionErrors:
     axial_bias_um: float
     axial_rms_um: float
     by_depth: list[dict] = field(default_factory=list)
+    #: per ring of field radius (``r_lo_mm``, ``r_hi_mm``: the truths' distance from the optical
+    #: axis; detections by their own), the same quantities plus ``radial_bias_vox``: the mean of
+    #: the lateral error along the outward radius times the sign of the true z, the signature of
+    #: perspective (a particle placed under its chief ray is off by -r z / (s_o + z): negative)
+    by_radius: list[dict] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -305,7 +315,12 @@ def _errors(matches, radii, t_sel, d_sel, voxel_mm: float) -> dict:
 
 
 def position_errors(
-    matches: list[SampleMatch], voxel_mm: float, depth_voxels: int, depth_bins: int = 0
+    matches: list[SampleMatch],
+    voxel_mm: float,
+    depth_voxels: int,
+    depth_bins: int = 0,
+    rings_mm: tuple[float, ...] = (),
+    lateral_voxels: tuple[int, int] = (0, 0),
 ) -> PositionErrors:
     """Pool :func:`match_sample` results of many images.
 
@@ -315,6 +330,9 @@ def position_errors(
         depth_voxels: voxels along z (the grid's nz), for the depth bins and their centres.
         depth_bins: > 0 adds :attr:`PositionErrors.by_depth` with that many equal bins over the
             grid's depth (0 .. nz voxels; ``z_mm`` = bin centre, z = 0 the focal plane).
+        rings_mm: ring edges of field radius (mm from the optical axis, e.g. 0, 2, 4, 6, inf):
+            adds :attr:`PositionErrors.by_radius`; ``lateral_voxels`` (ny, nx) then places the
+            axis at the grid's centre.
     """
     if not matches:
         raise ValueError("no images to pool")
@@ -339,4 +357,35 @@ def position_errors(
             centre_vox = 0.5 * (lo + hi)
             row["z_mm"] = (centre_vox + 0.5 - 0.5 * depth_voxels) * float(voxel_mm)
             res.by_depth.append(row)
+    if rings_mm:
+        res.by_radius = _by_radius(matches, radii, voxel_mm, depth_voxels, lateral_voxels, rings_mm)
     return res
+
+
+def _by_radius(matches, radii, voxel_mm, depth_voxels, lateral_voxels, rings_mm) -> list[dict]:
+    """The rows of :attr:`PositionErrors.by_radius` (rings between consecutive ``rings_mm``)."""
+    ny, nx = lateral_voxels
+    centre = np.array([(ny - 1) / 2, (nx - 1) / 2])
+    h = float(voxel_mm)
+
+    def radius(yx):
+        return np.hypot(*((yx - centre) * h).T) if len(yx) else np.zeros(0)
+
+    rows = []
+    for lo, hi in zip(rings_mm[:-1], rings_mm[1:], strict=True):
+        t_sel = [(radius(m.true_yx) >= lo) & (radius(m.true_yx) < hi) for m in matches]
+        d_sel = [(radius(m.detected_yx) >= lo) & (radius(m.detected_yx) < hi) for m in matches]
+        row = _errors(matches, radii, t_sel, d_sel, voxel_mm)
+        outward = []
+        for m, s in zip(matches, t_sel, strict=True):
+            e, yx, iz = m.errors[s], m.true_yx[s], m.true_iz[s]
+            ok = np.all(np.isfinite(e), axis=1)
+            v = yx[ok] - centre
+            unit = v / np.maximum(np.hypot(*v.T), 1e-9)[:, None]
+            sign = np.sign(iz[ok] - (depth_voxels - 1) / 2)
+            outward.append((e[ok, 1:] * unit).sum(1) * sign)
+        o = np.concatenate(outward) if outward else np.zeros(0)
+        row.update(r_lo_mm=float(lo), r_hi_mm=float(hi),
+                   radial_bias_vox=float(o.mean()) if o.size else float("nan"))  # fmt: skip
+        rows.append(row)
+    return rows

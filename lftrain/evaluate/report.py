@@ -33,6 +33,11 @@ DEPTH_BINS = 10
 __all__ = ["build_report", "markdown", "write_reports", "mean"]
 
 
+#: ring edges of field radius (mm) of the noise-free position errors (issue 22: the perspective
+#: of a wide field shows as a radial bias growing outwards)
+RINGS_MM = (0.0, 2.0, 4.0, 6.0, 8.0, 10.0)  # the paper volume's corners are 9.97 mm out
+
+
 def mean(rows: list[dict], key: str) -> float:
     vals = [r[key] for r in rows if r.get(key) is not None and math.isfinite(r[key])]
     return float(np.mean(vals)) if vals else float("nan")
@@ -46,8 +51,9 @@ def _positions(matches: dict, grid) -> dict:
     for (kind, value, m, loc), ms in sorted(matches.items(), key=lambda kv: str(kv[0])):
         e = position_errors(ms, grid.voxel, nz).to_dict()
         e.pop("by_depth")
+        e.pop("by_radius")
         table.append({"condition": kind, "value": value, "method": m, "localizer": loc, **e})
-    pooled, depth = [], {}
+    pooled, depth, rings = [], {}, {}
     methods = sorted({k[2] for k in matches}, key=METHODS.index)
     for m in methods:
         for loc in LOCALIZERS:
@@ -55,12 +61,16 @@ def _positions(matches: dict, grid) -> dict:
                   and ll == loc for x in v]  # fmt: skip
             if not ms:
                 continue
-            e = position_errors(ms, grid.voxel, nz, DEPTH_BINS).to_dict()
+            e = position_errors(
+                ms, grid.voxel, nz, DEPTH_BINS, RINGS_MM, (grid.counts[1], grid.counts[0])
+            ).to_dict()
             if loc == LOCALIZERS[0]:
                 depth[m] = e["by_depth"]
+                rings[m] = e["by_radius"]
             e.pop("by_depth")
+            e.pop("by_radius")
             pooled.append({"method": m, "localizer": loc, **e})
-    return {"table": table, "noise_free": pooled, "by_depth": depth}
+    return {"table": table, "noise_free": pooled, "by_depth": depth, "by_radius": rings}
 
 
 def build_report(s, cfg, W, op, run, data, rows, cross, curve, wall, matches=None, grid=None,
@@ -201,6 +211,20 @@ def markdown(rep: dict) -> str:
                 f"{_fmt(e['axial_rms_vox'], 3)} | {_fmt(e['lateral_rms_um'], 1)} | "
                 f"{_fmt(e['axial_rms_um'], 1)} |"
             )
+        if pos.get("by_radius"):
+            L += ["", "By field radius (noise-free, first localiser; radial bias: the lateral "
+                  "error along the outward radius times the sign of z, negative for a network "
+                  "that places particles under their chief ray):", "",
+                  "| method | ring (mm) | true | recall 1 vox | radial bias (vox) | lateral bias / RMS (vox) | axial RMS (vox) |",
+                  "|---|---|---|---|---|---|---|"]  # fmt: skip
+            for m, ring_rows in pos["by_radius"].items():
+                for e in ring_rows:
+                    L.append(
+                        f"| {LABELS[m]} | {e['r_lo_mm']:g}-{e['r_hi_mm']:g} | {e['true']} | "
+                        f"{_fmt(e['recall'].get('1'), 2)} | {_fmt(e['radial_bias_vox'], 3)} | "
+                        f"{_fmt(e['lateral_bias_vox'], 3)} / {_fmt(e['lateral_rms_vox'], 3)} | "
+                        f"{_fmt(e['axial_rms_vox'], 3)} |"
+                    )
         L += ["", "Under noise (first localiser):", "",
               "| mu | method | recall 1 vox | recall 2 vox | precision 1 | axial RMS (vox) | lateral RMS (vox) |",
               "|---|---|---|---|---|---|---|"]  # fmt: skip

@@ -111,3 +111,29 @@ def test_position_errors_pool_images_and_bin_by_depth():
     assert lo["true"] == 3 and hi["true"] == 0 and hi["detected"] == 1  # the ghost at iz = 20
     assert lo["z_mm"] == pytest.approx(-0.6) and hi["z_mm"] == pytest.approx(0.6)
     assert lo["recall"]["1"] == pytest.approx(1 / 3) and np.isnan(hi["recall"]["1"])
+
+
+def test_rings_of_field_radius_show_perspective_as_a_negative_radial_bias():
+    """Truths on a 141 x 141 x 71 grid; detections moved as a network that puts each particle
+    under its chief ray would: by -(x, y) z / s_o (voxels, s_o = 200 mm, voxel 0.1 mm). The
+    radial bias is -r |z| / s_o on average in each ring; unmoved detections give 0."""
+    from lftrain.evaluate.positions import match_sample, position_errors
+
+    rng = np.random.default_rng(0)
+    n = 4000
+    t = np.column_stack([rng.uniform(0, 70, n), rng.uniform(0, 140, n), rng.uniform(0, 140, n)])
+    z_mm = (t[:, 0] - 35) * 0.1
+    yx_mm = (t[:, 1:] - 70) * 0.1
+    shift = -yx_mm * (z_mm / 200.0)[:, None] / 0.1  # voxels
+    moved = t.copy()
+    moved[:, 1:] += shift
+    rings = (0.0, 2.0, 4.0, 6.0, 8.0)
+    for det, biased in ((moved, True), (t, False)):
+        m = match_sample(det, t, (1.0,))
+        rows = position_errors([m], 0.1, 71, rings_mm=rings, lateral_voxels=(141, 141)).by_radius
+        assert [r["r_lo_mm"] for r in rows] == [0.0, 2.0, 4.0, 6.0]
+        for r in rows:
+            mid = 0.5 * (r["r_lo_mm"] + r["r_hi_mm"])
+            expect = -mid * 1.75 / 200 / 0.1 if biased else 0.0  # mean |z| = 1.75 mm
+            assert r["radial_bias_vox"] == pytest.approx(expect, abs=0.03 + 0.15 * abs(expect))
+            assert abs(r["lateral_bias_vox"]) < 0.03  # the signed pooled bias cannot see it
