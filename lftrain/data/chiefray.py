@@ -28,6 +28,7 @@ Functions take ``object_distance_mm`` s_o (:attr:`lfsim.camera.optics.Camera.obj
 
 from __future__ import annotations
 
+import functools
 from typing import Literal
 
 import numpy as np
@@ -66,16 +67,36 @@ def _keys_cubic(t: np.ndarray) -> np.ndarray:
     )
 
 
-def _axis_matrix(centres: np.ndarray, scale: float, order: int) -> np.ndarray:
-    """(n, n) interpolation matrix: row i samples the axis at centres[i] * scale (voxels of the
-    same grid; beyond the grid reads 0)."""
-    h = centres[1] - centres[0] if len(centres) > 1 else 1.0
-    f = (centres * scale - centres[0]) / h  # fractional index of the sample point
-    j = np.arange(len(centres))
-    d = f[:, None] - j[None, :]
-    if order == 1:
-        return np.clip(1.0 - np.abs(d), 0.0, None)
-    return _keys_cubic(d)
+@functools.lru_cache(maxsize=8)
+def _axis_taps(
+    n: int, first: float, h: float, scales: tuple[float, ...], order: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The interpolation taps of an axis of ``n`` voxel centres ``first + i h`` sampled at
+    ``centre_i * scale_k``: (index (nz, n, T), weight (nz, n, T) float32), T = 2 (linear) or 4
+    (cubic); a tap beyond the grid has weight 0 (reads 0)."""
+    centres = first + h * np.arange(n)
+    f = (centres[None, :] * np.asarray(scales)[:, None] - first) / h  # fractional sample index
+    base = np.floor(f).astype(np.int64)
+    offsets = np.arange(0, 2) if order == 1 else np.arange(-1, 3)
+    idx = base[:, :, None] + offsets[None, None, :]
+    d = f[:, :, None] - idx
+    w = np.clip(1.0 - np.abs(d), 0.0, None) if order == 1 else _keys_cubic(d)
+    inside = (idx >= 0) & (idx < n)
+    return np.clip(idx, 0, n - 1), np.where(inside, w, 0.0).astype(np.float32)
+
+
+def _resample_axis(v: np.ndarray, taps: tuple[np.ndarray, np.ndarray], axis: int) -> np.ndarray:
+    """Apply per-slice taps along ``axis`` (1 = y, 2 = x) of a (nz, ny, nx) volume."""
+    idx, w = taps
+    nz = v.shape[0]
+    k = np.arange(nz)[:, None]
+    out = np.zeros_like(v)
+    for t in range(idx.shape[2]):
+        if axis == 1:
+            out += w[:, :, t, None] * v[k, idx[:, :, t], :]
+        else:
+            out += w[:, None, :, t] * v[k[:, :, None], np.arange(v.shape[1])[None, :, None], idx[:, None, :, t]]
+    return out
 
 
 def chief_ray_to_world(
@@ -87,10 +108,10 @@ def chief_ray_to_world(
     """A volume in the chief-ray grid resampled into the world's grid (module docstring).
 
     World voxel centre (x, y, z) takes the chief-ray volume's value at (x s, y s, z), s =
-    s_o / (s_o + z), separably per depth slice: ``A_y(z) V[z] A_x(z)^T`` with (n, n)
-    interpolation matrices (``order`` 3: Keys cubic, which keeps a sigma-0.75 voxel blob's
+    s_o / (s_o + z), separably per depth slice (along y, then x; the taps of every slice are
+    computed once per grid and kept) (``order`` 3: Keys cubic, which keeps a sigma-0.75 voxel blob's
     width; 1: linear, which widens it by up to 0.5 voxel^2 in variance). Negative lobes of the
-    cubic kernel are clipped to 0. Costs two small matrix products per slice (~10 ms at 141^2 x 71).
+    cubic kernel are clipped to 0. Costs 4 gathers per axis: 0.09 s at 141^2 x 71 on this 2-core CPU (shared with a training run).
 
     Args:
         volume: (nz, ny, nx) on ``grid``, the network's output in the chief-ray grid.
@@ -105,10 +126,8 @@ def chief_ray_to_world(
     if order not in (1, 3):
         raise ValueError(f"order must be 1 or 3 (got {order!r})")
     xc, yc, zc = (grid.centres(a) for a in (0, 1, 2))
-    out = np.empty_like(v)
-    for k, z in enumerate(zc):
-        s = float(chief_ray_scale(z, object_distance_mm))
-        ax = _axis_matrix(xc, s, order).astype(np.float32)
-        ay = ax if np.array_equal(xc, yc) else _axis_matrix(yc, s, order).astype(np.float32)
-        out[k] = ay @ v[k] @ ax.T
+    scales = tuple(float(x) for x in chief_ray_scale(zc, object_distance_mm))
+    tx = _axis_taps(len(xc), float(xc[0]), grid.voxel, scales, order)
+    ty = _axis_taps(len(yc), float(yc[0]), grid.voxel, scales, order)
+    out = _resample_axis(_resample_axis(v, ty, 1), tx, 2)
     return np.clip(out, 0.0, None, out=out)
