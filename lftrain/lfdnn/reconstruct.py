@@ -157,6 +157,9 @@ class LFDNNReconstructor:
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.model = model_from_checkpoint(ck, self.device)
         self.amp = amp
+        if amp == "bf16":  # bf16 convolutions on a CPU are fast in channels-last only (70 s
+            # against 0.3 s for a paper-scale image with models/small: docs/model.md, "Speed")
+            self.model = self.model.to(memory_format=torch.channels_last)
         self.frame = frame
         #: the frame the network's volume is in (the decoder's grid against the record's optics)
         self.mla_frame = MlaFrame.from_grid(grid, cam)
@@ -182,6 +185,8 @@ class LFDNNReconstructor:
             np.clip(raw.astype(np.float32) / max(float(raw.max()), 1e-30), 0.0, 1.0)
         )
         x = torch.from_numpy(views)[None].to(dev)
+        if self.amp == "bf16":
+            x = x.contiguous(memory_format=torch.channels_last)
         with (
             torch.no_grad(),
             torch.autocast(dev.type, dtype=torch.bfloat16, enabled=self.amp == "bf16"),

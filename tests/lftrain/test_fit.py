@@ -184,3 +184,27 @@ def test_fit_needs_a_dataset_with_a_run_record(tmp_path):
 
     with pytest.raises(FitError, match="run record"):
         fit(CFG, NoRecord(4), ToyData(2), tmp_path / "n", progress=False)
+
+
+def test_a_warm_start_begins_from_the_given_weights_and_refuses_another_shape(tmp_path):
+    """train.init: epoch 1 of a run started from run A's weights with lr ~ 0 ends where A ended;
+    a network of another shape is refused naming train.init."""
+    fit(CFG, ToyData(12), ToyData(4, seed=9), tmp_path / "a", progress=False)
+    a = load_checkpoint(tmp_path / "a" / "best.pt")["model"]
+    still = FitConfig(**{**CFG.__dict__, "epochs": 1, "lr": 1e-12, "lr_min": 0.0,
+                         "init": str(tmp_path / "a")})  # fmt: skip
+    fit(still, ToyData(12), ToyData(4, seed=9), tmp_path / "b", progress=False)
+    b = load_checkpoint(tmp_path / "b" / "last.pt")
+    assert b["run"].fit.init == str(tmp_path / "a")  # the record says where it started
+    assert all(torch.allclose(a[k].float(), b["model"][k].float(), atol=1e-6) for k in a)
+    cold = FitConfig(**{**still.__dict__, "init": ""})
+    fit(cold, ToyData(12), ToyData(4, seed=9), tmp_path / "c", progress=False)
+    c = load_checkpoint(tmp_path / "c" / "last.pt")["model"]
+    assert not all(torch.allclose(a[k].float(), c[k].float(), atol=1e-6) for k in a)
+    other = FitConfig(**{**still.__dict__, "preset": "small"})
+    with pytest.raises(FitError, match="train.init .*differs"):
+        fit(other, ToyData(12), ToyData(4, seed=9), tmp_path / "d", progress=False)
+    with pytest.raises(FitError, match="train.init: .*no such"):
+        fit(FitConfig(**{**still.__dict__, "init": str(tmp_path / "none.pt")}), ToyData(12),
+            ToyData(4, seed=9), tmp_path / "e", progress=False)  # fmt: skip
+    assert not (tmp_path / "d").exists() and not (tmp_path / "e").exists()
