@@ -657,22 +657,26 @@ class ShardReader:
         for i in self._ids:
             yield self.read(i)
 
-    def read(self, sample_id: int) -> Sample:
+    def read(self, sample_id: int, rows: tuple[int, int] | None = None) -> Sample:
         """The sample ``sample_id`` (KeyError when the shard has none). Raises
-        :class:`CorruptShardError` when its data cannot be read or break the layout."""
+        :class:`CorruptShardError` when its data cannot be read or break the layout.
+
+        ``rows`` (r0, r1): only raw rows r0 .. r1 - 1 are needed (a window of the sensor); an
+        HDF5 shard then reads only the chunks that hold them (its raw is chunked by rows) and
+        the rest of the returned raw is 0. Other formats read the whole image."""
         if isinstance(sample_id, bool) or not isinstance(sample_id, numbers.Integral):
             raise TypeError(f"sample id must be an integer (got {sample_id!r})")
         sample_id = int(sample_id)
         if sample_id not in self._id_set:
             raise KeyError(f"{self.path}: no sample {sample_id}")
         try:
-            return self._read(sample_id)
+            return self._read(sample_id, rows) if rows is not None else self._read(sample_id)
         except (CorruptShardError, MissingFilterError):
             raise
         except (OSError, ValueError, KeyError, TypeError, RuntimeError, struct.error) as exc:
             raise CorruptShardError(self.path, sample_id, f"cannot read: {exc}") from exc
 
-    def _read(self, sample_id: int) -> Sample:  # pragma: no cover - overridden
+    def _read(self, sample_id: int, rows: tuple[int, int] | None = None) -> Sample:  # pragma: no cover
         raise NotImplementedError
 
     def _layout_problems(self) -> list[tuple[int | None, str]]:
@@ -758,14 +762,20 @@ class _H5Reader(ShardReader):
             )
         return h5py.File(self.path, "r", locking=False)
 
-    def _read(self, sample_id: int) -> Sample:
+    def _read(self, sample_id: int, rows: tuple[int, int] | None = None) -> Sample:
         g = self._handle_here()["samples"][str(sample_id)]
         if not isinstance(g, h5py.Group):
             raise ValueError(f"/samples/{sample_id} is not a group")
         raw, particles = g["raw"], g["particles"]
         if not isinstance(raw, h5py.Dataset) or not isinstance(particles, h5py.Dataset):
             raise ValueError("raw and particles must be datasets")
-        raw_a = raw[()]
+        if rows is None or raw.ndim != 2:
+            raw_a = raw[()]
+        else:  # only the chunks of the rows asked for; the rest stays 0
+            r0, r1 = max(0, int(rows[0])), min(raw.shape[0], int(rows[1]))
+            raw_a = np.zeros(raw.shape, dtype=raw.dtype)
+            if r1 > r0:
+                raw_a[r0:r1] = raw[r0:r1]
         part_a = particles[()]
         meta = {k: _scalar(v) for k, v in g.attrs.items()}
         core = {n: meta.pop(n) for n in _SAMPLE_FIELDS if n in meta}
@@ -965,7 +975,7 @@ class _ExrReader(ShardReader):
             raise ValueError(f"part {name}: OpenEXR returned channels without pixels")
         return out
 
-    def _read(self, sample_id: int) -> Sample:
+    def _read(self, sample_id: int, rows: tuple[int, int] | None = None) -> Sample:  # rows: whole image
         image = self._decode_part(f"sample_{sample_id}")
         if set(image) != {"Y"}:
             raise ValueError(f"sample_{sample_id} has channels {sorted(image)}, expected ['Y']")

@@ -332,8 +332,10 @@ class ShardDataset(SampleSource):
         entry = self._entries[index]
         reader = self._readers[entry.reader]
         sid = entry.sample_id
-        try:
-            sample = reader.read(sid)
+        window = self._window_of(sid, epoch) if self.window else None
+        decoder = self.window_decoder(*window) if window else self.decoder()
+        try:  # a window's sample reads the rows its lenses cover only (HDF5 shards)
+            sample = reader.read(sid, _rows_of(decoder) if window else None)
             raw = sample.raw
             want = sensor_shape(self.grid.pixels)
             if raw.shape != want:
@@ -354,8 +356,6 @@ class ShardDataset(SampleSource):
         except ValueError as exc:  # unreadable noise attributes
             self._corrupt(CorruptShardError(reader.path, sid, str(exc)))
             return None
-        window = self._window_of(sid, epoch) if self.window else None
-        decoder = self.window_decoder(*window) if window else self.decoder()
         mu = 0.0
         if not baked:
             raw, mu = self.augmented(raw, decoder, rng_for(self.seed, epoch, sid))  # the one seeding rule
@@ -379,6 +379,15 @@ class ShardDataset(SampleSource):
         nx, ny, _ = self.voxels.counts
         n = self.window
         return int(rng.integers(0, nx - n + 1)), int(rng.integers(0, ny - n + 1))
+
+
+def _rows_of(decoder) -> tuple[int, int]:
+    """(r0, r1): the raw rows a decoder reads (its footprint's)."""
+    rows = decoder.footprint[0]
+    if isinstance(rows, slice):
+        return int(rows.start or 0), int(rows.stop)
+    rows = np.asarray(rows)
+    return int(rows.min()), int(rows.max()) + 1
 
 
 def collate(items: list[dict[str, Any] | None]) -> dict[str, Any] | None:

@@ -68,14 +68,16 @@ def augment(
     footprint: tuple[Any, Any],
     noise_mu: tuple[float, float],
     rng: np.random.Generator,
+    copy: bool = True,
 ) -> tuple[np.ndarray, float]:
     """The training augmentation: a noise level mu drawn log-uniform in ``noise_mu``
     (:func:`lfsim.data.noise.sample_mu`), then the paper's Gaussian noise N(mu, mu^2)
     (:func:`lfsim.data.noise.gaussian_noise`) on the pixels the decoder reads (``footprint``:
-    (rows, cols) index arrays), from ``rng``. Returns (a noisy copy of ``raw``, mu)."""
+    (rows, cols) index arrays), from ``rng``. Returns (a noisy copy of ``raw``, mu); with
+    ``copy`` False ``raw`` itself is changed (a caller that owns it: a 3001^2 copy is 36 MB)."""
     mu = sample_mu(rng, *noise_mu)
     rows, cols = footprint
-    raw = raw.copy()
+    raw = raw.copy() if copy else raw
     raw[rows, cols] = gaussian_noise(raw[rows, cols], mu, rng)
     return raw, mu
 
@@ -86,7 +88,7 @@ CAMERA_PEAK_E_RANGE = (200.0, DEFAULT_FULL_WELL_E)
 
 
 def augment_camera(
-    raw: np.ndarray, footprint: tuple[Any, Any], rng: np.random.Generator
+    raw: np.ndarray, footprint: tuple[Any, Any], rng: np.random.Generator, copy: bool = True
 ) -> tuple[np.ndarray, float]:
     """The physical camera's noise (:func:`lfsim.data.noise.camera_noise`: shot noise, 5 e- read
     noise, 12-bit ADC, full well 20000 e-) at an exposure drawn log-uniform in
@@ -95,7 +97,7 @@ def augment_camera(
     lo, hi = CAMERA_PEAK_E_RANGE
     peak_e = float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
     rows, cols = footprint
-    raw = raw.copy()
+    raw = raw.copy() if copy else raw
     block = camera_noise(raw[rows, cols], rng, photons_per_unit=peak_e)
     raw[rows, cols] = block / max(float(block.max()), 1e-12)
     return raw, peak_e
@@ -163,12 +165,13 @@ class SampleSource(torch.utils.data.Dataset):
     def augmented(self, raw: np.ndarray, decoder, rng: np.random.Generator) -> tuple[np.ndarray, float]:
         """``raw`` with this source's augmentation noise (:func:`augment`; with
         ``camera_share`` > 0 that share of samples gets :func:`augment_camera` instead, and
-        reports mu 0), or as it is (mu 0) when ``noise_mu`` is None."""
+        reports mu 0), or as it is (mu 0) when ``noise_mu`` is None. ``raw`` is changed in
+        place: both sources pass an image of their own (a read, or a mirrored copy)."""
         if self.noise_mu is None:
             return raw, 0.0
         if self.camera_share > 0 and rng.random() < self.camera_share:
-            return augment_camera(raw, decoder.footprint, rng)[0], 0.0
-        return augment(raw, decoder.footprint, self.noise_mu, rng)
+            return augment_camera(raw, decoder.footprint, rng, copy=False)[0], 0.0
+        return augment(raw, decoder.footprint, self.noise_mu, rng, copy=False)
 
     def item(self, raw: np.ndarray, table: np.ndarray, decoder, **meta: Any) -> dict[str, Any]:
         """One item of ``raw`` (rows, cols) and its particle ``table`` (P, 5): ``views``
@@ -236,6 +239,7 @@ class SampleSource(torch.utils.data.Dataset):
         t[:, 0] -= vox.centres(0)[j0 + n // 2]
         t[:, 1] -= vox.centres(1)[i0 + n // 2]
         side = (n + 2 * pad) * vox.voxel
+        t = t[(np.abs(t[:, 0]) <= side / 2) & (np.abs(t[:, 1]) <= side / 2)]  # the rest is outside
         padded = VoxelGrid((side, side, vox.size[2]), vox.voxel)
         target = self.target_settings.voxelize(t, padded)
         volume = np.ascontiguousarray(target.volume[:, pad : pad + n, pad : pad + n])
