@@ -184,7 +184,7 @@ def lock_holder(lock: str | os.PathLike[str]) -> str | None:
 
 @contextlib.contextmanager
 def hold_lock(
-    lock: str | os.PathLike[str], *, shared: bool = False, what: str = ""
+    lock: str | os.PathLike[str], *, shared: bool = False, what: str = "", remove: bool = False
 ) -> Iterator[Path]:
     """Hold the advisory lock (``flock``) on the file ``lock`` for the block; create the file
     when missing. Exclusive by default: the holder writes ``pid N on HOST since TIME`` into it
@@ -193,21 +193,32 @@ def hold_lock(
 
     Refuses at once, never waits: :class:`LockHeld` (a :class:`BadInput`, exit status 2) saying
     who holds it, prefixed by ``what``. The kernel releases a lock when its process dies, so a
-    killed run never leaves its folder locked; the file itself stays (removing a lock file
-    races with the next holder).
+    killed run never leaves its folder locked; the file itself stays. ``remove=True``
+    (exclusive only) removes it on release instead, for a lock beside an output that must leave
+    nothing behind: a holder then checks, once locked, that the path still names the file it
+    locked (a file removed by the previous holder between its open and its lock is not the
+    lock any more), and opens it again if not. A killed holder's file stays, unlocked.
     """
     lock = Path(lock)
-    try:
-        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
-    except OSError as exc:
-        raise environment_failure(exc, lock) from None
-    try:
+    while True:
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
+        except OSError as exc:
+            raise environment_failure(exc, lock) from None
         try:
             fcntl.flock(fd, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = os.pread(fd, 4096, 0).decode("utf-8", "replace").strip()
             holder = holder or "another process (a split part of a run: see its own lock file)"
+            os.close(fd)
             raise LockHeld(lock, holder, f"{what}held by {holder} (lock file {lock})") from None
+        except BaseException:
+            os.close(fd)
+            raise
+        if not remove or _path_names_fd(lock, fd):
+            break
+        os.close(fd)
+    try:
         if not shared:
             stamp = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime())
             text = f"pid {os.getpid()} on {socket.gethostname()} since {stamp}\n"
@@ -222,5 +233,17 @@ def hold_lock(
             if not shared:
                 with contextlib.suppress(OSError):
                     os.ftruncate(fd, 0)
+                if remove:  # while still locked: a later holder opens a new file
+                    with contextlib.suppress(OSError):
+                        lock.unlink()
     finally:
         os.close(fd)
+
+
+def _path_names_fd(path: Path, fd: int) -> bool:
+    """Whether ``path`` still names the open file ``fd`` (same device and inode)."""
+    try:
+        a, b = os.fstat(fd), os.stat(path)
+    except OSError:
+        return False
+    return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)

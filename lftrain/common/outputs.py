@@ -11,8 +11,26 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from lfsim.common.errors import EnvironmentFailure, environment_failure
+from lfsim.common.io import hold_lock
 
-__all__ = ["staged_folder"]
+__all__ = ["staged_folder", "report_lock"]
+
+
+@contextlib.contextmanager
+def report_lock(out: Path, prog: str) -> Iterator[Path]:
+    """One command at a time writes the report folder ``out``: hold the lock file
+    ``.NAME.lock`` beside it (:func:`lfsim.common.io.hold_lock`; beside, so that the report
+    itself stays whole or absent) for the command's whole run. A second command refuses at once
+    (:class:`lfsim.common.io.LockHeld`, exit 2) naming the holder's pid, host and start. The
+    lock file is removed on release (a refused or failed command leaves nothing beside)."""
+    out = Path(out)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise environment_failure(exc, exc.filename or out.parent) from None
+    what = f"--out {out}: another {prog} is writing this report: "
+    with hold_lock(out.parent / f".{out.name}.lock", what=what, remove=True) as lock:
+        yield lock
 
 
 @contextlib.contextmanager

@@ -12,7 +12,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from lftrain.common.outputs import staged_folder
+from lftrain.common.outputs import report_lock, staged_folder
 from lftrain.evaluate.figures import save_figures
 from lftrain.evaluate.protocol import METHODS, METRICS, EvalSettings, run_protocol
 from lftrain.evaluate.report import build_report, write_reports
@@ -30,17 +30,19 @@ def evaluate(
     log: Callable[[str], None] = print,
 ) -> dict:
     """Evaluate a trained run on a data folder; writes ``out/report.json``, ``report.md`` and
-    figures, and returns the report (a dict)."""
+    figures, and returns the report (a dict). One evaluation at a time writes ``out``
+    (:func:`lftrain.common.outputs.report_lock`)."""
     s = settings or EvalSettings()
     out = Path(out)
     t_start = time.perf_counter()
-    res = run_protocol(run, data, s, log=log)
-    report = build_report(
-        s, res.cfg, res.weights, res.operator, run, data, res.rows, res.cross, res.curve,
-        time.perf_counter() - t_start, res.matches, res.grid, res.record,
-    )  # fmt: skip
-    with staged_folder(out) as stage:
-        write_reports(stage, report)
-        save_figures(stage, report, res.example, res.grid)
+    with report_lock(out, "lftrain evaluate"):
+        res = run_protocol(run, data, s, log=log)
+        report = build_report(
+            s, res.cfg, res.weights, res.operator, run, data, res.rows, res.cross, res.curve,
+            time.perf_counter() - t_start, res.matches, res.grid, res.record,
+        )  # fmt: skip
+        with staged_folder(out) as stage:
+            write_reports(stage, report)
+            save_figures(stage, report, res.example, res.grid)
     log(f"wrote {out / 'report.json'}, {out / 'report.md'} and figures")
     return report

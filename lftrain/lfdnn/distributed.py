@@ -8,7 +8,9 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as tdist
 
-__all__ = ["Dist", "init_dist", "close_dist", "rank_batches", "DeviceError", "torch_device"]
+__all__ = [
+    "Dist", "init_dist", "close_dist", "rank_batches", "ranks_flagged", "DeviceError", "torch_device"
+]  # fmt: skip
 
 
 @dataclass
@@ -58,6 +60,19 @@ def rank_batches(
     order = torch.randperm(n, generator=generator).tolist()
     order = order[: len(order) - len(order) % dist.world][dist.rank :: dist.world]
     return [order[i : i + batch] for i in range(0, len(order), batch)]
+
+
+def ranks_flagged(flag: bool, dist: Dist, device: torch.device) -> list[int]:
+    """The ranks whose ``flag`` is set, agreed by every rank (one all-reduce of ``world``
+    numbers; no collective with one process). Every rank must call it at the same point: a
+    rank that stops on its own (a non-finite loss) while the others enter the gradient's
+    all-reduce leaves them waiting until the process group's timeout (30 min for gloo)."""
+    if dist.world <= 1:
+        return [0] if flag else []
+    flags = torch.zeros(dist.world, device=device)
+    flags[dist.rank] = float(flag)
+    tdist.all_reduce(flags)
+    return [int(r) for r in torch.nonzero(flags.cpu()).flatten()]
 
 
 class DeviceError(ValueError):

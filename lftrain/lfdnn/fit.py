@@ -39,8 +39,10 @@ import csv
 import dataclasses
 import json
 import math
+import signal
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -63,7 +65,14 @@ from lftrain.lfdnn.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from lftrain.lfdnn.distributed import DeviceError, close_dist, init_dist, rank_batches, torch_device
+from lftrain.lfdnn.distributed import (
+    DeviceError,
+    close_dist,
+    init_dist,
+    rank_batches,
+    ranks_flagged,
+    torch_device,
+)
 from lftrain.lfdnn.loss import hybrid_loss, quality
 from lftrain.lfdnn.model import LFDNN, model_size_mb, parameter_count
 from lftrain.lfdnn.run import RunRecord
@@ -148,15 +157,28 @@ def _to(batch: dict, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
 
 
 def _loader(ds, index_batches: list[list], workers: int):
-    """Batches in the given order; items are fetched by (epoch, index) so that a worker's copy
-    of the dataset needs no state."""
-    return torch.utils.data.DataLoader(
+    """An iterator of the batches in the given order; items are fetched by (epoch, index) so
+    that a worker's copy of the dataset needs no state.
+
+    The workers are started with SIGINT blocked, and keep it blocked: a Ctrl-C reaches the
+    whole process group, and a worker still importing (spawned workers import torch and the
+    project each epoch) printed a ``KeyboardInterrupt`` traceback of its own. The main process
+    decides (exit 130) and ends them; a SIGINT that came while they started is delivered to it
+    when the mask is restored."""
+    loader = torch.utils.data.DataLoader(
         ds,
         batch_sampler=index_batches,
         collate_fn=_collate,
         num_workers=workers,
         multiprocessing_context="spawn" if workers else None,
     )
+    if not workers or threading.current_thread() is not threading.main_thread():
+        return iter(loader)
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        return iter(loader)  # spawns the workers, which inherit the mask
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def loss_of(cfg: FitConfig):
@@ -494,19 +516,16 @@ def _train_epoch(run: _Run, state: _RunState, epoch: int, lr: float) -> tuple[fl
     opt.zero_grad(set_to_none=True)
     for b, (size, last) in zip(_loader(run.train_ds, parts, cfg.workers), tags, strict=True):
         raise_if_signalled()  # a Ctrl-C that a finaliser swallowed
+        loss, value = None, 0.0
         if b is not None:
             x, y, c = _to(b, dev)
             with _autocast(dev, cfg.amp):
                 out_ = run.ddp_model(x)
             loss = run.loss_fn(out_, y, c) * (len(c) / size)
             value = float(loss.detach())
-            if not math.isfinite(value):
-                raise FitError(
-                    f"epoch {epoch + 1}, step {state.step + 1}: the training loss is {value} (lr "
-                    f"{lr:.3g}): the run diverged, or a sample holds NaN/Inf; nothing of "
-                    f"this epoch is saved"
-                    + (f" ({run.out / 'last.pt'} holds epoch {epoch})" if epoch else "")
-                )
+        if _skip_or_stop(run, state, epoch, lr, loss is None, value):
+            loss = None
+        if loss is not None:
             loss.backward()
             run_loss += value * size
             seen += len(c)
@@ -526,6 +545,27 @@ def _train_epoch(run: _Run, state: _RunState, epoch: int, lr: float) -> tuple[fl
             f"{cfg.batch_size}): every sample was skipped"
         )
     return run_loss, seen
+
+
+def _skip_or_stop(
+    run: _Run, state: _RunState, epoch: int, lr: float, skipped: bool, value: float
+) -> bool:
+    """Refuse (:class:`FitError`) a non-finite training loss, on every rank at once: the ranks
+    agree on it (:func:`ranks_flagged`) before the backward pass, whose gradient all-reduce
+    would otherwise leave the other ranks waiting for the one that stopped. Under DDP a
+    micro-batch that one rank skipped (every sample of it corrupt, ``--on-corrupt skip``) is
+    skipped by all, for the same reason; True then (one process: never)."""
+    dist = run.dist
+    bad = ranks_flagged(not math.isfinite(value), dist, run.dev)
+    if bad:
+        where = "" if dist.world == 1 else f" on rank {', '.join(map(str, bad))} of {dist.world}"
+        what = f"is {value}" if dist.rank in bad else "is not finite"
+        raise FitError(
+            f"epoch {epoch + 1}, step {state.step + 1}: the training loss{where} {what} (lr "
+            f"{lr:.3g}): the run diverged, or a sample holds NaN/Inf; nothing of this epoch is "
+            "saved" + (f" ({run.out / 'last.pt'} holds epoch {epoch})" if epoch else "")
+        )
+    return dist.world > 1 and bool(ranks_flagged(skipped, dist, run.dev))
 
 
 def _epoch_row(

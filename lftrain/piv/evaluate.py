@@ -14,7 +14,7 @@ import os
 import time
 from pathlib import Path
 
-from lftrain.common.outputs import staged_folder
+from lftrain.common.outputs import report_lock, staged_folder
 from lftrain.piv.flows_figures import save_figures
 from lftrain.piv.flows_protocol import (
     FlowEvalSettings,
@@ -59,13 +59,15 @@ def evaluate_flows(
     ``errors_c.png`` / ``errors_noise.png``. Returns the report dict.
 
     Everything that can be refused is refused before the first reconstruction (BadInput naming
-    the option or the file: inputs, the window against the volume, the run's camera)."""
+    the option or the file: inputs, the window against the volume, the run's camera); so is a
+    second evaluation into the same ``out`` (:func:`lftrain.common.outputs.report_lock`)."""
     t_start = time.perf_counter()
     load0 = os.getloadavg()
-    res = run_flows_protocol(inputs, s, log=log)
-    report = build_report(s, res, t_start, load0)
-    with staged_folder(Path(out)) as stage:
-        write_tables(stage, res)
-        report["figures"] = save_figures(stage, report, res)
-        write_reports(stage, report)
+    with report_lock(Path(out), "lftrain evaluate --flows"):
+        res = run_flows_protocol(inputs, s, log=log)
+        report = build_report(s, res, t_start, load0)
+        with staged_folder(Path(out)) as stage:
+            write_tables(stage, res)
+            report["figures"] = save_figures(stage, report, res)
+            write_reports(stage, report)
     return report

@@ -127,7 +127,6 @@ def test_a_signal_swallowed_by_a_finaliser_is_raised_again(signum, monkeypatch):
     raise_if_signalled, which long loops call once per step, raises it again (lftrain fit once
     trained all its epochs after such a Ctrl-C), and the policy does not print it. Other lost
     exceptions still reach the previous hook."""
-    import time
     import weakref
 
     from lfsim.common.errors import Terminated, raise_if_signalled, signal_policy
@@ -139,8 +138,11 @@ def test_a_signal_swallowed_by_a_finaliser_is_raised_again(signum, monkeypatch):
         pass
 
     def callback(ref):
-        os.kill(os.getpid(), signum)
-        time.sleep(0.2)  # the handler raises in here, and the callback's exception is lost
+        # raise_signal delivers to this thread and runs the Python handler before it returns
+        # (os.kill to the process may reach another thread, and the handler then ran at a
+        # load-dependent later bytecode: this test failed on a loaded machine). The handler
+        # raises in here, and the callback's exception is lost.
+        signal.raise_signal(signum)
         finished.append(True)
 
     printed = []

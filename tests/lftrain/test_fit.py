@@ -208,3 +208,57 @@ def test_a_warm_start_begins_from_the_given_weights_and_refuses_another_shape(tm
         fit(FitConfig(**{**still.__dict__, "init": str(tmp_path / "none.pt")}), ToyData(12),
             ToyData(4, seed=9), tmp_path / "e", progress=False)  # fmt: skip
     assert not (tmp_path / "d").exists() and not (tmp_path / "e").exists()
+
+
+DDP_SCRIPT = """
+import sys, torch
+from tests.lftrain.test_fit import CFG, ToyData
+from lftrain.lfdnn.fit import FitError, fit
+
+class PoisonOnRank1(ToyData):
+    def __getitem__(self, index):
+        item = super().__getitem__(index)
+        if torch.distributed.get_rank() == 1:  # this rank's first batch holds a NaN
+            item["views"][0, 0, 0] = float("nan")
+        return item
+
+try:
+    fit(CFG, PoisonOnRank1(16), ToyData(4), sys.argv[1], progress=False, space_check=False)
+except FitError as e:
+    print("FitError:", e, file=sys.stderr)
+    sys.exit(2)
+"""
+
+
+def test_a_nan_loss_on_one_ddp_rank_stops_every_rank(tmp_path):
+    """Two gloo ranks; only rank 1 meets a NaN loss. Both stop at the same step with a
+    FitError naming that rank, instead of rank 0 waiting in the gradient all-reduce until the
+    process group's timeout (30 minutes for gloo)."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    from tests.helpers import ROOT
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    procs = []
+    for rank in (0, 1):
+        env = {**os.environ, "WORLD_SIZE": "2", "RANK": str(rank), "LOCAL_RANK": str(rank),
+               "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port), "OMP_NUM_THREADS": "1"}
+        procs.append(subprocess.Popen(
+            [sys.executable, "-c", DDP_SCRIPT, str(tmp_path / "run")], cwd=ROOT, env=env,
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        ))
+    try:
+        errs = [p.communicate(timeout=120)[1] for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    assert [p.returncode for p in procs] == [2, 2], errs
+    for err in errs:
+        assert "epoch 1, step 1: the training loss on rank 1 of 2 " in err, err
+    assert "is nan" in errs[1] and "is not finite" in errs[0]
+    assert not (tmp_path / "run" / "last.pt").exists()

@@ -605,3 +605,110 @@ def test_a_signal_stops_fit_at_once_and_the_run_resumes(data, tmp_path, signum, 
     assert run(["fit", "--config", FIT_TINY, "--data", data, "--out", out,
                 "--epochs", done + 1, "--resume", "--quiet"]) == 0  # fmt: skip
     assert load_checkpoint(out / "last.pt")["epoch"] == done + 1
+
+
+@pytest.mark.parametrize("to_group, signum, status", [(True, 2, 130), (False, 15, 143)])
+def test_a_signal_stops_fit_with_dataloader_workers_and_leaves_no_process(
+    data, tmp_path, to_group, signum, status
+):
+    """fit --workers 2: Ctrl-C reaches the whole process group (the DataLoader workers too:
+    they leave the KeyboardInterrupt to the main process), SIGTERM only the main process
+    (which ends its workers). Either way: 130 / 143 within seconds, one line, no traceback from
+    any process, no worker left running, the finished epochs whole and resumable."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "lftrain", "fit", "--config", FIT_TINY, "--data", str(data),
+           "--out", str(out), "--epochs", "200", "--workers", "2", "--quiet"]  # fmt: skip
+    p = subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True,  # its own group, as a shell's foreground job
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
+    try:
+        t0 = time.monotonic()
+        while not (out / "last.pt").exists() and time.monotonic() - t0 < 120:
+            time.sleep(0.2)
+        time.sleep(0.5)  # into the next epoch: its workers are loading
+        os.killpg(p.pid, signum) if to_group else p.send_signal(signum)
+        t1 = time.monotonic()
+        _, err = p.communicate(timeout=60)
+        assert p.returncode == status and "Traceback" not in err, err[-3000:]
+        assert time.monotonic() - t1 < 15
+        t2 = time.monotonic()
+        while time.monotonic() - t2 < 10:  # the workers are gone with the main process
+            try:
+                os.killpg(p.pid, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.1)
+        else:
+            pytest.fail("DataLoader workers still run after fit exited")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+    done = load_checkpoint(out / "last.pt")["epoch"]
+    assert run(["fit", "--config", FIT_TINY, "--data", data, "--out", out,
+                "--epochs", done + 1, "--resume", "--quiet"]) == 0  # fmt: skip
+    assert load_checkpoint(out / "last.pt")["epoch"] == done + 1
+
+
+# --------------------------------------------------------------------------------------------
+# one evaluation per report folder
+
+
+EVAL_QUICK = ["--per-c", 1, "--noise=", "--no-cross-renderer", "--curve-iterations", 1,
+              "--iterations", 1, "--split", "val", "--methods", "lf-dnn"]  # fmt: skip
+
+
+def test_a_second_evaluate_into_one_report_folder_is_refused_naming_the_holder(
+    trained, data, tmp_path, monkeypatch, capsys
+):
+    """While one evaluate runs (here: from inside its protocol), another into the same --out
+    (and --flows into it) is refused at once, naming the holder's pid; one into another folder
+    beside it runs. Nothing is left beside the report: the lock file goes with the holder."""
+    import lftrain.evaluate
+
+    rep = tmp_path / "rep"
+    real = lftrain.evaluate.run_protocol
+    seen = {}
+
+    def protocol_with_a_second_evaluate(*a, **k):
+        seen["same"] = run(["evaluate", "--run", trained, "--data", data, "--out", rep,
+                            *EVAL_QUICK])  # fmt: skip
+        seen["err"] = capsys.readouterr().err
+        seen["flows"] = run(["evaluate", "--flows", data, "--run", trained, "--out", rep])
+        seen["flows_err"] = capsys.readouterr().err
+        monkeypatch.setattr(lftrain.evaluate, "run_protocol", real)
+        seen["other"] = run(["evaluate", "--run", trained, "--data", data, "--out",
+                             tmp_path / "rep2", *EVAL_QUICK])  # fmt: skip
+        return real(*a, **k)
+
+    monkeypatch.setattr(lftrain.evaluate, "run_protocol", protocol_with_a_second_evaluate)
+    assert run(["evaluate", "--run", trained, "--data", data, "--out", rep, *EVAL_QUICK]) == 0
+    assert seen["same"] == 2 and seen["flows"] == 2 and seen["other"] == 0, seen
+    for err in (seen["err"], seen["flows_err"]):
+        assert f"--out {rep}: another lftrain evaluate" in err, err
+        assert f"held by pid {os.getpid()} on " in err and "Traceback" not in err, err
+    assert listing(tmp_path) == ["rep", "rep2"]  # no lock file left beside them
+    assert (rep / "report.json").is_file()
+
+
+def test_a_lock_removed_on_release_is_not_shared_with_a_late_opener(tmp_path):
+    """hold_lock(remove=True): a process that opened the lock file before its holder removed
+    it, and locks that removed file after, must not hold the lock beside the next holder of
+    the new file: it notices the path names another file and opens that."""
+    import fcntl
+
+    from lfsim.common.io import LockHeld, hold_lock
+
+    lock = tmp_path / ".rep.lock"
+    with hold_lock(lock, remove=True):
+        stale = os.open(lock, os.O_RDWR)  # a late opener's descriptor of this file
+    assert not lock.exists()
+    fcntl.flock(stale, fcntl.LOCK_EX | fcntl.LOCK_NB)  # it gets the removed file's lock
+    with hold_lock(lock, remove=True):  # a new file: the next holder
+        with pytest.raises(LockHeld):
+            with hold_lock(lock, remove=True):
+                pass
+    os.close(stale)
+    assert not lock.exists()
