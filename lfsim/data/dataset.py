@@ -912,13 +912,9 @@ def render_dataset(
             rewrite = check_run_file(out, cfg, run)
             plan = _plan(out, cfg, run, shard_index, num_shards, log)
             todo_samples = mine_samples - sum(len(run.shard_ids(s)) for s in plan.kept)
+            est = estimate(cfg, run, todo_samples, [run.shard_path(out, s) for s in plan.kept])
             _check_estimates(
-                estimate(cfg, run, todo_samples, [run.shard_path(out, s) for s in plan.kept]),
-                out,
-                workers,
-                todo_samples,
-                check_space=check_space,
-                check_memory=False,
+                est, out, workers, todo_samples, check_space=check_space, check_memory=False
             )
             wrote = True
             if rewrite:
@@ -930,10 +926,36 @@ def render_dataset(
                 with contextlib.suppress(OSError):
                     out.rmdir()
             raise
+        room = _RoomCheck(out, est.disk_per_sample * run.samples_per_shard * run.frames)
         return _render(
             out, cfg, run, plan, todo_samples, mine, shard_index, num_shards,
             workers=workers, variant=variant, progress=progress, log=log,
+            room=room if check_space else None,
         )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class _RoomCheck:
+    """The free space, checked again before every shard is started: the up-front estimate
+    holds for the disk as it was, and a long render shares it with other writers. Too little
+    room for the shards in flight and the next one (``shard_bytes`` each, the estimate's)
+    stops the render with :class:`EnvironmentFailure` (exit 1) naming ``out``, before that
+    shard is rendered; the finished shards stay, and the same command resumes."""
+
+    out: Path
+    shard_bytes: float
+
+    def __call__(self, in_flight: int, shard: int) -> None:
+        need = self.shard_bytes * (in_flight + 1)
+        free = sysinfo.free_disk_bytes(self.out)
+        if free < need:
+            raise EnvironmentFailure(
+                self.out,
+                f"the disk filled during the render: {format_bytes(free)} free, shard {shard} "
+                f"and the {in_flight} being rendered need about {format_bytes(need)} "
+                f"({format_bytes(self.shard_bytes)} a shard); the finished shards are kept: free "
+                "space and run the same command to resume (or add --no-space-check)",
+            )
 
 
 def _count_mine(total: int, shard_index: int, num_shards: int) -> int:
@@ -942,7 +964,7 @@ def _count_mine(total: int, shard_index: int, num_shards: int) -> int:
 
 def _render(
     out, cfg, run, plan, todo_samples, mine, shard_index, num_shards, *, workers, variant,
-    progress, log,
+    progress, log, room=None,
 ) -> RunReport:  # fmt: skip
     for stale in _stale_parts(out, mine):
         stale.unlink(missing_ok=True)
@@ -963,13 +985,15 @@ def _render(
             # in this process: Ctrl-C and SIGTERM interrupt it between two kernel launches
             _init_renderer(to_toml(cfg), cfg.source, run, variant, None)
             for s in todo:
+                if room:
+                    room(0, s)
                 _render_shard(s, str(out), bar.update)
                 rendered.append(s)
         else:
             threads = max(1, (os.cpu_count() or 1) // workers)
             # closing: whatever stops the loop ends the workers at once
             with contextlib.closing(
-                _render_in_workers(out, cfg, run, variant, todo, workers, threads)
+                _render_in_workers(out, cfg, run, variant, todo, workers, threads, room)
             ) as done:
                 for s, n in done:
                     rendered.append(s)
@@ -981,7 +1005,7 @@ def _render(
     return RunReport(sorted(rendered), sorted(kept), sorted(redo), todo_samples)
 
 
-def _render_in_workers(out, cfg, run, variant, todo, workers: int, threads: int):
+def _render_in_workers(out, cfg, run, variant, todo, workers: int, threads: int, room=None):
     """Yield (shard, samples) as ``workers`` spawned processes finish the shards of ``todo``
     (at most two per worker queued, so a huge run is never listed at once).
 
@@ -990,7 +1014,8 @@ def _render_in_workers(out, cfg, run, variant, todo, workers: int, threads: int)
     finished shards kept whole. (``multiprocessing.Pool`` replaced a dead worker and waited for
     its shard forever; the checks that noticed it still hung about 1 run in 4 inside pytest.)
     On any error or Ctrl-C the workers are killed at once: a shard being written is a
-    temporary file, removed by the caller."""
+    temporary file, removed by the caller. ``room`` (:class:`_RoomCheck`) is asked before each
+    shard is queued."""
     ex = ProcessPoolExecutor(
         max_workers=workers,
         mp_context=_mp_context(),
@@ -1002,6 +1027,8 @@ def _render_in_workers(out, cfg, run, variant, todo, workers: int, threads: int)
 
     def submit(n: int) -> None:  # the next n shards of todo, as far as there are any
         for s in itertools.islice(todo, n):
+            if room:  # room for it beside the shards queued or being rendered
+                room(len(pending), s)
             pending.add(ex.submit(_render_shard_in_worker, (s, str(out))))
 
     clean = False

@@ -599,6 +599,38 @@ def test_the_disk_estimate_uses_the_kept_shards_and_can_be_overridden(
     assert render(out, "--no-space-check", count=14, k=2) == 0
 
 
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_disk_that_fills_during_the_render_stops_it_before_the_next_shard(
+    tmp_path, capsys, monkeypatch, workers
+):
+    """The estimate passes up front; then another writer takes the space. The room is checked
+    again before every shard: the render stops (exit 1, naming --out and the figures) before
+    it renders a shard that cannot be written, the finished ones whole; freed, it resumes."""
+    from lfsim.common import sysinfo
+
+    ref = tmp_path / "ref"
+    assert render(ref, count=2, k=2) == 0
+    size = (ref / "shard-00000.h5").stat().st_size
+    out = tmp_path / "out"
+
+    def filling(path):  # plenty until the first shard is written, then nearly nothing
+        return size // 2 if list(out.glob("shard-*.h5")) else 10**12
+
+    monkeypatch.setattr(sysinfo, "free_disk_bytes", filling)
+    capsys.readouterr()
+    assert render(out, "--workers", str(workers), count=12, k=2) == 1
+    err = capsys.readouterr().err
+    assert f"{out}: the disk filled during the render:" in err and "resume" in err, err
+    assert "Traceback" not in err
+    done = sorted(shard_bytes(out))
+    assert 1 <= len(done) < 6 and not list(out.glob("*.tmp*")), listing(out)
+    for name in done:  # the finished shards are whole
+        shards.verify_shard(out / name)
+    monkeypatch.setattr(sysinfo, "free_disk_bytes", lambda path: 10**12)
+    assert render(out, "--workers", str(workers), count=12, k=2) == 0
+    assert len(shard_bytes(out)) == 6
+
+
 def test_the_memory_estimate_refuses_and_can_be_overridden(tmp_path, capsys, monkeypatch):
     from lfsim.camera.load import load_config
     from lfsim.common import sysinfo
