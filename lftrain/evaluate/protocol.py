@@ -208,7 +208,7 @@ def run_protocol(
     headline = next(iter(truth_models.values()))
 
     W, W_res = _weight_matrices(cfg, grid, s, log)
-    op = MartOperator(W, s.device)
+    op = MartOperator(W, s.device, memory_check=s.memory_check)
     net = LFDNNReconstructor(ck, device=s.device) if "lf-dnn" in s.methods else None
 
     chosen, noise_set, jobs = _conditions(samples, s)
@@ -253,7 +253,7 @@ def _load_run(run: str | Path, s: EvalSettings) -> dict:
 
 def _data_camera(run, data, record, config_toml: str) -> tuple[Any, VoxelGrid]:
     """(camera config, voxel grid) of the data; a camera that is not the run's is refused."""
-    cfg = config_from_toml(config_toml, f"{data}:config_toml")
+    cfg = config_from_toml(config_toml, f"{shard_files(data)[0]}:config_toml")  # the file's
     grid = VoxelGrid.from_config(cfg)
     if camera_match(record.config, cfg) != "same":
         raise ValueError(
@@ -269,7 +269,7 @@ def _weight_matrices(cfg, grid, s: EvalSettings, log: Callable[[str], None]) -> 
     """(W, W_res): MART's weight matrix (maybe supersampled), and the config grid's for the
     reprojection residual of every method (the same matrix unless supersampled)."""
     weights = WeightCache(cfg, grid, s.basis, log, s.memory_check)
-    weights.check((s.supersample,) if s.supersample == 1 else (s.supersample, 1))
+    weights.check((s.supersample,) if s.supersample == 1 else (s.supersample, 1), device=s.device)
     wpath = Path(s.weights) if s.weights else None
     W = weights.get(s.supersample, wpath)
     W_res = W if s.supersample == 1 else weights.get(1)

@@ -55,7 +55,7 @@ import torch
 
 from lfsim.common.finite import nonfinite
 from lfsim.common.settings import ConfigError
-from lftrain.methods.weights import WeightMatrix, release_freed_memory
+from lftrain.methods.weights import MemoryError_, WeightMatrix, release_freed_memory
 
 __all__ = ["MartSettings", "MartOperator", "MartResult", "INITS"]
 
@@ -129,6 +129,31 @@ def _csr(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, shape, devic
     return t.to(device)
 
 
+def device_free_bytes(device: str | torch.device) -> int | None:
+    """Free bytes on a CUDA device (``torch.cuda.mem_get_info``); None for the host's devices,
+    whose memory :func:`lftrain.methods.weights.check_memory` checks."""
+    dev = torch.device(device)
+    if dev.type != "cuda":
+        return None
+    free, _total = torch.cuda.mem_get_info(dev)
+    return int(free)
+
+
+def check_device_memory(
+    need: int, device: str | torch.device, what: str, *, override: str = ""
+) -> None:
+    """Refuse (:class:`lftrain.methods.weights.MemoryError_`) ``need`` bytes for ``what`` on a
+    CUDA ``device`` with less free memory (:func:`device_free_bytes`); the host is not
+    checked here. ``override``: the option that skips the check, for the message."""
+    free = device_free_bytes(device)
+    if free is not None and need > free:
+        raise MemoryError_(
+            f"{what} needs about {need / 1e9:.3g} GB on {device}, and {free / 1e9:.3g} GB of "
+            "it is free: refused before building"
+            + (f" ({override} builds it anyway)" if override else "")
+        )
+
+
 class MartOperator:
     """W split into its view blocks, each as CSR and transposed CSR, on ``device``, and each
     pixel's largest weight (Elsinga's normalisation).
@@ -136,12 +161,20 @@ class MartOperator:
     Memory: about :attr:`WeightMatrix.nbytes` on the device (8 bytes per non-zero, twice).
     """
 
-    def __init__(self, weights: WeightMatrix, device: str | torch.device = "cpu"):
+    def __init__(
+        self, weights: WeightMatrix, device: str | torch.device = "cpu", memory_check: bool = True
+    ):
         import scipy.sparse as sp  # heavy: scipy
 
         t0 = time.perf_counter()
         self.weights = weights
         self.device = torch.device(device)
+        if memory_check:  # a GPU's memory (the host's was checked before W was built)
+            check_device_memory(
+                weights.nbytes + 16 * weights.n_voxels + 16 * int(np.prod(weights.sensor)),
+                self.device,
+                f"MART's operator ({weights.nnz:,} non-zeros)",
+            )
         nv = weights.n_voxels
         self.blocks: list[tuple[int, int, torch.Tensor, torch.Tensor]] = []
         bp, ptr = weights.block_ptr, weights.indptr

@@ -34,7 +34,7 @@ from lfsim.common.errors import BadInput
 from lftrain.data.targets import DEFAULT_SIGMA_VOX, TargetSettings
 from lftrain.lfdnn.checkpoint import load_run_checkpoint
 from lftrain.lfdnn.reconstruct import LFDNNReconstructor
-from lftrain.methods.mart import MartOperator, MartSettings
+from lftrain.methods.mart import MartOperator, MartSettings, check_device_memory
 from lftrain.methods.weights import (
     Basis,
     MemoryError_,
@@ -99,18 +99,27 @@ class WeightCache:
         self.sensor = sensor_shape(cfg)
         self.memory_check = memory_check
 
-    def check(self, supersamples: tuple[int, ...], override: str = "--no-memory-check") -> int:
+    def check(
+        self, supersamples: tuple[int, ...], override: str = "--no-memory-check",
+        device: str | None = None,
+    ) -> int:  # fmt: skip
         """Refuse (:class:`lftrain.methods.weights.MemoryError_`) the matrices of ``supersamples``
         together when their estimate exceeds the memory available (unless ``memory_check`` is
-        off). Returns the estimate in bytes."""
+        off); with a CUDA ``device``, also the first one's operator there (MART runs on the
+        first). Returns the estimate in bytes (the host's)."""
         ests = [estimate_weights(self.cfg, basis=self.basis, supersample=k) for k in supersamples]
         need = sum(e.bytes for e in ests)
         if self.memory_check:
-            what = " and ".join(
+            what = [
                 f"the weight matrix ({self.basis} basis, supersample {k}: {e.voxels:,} voxels, "
                 f"~{e.nnz:,} non-zeros)" for k, e in zip(supersamples, ests, strict=True)
-            )  # fmt: skip
-            check_memory(need, what, override=override)
+            ]  # fmt: skip
+            check_memory(need, " and ".join(what), override=override)
+            if device is not None:
+                check_device_memory(
+                    ests[0].device_bytes, device, f"MART's operator of {what[0]}",
+                    override=override,
+                )  # fmt: skip
         return need
 
     def get(self, supersample: int, path: Path | None = None) -> WeightMatrix:
@@ -182,14 +191,17 @@ class Reconstructors:
             cache = WeightCache(self.cfg, self.grid, log=self.log)
             if path is None or not path.exists():
                 try:
-                    cache.check((1,), override="")
+                    cache.check((1,), override="", device=self.device)
                 except MemoryError_ as exc:
                     raise BadInput(f"--method mart/pr-mart: {exc}") from None
             try:
                 w = cache.get(1, path)
             except ValueError as exc:
                 raise BadInput(f"--weights {exc}") from None
-            self._op = MartOperator(w, self.device or "cpu")
+            try:
+                self._op = MartOperator(w, self.device or "cpu")
+            except MemoryError_ as exc:  # a GPU without room for it
+                raise BadInput(f"--method mart/pr-mart: {exc}") from None
             self.setup_s["weights"] = time.perf_counter() - t0
         return self._op
 

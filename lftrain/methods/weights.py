@@ -294,12 +294,15 @@ class MemoryError_(ValueError):
 class WeightEstimate:
     """What :func:`build_weights` and :class:`lftrain.methods.mart.MartOperator` would need, before
     building: ``voxels``, ``nnz`` (non-zeros, from tracing a sample of voxels), ``bytes`` (the
-    peak while building and holding W with its operator)."""
+    peak while building and holding W with its operator), ``device_bytes`` (what the operator
+    puts on its device, CUDA's memory when MART runs there: both CSR copies of every view block,
+    a few voxel- and pixel-sized vectors)."""
 
     voxels: int
     nnz: int
     nnz_per_voxel: float
     bytes: int
+    device_bytes: int = 0
 
 
 #: voxels traced to estimate the non-zeros per voxel (spread over depth, where the footprint grows)
@@ -340,7 +343,8 @@ def estimate_weights(
     # counted), whichever is larger; plus the sensor-sized index arrays
     held = 16 * nnz + 4 * (n_vox + 1) * blocks
     need = max(24 * nnz, held) + 16 * rows * cols
-    return WeightEstimate(n_vox, nnz, per_voxel, int(need))
+    on_device = held + 16 * n_vox + 16 * rows * cols
+    return WeightEstimate(n_vox, nnz, per_voxel, int(need), int(on_device))
 
 
 def check_memory(need: int, what: str, *, available: int | None = None, override: str = "") -> None:

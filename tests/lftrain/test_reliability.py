@@ -426,6 +426,32 @@ def test_evaluate_refuses_a_weight_matrix_that_cannot_fit(trained, data, tmp_pat
     assert "--no-memory-check" in err and listing(tmp_path) == []
 
 
+def test_a_weight_matrix_that_cannot_fit_the_gpu_is_refused_up_front(
+    trained, data, tmp_path, monkeypatch, capsys
+):
+    """evaluate --device cuda: MART's operator must fit the device's free memory too (checked
+    by the estimate, before W is built; and by MartOperator for Python callers). This machine
+    may have no GPU: CUDA is stood in for, and the refusal comes before anything touches it."""
+    import torch
+
+    import lftrain.methods.mart as mart
+    from lfsim.camera.load import load_config
+    from lftrain.methods.weights import MemoryError_, build_weights
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    monkeypatch.setattr(mart, "device_free_bytes", lambda d: 10**6 if "cuda" in str(d) else None)
+    assert run(["evaluate", "--run", trained, "--data", data, "--out", tmp_path / "rep",
+                "--device", "cuda", *EVAL_QUICK[:-2], "--methods", "mart"]) == 2  # fmt: skip
+    err = capsys.readouterr().err
+    assert "MART's operator of the weight matrix (point basis, supersample 1" in err, err
+    assert "GB on cuda, and 0.001 GB of it is free: refused before building" in err
+    assert "--no-memory-check" in err and "building ..." not in err and listing(tmp_path) == []
+    w = build_weights(load_config(CONFIGS / "tiny.toml"))
+    with pytest.raises(MemoryError_, match=r"MART's operator \(747,752 non-zeros\) needs about"):
+        mart.MartOperator(w, "cuda")
+
+
 def test_evaluate_refuses_a_damaged_weight_file_and_nonsense_settings(trained, data, tmp_path, capsys):
     from lfsim.camera.load import load_config
     from lftrain.evaluate import EvalSettings
