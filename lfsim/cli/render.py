@@ -15,6 +15,7 @@ from lfsim.cli.common import (
     read_config,
 )
 from lfsim.common.errors import Terminated
+from lfsim.common.names import check_plain_name
 from lfsim.common.settings import ConfigError
 from lfsim.data.dataset import RunError, RunSettings, render_dataset
 from lfsim.fields import flows
@@ -224,7 +225,11 @@ def run(args: argparse.Namespace) -> int:
     if args.variant is not None and args.renderer == "analytic":
         raise BadInput("--variant applies to the Mitsuba renderers only")
     cfg = read_config(args.config)
-    out = Path(args.out) if args.out else Path("data") / (cfg.name or Path(cfg.source).stem)
+    if args.out:
+        out = Path(args.out)
+    else:  # data/<the camera's name>: a name that is not one folder entry would land elsewhere
+        name = cfg.name or Path(cfg.source).stem
+        out = Path("data") / check_plain_name(name, f"--config {args.config}: name", "give --out")
     if args.variant:
         try:
             use_variant(args.variant)

@@ -50,6 +50,7 @@ import numpy as np
 import OpenEXR
 
 from lfsim.common.finite import nonfinite
+from lfsim.common.hdf5 import dataset_escape, find_escape
 from lfsim.common.io import atomic_output
 from lfsim.fields.particles import COLUMNS as PARTICLE_COLUMNS  # the particle table's columns
 
@@ -726,6 +727,7 @@ class _H5Reader(ShardReader):
         except OSError as exc:
             raise CorruptShardError(path, None, f"cannot open as HDF5: {exc}") from exc
         with f:
+            _check_links(f, path)  # first: a lookup through an external link opens the other file
             attrs = {k: _scalar(v) for k, v in f.attrs.items()}
             _check_schema(path, attrs.get("schema_version"))
             if not isinstance(attrs.get("config_toml"), str):
@@ -760,7 +762,13 @@ class _H5Reader(ShardReader):
                 f"{self.path} is Zstd-compressed and the HDF5 Zstd filter is missing: "
                 "pip install hdf5plugin"
             )
-        return h5py.File(self.path, "r", locking=False)
+        f = h5py.File(self.path, "r", locking=False)
+        try:  # again: the file may have been replaced since the reader was made
+            _check_links(f, self.path)
+        except CorruptShardError:
+            f.close()
+            raise
+        return f
 
     def _read(self, sample_id: int, rows: tuple[int, int] | None = None) -> Sample:
         g = self._handle_here()["samples"][str(sample_id)]
@@ -769,6 +777,10 @@ class _H5Reader(ShardReader):
         raw, particles = g["raw"], g["particles"]
         if not isinstance(raw, h5py.Dataset) or not isinstance(particles, h5py.Dataset):
             raise ValueError("raw and particles must be datasets")
+        for ds in (raw, particles):  # virtual or stored outside: refused before a byte is read
+            escape = dataset_escape(ds)
+            if escape is not None:
+                raise CorruptShardError(self.path, sample_id, str(escape))
         if rows is None or raw.ndim != 2:
             raw_a = raw[()]
         else:  # only the chunks of the rows asked for; the rest stays 0
@@ -792,6 +804,16 @@ class _H5Reader(ShardReader):
             if extra:
                 problems.append((sid, f"unexpected member {extra[0]!r}"))
         return problems
+
+
+def _check_links(f: h5py.File, path: str | os.PathLike[str]) -> None:
+    """CorruptShardError when a link of the shard leads into another file (an external link;
+    ``lfsim.common.hdf5``): a shard is read only from itself. The datasets (virtual, external
+    storage) are checked as each sample is read (``_H5Reader._read``): opening all of them here
+    would cost ~40 us each."""
+    escape = find_escape(f, datasets=False)
+    if escape is not None:
+        raise CorruptShardError(path, None, str(escape))
 
 
 def _check_schema(path: Path, version: Any) -> None:

@@ -30,6 +30,7 @@ import numpy as np
 
 from lfsim.camera.config import Config, to_toml
 from lfsim.camera.optics import Camera
+from lfsim.common.hdf5 import check_confined
 from lfsim.common.io import hdf5_bytes, output_file, write_bytes
 from lfsim.common.plots import pyplot
 from lfsim.common.settings import ConfigError
@@ -358,6 +359,7 @@ def write_psf(
 def read_psf(path: str | Path) -> PsfFile:
     """Read a file written by :func:`write_psf`."""
     with h5py.File(path, "r") as f:
+        check_confined(f, path)  # BadInput: an external link, a virtual or external dataset
         image = f["psf"][...]
         attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in f.attrs.items()}
     return PsfFile(image, int(attrs.pop("row0")), int(attrs.pop("col0")), attrs)

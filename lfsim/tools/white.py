@@ -52,6 +52,7 @@ import numpy as np
 from lfsim.camera.config import Config, to_toml
 from lfsim.camera.geometry import disc_rect_bilinear
 from lfsim.camera.optics import Camera
+from lfsim.common.hdf5 import check_confined
 from lfsim.common.io import hdf5_bytes, write_bytes
 
 __all__ = ["white_image", "white_memory_bytes", "write_white", "read_white", "WhiteFile"]
@@ -304,6 +305,7 @@ def write_white(
 def read_white(path: str | Path) -> WhiteFile:
     """Read a file written by :func:`write_white`."""
     with h5py.File(path, "r") as f:
+        check_confined(f, path)  # BadInput: an external link, a virtual or external dataset
         raw = f["raw"][...]
         attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in f.attrs.items()}
     return WhiteFile(

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from lfsim.camera.config import ConfigError
 from lfsim.cli.common import add_skip_check_options
+from lfsim.common.names import check_plain_name
 from lfsim.common.resources import config_path, shipped_configs
 from lfsim.data.noise import PAPER_MU_RANGE
 from lfsim.data.shards import CorruptShardError, open_shard
@@ -159,7 +160,11 @@ def run(args: argparse.Namespace) -> int:
         camera = load_config(config_path(cfg.camera))
     if args.out is None:
         name = name or (camera.name if camera is not None else _shards_camera_name(args.data))
-        args.out = f"runs/{name or 'run'}"
+        # runs/<the camera's name>: a name that is not one folder entry would land elsewhere
+        came = (f"--camera {args.camera}" if args.camera else f"{args.config}: data.camera"
+                if camera is not None else f"--data {args.data}")  # fmt: skip
+        name = check_plain_name(name or "run", f"{came}: the camera name", "give --out RUN")
+        args.out = f"runs/{name}"
         chosen.append(f"--out {args.out}")
     if chosen:
         print(f"lftrain fit: defaults {' '.join(chosen)}", file=sys.stderr)

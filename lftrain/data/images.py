@@ -43,7 +43,14 @@ import numpy as np
 from PIL import Image
 
 from lfsim.common.errors import BadInput
-from lftrain.data.shards import InputError, RawInput, check_finite_raw, read_input_bytes, read_raw
+from lftrain.data.shards import (
+    InputError,
+    RawInput,
+    check_confined,
+    check_finite_raw,
+    read_input_bytes,
+    read_raw,
+)
 
 __all__ = [
     "IMAGE_SUFFIXES",
@@ -227,7 +234,8 @@ def read_image(path: str | os.PathLike[str], data: bytes | None = None) -> Image
 def probe_image(path: str | os.PathLike[str]) -> tuple[int, int] | None:
     """The (rows, cols) of a TIFF / PNG read from its header, checking everything
     :func:`read_image` checks that the header says (format, channels, pages, sample type) but
-    the pixel values; None for a file that is not TIFF or PNG (HDF5: read_raw checks it). A
+    the pixel values; None for a file that is not TIFF or PNG (HDF5: read_raw checks it, but an
+    HDF5 file that would read another file is refused here already, :func:`check_confined`). A
     series checks every file so before its first output."""
     path = Path(path)
     head = read_input_bytes(path, 64)
@@ -239,6 +247,12 @@ def probe_image(path: str | os.PathLike[str]) -> tuple[int, int] | None:
     if fmt == "tiff":
         shape, _, _ = _tiff_pixels(path, None, decode=False)
         return int(shape[0]), int(shape[1])
+    if head[:8] == b"\x89HDF\r\n\x1a\n":  # a series refuses an HDF5 that reads other files now
+        try:
+            with h5py.File(path, "r", locking=False) as f:
+                check_confined(f, path)
+        except OSError:
+            pass  # read_raw says what is wrong with it
     return None
 
 
@@ -542,6 +556,7 @@ def _hdf5_unsigned_raw(path: Path, head: bytes, sample: int | None):
         return None
     try:
         with h5py.File(path, "r", locking=False) as f:
+            check_confined(f, path)  # first: f.get("raw") would follow an external link
             if "samples" in f and "schema_version" in f.attrs:
                 return None
             ds = f.get("raw")

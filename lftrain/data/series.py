@@ -36,7 +36,9 @@ import numpy as np
 from tqdm import tqdm
 
 from lfsim.common.errors import BadInput, environment_failure
+from lfsim.common.hdf5 import check_confined
 from lfsim.common.io import hdf5_bytes, hold_lock, write_bytes
+from lfsim.common.names import check_plain_name
 from lftrain.data.images import options_digest, source_record
 from lftrain.data.shards import read_input_bytes
 
@@ -44,6 +46,8 @@ __all__ = ["SINGLE_FILE_SUFFIXES", "SeriesPlan", "SeriesJob", "plan_series", "ru
 
 #: an --out with one of these suffixes is one HDF5 file holding the whole series
 SINGLE_FILE_SUFFIXES = (".h5", ".hdf5")
+#: what a refused output name (one that would leave --out) tells the user to do
+_RENAME = "rename the input (its output is named after it, inside --out)"
 #: attributes of a per-image output that differ from image to image -> their dataset in ALL.h5
 _PER_ITEM = {
     "source": "sources",
@@ -74,8 +78,10 @@ class SeriesPlan:
     folder: Path
 
     def output(self, i: int, suffix: str = ".h5") -> Path:
-        """The per-image output of source ``i`` (``suffix``: ``.h5``, ``.vti``, ``.png``)."""
-        return self.folder / f"{self.stems[i]}{suffix}"
+        """The per-image output of source ``i`` (``suffix``: ``.h5``, ``.vti``, ``.png``): always
+        directly in ``folder`` (a name that would leave it is BadInput, naming the source)."""
+        name = check_plain_name(f"{self.stems[i]}{suffix}", f"--input {self.sources[i]}", _RENAME)
+        return self.folder / name
 
 
 def plan_series(sources: list[Path], out: str, inputs: tuple = ()) -> SeriesPlan:
@@ -115,6 +121,7 @@ def plan_series(sources: list[Path], out: str, inputs: tuple = ()) -> SeriesPlan
                 "narrow the glob"
             )
         seen[stem] = src
+        check_plain_name(f"{stem}.h5", f"--input {src}", _RENAME)  # before any work
         stems.append(stem)
     folder = out_p.parent / f".{out_p.name}.parts" if single else out_p
     return SeriesPlan(tuple(sources), out_p, single, tuple(stems), folder)
@@ -147,6 +154,7 @@ def _read_record(path: Path) -> dict[str, Any] | None:
     (not a series output of lftrain) or cannot be read as HDF5."""
     try:
         with h5py.File(path, "r", locking=False) as f:
+            check_confined(f, path)  # BadInput: a previous output is read only from itself
             a = f.attrs
             if "options_sha256" not in a or "source_sha256" not in a:
                 return None
@@ -253,6 +261,7 @@ def _previous_rows(plan: SeriesPlan, job: SeriesJob) -> dict[str, tuple[str, str
         return {}
     try:
         with h5py.File(plan.out, "r", locking=False) as f:
+            check_confined(f, plan.out)
             if "sources" not in f or "options_sha256" not in f.attrs or job.stack not in f:
                 raise OSError
             names = [_text(v) for v in f["sources"][()]]
@@ -280,6 +289,7 @@ def _combine(
         range(len(rows))
     ):
         with h5py.File(plan.out, "r", locking=False) as f:
+            check_confined(f, plan.out)
             if len(f["sources"]) == len(rows):
                 shutil.rmtree(plan.folder, ignore_errors=True)
                 return
@@ -287,6 +297,8 @@ def _combine(
         old = stack.enter_context(h5py.File(plan.out, "r", locking=False)) if any(
             k == "previous" for k, _ in rows
         ) else None  # fmt: skip
+        if old is not None:
+            check_confined(old, plan.out)
         parts = {}
 
         def item(i: int):
@@ -298,6 +310,7 @@ def _combine(
                 return g, data, per
             if ref not in parts:
                 parts[ref] = stack.enter_context(h5py.File(ref, "r", locking=False))
+                check_confined(parts[ref], ref)
             g = parts[ref]
             per = {k: g.attrs[k] for k in _PER_ITEM if k in g.attrs}
             return g, g[job.stack][()], per

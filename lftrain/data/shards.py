@@ -18,6 +18,7 @@ import numpy as np
 
 from lfsim.camera.load import parse_config
 from lfsim.common.finite import nonfinite
+from lfsim.common.hdf5 import find_escape
 from lfsim.data.shards import (
     PARTICLE_COLUMNS,
     SCHEMA_VERSION,
@@ -43,6 +44,7 @@ __all__ = [
     "RawInput",
     "read_raw",
     "check_finite_raw",
+    "check_confined",
     "shard_files",
     "config_from_toml",
 ]
@@ -58,6 +60,17 @@ class InputError(ValueError):
         self.path = str(path)
         self.what = what
         super().__init__(f"{self.path}: {what}: {message}")
+
+
+def check_confined(f: h5py.File, path: str | os.PathLike[str]) -> None:
+    """:class:`InputError` naming the file and the object when the open HDF5 input ``f`` would
+    make its reader open another file: an external link, a virtual dataset, a dataset with
+    external storage (:func:`lfsim.common.hdf5.find_escape`; an input is read only from the file
+    named). Call it right after opening, before any lookup (one through an external link opens
+    the other file)."""
+    escape = find_escape(f)
+    if escape is not None:
+        raise InputError(path, escape.name, escape.reason)
 
 
 def read_input_bytes(path: str | os.PathLike[str], n: int | None = None) -> bytes:
@@ -135,6 +148,7 @@ def read_raw(path: str | os.PathLike[str], sample: int | None = None) -> RawInpu
         raise InputError(path, "<file>", "neither an HDF5 file nor an OpenEXR shard")
     try:
         with h5py.File(path, "r", locking=False) as f:
+            check_confined(f, path)
             is_shard = "samples" in f and "schema_version" in f.attrs
             if not is_shard:
                 if sample is not None:

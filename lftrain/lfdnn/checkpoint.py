@@ -54,6 +54,7 @@ import hashlib
 import io
 import json
 import random
+import re
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -202,7 +203,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     try:
         ck = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # noqa: BLE001 - a corrupt file is reported, never half-loaded
-        raise CheckpointError(f"{path}: not a readable lftrain checkpoint ({exc})") from None
+        raise CheckpointError(f"{path}: not a readable lftrain checkpoint ({_why(exc)})") from None
     version = ck.get("version") if isinstance(ck, dict) else None
     if version == 1:
         ck = upgrade_v1(ck, path)
@@ -218,6 +219,21 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     check_finite(path, ck["model"])
     ck[RECORD_KEY] = RunRecord.from_dict(ck[RECORD_KEY], path)
     return ck
+
+
+def _why(exc: Exception) -> str:
+    """One line for why ``torch.load`` refused a file. weights_only's refusal of a pickled
+    object (torch's message spans lines and suggests ``weights_only=False``, which would run the
+    file's code) names the object instead."""
+    text = str(exc)
+    if "weights only" in text.lower() or "weights_only" in text:
+        m = re.search(r"GLOBAL ([\w.]+)", text)
+        what = f" ({m.group(1)})" if m else ""
+        return (
+            f"it holds a pickled object{what} that is not plain data: refused, unpickling it "
+            "could run code"
+        )
+    return " ".join(text.split()) or type(exc).__name__
 
 
 def load_run_checkpoint(run: str | Path, which: str = "best") -> dict:

@@ -31,6 +31,7 @@ import numpy as np
 
 from lfsim.common.errors import BadInput
 from lfsim.common.finite import nonfinite
+from lfsim.common.hdf5 import check_confined, find_escape
 from lfsim.common.io import hdf5_bytes, write_bytes
 from lfsim.common.plots import pyplot
 from lftrain.piv.core import FLAG_NO_PEAK, FLAG_OUTLIER, PIVSettings, correlate_volumes
@@ -77,6 +78,9 @@ def read_volume(path: str | os.PathLike[str], what: str = "--a") -> Volume:
         raise BadInput(f"{what} {p}: no such file")
     try:
         with h5py.File(p, "r") as f:
+            escape = find_escape(f)  # first: a lookup through an external link opens the other file
+            if escape is not None:
+                raise BadInput(f"{what} {p}: {escape}")
             if "volume" not in f or not isinstance(f["volume"], h5py.Dataset):
                 raise BadInput(
                     f"{what} {p}: no 'volume' dataset (a VOLUME.h5 of lftrain reconstruct?)"
@@ -252,6 +256,7 @@ def write_field(path: str | os.PathLike[str], vf: VectorField, inputs=()) -> Non
 def read_field(path: str | os.PathLike[str]) -> dict:
     """FIELD.h5 back as a dict: every dataset (numpy arrays) and ``attrs``."""
     with h5py.File(path, "r") as f:
+        check_confined(f, path)
         out = {k: f[k][()] for k in f}
         out["attrs"] = {k: f.attrs[k] for k in f.attrs}
     return out
