@@ -19,6 +19,7 @@ from lfsim.camera.config import ConfigError
 from lfsim.cli import common as shared
 from lftrain.cli import calibrate, decode, evaluate, export, fit, piv, reconstruct, split
 from lftrain.cli.common import EXIT_BAD_INPUT, BadInput
+from lftrain.common.errors import CheckpointError
 from lftrain.data.calibrate import CalibrationError
 from lftrain.data.shards import InputError
 
@@ -46,10 +47,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _bad_input() -> tuple[type[BaseException], ...]:
-    """The errors that are bad input (exit status 2), besides lfsim's: called once the arguments
-    are parsed, so that --help loads no torch."""
-    from lftrain.lfdnn.checkpoint import CheckpointError  # heavy: torch
-
+    """The errors that are bad input (exit status 2), besides lfsim's (none of them imports
+    torch: a command that needs none, such as ``lftrain piv --a --b``, starts without it)."""
     return (
         ConfigError,
         InputError,

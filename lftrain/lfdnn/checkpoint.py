@@ -64,6 +64,7 @@ import torch
 
 from lfsim.common.finite import nonfinite
 from lfsim.common.io import write_bytes
+from lftrain.common.errors import CheckpointError  # defined without torch: the CLI maps it
 from lftrain.common.outputs import staged_folder
 from lftrain.data.dataset import SPLIT_FRACTIONS, SPLIT_RULE
 from lftrain.lfdnn.model import LFDNN
@@ -91,10 +92,6 @@ __all__ = [
 CARD = "card.json"
 
 CHECKPOINT_VERSION = 2
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be used; the message names the file (and the key)."""
 
 
 def rng_state() -> dict:
