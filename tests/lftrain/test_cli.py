@@ -169,3 +169,32 @@ def test_paper_scale_decode_and_calibrate(tmp_path):
     # the views hold the light: each of the ~2,000 particles lights ~1 lens in every view
     assert views.max() > 0 and np.count_nonzero(views.max(axis=0)) > 1000
     del s
+
+
+def test_piv_on_two_volumes_and_its_refusals_load_no_torch(tmp_path):
+    """lftrain piv --a --b needs no torch; importing it for the bad-input mapping cost 1.7 s of
+    every command's start (issue 26's start-up target: 0.5 s). Checked in a fresh interpreter,
+    for a run and for a refusal (exit 2 goes through that mapping too)."""
+    import subprocess
+    import sys
+    import textwrap
+
+    from lftrain.piv.synthetic import synthetic_pair, uniform
+
+    pair = synthetic_pair((16, 32, 32), uniform((1.0, 0.5, 0.2)), seed=3)
+    for name, data in (("a.h5", pair.a), ("b.h5", pair.b)):
+        with h5py.File(tmp_path / name, "w") as f:
+            f["volume"] = data
+            f.attrs["origin_mm"] = [0.0, 0.0, 0.0]
+            f.attrs["spacing_mm"] = [1.0, 1.0, 1.0]
+    script = textwrap.dedent(f"""
+        import sys
+        from lftrain.cli import main
+        ok = main(["piv", "--a", "{tmp_path}/a.h5", "--b", "{tmp_path}/b.h5", "--out",
+                   "{tmp_path}/f.h5", "--passes", "1", "--window", "8"])
+        bad = main(["piv", "--a", "{tmp_path}/a.h5", "--b", "{tmp_path}/none.h5", "--out",
+                    "{tmp_path}/g.h5"])
+        print(ok, bad, "torch" in sys.modules)
+    """)
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert r.stdout.split()[-3:] == ["0", "2", "False"], (r.stdout, r.stderr[-2000:])
