@@ -25,8 +25,17 @@ Prints (pinned seeds; synthetic Gaussian particles integrated over voxels, lftra
 6. threads (only when asked): MART on one small-camera image with 1 and 2 torch threads (the
    default of ``lftrain evaluate --flows --torch-threads``).
 
-Run: ``.venv/bin/python -m benchmarks.piv [--quick] [--only shifts,locking,flows,speed,small,threads]
-[--repeats N] [--json FILE]``.
+7. uncertainty: the coverage of the per-vector uncertainty (lftrain.piv.uncertainty): the share
+   of vectors whose true error lies within +-1 sigma, per component, on uniform, Lamb-Oseen and
+   cylinder-wake pairs (48^3, 16^3 windows, 3 passes) at mu = 0 and 0.05 (noise on the volumes),
+   on the report seeds 2000-2007 (the lag box LAGS was chosen on seeds 1000-1003).
+
+8. ensemble: 20 pairs of one steady flow at 0.1 ppm on the small camera's grid (8 x 8 x 16
+   windows, 1.4 particles per window): the RMS error of the ensemble correlation against the
+   mean of the 20 single-pair fields' RMS, and against the RMS of their averaged field.
+
+Run: ``.venv/bin/python -m benchmarks.piv [--quick]
+[--only shifts,locking,flows,speed,small,threads,uncertainty,ensemble] [--repeats N] [--json FILE]``.
 """
 
 from __future__ import annotations
@@ -51,9 +60,10 @@ from lfsim.common.sysinfo import machine_name
 from lfsim.fields.particles import generate_particles
 from lfsim.renderers.render import normalise, render_analytic
 from lftrain.methods.weights import build_weights
-from lftrain.piv.core import PIVSettings, correlate_volumes
+from lftrain.piv.core import PIVSettings, correlate_ensemble, correlate_volumes
 from lftrain.piv.synthetic import (
     abc_flow,
+    cylinder_wake,
     lamb_oseen,
     solid_body_rotation,
     synthetic_pair,
@@ -299,6 +309,115 @@ def small_windows(quick: bool) -> list[dict]:
     return rows
 
 
+# ---- 7. uncertainty coverage -------------------------------------------------------------------
+
+#: the seeds the coverage is reported on; the lag box of lftrain.piv.uncertainty.LAGS was chosen
+#: on others (1000-1003), so these are a fresh set
+COVERAGE_SEEDS = tuple(range(2000, 2008))
+
+
+def _coverage_cases():
+    """(name, displacement, solid (centre, radius) or None) on a 48^3 volume."""
+    return [
+        ("uniform (2.3, -1.7, 0.6)", uniform((2.3, -1.7, 0.6)), None),
+        ("Lamb-Oseen, axis y, peak 2, core 12", lamb_oseen((23.5, 23.5, 23.5), 1, 2.0, 12.0), None),
+        ("cylinder wake, d 8, 1.5 voxels/frame", cylinder_wake((23.5, 2.0, 23.5), 8.0, 1.5),
+         ((23.5, 2.0), 4.0)),
+    ]  # fmt: skip
+
+
+def coverage(quick: bool) -> list[dict]:
+    """Coverage of sigma per component: |error| <= sigma over the vectors with a sigma (not
+    replaced; outside the cylinder), pooled over the seeds."""
+    shape = (48, 48, 48)
+    seeds = COVERAGE_SEEDS[:2] if quick else COVERAGE_SEEDS
+    rows = []
+    print(f"\n7. uncertainty coverage (|error| <= sigma, %), 48^3, 16^3 windows, 3 passes, sigma 1 voxel,"
+          f" 10 particles / window, seeds {seeds[0]}-{seeds[-1]}")  # fmt: skip
+    print(f"   {'flow':>38} {'mu':>5} {'vectors':>7} | {'cover u':>7} {'cover v':>7} {'cover w':>7} | "
+          f"{'rms err u, v, w':>22} | {'rms sigma u, v, w':>22}")  # fmt: skip
+    for name, fn, solid in _coverage_cases():
+        for mu in (0.0, 0.05):
+            errs, sigs = [], []
+            for sd in seeds:
+                pair = synthetic_pair(shape, fn, per_window=10, seed=sd, noise_mu=mu)
+                res = correlate_volumes(pair.a, pair.b, PIVSettings())[-1]
+                err = _measured(res) - _truth(fn, res)
+                sig = res.sigma_zyx[::-1]
+                keep = np.all(np.isfinite(sig), axis=0)
+                if solid is not None:
+                    g = res.grid
+                    yc, xc = np.meshgrid(g.centres(1), g.centres(2), indexing="ij")
+                    out = (xc - solid[0][0]) ** 2 + (yc - solid[0][1]) ** 2 >= solid[1] ** 2
+                    keep &= out[None]
+                errs.append(err[:, keep])
+                sigs.append(sig[:, keep])
+            e, sg = np.concatenate(errs, axis=1), np.concatenate(sigs, axis=1)
+            cov = 100.0 * np.mean(np.abs(e) <= sg, axis=1)
+            rms_e = np.sqrt(np.mean(e**2, axis=1))
+            rms_s = np.sqrt(np.mean(sg**2, axis=1))
+            rows.append({"flow": name, "mu": mu, "vectors": int(e.shape[1]), "seeds": list(seeds),
+                         "coverage_pct": cov.tolist(), "rms_error": rms_e.tolist(),
+                         "rms_sigma": rms_s.tolist()})  # fmt: skip
+            print(f"   {name:>38} {mu:5.2f} {e.shape[1]:7d} | {cov[0]:7.1f} {cov[1]:7.1f} {cov[2]:7.1f} | "
+                  f"{', '.join(f'{v:.4f}' for v in rms_e):>22} | {', '.join(f'{v:.4f}' for v in rms_s):>22}")  # fmt: skip
+    return rows
+
+
+# ---- 8. ensemble correlation ------------------------------------------------------------------
+
+
+def ensemble(quick: bool) -> list[dict]:
+    """20 pairs at 0.1 ppm on the small camera's grid (sigma 0.75 voxel, the truth volumes'
+    particles; 8 x 8 x 16 windows): RMS per component of the ensemble field, of each pair's
+    field (their mean) and of the pairs' averaged field, against the truth at the vectors."""
+    count = 5 if quick else 20
+    c_ppm = 0.1
+    win = (8, 8, 16)
+    per_window = c_ppm * SMALL_PARTICLES_PER_PPM * float(np.prod(win)) / float(np.prod(SMALL_SHAPE))
+    settings = PIVSettings(window=win)
+    cases = [("uniform (2, -1, 1)", uniform((2.0, -1.0, 1.0))),
+             ("Lamb-Oseen, axis z, peak 1.5, core 10", lamb_oseen((12.0, 12.0, 35.0), 2, 1.5, 10.0))]  # fmt: skip
+    rows = []
+    print(f"\n8. ensemble correlation: {count} pairs at C = {c_ppm} ppm on the small grid "
+          f"(25 x 25 x 71 voxels), windows {','.join(map(str, win))}, {per_window:.2f} particles"
+          " / window per pair, sigma 0.75 voxel; RMS per component (voxels, u, v, w)")  # fmt: skip
+    for name, fn in cases:
+        pairs = [synthetic_pair(SMALL_SHAPE, fn, sigma_vox=0.75, per_window=per_window,
+                                window_voxels=int(np.prod(win)), seed=900 + i)
+                 for i in range(count)]  # fmt: skip
+        t0 = time.perf_counter()
+        singles = [correlate_volumes(p.a, p.b, settings)[-1] for p in pairs]
+        t1 = time.perf_counter()
+        ens = correlate_ensemble([(p.a, p.b) for p in pairs], settings)[-1]
+        t2 = time.perf_counter()
+        truth = _truth(fn, ens)
+        per_pair = np.array([np.sqrt(np.nanmean((_measured(r) - truth) ** 2, axis=(1, 2, 3)))
+                             for r in singles])  # fmt: skip
+        mean_field = np.nanmean([_measured(r) for r in singles], axis=0)
+        rms_avg = np.sqrt(np.nanmean((mean_field - truth) ** 2, axis=(1, 2, 3)))
+        rms_ens = np.sqrt(np.nanmean((_measured(ens) - truth) ** 2, axis=(1, 2, 3)))
+        gain = per_pair.mean(axis=0) / rms_ens
+        flagged = float(np.mean([np.count_nonzero(r.flags) / r.flags.size for r in singles]))
+        row = {"flow": name, "pairs": count, "c_ppm": c_ppm, "per_window": per_window,
+               "rms_pairs_mean": per_pair.mean(axis=0).tolist(),
+               "rms_averaged_field": rms_avg.tolist(), "rms_ensemble": rms_ens.tolist(),
+               "gain_over_pairs": gain.tolist(), "target_gain": 2.0,
+               "target_met": bool(np.all(gain >= 2.0)),
+               "flagged_pairs_pct": 100 * flagged,
+               "flagged_ensemble_pct": 100 * np.count_nonzero(ens.flags) / ens.flags.size,
+               "seconds_pairs": t1 - t0, "seconds_ensemble": t2 - t1}  # fmt: skip
+        rows.append(row)
+        print(f"   {name}: pairs (mean of RMS) {', '.join(f'{v:.3f}' for v in row['rms_pairs_mean'])}"
+              f" ({row['flagged_pairs_pct']:.1f} % flagged); averaged field "
+              f"{', '.join(f'{v:.3f}' for v in rms_avg)}; ensemble "
+              f"{', '.join(f'{v:.3f}' for v in rms_ens)} ({row['flagged_ensemble_pct']:.1f} % "
+              f"flagged); gain {', '.join(f'{v:.1f}' for v in gain)} (target >= 2: "
+              f"{'MET' if row['target_met'] else 'NOT MET'}); {t1 - t0:.1f} s for the pairs, "
+              f"{t2 - t1:.1f} s for the ensemble")  # fmt: skip
+    return rows
+
+
 # ---- 6. torch threads for the reconstructions of lftrain evaluate --flows ----------------------
 
 
@@ -480,6 +599,10 @@ def main(argv=None) -> int:
         out["small_windows"] = small_windows(args.quick)
     if "threads" in only:
         out["torch_threads"] = torch_threads(args.repeats)
+    if "uncertainty" in only:
+        out["uncertainty"] = coverage(args.quick)
+    if "ensemble" in only:
+        out["ensemble"] = ensemble(args.quick)
     if args.json:
         write_bytes(args.json, json.dumps(out, indent=1).encode(), what="--json")
     return 0

@@ -22,6 +22,11 @@ One pass, for window ``W`` (per axis) and step ``S = round(W (1 - overlap))``:
    three is not positive; the total is ``D(centre) + s``;
 4. the normalised median test (Westerweel & Scarano 2005) flags outliers among the 26
    neighbours and replaces them by the median of their valid neighbours.
+
+After the last pass every vector gets its standard uncertainty from the correlation statistics
+of its deformed windows (Wieneke 2015; :mod:`lftrain.piv.uncertainty`). :func:`correlate_ensemble`
+runs the same passes on many pairs of one steady flow and averages their correlation planes
+before the peak search.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Literal
@@ -37,6 +43,12 @@ import numpy as np
 
 from lfsim.common.finite import nonfinite
 from lfsim.common.settings import ConfigError
+from lftrain.piv.uncertainty import (
+    asymmetry_variance,
+    repeat_gain,
+    sigma_from_statistics,
+    zero_mean_windows,
+)
 
 __all__ = [
     "Interpolation",
@@ -55,6 +67,7 @@ __all__ = [
     "spline_coefficients",
     "deform",
     "correlate_volumes",
+    "correlate_ensemble",
     "FLAG_OUTLIER",
     "FLAG_NO_PEAK",
     "FLAG_UNREPLACED",
@@ -119,6 +132,9 @@ class PIVSettings:
     median_threshold: float = 2.0  # normalised median test (Westerweel & Scarano 2005)
     median_eps_vox: float = 0.1  # the test's noise level, voxels (their eps = 0.1 px)
     outlier_detection: bool = True  # the median test and replacement after every pass
+    #: the standard uncertainty of every vector from correlation statistics, in the last pass
+    #: (lftrain.piv.uncertainty; 6-24 % more CPU in a paper-scale 3-pass call, measured loaded)
+    uncertainty: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "window", _xyz(self.window, "window"))
@@ -332,6 +348,14 @@ def find_peaks(
         where ``ok`` is False. ``with_ratio`` False: the ratio is NaN (not computed: the passes
         before the last do not need it).
     """
+    disp, peak, ratio, _ = _find_peaks(r, ok, with_ratio)
+    return disp, peak, ratio
+
+
+def _peak_values(r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(flat index, idx (n, 3), peak (n,), cm (n, 3), cp (n, 3)): the highest value of every
+    correlation, its circular integer position and its neighbours at -1 and +1 along each
+    array axis."""
     n = r.shape[0]
     win = np.array(r.shape[1:])
     flat = r.reshape(n, -1)
@@ -339,15 +363,29 @@ def find_peaks(
     idx = np.stack(np.unravel_index(k, r.shape[1:]), axis=1)  # (n, 3)
     rows = np.arange(n)
     peak = flat[rows, k]
-    disp = np.empty((n, 3))
+    cm = np.empty((n, 3), dtype=r.dtype)
+    cp = np.empty((n, 3), dtype=r.dtype)
     for ax in range(3):
         lo, hi = idx.copy(), idx.copy()
         lo[:, ax] = (lo[:, ax] - 1) % win[ax]
         hi[:, ax] = (hi[:, ax] + 1) % win[ax]
-        cm = r[rows, lo[:, 0], lo[:, 1], lo[:, 2]]
-        cp = r[rows, hi[:, 0], hi[:, 1], hi[:, 2]]
+        cm[:, ax] = r[rows, lo[:, 0], lo[:, 1], lo[:, 2]]
+        cp[:, ax] = r[rows, hi[:, 0], hi[:, 1], hi[:, 2]]
+    return k, idx, peak, cm, cp
+
+
+def _find_peaks(r: np.ndarray, ok: np.ndarray, with_ratio: bool = True):
+    """:func:`find_peaks` and the peaks' ``(idx, peak, cm, cp)`` of :func:`_peak_values` (the
+    uncertainty's inputs)."""
+    n = r.shape[0]
+    win = np.array(r.shape[1:])
+    k, idx, peak, cm, cp = _peak_values(r)
+    rows = np.arange(n)
+    disp = np.empty((n, 3))
+    for ax in range(3):
         whole = (idx[:, ax] + win[ax] // 2) % win[ax] - win[ax] // 2
-        disp[:, ax] = whole + subvoxel_offset(cm, peak, cp)
+        disp[:, ax] = whole + subvoxel_offset(cm[:, ax], peak, cp[:, ax])
+    values = (idx, peak.copy(), cm, cp)
     if with_ratio:
         # the second peak: the highest local maximum other than the first (the 3 x 3 x 3 maximum
         # is separable: a 3-maximum along each axis in turn, circular)
@@ -364,7 +402,7 @@ def find_peaks(
     disp[~ok] = np.nan
     peak = np.where(ok, peak, np.nan)
     ratio = np.where(ok, ratio, np.nan)
-    return disp, peak.astype(np.float32), ratio.astype(np.float32)
+    return disp, peak.astype(np.float32), ratio.astype(np.float32), values
 
 
 def _neighbours(values: np.ndarray, extrapolate: bool = False) -> np.ndarray:
@@ -550,6 +588,12 @@ class PassResult:
     stats: dict = field(default_factory=dict)
     #: (3, gz, gy, gx) the pass's vectors before the outlier replacement (NaN: no correlation)
     raw_disp_zyx: np.ndarray | None = None
+    #: (3, gz, gy, gx) the standard uncertainty (1 sigma, voxels) of every component, in array
+    #: order (:mod:`lftrain.piv.uncertainty`): the last pass only (None before it, or with
+    #: ``settings.uncertainty`` off); NaN where the vector was replaced or has no correlation
+    sigma_zyx: np.ndarray | None = None
+    #: pairs whose correlation planes were averaged (:func:`correlate_ensemble`; 1 for a pair)
+    pairs: int = 1
 
 
 def _shifted(grid: WindowGrid, lo_zyx) -> WindowGrid:
@@ -558,15 +602,10 @@ def _shifted(grid: WindowGrid, lo_zyx) -> WindowGrid:
     return WindowGrid(grid.win_zyx, grid.step_zyx, starts)  # type: ignore[arg-type]
 
 
-def _correlate_pass(
-    a, b, valid, grid: WindowGrid, workers: int, floor, with_ratio: bool, pool=None
-):
-    """Correlate every window of ``grid``; ``valid`` None or the (nz, ny, nx) bool voxels both
-    frames have (the mask of :func:`correlate_windows`, applied to the batches that need it);
-    ``pool`` a thread pool for frame A's share (:func:`correlate_windows`)."""
-    gshape = grid.shape
-    n = int(np.prod(gshape))
-    per = max(1, _BATCH_VOXELS // int(np.prod(grid.win_zyx)))
+def _windows(a, b, valid, grid: WindowGrid, pool):
+    """(wa, wb, wm): every window of ``a`` and ``b`` as float32 (n, wz, wy, wx) copies, and of
+    the mask ``valid`` (None where there is none or it covers everything)."""
+    n = int(np.prod(grid.shape))
     a = np.asarray(a, dtype=np.float32)
     b = np.asarray(b, dtype=np.float32)
     if pool is not None:
@@ -576,23 +615,173 @@ def _correlate_pass(
     else:
         wa = extract_windows(a, grid).reshape(n, *grid.win_zyx)
         wb = extract_windows(b, grid).reshape(n, *grid.win_zyx)
-    disp = np.empty((n, 3))
-    peak = np.empty(n, dtype=np.float32)
-    ratio = np.empty(n, dtype=np.float32)
     wm = None
     if valid is not None and not valid.all():
         wm = extract_windows(valid, grid).reshape(n, *grid.win_zyx)
-    for i in range(0, n, per):
-        j = slice(i, i + per)
+    return wa, wb, wm
+
+
+def _batches(grid: WindowGrid):
+    """Slices of the windows of ``grid`` in FFT batches of about ``_BATCH_VOXELS`` voxels."""
+    n = int(np.prod(grid.shape))
+    per = max(1, _BATCH_VOXELS // int(np.prod(grid.win_zyx)))
+    return [slice(i, i + per) for i in range(0, n, per)]
+
+
+def _statistics(wa, wb, m, idx) -> np.ndarray:
+    """(n, 3) the asymmetry variance ``s^2`` of the peaks at ``idx`` (array order) on R's scale:
+    :func:`lftrain.piv.uncertainty.asymmetry_variance` of the zero-mean windows over the energy
+    ``sum a'^2 sum b'^2``; 0 for a flat window."""
+    ap, ea = zero_mean_windows(wa, m)
+    bp, eb = zero_mean_windows(wb, m)
+    energy = ea * eb
+    s2 = asymmetry_variance(ap, bp, idx)
+    return s2 / np.where(energy > _TINY**2, energy, np.inf)[:, None]
+
+
+def _correlate_pass(
+    a, b, valid, grid: WindowGrid, workers: int, floor, with_ratio: bool, pool=None,
+    with_sigma: bool = False,
+):  # fmt: skip
+    """Correlate every window of ``grid``; ``valid`` None or the (nz, ny, nx) bool voxels both
+    frames have (the mask of :func:`correlate_windows`, applied to the batches that need it);
+    ``pool`` a thread pool for frame A's share (:func:`correlate_windows`). Returns (disp,
+    peak, ratio, sigma) on the grid, array order; sigma (3, gz, gy, gx) or None."""
+    gshape = grid.shape
+    n = int(np.prod(gshape))
+    wa, wb, wm = _windows(a, b, valid, grid, pool)
+    disp = np.empty((n, 3))
+    peak = np.empty(n, dtype=np.float32)
+    ratio = np.empty(n, dtype=np.float32)
+    sigma = np.full((n, 3), np.nan) if with_sigma else None
+    for j in _batches(grid):
         m = wm[j] if wm is not None and not wm[j].all() else None
         # wa, wb are this call's own copies: the mask may change them in place
         r, ok = correlate_windows(wa[j], wb[j], m, workers, floor, overwrite=True, pool=pool)
-        disp[j], peak[j], ratio[j] = find_peaks(r, ok, with_ratio)
+        disp[j], peak[j], ratio[j], (idx, r0, cm, cp) = _find_peaks(r, ok, with_ratio)
+        if sigma is not None:
+            sg = sigma_from_statistics(r0[:, None], cm, cp, _statistics(wa[j], wb[j], m, idx))
+            sigma[j] = np.where(ok[:, None], sg, np.nan)
     return (
-        np.moveaxis(disp.reshape(*gshape, 3), -1, 0),
+        _on_grid(disp, grid),
         peak.reshape(gshape),
         ratio.reshape(gshape),
+        None if sigma is None else _on_grid(sigma, grid),
     )
+
+
+def _on_grid(x: np.ndarray, grid: WindowGrid) -> np.ndarray:
+    """(n, 3) per window -> (3, gz, gy, gx)."""
+    return np.moveaxis(x.reshape(*grid.shape, -1), -1, 0)
+
+
+def _check_pair(a, b, what: str = "") -> tuple[np.ndarray, np.ndarray]:
+    """``a``, ``b`` as float32 volumes, or ValueError (shapes, dimensions, non-finite values)."""
+    a = np.asarray(a, dtype=np.float32)
+    b = np.asarray(b, dtype=np.float32)
+    if a.ndim != 3 or b.ndim != 3:
+        raise ValueError(f"{what}volumes must be 3-D [z, y, x], got {a.shape} and {b.shape}")
+    if a.shape != b.shape:
+        raise ValueError(f"{what}the volumes differ in shape: {a.shape} and {b.shape} (z, y, x)")
+    for name, v in (("A", a), ("B", b)):
+        why = nonfinite(v, "voxels")
+        if why:
+            raise ValueError(f"{what}volume {name}: {why}")
+    return a, b
+
+
+def _floor(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """A window is flat (no correlation) when its standard deviation is below this share of
+    its volume's: the spline's ringing leaves ~1e-4 of a particle's peak a few voxels away."""
+    return (_FLAT * float(a.std()), _FLAT * float(b.std()))
+
+
+def _predictor(prev: PassResult, grid: WindowGrid):
+    """(known, lo, dense, pred): the previous pass's field with NaN as 0, the first voxel of the
+    box the windows of ``grid`` cover (the set is centred: up to a window's step of voxels at
+    the faces belongs to no window), the field interpolated to every voxel of that box, and at
+    the new window centres."""
+    known = np.where(np.isfinite(prev.disp_zyx), prev.disp_zyx, 0.0)
+    lo = tuple(int(st[0]) for st in grid.starts)
+    hi = tuple(int(st[-1]) + w for st, w in zip(grid.starts, grid.win_zyx, strict=True))
+    voxels = tuple(np.arange(i, j, dtype=np.float64) for i, j in zip(lo, hi, strict=True))
+    dense = dense_field(known, prev.grid, voxels)
+    pred = dense_field(known, prev.grid, tuple(grid.centres(ax) for ax in range(3)))
+    return lo, dense, pred
+
+
+def _coefficients(a, b, order: int, pool):
+    """Both volumes' spline coefficients at once (scipy.ndimage releases the GIL)."""
+    if pool is not None:
+        fc = pool.submit(spline_coefficients, a, order)
+        cb = spline_coefficients(b, order)
+        return fc.result(), cb
+    return spline_coefficients(a, order), spline_coefficients(b, order)
+
+
+def _deform_pair(coef, dense, order: int, lo, pool):
+    """(A', B', valid): both frames deformed half-way by ``dense`` over the box from ``lo``."""
+    if pool is not None:
+        fa = pool.submit(deform, coef[0], dense, -0.5, order, lo)
+        bd, inb = deform(coef[1], dense, +0.5, order, lo)
+        ad, ina = fa.result()
+    else:
+        ad, ina = deform(coef[0], dense, -0.5, order, lo)
+        bd, inb = deform(coef[1], dense, +0.5, order, lo)
+    return ad, bd, ina & inb
+
+
+def _repeat_gain(grid: WindowGrid, passes: int) -> np.ndarray:
+    """(gz, gy, gx) :func:`lftrain.piv.uncertainty.repeat_gain` of ``passes`` corrector passes
+    on ``grid``: per array axis the mean of the spline predictor over each window's voxels
+    and the windows' overlap (the share of voxels two windows have in common)."""
+    mean, corr = [], []
+    for ax in range(3):
+        w = grid.win_zyx[ax]
+        starts = grid.starts[ax]
+        lo = int(starts[0])
+        vox = interpolation_matrix(grid.centres(ax), np.arange(lo, int(starts[-1]) + w))
+        mean.append(np.stack([vox[s - lo : s - lo + w].mean(axis=0) for s in starts]))
+        lag = np.abs(np.subtract.outer(starts, starts))
+        corr.append(np.maximum(0.0, 1.0 - lag / w))
+    return repeat_gain(mean, corr, passes)
+
+
+def _through_passes(sigma, schedule, grid: WindowGrid):
+    """The last pass's measured sigma (3, gz, gy, gx) times the square root of
+    :func:`_repeat_gain` of the passes on ``grid`` (the trailing passes of ``schedule`` with the
+    last window); None stays None."""
+    if sigma is None:
+        return None
+    m = 0
+    while m < len(schedule) and schedule[-1 - m] == schedule[-1]:
+        m += 1
+    return sigma * np.sqrt(_repeat_gain(grid, m))
+
+
+def _finish_pass(
+    grid, win_xyz, pred, resid, peak, ratio, sigma, settings: PIVSettings, t0: float,
+    pairs: int = 1,
+) -> PassResult:  # fmt: skip
+    """The pass's field: predictor + residual, flagged, validated and replaced; sigma NaN where
+    the vector was replaced or has no correlation."""
+    disp = pred + resid
+    flags = np.zeros(grid.shape, dtype=np.uint8)
+    no_peak = ~np.all(np.isfinite(disp), axis=0)
+    flags[no_peak] |= FLAG_NO_PEAK
+    raw = disp.copy()
+    if settings.outlier_detection:
+        out = normalised_median_test(disp, settings.median_threshold, settings.median_eps_vox)
+        flags[out] |= FLAG_OUTLIER
+        disp = replace_outliers(disp, out | no_peak)
+    left = ~np.all(np.isfinite(disp), axis=0)
+    flags[left] |= FLAG_UNREPLACED
+    if sigma is not None:
+        sigma = np.where((flags == 0)[None], sigma, np.nan).astype(np.float32)
+    return PassResult(
+        grid, tuple(win_xyz), disp, flags, peak, ratio, time.perf_counter() - t0,
+        raw_disp_zyx=raw, sigma_zyx=sigma, pairs=pairs,
+    )  # fmt: skip
 
 
 def correlate_volumes(
@@ -604,80 +793,149 @@ def correlate_volumes(
 ) -> list[PassResult]:
     """Correlate the volume pair ``a`` -> ``b`` (both (nz, ny, nx), finite, the same shape).
 
-    Returns every pass's :class:`PassResult`; the last is the result. Raises ConfigError (field
-    ``window``/``first_window``) for a window larger than the volume and ValueError for volumes
-    that cannot be correlated (shapes, dimensions, non-finite values)."""
+    Returns every pass's :class:`PassResult`; the last is the result, with the uncertainty
+    ``sigma_zyx`` (:mod:`lftrain.piv.uncertainty`) unless ``settings.uncertainty`` is off.
+    Raises ConfigError (field ``window``/``first_window``) for a window larger than the volume
+    and ValueError for volumes that cannot be correlated (shapes, dimensions, non-finite
+    values)."""
     settings = settings or PIVSettings()
-    a = np.asarray(a, dtype=np.float32)
-    b = np.asarray(b, dtype=np.float32)
-    if a.ndim != 3 or b.ndim != 3:
-        raise ValueError(f"volumes must be 3-D [z, y, x], got {a.shape} and {b.shape}")
-    if a.shape != b.shape:
-        raise ValueError(f"the volumes differ in shape: {a.shape} and {b.shape} (z, y, x)")
-    for name, v in (("A", a), ("B", b)):
-        why = nonfinite(v, "voxels")
-        if why:
-            raise ValueError(f"volume {name}: {why}")
+    a, b = _check_pair(a, b)
     order = _ORDERS[settings.interpolation]
-    # a window is flat (no correlation) when its standard deviation is below this share of the
-    # volume's: the spline's ringing leaves ~1e-4 of a particle's peak a few voxels away
-    floor = (_FLAT * float(a.std()), _FLAT * float(b.std()))
+    floor = _floor(a, b)
     coef = None  # the spline coefficients of (a, b), computed when the first deformation needs them
     pool = ThreadPoolExecutor(2) if workers != 1 else None
     results: list[PassResult] = []
     prev: PassResult | None = None
     schedule = settings.schedule(a.shape)
-    for p, win_xyz in enumerate(schedule):
-        t0 = time.perf_counter()
-        grid = window_grid(a.shape, win_xyz, settings.overlap)
-        if prev is None:
-            pred = np.zeros((3, *grid.shape))
-            ad, bd, valid = a, b, None
-        else:
-            known = np.where(np.isfinite(prev.disp_zyx), prev.disp_zyx, 0.0)
-            # only the box the windows cover is deformed (the set is centred: up to a window's
-            # step of voxels at the faces belongs to no window)
-            lo = tuple(int(st[0]) for st in grid.starts)
-            hi = tuple(int(st[-1]) + w for st, w in zip(grid.starts, grid.win_zyx, strict=True))
-            voxels = tuple(np.arange(i, j, dtype=np.float64) for i, j in zip(lo, hi, strict=True))
-            dense = dense_field(known, prev.grid, voxels)
-            if coef is None:  # both volumes' prefilters at once (scipy.ndimage releases the GIL)
-                if pool is not None:
-                    fc = pool.submit(spline_coefficients, a, order)
-                    cb = spline_coefficients(b, order)
-                    coef = (fc.result(), cb)
-                else:
-                    coef = (spline_coefficients(a, order), spline_coefficients(b, order))
-            if pool is not None:
-                fa = pool.submit(deform, coef[0], dense, -0.5, order, lo)
-                bd, inb = deform(coef[1], dense, +0.5, order, lo)
-                ad, ina = fa.result()
+    try:
+        for p, win_xyz in enumerate(schedule):
+            t0 = time.perf_counter()
+            grid = window_grid(a.shape, win_xyz, settings.overlap)
+            if prev is None:
+                pred = np.zeros((3, *grid.shape))
+                ad, bd, valid, box = a, b, None, grid
             else:
-                ad, ina = deform(coef[0], dense, -0.5, order, lo)
-                bd, inb = deform(coef[1], dense, +0.5, order, lo)
-            valid = ina & inb
-            del dense
-            pred = dense_field(known, prev.grid, tuple(grid.centres(ax) for ax in range(3)))
-        last = p == len(schedule) - 1
-        box = grid if prev is None else _shifted(grid, lo)
-        resid, peak, ratio = _correlate_pass(ad, bd, valid, box, workers, floor, last, pool)
-        disp = pred + resid
-        flags = np.zeros(grid.shape, dtype=np.uint8)
-        no_peak = ~np.all(np.isfinite(disp), axis=0)
-        flags[no_peak] |= FLAG_NO_PEAK
-        raw = disp.copy()
-        if settings.outlier_detection:
-            out = normalised_median_test(disp, settings.median_threshold, settings.median_eps_vox)
-            flags[out] |= FLAG_OUTLIER
-            bad = out | no_peak
-            disp = replace_outliers(disp, bad)
-        left = ~np.all(np.isfinite(disp), axis=0)
-        flags[left] |= FLAG_UNREPLACED
-        prev = PassResult(
-            grid, tuple(win_xyz), disp, flags, peak, ratio, time.perf_counter() - t0,
-            raw_disp_zyx=raw,
-        )  # fmt: skip
-        results.append(prev)
-    if pool is not None:
-        pool.shutdown()
+                lo, dense, pred = _predictor(prev, grid)
+                if coef is None:
+                    coef = _coefficients(a, b, order, pool)
+                ad, bd, valid = _deform_pair(coef, dense, order, lo, pool)
+                del dense
+                box = _shifted(grid, lo)
+            last = p == len(schedule) - 1
+            resid, peak, ratio, sigma = _correlate_pass(
+                ad, bd, valid, box, workers, floor, last, pool, last and settings.uncertainty
+            )
+            sigma = _through_passes(sigma, schedule, grid)
+            prev = _finish_pass(grid, win_xyz, pred, resid, peak, ratio, sigma, settings, t0)
+            results.append(prev)
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    return results
+
+
+def correlate_ensemble(
+    pairs: Sequence[tuple[np.ndarray, np.ndarray]],
+    settings: PIVSettings | None = None,
+    *,
+    workers: int = -1,
+) -> list[PassResult]:
+    """The ensemble correlation of many pairs of one steady flow: in every pass each pair is
+    deformed by the same predictor (the previous pass's ensemble field) and correlated, and the
+    correlation planes of all pairs are averaged, window by window, before the peak search
+    (each pair's plane normalised as :func:`correlate_windows` makes it; a window flat in one
+    pair is left out of that pair's share). The validation, replacement and schedule are
+    :func:`correlate_volumes`'s; with one pair the result is the same.
+
+    Args:
+        pairs: a sequence of ``(a, b)`` volume pairs (nz, ny, nx), all of one shape and
+            finite; it is read once per pass (``len`` and indexing), so a sequence that loads
+            its volumes from disk on ``__getitem__`` keeps only one pair in memory.
+        settings: the correlator's (None: the defaults).
+
+    Returns:
+        every pass's :class:`PassResult` (``pairs`` = the number of pairs); the last has the
+        uncertainty of the ensemble field (:mod:`lftrain.piv.uncertainty`: the voxel
+        contributions of all pairs summed, at the integer peak 0 that the deformation aims for;
+        NaN where the ensemble peak lies elsewhere).
+
+    Raises ValueError for no pairs or pairs that cannot be correlated (naming the pair) and
+    ConfigError for a window larger than the volume."""
+    settings = settings or PIVSettings()
+    count = len(pairs)
+    if count == 0:
+        raise ValueError("no pairs to correlate")
+    a0, _ = _check_pair(*pairs[0], what="pair 0: ")
+    shape = a0.shape
+    del a0
+    order = _ORDERS[settings.interpolation]
+    schedule = settings.schedule(shape)
+    pool = ThreadPoolExecutor(2) if workers != 1 else None
+    results: list[PassResult] = []
+    prev: PassResult | None = None
+    try:
+        for p, win_xyz in enumerate(schedule):
+            t0 = time.perf_counter()
+            grid = window_grid(shape, win_xyz, settings.overlap)
+            last = p == len(schedule) - 1
+            with_sigma = last and settings.uncertainty
+            n = int(np.prod(grid.shape))
+            acc = np.zeros((n, *grid.win_zyx), dtype=np.float32)
+            used = np.zeros(n, dtype=np.int64)
+            s2 = np.zeros((n, 3)) if with_sigma else None
+            if prev is None:
+                pred = np.zeros((3, *grid.shape))
+            else:
+                lo, dense, pred = _predictor(prev, grid)
+            for i in range(count):
+                a, b = _check_pair(*pairs[i], what=f"pair {i}: ")
+                if a.shape != shape:
+                    raise ValueError(
+                        f"pair {i}: volumes of {a.shape}, pair 0 {shape} (z, y, x): one grid"
+                    )
+                floor = _floor(a, b)
+                if prev is None:
+                    ad, bd, valid, box = a, b, None, grid
+                else:
+                    coef = _coefficients(a, b, order, pool)
+                    ad, bd, valid = _deform_pair(coef, dense, order, lo, pool)
+                    del coef
+                    box = _shifted(grid, lo)
+                wa, wb, wm = _windows(ad, bd, valid, box, pool)
+                del ad, bd, valid
+                for j in _batches(grid):
+                    m = wm[j] if wm is not None and not wm[j].all() else None
+                    r, ok = correlate_windows(
+                        wa[j], wb[j], m, workers, floor, overwrite=True, pool=pool
+                    )
+                    acc[j] += r  # 0 where not ok
+                    used[j] += ok
+                    if s2 is not None:
+                        zero = np.zeros((len(r), 3), dtype=np.int64)
+                        s2[j] += np.where(ok[:, None], _statistics(wa[j], wb[j], m, zero), 0.0)
+                del wa, wb, wm
+            ok = used > 0
+            acc /= np.maximum(used, 1).astype(np.float32)[:, None, None, None]
+            disp = np.empty((n, 3))
+            peak = np.empty(n, dtype=np.float32)
+            ratio = np.empty(n, dtype=np.float32)
+            sigma = np.full((n, 3), np.nan) if with_sigma else None
+            for j in _batches(grid):
+                disp[j], peak[j], ratio[j], (idx, r0, cm, cp) = _find_peaks(acc[j], ok[j], last)
+                if sigma is not None:
+                    sg = sigma_from_statistics(
+                        r0[:, None], cm, cp, s2[j] / np.maximum(used[j], 1)[:, None] ** 2
+                    )
+                    at0 = ok[j] & ~idx.any(axis=1)
+                    sigma[j] = np.where(at0[:, None], sg, np.nan)
+            del acc
+            sigma = _through_passes(None if sigma is None else _on_grid(sigma, grid), schedule, grid)
+            prev = _finish_pass(
+                grid, win_xyz, pred, _on_grid(disp, grid), peak.reshape(grid.shape),
+                ratio.reshape(grid.shape), sigma, settings, t0, pairs=count,
+            )  # fmt: skip
+            results.append(prev)
+    finally:
+        if pool is not None:
+            pool.shutdown()
     return results

@@ -8,11 +8,20 @@ FIELD.h5 (format ``lftrain-piv-field``, version 1; docs/piv.md):
 * ``u_vox``, ``v_vox``, ``w_vox`` (gz, gy, gx) float32: the displacement along x, y, z from
   frame A to frame B, voxels per frame, validated (outliers replaced);
 * ``u_mm_s``, ``v_mm_s``, ``w_mm_s``: the same in mm/s, when dt is known;
+* ``u_sigma_vox``, ``v_sigma_vox``, ``w_sigma_vox`` (gz, gy, gx) float32: the standard
+  uncertainty (1 sigma, voxels) of each component from the correlation statistics
+  (:mod:`lftrain.piv.uncertainty`; Wieneke 2015); **NaN** for a vector that was replaced
+  (flags != 0): the estimate is of a correlation, and a replaced vector has none;
 * ``peak`` (the normalised correlation peak, <= 1), ``peak_ratio`` (first over second peak),
   ``flags`` (uint8 bits: 1 outlier replaced, 2 no correlation replaced, 4 left NaN);
+* ``particles_per_window`` (gz, gy, gx) float32: the particles in each final window, estimated
+  from the volumes (:func:`count_particles`: local maxima above a threshold, the mean of frames A
+  and B; per pair for an ensemble);
 * attributes: ``window`` and ``overlap``, ``passes``, ``windows`` (every pass's), ``step_vox``,
   ``interpolation``, ``median_threshold``, ``median_eps_vox``, ``dt_s`` (when known),
-  ``spacing_mm`` (the voxel), ``source_a``, ``source_b``, ``outliers``, ``seconds``.
+  ``spacing_mm`` (the voxel), ``source_a``, ``source_b``, ``outliers``, ``seconds``,
+  ``uncertainty`` ("wieneke-2015" or "none"), ``particles_per_window`` (the mean over the
+  vectors) and ``particles_per_window_source``, ``pairs`` (1, or the pairs of an ensemble).
 """
 
 from __future__ import annotations
@@ -23,6 +32,7 @@ import math
 import os
 import struct
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,7 +44,15 @@ from lfsim.common.finite import nonfinite
 from lfsim.common.hdf5 import check_confined, find_escape
 from lfsim.common.io import hdf5_bytes, write_bytes
 from lfsim.common.plots import pyplot
-from lftrain.piv.core import FLAG_NO_PEAK, FLAG_OUTLIER, PIVSettings, correlate_volumes
+from lftrain.piv.core import (
+    FLAG_NO_PEAK,
+    FLAG_OUTLIER,
+    PassResult,
+    PIVSettings,
+    WindowGrid,
+    correlate_ensemble,
+    correlate_volumes,
+)
 
 __all__ = [
     "FORMAT",
@@ -44,6 +62,11 @@ __all__ = [
     "read_volume",
     "check_pair",
     "piv",
+    "piv_ensemble",
+    "count_particles",
+    "particles_per_window",
+    "density_warning",
+    "MIN_PARTICLES_PER_WINDOW",
     "field_bytes",
     "write_field",
     "read_field",
@@ -151,6 +174,14 @@ class VectorField:
     meta: dict = field(default_factory=dict)
     #: (3, gz, gy, gx) (u, v, w) voxels of the last pass before the outlier replacement
     raw_disp_vox: np.ndarray | None = None
+    #: (3, gz, gy, gx) the standard uncertainty (1 sigma) of u, v, w in voxels
+    #: (:mod:`lftrain.piv.uncertainty`); NaN where the vector was replaced; None: not computed
+    sigma_vox: np.ndarray | None = None
+    #: (gz, gy, gx) particles per final window, estimated from the volumes (per pair)
+    particles_per_window: np.ndarray | None = None
+    particles_source: str = "volume maxima"
+    #: pairs correlated (1, or the pairs of an ensemble: :func:`piv_ensemble`)
+    pairs: int = 1
 
     @property
     def velocity_mm_s(self) -> np.ndarray | None:
@@ -182,6 +213,12 @@ def piv(
         raise ValueError(f"dt must be > 0 and finite (got {dt_s})")
     t0 = time.perf_counter()
     passes = correlate_volumes(a.data, b.data, settings, workers=workers)
+    ppw = 0.5 * sum(particles_per_window(v.data, passes[-1].grid) for v in (a, b))
+    return _field(passes, a, settings, dt_s, t0, ppw, {"source_a": a.source, "source_b": b.source})
+
+
+def _field(passes: list[PassResult], a: Volume, settings, dt_s, t0, ppw, meta) -> VectorField:
+    """The last pass of ``passes`` on the grid of volume ``a`` in mm, as a VectorField."""
     last = passes[-1]
     g = last.grid
     coords = [
@@ -200,8 +237,124 @@ def piv(
         step_vox=tuple(g.step_zyx[::-1]),  # type: ignore[arg-type]
         dt_s=dt_s,
         seconds=time.perf_counter() - t0,
-        meta={"source_a": a.source, "source_b": b.source},
+        meta=meta,
         raw_disp_vox=None if last.raw_disp_zyx is None else last.raw_disp_zyx[::-1].copy(),
+        sigma_vox=None if last.sigma_zyx is None else last.sigma_zyx[::-1].copy(),
+        particles_per_window=np.asarray(ppw, dtype=np.float32),
+        pairs=last.pairs,
+    )
+
+
+def piv_ensemble(
+    pairs: Sequence[tuple[Volume, Volume]],
+    settings: PIVSettings | None = None,
+    dt_s: float | None = None,
+    *,
+    workers: int = -1,
+) -> VectorField:
+    """The ensemble correlation of many pairs of one steady flow
+    (:func:`lftrain.piv.core.correlate_ensemble`: every pass's correlation planes averaged over
+    the pairs before the peak search) as one VectorField on the first pair's grid in mm.
+
+    Args:
+        pairs: a sequence of ``(frame A, frame B)`` :class:`Volume` pairs, all on one grid
+            (shape, origin, spacing: :func:`check_pair`); it is indexed once per pass (and
+            once more for the particle count), so a sequence that reads its volumes from disk
+            in ``__getitem__`` holds one pair in memory at a time.
+        settings: the correlator's (None: the defaults).
+        dt_s: the frame separation (s), for mm/s.
+
+    Returns:
+        the field (``pairs`` = the number of pairs; ``particles_per_window`` the mean per pair;
+        ``sigma_vox`` the uncertainty of the ensemble field). Raises ValueError for no pairs or
+        a dt that is not > 0 and finite, BadInput (naming the files) for pairs not on one grid,
+        and what :func:`lftrain.piv.core.correlate_ensemble` raises.
+    """
+    settings = settings or PIVSettings()
+    if dt_s is not None and not (math.isfinite(dt_s) and dt_s > 0):
+        raise ValueError(f"dt must be > 0 and finite (got {dt_s})")
+    if len(pairs) == 0:
+        raise ValueError("no pairs to correlate")
+    t0 = time.perf_counter()
+    first = pairs[0][0]
+
+    class _Arrays(Sequence):
+        def __len__(self) -> int:
+            return len(pairs)
+
+        def __getitem__(self, i):
+            va, vb = pairs[i]
+            check_pair(first, va)
+            check_pair(va, vb)
+            return va.data, vb.data
+
+    passes = correlate_ensemble(_Arrays(), settings, workers=workers)
+    grid = passes[-1].grid
+    ppw = 0.0
+    for va, vb in pairs:  # type: ignore[misc]
+        ppw = ppw + 0.5 * (particles_per_window(va.data, grid) + particles_per_window(vb.data, grid))
+    meta = {"source_a": first.source, "source_b": pairs[0][1].source,
+            "sources": "; ".join(f"{va.source} -> {vb.source}" for va, vb in pairs)}  # fmt: skip
+    return _field(passes, first, settings, dt_s, t0, ppw / len(pairs), meta)
+
+
+#: fewer particles than this in most windows: the correlation peak is unreliable (DESIGN.md
+#: §8: a reliable peak needs roughly 7-10; below 5 most vectors are noise or outliers)
+MIN_PARTICLES_PER_WINDOW = 5.0
+#: a local maximum counts as a particle when it is above this share of the bright particles'
+#: level (the 99th percentile of the volume's positive local maxima): noise N(mu, mu^2) of
+#: mu = 0.05 on a volume of max 1 stays below it, a particle's voxelised peak (0.5-1 of the
+#: brightest, by its sub-voxel position) above
+_PARTICLE_THRESHOLD = 0.3
+
+
+def count_particles(volume: np.ndarray, threshold: float = _PARTICLE_THRESHOLD) -> np.ndarray:
+    """(nz, ny, nx) bool: the voxels that are a particle's peak, estimated from the volume
+    alone: local maxima (3 x 3 x 3) above ``threshold`` times the 99th percentile of the
+    positive local maxima. An estimate: particles closer than a voxel or two merge, and a
+    reconstruction's ghosts count as particles (they are what the correlation sees)."""
+    from scipy import ndimage  # heavy: scipy
+
+    v = np.asarray(volume, dtype=np.float32)
+    peak = (v >= ndimage.maximum_filter(v, size=3, mode="constant", cval=-np.inf)) & (v > 0)
+    if not peak.any():
+        return peak
+    level = float(np.percentile(v[peak], 99))
+    return peak & (v > threshold * level)
+
+
+def particles_per_window(volume: np.ndarray, grid: WindowGrid) -> np.ndarray:
+    """(gz, gy, gx) float32: the particles (:func:`count_particles`) in every window of ``grid``
+    (:class:`lftrain.piv.core.WindowGrid`, array order), by a summed-volume table."""
+    c = np.pad(count_particles(volume).astype(np.int64), ((1, 0), (1, 0), (1, 0)))
+    c = c.cumsum(0).cumsum(1).cumsum(2)
+    lo = [np.asarray(st) for st in grid.starts]
+    hi = [st + w for st, w in zip(lo, grid.win_zyx, strict=True)]
+    out = 0
+    for corner in range(8):
+        idx = [hi[a] if (corner >> a) & 1 else lo[a] for a in range(3)]
+        sign = (-1) ** (3 - bin(corner).count("1"))
+        out = out + sign * c[np.ix_(*idx)]
+    return np.asarray(out, dtype=np.float32)
+
+
+def density_warning(vf: VectorField) -> str | None:
+    """One line starting ``warning:`` when most windows hold fewer than
+    :data:`MIN_PARTICLES_PER_WINDOW` particles (for an ensemble: the particles of all its pairs
+    together, which the averaged correlation sees), saying what to change; None otherwise or
+    without a count."""
+    if vf.particles_per_window is None or vf.particles_per_window.size == 0:
+        return None
+    per = np.asarray(vf.particles_per_window, dtype=np.float64) * max(1, int(vf.pairs))
+    if np.mean(per < MIN_PARTICLES_PER_WINDOW) <= 0.5:
+        return None
+    win = "x".join(str(int(w)) for w in vf.settings.window)
+    pairs = f" over {vf.pairs} pairs" if vf.pairs > 1 else ""
+    return (
+        f"warning: most interrogation windows hold fewer than {MIN_PARTICLES_PER_WINDOW:g} "
+        f"particles (median {np.median(per):.1f} per {win}-voxel window{pairs}, "
+        f"{vf.particles_source}): the vectors are unreliable; use a larger --window, more pairs "
+        "with --ensemble, or a higher seeding concentration C"
     )
 
 
@@ -218,6 +371,12 @@ def field_bytes(vf: VectorField) -> bytes:
         if vel is not None:
             for c, name in enumerate("uvw"):
                 f.create_dataset(f"{name}_mm_s", data=vel[c].astype(np.float32))
+        if vf.sigma_vox is not None:
+            for c, name in enumerate("uvw"):
+                f.create_dataset(f"{name}_sigma_vox", data=vf.sigma_vox[c].astype(np.float32))
+        if vf.particles_per_window is not None:
+            f.create_dataset("particles_per_window",
+                             data=np.asarray(vf.particles_per_window, dtype=np.float32))  # fmt: skip
         f.create_dataset("peak", data=vf.peak.astype(np.float32))
         f.create_dataset("peak_ratio", data=vf.peak_ratio.astype(np.float32))
         f.create_dataset("flags", data=vf.flags.astype(np.uint8))
@@ -239,10 +398,15 @@ def field_bytes(vf: VectorField) -> bytes:
             "spacing_mm": list(vf.spacing_mm),
             "outliers": vf.outliers,
             "seconds": float(vf.seconds),
+            "uncertainty": "wieneke-2015" if vf.sigma_vox is not None else "none",
+            "pairs": int(vf.pairs),
             **{k: str(v) for k, v in vf.meta.items()},
         }
         if vf.dt_s is not None:
             attrs["dt_s"] = float(vf.dt_s)
+        if vf.particles_per_window is not None and vf.particles_per_window.size:
+            attrs["particles_per_window"] = float(np.mean(vf.particles_per_window))
+            attrs["particles_per_window_source"] = vf.particles_source
         f.attrs.update(attrs)
 
     return hdf5_bytes(fill)
@@ -265,8 +429,9 @@ def read_field(path: str | os.PathLike[str]) -> dict:
 def field_vti_bytes(vf: VectorField) -> bytes:
     """A VTK ImageData file (.vti, XML, base64 binary; as :mod:`lftrain.common.vtk`) on the window
     centres: the point vectors ``velocity_mm_s`` (with dt) or ``displacement_vox`` (the active
-    vectors: ParaView's glyphs and stream tracer take them), both when dt is known, and the
-    scalars ``peak_ratio`` and ``flags``."""
+    vectors: ParaView's glyphs and stream tracer take them), both when dt is known, the vector
+    ``sigma_vox`` (the uncertainty of u, v, w in voxels; NaN where replaced), and the scalars
+    ``peak_ratio``, ``flags`` and ``particles_per_window``."""
 
     def array(name: str, values: np.ndarray, comps: int) -> str:
         raw = np.ascontiguousarray(values, dtype="<f4").tobytes()
@@ -285,6 +450,10 @@ def field_vti_bytes(vf: VectorField) -> bytes:
     if vel is not None:
         body += array("velocity_mm_s", np.moveaxis(vel, 0, -1), 3)
     body += array("displacement_vox", disp, 3)
+    if vf.sigma_vox is not None:
+        body += array("sigma_vox", np.moveaxis(vf.sigma_vox, 0, -1), 3)
+    if vf.particles_per_window is not None:
+        body += array("particles_per_window", vf.particles_per_window, 1)
     body += array("peak_ratio", np.nan_to_num(vf.peak_ratio, nan=0.0, posinf=1e6), 1)
     body += array("flags", vf.flags.astype(np.float32), 1)
     h = [

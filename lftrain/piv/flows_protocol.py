@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -71,6 +72,8 @@ __all__ = [
     "FlowResult",
     "list_pairs",
     "true_displacement_vox",
+    "true_particles_per_window",
+    "density_warnings",
     "streamwise",
     "pair_errors",
     "run_flows_protocol",
@@ -219,6 +222,20 @@ def true_displacement_vox(flow, points_mm: np.ndarray, dt_s: float, voxel_mm: fl
     return (fwd - bwd) / voxel_mm
 
 
+def true_particles_per_window(particles: np.ndarray, grid: VoxelGrid, win) -> np.ndarray:
+    """(gz, gy, gx) the particles of the table ``particles`` (P, 5: x, y, z mm, ...) whose
+    centre lies in each window of ``win`` (:func:`lftrain.piv.core.window_grid`) on the voxel
+    grid ``grid``: the seeding density the correlator works with, known here from the truth."""
+    pos = np.asarray(particles, dtype=np.float64)[:, :3]
+    idx = (pos - np.asarray(grid.origin)) / float(grid.voxel)  # (x, y, z) voxel indices
+    inside = []
+    for ax in range(3):  # array axis ax is coordinate 2 - ax
+        q = idx[:, 2 - ax][None, :]
+        st = np.asarray(win.starts[ax], dtype=np.float64)[:, None]
+        inside.append((q >= st - 0.5) & (q < st + win.win_zyx[ax] - 0.5))  # (g_a, P)
+    return np.einsum("ip,jp,kp->ijk", *(m.astype(np.float64) for m in inside))
+
+
 def streamwise(flow, truth_vox: np.ndarray, dt_s: float, voxel_mm: float) -> tuple[int, float]:
     """(component index 0..2, v_ref in voxels) of the paper's Eq. 12 (module docstring):
     ``truth_vox`` (3, ...) the true displacement at the vectors."""
@@ -244,6 +261,7 @@ def pair_errors(
     outlier_vox: float,
     axis: int,
     v_ref_vox: float,
+    sigma_vox: np.ndarray | None = None,
 ) -> dict:
     """The errors of one field (module docstring).
 
@@ -255,12 +273,16 @@ def pair_errors(
         keep: (gz, gy, gx) bool: the vectors to score (centre outside solid bodies).
         outlier_vox: an error (Euclidean) above this is an outlier.
         axis, v_ref_vox: the streamwise component and the reference of Eq. 12.
+        sigma_vox: (3, gz, gy, gx) the field's uncertainty (NaN where replaced), or None.
 
     Returns:
         a dict: ``vectors`` (kept), ``finite`` (kept and finite after validation), ``bias``
         and ``rms`` (3,) voxels over the finite, ``flagged``, ``outliers_before``,
         ``outliers_after`` (counts of the kept), ``abs_stream_sum`` (sum of |error| of the
-        streamwise component over the finite, voxels), ``sq`` (3,) the sums of squared errors.
+        streamwise component over the finite, voxels), ``sq`` (3,) the sums of squared errors;
+        with ``sigma_vox``: ``sigma_n`` (kept vectors with a finite sigma), ``covered`` (3,)
+        how many of them have |error| <= sigma per component, ``sigma_sq`` and ``err_sq`` (3,)
+        the sums of sigma^2 and of their squared errors.
     """
     keep = np.asarray(keep, dtype=bool)
     e = (np.asarray(disp_vox) - truth_vox)[:, keep]  # (3, n)
@@ -275,7 +297,16 @@ def pair_errors(
         before = int(np.count_nonzero(~(mag_raw <= outlier_vox)))  # NaN: an outlier
         after = int(np.count_nonzero(~(mag <= outlier_vox)))
     flagged = int(np.count_nonzero(flags[keep] & (FLAG_OUTLIER | FLAG_NO_PEAK)))
+    unc: dict = {"sigma_n": 0, "covered": np.zeros(3), "sigma_sq": np.zeros(3),
+                 "err_sq": np.zeros(3)}  # fmt: skip
+    if sigma_vox is not None:
+        sg = np.asarray(sigma_vox, dtype=np.float64)[:, keep]
+        has = np.all(np.isfinite(sg), axis=0) & np.all(np.isfinite(e), axis=0)
+        es, ss = e[:, has], sg[:, has]
+        unc = {"sigma_n": int(has.sum()), "covered": (np.abs(es) <= ss).sum(axis=1),
+               "sigma_sq": (ss**2).sum(axis=1), "err_sq": (es**2).sum(axis=1)}  # fmt: skip
     return {
+        **unc,
         "vectors": n,
         "finite": nf,
         "bias": ef.mean(axis=1) if nf else np.full(3, np.nan),
@@ -299,7 +330,20 @@ def _eps(abs_sum: float, finite: int, v_ref: float) -> float:
     return 100.0 * abs_sum / finite / v_ref if finite and v_ref > 0 else float("nan")
 
 
-def _pair_row(pi, f, pid, c, mu, m, e, t_rec, t_piv) -> dict:
+def _uncertainty_cols(n: int, covered, sigma_sq, err_sq) -> dict:
+    """The uncertainty columns: coverage (% of vectors with |error| <= sigma) and the RMS of
+    sigma and of the error over the vectors that have a sigma, per component."""
+    return {
+        "sigma_vectors": n,
+        **{f"cover_{k}_pct": _pct(float(covered[i]), n) for i, k in enumerate("uvw")},
+        **{f"sigma_rms_{k}_vox": math.sqrt(sigma_sq[i] / n) if n else math.nan
+           for i, k in enumerate("uvw")},
+        **{f"rms_sigma_set_{k}_vox": math.sqrt(err_sq[i] / n) if n else math.nan
+           for i, k in enumerate("uvw")},
+    }  # fmt: skip
+
+
+def _pair_row(pi, f, pid, c, mu, m, e, t_rec, t_piv, ppw=math.nan, ppw_true=math.nan) -> dict:
     return {
         "input": pi.index, "path": str(f), "pair_id": pid, "flow": pi.flow_text, "dt_s": pi.dt_s,
         "renderer": pi.renderer, "concentration_ppm": c, "mu": mu, "method": m,
@@ -312,6 +356,8 @@ def _pair_row(pi, f, pid, c, mu, m, e, t_rec, t_piv) -> dict:
         "outliers_after_pct": _pct(e["outliers_after"], e["vectors"]),
         "streamwise": "uvw"[e["axis"]], "v_ref_vox": e["v_ref_vox"],
         "eps_pct": _eps(e["abs_stream_sum"], e["finite"], e["v_ref_vox"]),
+        **_uncertainty_cols(e["sigma_n"], e["covered"], e["sigma_sq"], e["err_sq"]),
+        "particles_per_window": ppw, "particles_per_window_true": ppw_true,
         "seconds_reconstruct": t_rec, "seconds_piv": t_piv,
     }  # fmt: skip
 
@@ -343,6 +389,14 @@ def _group_row(gid, kind, pi, c, mu, m, errs, mean_err, rows) -> dict:
         "seconds_reconstruct": float(np.mean([r["seconds_reconstruct"] for r in mine]))
         if mine else math.nan,
         "seconds_piv": float(np.mean([r["seconds_piv"] for r in mine])) if mine else math.nan,
+        **_uncertainty_cols(sum(e["sigma_n"] for e in errs),
+                            np.sum([e["covered"] for e in errs], axis=0),
+                            np.sum([e["sigma_sq"] for e in errs], axis=0),
+                            np.sum([e["err_sq"] for e in errs], axis=0)),
+        "particles_per_window": float(np.mean([r["particles_per_window"] for r in mine]))
+        if mine else math.nan,
+        "particles_per_window_true": float(np.mean([r["particles_per_window_true"]
+                                                    for r in mine])) if mine else math.nan,
     }  # fmt: skip
     if mean_err is not None:
         row["eps_mean_pct"] = _eps(
@@ -403,10 +457,37 @@ def run_flows_protocol(
     jobs, noise_sets = _jobs(ins, s)
     sc = _run_jobs(jobs, truths, rec, grid, s)
     summary, means = _groups(ins, truths, noise_sets, sc, g, s)
+    for w in density_warnings(sc.rows, s):
+        print(w, file=sys.stderr)
     return FlowResult(
         ins, cfg, grid, rec, g, centres_mm, truths, noise_sets, sc.rows, summary, means,
         sc.stage_s,
     )  # fmt: skip
+
+
+def density_warnings(rows: list[dict], s: FlowEvalSettings) -> list[str]:
+    """One ``warning:`` line per input and C (noise-free) where most of the pairs' windows hold
+    fewer than :data:`lftrain.piv.field.MIN_PARTICLES_PER_WINDOW` particles by the particle
+    table, saying what to change."""
+    from lftrain.piv.field import MIN_PARTICLES_PER_WINDOW
+
+    out = []
+    seen = set()
+    for r in rows:
+        key = (r["input"], r["concentration_ppm"])
+        if r["mu"] != 0 or key in seen:
+            continue
+        seen.add(key)
+        per = r["particles_per_window_true"]
+        if math.isfinite(per) and per < MIN_PARTICLES_PER_WINDOW:
+            win = "x".join(str(int(w)) for w in s.piv.window)
+            out.append(
+                f"warning: --flows {r['path']} at C = {r['concentration_ppm']:g} ppm: "
+                f"{per:.1f} particles per {win}-voxel window (fewer than "
+                f"{MIN_PARTICLES_PER_WINDOW:g}): its vectors and ε are unreliable; use a larger "
+                "--window, more pairs (an ensemble correlation), or a higher C"
+            )
+    return out
 
 
 def _set_torch_threads(s: FlowEvalSettings) -> None:
@@ -544,9 +625,12 @@ def _score(sc: _Scores, rec, m, smp, raws, truth: Truth, grid, s, pi, f, pid, c,
     sc.stage_s[f"piv {m}"] += t2 - t1
     raw_field = vf.raw_disp_vox if vf.raw_disp_vox is not None else vf.disp_vox
     err = pair_errors(vf.disp_vox, raw_field, vf.flags, tv, keep, s.outlier_vox,
-                      axis, vref)  # fmt: skip
+                      axis, vref, vf.sigma_vox)  # fmt: skip
     sc.per_pair.append(((pi.index, pid, mu), m, err))
-    sc.rows.append(_pair_row(pi, f, pid, c, mu, m, err, t1 - t0, t2 - t1))
+    ppw = float(np.mean(vf.particles_per_window)) if vf.particles_per_window is not None else math.nan
+    win = window_grid(grid.shape, s.piv.window, s.piv.overlap)
+    ppw_true = float(np.mean(true_particles_per_window(smp[0].particles, grid, win)))
+    sc.rows.append(_pair_row(pi, f, pid, c, mu, m, err, t1 - t0, t2 - t1, ppw, ppw_true))
     if mu == 0:
         key = (pi.index, c, m)
         d = np.where(np.isfinite(vf.disp_vox), vf.disp_vox, 0.0)

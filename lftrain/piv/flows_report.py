@@ -17,7 +17,7 @@ import numpy as np
 from lfsim.common.io import hdf5_bytes, write_bytes
 from lfsim.common.sysinfo import machine_name
 from lftrain.methods.registry import LABELS
-from lftrain.piv.flows_protocol import FlowEvalSettings, FlowResult
+from lftrain.piv.flows_protocol import FlowEvalSettings, FlowResult, density_warnings
 
 __all__ = [
     "PAIR_COLUMNS",
@@ -32,14 +32,20 @@ PAIR_COLUMNS = (
     "input", "path", "pair_id", "flow", "dt_s", "renderer", "concentration_ppm", "mu", "method",
     "vectors", "finite", "bias_u_vox", "bias_v_vox", "bias_w_vox", "rms_u_vox", "rms_v_vox",
     "rms_w_vox", "flagged_pct", "valid_pct", "outliers_before_pct", "outliers_after_pct",
-    "streamwise", "v_ref_vox", "eps_pct", "seconds_reconstruct", "seconds_piv",
+    "streamwise", "v_ref_vox", "eps_pct", "sigma_vectors", "cover_u_pct", "cover_v_pct",
+    "cover_w_pct", "sigma_rms_u_vox", "sigma_rms_v_vox", "sigma_rms_w_vox",
+    "rms_sigma_set_u_vox", "rms_sigma_set_v_vox", "rms_sigma_set_w_vox",
+    "particles_per_window", "particles_per_window_true", "seconds_reconstruct", "seconds_piv",
 )  # fmt: skip
 SUMMARY_COLUMNS = (
     "group", "kind", "input", "flow", "dt_s", "renderer", "concentration_ppm", "mu", "method",
     "pairs", "vectors", "bias_u_vox", "bias_v_vox", "bias_w_vox", "rms_u_vox", "rms_v_vox",
     "rms_w_vox", "flagged_pct", "valid_pct", "outliers_before_pct", "outliers_after_pct",
     "streamwise", "eps_pct", "eps_mean_pct", "rms_mean_u_vox", "rms_mean_v_vox",
-    "rms_mean_w_vox", "seconds_reconstruct", "seconds_piv",
+    "rms_mean_w_vox", "sigma_vectors", "cover_u_pct", "cover_v_pct", "cover_w_pct",
+    "sigma_rms_u_vox", "sigma_rms_v_vox", "sigma_rms_w_vox", "rms_sigma_set_u_vox",
+    "rms_sigma_set_v_vox", "rms_sigma_set_w_vox", "particles_per_window",
+    "particles_per_window_true", "seconds_reconstruct", "seconds_piv",
 )  # fmt: skip
 
 
@@ -83,6 +89,7 @@ def build_report(s: FlowEvalSettings, res: FlowResult, t_start: float, load0) ->
         "load_after": list(os.getloadavg()),
         "machine": machine_name(),
         "summary": res.summary,
+        "warnings": density_warnings(res.rows, s),
     }
 
 
@@ -163,6 +170,26 @@ def markdown(report: dict) -> str:
                 + (f"{r['eps_mean_pct']:.2f} |" if math.isfinite(r["eps_mean_pct"]) else "– |")
             )  # fmt: skip
         L.append("")
+    L += ["## Uncertainty and seeding", "",
+          "Coverage: the share of the vectors with a sigma (not replaced) whose true error lies "
+          "within ±1 sigma (Wieneke 2015, lftrain.piv.uncertainty; 68 % for a calibrated "
+          "Gaussian error). Particles per window: by the particle table (true) and as the "
+          "correlator's volumes show them (local maxima).", "",
+          "| group | C | µ | method | vectors with σ | RMS σ u, v, w | RMS error u, v, w | "
+          "coverage u, v, w (%) | particles / window (true; in volume) |",
+          "|" + "---|" * 9]  # fmt: skip
+    for r in report["summary"]:
+        L.append(
+            f"| {r['group']} (in {r['input']}) | {r['concentration_ppm']:g} | {r['mu']:g} | "
+            f"{LABELS[r['method']]} | {r['sigma_vectors']} | "
+            + ", ".join(f"{r[f'sigma_rms_{c}_vox']:.3f}" for c in "uvw") + " | "
+            + ", ".join(f"{r[f'rms_sigma_set_{c}_vox']:.3f}" for c in "uvw") + " | "
+            + ", ".join(f"{r[f'cover_{c}_pct']:.0f}" for c in "uvw")
+            + f" | {r['particles_per_window_true']:.1f}; {r['particles_per_window']:.1f} |"
+        )  # fmt: skip
+    L.append("")
+    if report.get("warnings"):
+        L += ["## Warnings", ""] + [f"* {w}" for w in report["warnings"]] + [""]
     L += ["## Time", "", "| stage | seconds |", "|---|---:|"]
     for k, v in {**{f"setup {k}": v for k, v in report["setup_s"].items()},
                  **report["stage_s"]}.items():  # fmt: skip

@@ -26,7 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from lfsim.camera.grids import VoxelGrid
-from lfsim.fields.flows import ABC, Flow, LambOseen, SolidBodyRotation, Uniform
+from lfsim.data.noise import gaussian_noise
+from lfsim.fields.flows import ABC, CylinderWake, Flow, LambOseen, SolidBodyRotation, Uniform
 from lftrain.data.targets import voxelize
 
 __all__ = [
@@ -37,6 +38,7 @@ __all__ = [
     "solid_body_rotation",
     "lamb_oseen",
     "abc_flow",
+    "cylinder_wake",
 ]
 
 #: displacement function: (P, 3) positions (x, y, z) in voxels -> (P, 3) displacements (voxels)
@@ -76,6 +78,7 @@ def synthetic_pair(
     window_voxels: int = 16**3,
     max_disp_vox: float | None = None,
     seed: int = 0,
+    noise_mu: float = 0.0,
 ) -> SyntheticPair:
     """A volume pair of Gaussian particles moved by ``displacement`` (module docstring).
 
@@ -87,6 +90,10 @@ def synthetic_pair(
         max_disp_vox: the largest |displacement| component (sets the seeding margin); None:
             measured on a coarse sample of the box.
         seed: the random seed (numpy default_rng).
+        noise_mu: Gaussian noise N(mu, mu^2) added to every voxel of both frames (each
+            normalised to max 1) and clipped to [0, 1], as the paper's image noise
+            (:func:`lfsim.data.noise.gaussian_noise`; the streams seeded by ``seed``, one per
+            frame); 0: none.
     """
     rng = np.random.default_rng(seed)
     nz, ny, nx = shape_zyx
@@ -108,6 +115,10 @@ def synthetic_pair(
     pad = reach + 1
     a = _voxelize(mid - 0.5 * d, shape_zyx, sigma_vox, pad)
     b = _voxelize(mid + 0.5 * d, shape_zyx, sigma_vox, pad)
+    if noise_mu > 0:
+        streams = np.random.SeedSequence([int(seed), 0x6E6F697365]).spawn(2)  # "noise"
+        a, b = (gaussian_noise(v, noise_mu, np.random.default_rng(st))
+                for v, st in zip((a, b), streams, strict=True))  # fmt: skip
     return SyntheticPair(a, b, count)
 
 
@@ -176,3 +187,15 @@ def abc_flow(wavelength_vox: float, amplitude_vox: float, abc=(1.0, 1.0, 1.0)) -
     k = 2 pi / L. Each component varies along the two other axes only."""
     a, b, c = (amplitude_vox * float(v) for v in abc)
     return flow_displacement(ABC(a_mm_s=a, b_mm_s=b, c_mm_s=c, wavelength_mm=float(wavelength_vox)))
+
+
+def cylinder_wake(
+    centre_xyz, diameter_vox: float, stream_vox: float, axis: str = "z", stream: str = "y"
+) -> Displacement:
+    """The wake of a cylinder (:class:`CylinderWake`: potential flow plus Oseen's wake, the
+    default drag and wake Reynolds number) of ``diameter_vox`` about the line through
+    ``centre`` along ``axis``, free stream ``stream_vox`` voxels per frame along ``stream``;
+    0 inside the cylinder."""
+    flow = CylinderWake(d_mm=float(diameter_vox), u_mm_s=float(stream_vox), axis=axis,
+                        stream=stream, **_centre(centre_xyz))  # fmt: skip
+    return flow_displacement(flow)

@@ -265,7 +265,8 @@ def test_cli_writes_the_field_vti_and_png(volumes, tmp_path, capsys):
     text = vti.read_text()
     assert 'Vectors="velocity_mm_s"' in text and 'WholeExtent="0 4 0 4 0 2"' in text
     assert re.findall(r'Name="(\w+)" NumberOfComponents="(\d)"', text) == [
-        ("velocity_mm_s", "3"), ("displacement_vox", "3"), ("peak_ratio", "1"), ("flags", "1")
+        ("velocity_mm_s", "3"), ("displacement_vox", "3"), ("sigma_vox", "3"),
+        ("particles_per_window", "1"), ("peak_ratio", "1"), ("flags", "1")
     ]  # fmt: skip
     # the vectors read back: point order x fastest, the 3 components interleaved
     blob = re.search(
@@ -411,7 +412,7 @@ def test_cli_pair_bad_input(pairs, tmp_path, capsys):
         (["--pair", "0", "--method", "lf-dnn"], r"--method lf-dnn needs --run"),
         (["--pair", "0", "--method", "truth", "--window", "32"], r"--window 32,32,32 is larger"),
         (["--pair", "0", "--dt", "0.1"], r"--dt: an image pair brings its own dt"),
-        (["--method", "truth"], r"--out .*field.h5: a series writes one field per pair"),
+        (["--method", "truth"], r"--input PAIRS and --pair ID go together"),
         (["--pair", "0", "--method", "truth", "--torch-threads", "0"], r"--torch-threads 0: must"),
     ):
         assert run_cli(main, base + extra) == 2, extra
@@ -442,3 +443,134 @@ def test_cli_pair_through_mart_and_pr_mart_saves_and_reuses_the_weights(tmp_path
         assert f["attrs"]["method"] == method and f["w_mm_s"].shape == (7, 1, 1)
         assert np.all(np.isfinite(f["w_mm_s"]))
     assert w.exists()
+
+
+# ---- uncertainty (Wieneke 2015), ensemble correlation, particles per window --------------------
+
+
+def test_sigma_is_the_peak_fit_of_an_asymmetry_of_one_sigma():
+    """sigma_from_statistics is the 3-point Gaussian fit's offset when the neighbours are
+    moved apart by s about their mean (Wieneke's propagation), and 0 for s = 0."""
+    from lftrain.piv.uncertainty import sigma_from_statistics
+
+    r0, rm, rp, s = 1.0, 0.6, 0.5, 0.04
+    c1, c2 = 0.5 * (rm + rp) + 0.5 * s, 0.5 * (rm + rp) - 0.5 * s
+    expect = abs(float(subvoxel_offset(np.array([c1]), np.array([r0]), np.array([c2]))[0]))
+    assert float(sigma_from_statistics(r0, rm, rp, s**2)) == pytest.approx(expect, rel=1e-12)
+    assert float(sigma_from_statistics(r0, rm, rp, 0.0)) == 0.0
+    assert np.isnan(sigma_from_statistics(0.5, 0.6, 0.6, 0.01))  # not a peak
+
+
+def test_identical_windows_have_no_asymmetry_and_a_shifted_pattern_has_one():
+    """dC(x) = a(x) b(x + e) - a(x + e) b(x) vanishes voxel by voxel when b = a (the
+    deformation's goal), at every lag box; a noisy b gives a positive variance."""
+    from lftrain.piv.uncertainty import asymmetry_variance, zero_mean_windows
+
+    rng = np.random.default_rng(0)
+    a, _ = zero_mean_windows(rng.random((3, 8, 8, 8)))
+    zero = np.zeros((3, 3), dtype=np.int64)
+    for lags in (0, 1, 2):
+        np.testing.assert_allclose(asymmetry_variance(a, a.copy(), zero, lags), 0.0, atol=1e-9)
+    b, _ = zero_mean_windows(a + 0.1 * rng.standard_normal(a.shape))
+    assert np.all(asymmetry_variance(a, b, zero) > 0)
+
+
+def _coverage(fn, mu, seeds, shape=(48, 48, 48)):
+    """(covered share per component, vectors with a sigma) of |error| <= sigma."""
+    hits, n = np.zeros(3), 0
+    for sd in seeds:
+        pair = synthetic_pair(shape, fn, per_window=10, seed=sd, noise_mu=mu)
+        res = correlate_volumes(pair.a, pair.b, PIVSettings())[-1]
+        g = res.grid
+        zc, yc, xc = np.meshgrid(*(g.centres(a) for a in range(3)), indexing="ij")
+        pts = np.stack([xc.ravel(), yc.ravel(), zc.ravel()], axis=1)
+        truth = np.asarray(fn(pts)).T.reshape(3, *g.shape)
+        sig = res.sigma_zyx[::-1]
+        # replaced vectors have no sigma (NaN), every other vector a finite one
+        assert np.array_equal(np.isnan(sig).any(axis=0), res.flags != 0)
+        keep = res.flags == 0
+        e = (res.disp_zyx[::-1] - truth)[:, keep]
+        hits += (np.abs(e) <= sig[:, keep]).sum(axis=1)
+        n += int(keep.sum())
+    return hits / n, n
+
+
+def test_uncertainty_covers_the_random_error_of_noisy_uniform_pairs():
+    """Noise mu = 0.05 on the volumes (the error is random there: no curvature, bias < 0.03
+    voxel): the share of |error| <= sigma is near 68 %. Tolerance: the band asked for
+    (60-75 %) widened by 3 binomial standard errors of n_eff = 3 components x vectors / 8
+    (50 % overlap: neighbouring windows share half their voxels along each axis, so about 1 in
+    2^3 vectors is independent); seeds 3000-3002, neither the calibration's nor the report's."""
+    cover, n = _coverage(uniform((2.3, -1.7, 0.6)), 0.05, (3000, 3001, 3002))
+    n_eff = 3 * n / 8
+    se = np.sqrt(0.68 * 0.32 / n_eff)
+    assert 0.60 - 3 * se <= cover.mean() <= 0.75 + 3 * se, (cover, n, se)
+    # each component on its own, with the standard error of a third of the vectors
+    assert np.all((0.60 - 3 * np.sqrt(3) * se <= cover) & (cover <= 0.75 + 3 * np.sqrt(3) * se))
+
+
+def test_ensemble_of_one_pair_is_that_pair_and_many_pairs_beat_one():
+    from lftrain.piv.core import correlate_ensemble
+
+    shape, win = (71, 25, 25), (8, 8, 16)
+    settings = PIVSettings(window=win)
+    shift = (2.0, -1.0, 1.0)
+    per = 1.44  # 0.1 ppm on the small camera's grid
+    pairs = [synthetic_pair(shape, uniform(shift), sigma_vox=0.75, per_window=per,
+                            window_voxels=1024, seed=40 + i) for i in range(8)]  # fmt: skip
+    one = correlate_volumes(pairs[0].a, pairs[0].b, settings)[-1]
+    ens1 = correlate_ensemble([(pairs[0].a, pairs[0].b)], settings)[-1]
+    np.testing.assert_allclose(ens1.disp_zyx, one.disp_zyx, atol=1e-6)
+    np.testing.assert_array_equal(ens1.flags, one.flags)
+    ens = correlate_ensemble([(p.a, p.b) for p in pairs], settings)
+    assert ens[-1].pairs == 8 and len(ens) == 3
+    rms_ens = _errors(ens[-1], shift)[1]
+    rms_pairs = np.mean(
+        [_errors(correlate_volumes(p.a, p.b, settings)[-1], shift)[1] for p in pairs], axis=0
+    )
+    # 8 pairs: sqrt(8) = 2.8 for independent random errors, more where single pairs have
+    # outliers; benchmarks.piv --only ensemble measures 2.8-12 with 20 pairs
+    assert np.all(rms_ens * 1.5 <= rms_pairs), (rms_ens, rms_pairs)
+    with pytest.raises(ValueError, match="pair 1: the volumes differ in shape"):
+        correlate_ensemble([(pairs[0].a, pairs[0].b), (pairs[1].a, pairs[1].b[:-1])], settings)
+
+
+def test_particles_per_window_estimate_and_the_density_warning():
+    from lftrain.piv.field import Volume, density_warning, piv
+
+    grid = window_grid((48, 48, 48), (16, 16, 16), 0.5)
+    dense = synthetic_pair((48, 48, 48), uniform((1.0, 0.5, -0.5)), per_window=10, seed=5)
+    est = field_mod.particles_per_window(dense.a, grid)
+    # 10 seeded per window on average (Poisson): blobs of sigma 1 closer than ~2 voxels merge,
+    # a 10-20 % undercount at this density
+    assert 7.0 <= est.mean() <= 10.5, est.mean()
+
+    def field(pair):
+        va, vb = (Volume(v, (0.0, 0.0, 0.0), (SPACING_MM,) * 3, "x") for v in (pair.a, pair.b))
+        return piv(va, vb)
+
+    assert density_warning(field(dense)) is None
+    sparse = synthetic_pair((48, 48, 48), uniform((1.0, 0.5, -0.5)), per_window=1.5, seed=5)
+    vf = field(sparse)
+    w = density_warning(vf)
+    assert w is not None and w.startswith("warning:") and "\n" not in w
+    assert "--window" in w and "--ensemble" in w and "C" in w
+    vf.pairs = 8  # an ensemble of 8 such pairs sees 8 times the particles
+    assert density_warning(vf) is None
+
+
+def test_field_file_carries_sigma_and_particles(tmp_path):
+    from lftrain.piv.field import Volume, field_vti_bytes, piv, write_field
+
+    pair = synthetic_pair((32, 32, 32), uniform((1.0, 0.5, -0.5)), per_window=10, seed=2)
+    va, vb = (Volume(v, (0.0, 0.0, 0.0), (SPACING_MM,) * 3, "x") for v in (pair.a, pair.b))
+    vf = piv(va, vb, PIVSettings(window=(8, 8, 8)))
+    write_field(tmp_path / "f.h5", vf)
+    f = read_field(tmp_path / "f.h5")
+    for k, c in enumerate("uvw"):
+        np.testing.assert_array_equal(f[f"{c}_sigma_vox"], vf.sigma_vox[k].astype(np.float32))
+        assert f[f"{c}_sigma_vox"].shape == f[f"{c}_vox"].shape
+    assert np.isfinite(f["u_sigma_vox"][f["flags"] == 0]).all()
+    assert f["attrs"]["uncertainty"] == "wieneke-2015" and f["attrs"]["pairs"] == 1
+    assert f["attrs"]["particles_per_window"] == pytest.approx(float(f["particles_per_window"].mean()))
+    assert b'Name="sigma_vox" NumberOfComponents="3"' in field_vti_bytes(vf)

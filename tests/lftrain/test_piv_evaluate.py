@@ -13,6 +13,7 @@ instead of voxels is off by a voxel or more.
 from __future__ import annotations
 
 import csv
+import json
 import re
 
 import h5py
@@ -200,3 +201,30 @@ def test_truth_at_a_vector_is_the_centred_chord_of_a_rotation():
     np.testing.assert_allclose(d[:, 0], 0.0, atol=1e-3)
     np.testing.assert_allclose(d[:, 1], 2 * r * np.sin(0.5) / voxel, atol=1e-3)
     np.testing.assert_allclose(d[:, 2], 0.0, atol=1e-9)
+
+
+def test_report_has_coverage_particles_per_window_and_the_density_warning(
+    small_pairs, tmp_path, capsys
+):
+    """4 x 4 x 8 windows at 1 ppm on the small camera: 625 particles in 44,375 voxels, 1.8 per
+    window by the particle table: a warning on stderr and in the report; the uncertainty
+    columns are filled."""
+    rep = tmp_path / "report"
+    argv = ["evaluate", "--flows", str(small_pairs), "--out", str(rep), "--methods", "truth",
+            "--window", "4,4,8"]  # fmt: skip
+    assert run_cli(main, argv) == 0
+    err = capsys.readouterr().err
+    warn = [line for line in err.splitlines() if line.startswith("warning:")]
+    assert len(warn) == 1 and "particles per 4x4x8-voxel window" in warn[0], err
+    assert "--window" in warn[0]
+    report = json.loads((rep / "report.json").read_text())
+    assert report["warnings"] == warn
+    (s,) = [r for r in report["summary"] if r["kind"] == "C"]
+    assert s["particles_per_window_true"] == pytest.approx(625 * 128 / 44375, rel=0.25)
+    assert 0 < s["particles_per_window"] and s["sigma_vectors"] > 0
+    for c in "uvw":
+        assert 0 <= s[f"cover_{c}_pct"] <= 100 and s[f"sigma_rms_{c}_vox"] > 0
+    md = (rep / "report.md").read_text()
+    assert "## Uncertainty and seeding" in md and "## Warnings" in md
+    rows = _rows(rep / "pairs.csv")
+    assert all(float(r["particles_per_window_true"]) > 0 for r in rows)
