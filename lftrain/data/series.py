@@ -84,10 +84,13 @@ class SeriesPlan:
         return self.folder / name
 
 
-def plan_series(sources: list[Path], out: str, inputs: tuple = ()) -> SeriesPlan:
+def plan_series(
+    sources: list[Path], out: str, inputs: tuple = (), stems: list[str] | None = None
+) -> SeriesPlan:
     """The plan of a series into ``out``; refuses (BadInput) two sources of one stem (their
     outputs would collide), an ``out`` that is one of the sources or inputs, and an output folder
-    that is a file or an ALL.h5 that is a folder."""
+    that is a file or an ALL.h5 that is a folder. ``stems``: the output names when they are not
+    the sources' file stems (``lftrain piv``: one output per pair, several pairs per file)."""
     out_p = Path(out)
     single = out_p.suffix.lower() in SINGLE_FILE_SUFFIXES
     if single and out_p.is_dir():
@@ -112,9 +115,9 @@ def plan_series(sources: list[Path], out: str, inputs: tuple = ()) -> SeriesPlan
         if src.exists() and out_p.exists() and os.path.samefile(src, out_p):
             raise BadInput(f"--out {out} is the command's own input {src}: write elsewhere")
     seen: dict[str, Path] = {}
-    stems = []
-    for src in sources:
-        stem = src.stem
+    given, stems = stems, []
+    for i, src in enumerate(sources):
+        stem = src.stem if given is None else given[i]
         if stem in seen:
             raise BadInput(
                 f"--input: {seen[stem]} and {src} would both write {stem}.h5: rename one or "
@@ -139,6 +142,12 @@ class SeriesJob:
             ({suffix: path}); ``data`` is the source's bytes. Returns a one-line summary.
         stack: the dataset stacked along a new first axis in ALL.h5 (``views``, ``volume``).
         sides: side-file suffixes per image (``.vti``, ``.png``); refused with ALL.h5.
+        read: ``read(i, source) -> (data, record)``, the data handed to ``work`` and the
+            source record (:func:`lftrain.data.images.source_record`'s keys, and ``label``
+            naming the item in messages) of item ``i``; None: the file's bytes and their record.
+        unit: what an item is called in the bar and the summary ("image", "pair").
+        finish: ``finish(outputs)`` with every item's output path (in order), after the last
+            item and still holding the lock (``lftrain piv``: the statistics of the series).
     """
 
     prog: str
@@ -147,6 +156,9 @@ class SeriesJob:
     stack: str
     sides: tuple[str, ...] = ()
     counts: dict[str, int] = field(default_factory=lambda: {"done": 0, "kept": 0, "redone": 0})
+    read: Callable[[int, Path], tuple[Any, dict[str, Any]]] | None = None
+    unit: str = "image"
+    finish: Callable[[list[Path]], None] | None = None
 
 
 def _read_record(path: Path) -> dict[str, Any] | None:
@@ -204,12 +216,15 @@ def run_series(plan: SeriesPlan, job: SeriesJob, *, progress: bool | None = None
     rows: list[tuple[str, Any]] = []  # per source: ("part", path) or ("previous", index)
     with _lock(plan, job.prog):
         bar = tqdm(
-            plan.sources, desc=job.prog.split()[-1], unit="image", file=sys.stderr,
+            plan.sources, desc=job.prog.split()[-1], unit=job.unit, file=sys.stderr,
             disable=(not progress) if progress is not None else None, dynamic_ncols=True,
         )  # fmt: skip
         for i, src in enumerate(bar):
-            data = read_input_bytes(src)
-            rec = source_record(src, data)
+            if job.read is None:
+                data = read_input_bytes(src)
+                rec = source_record(src, data)
+            else:
+                data, rec = job.read(i, src)
             out = plan.output(i)
             sides = {s: plan.output(i, s) for s in job.sides}
             prev = previous.get(rec["source"])
@@ -232,9 +247,10 @@ def run_series(plan: SeriesPlan, job: SeriesJob, *, progress: bool | None = None
             rows.append(("part", out))
             if why in ("source", "options"):
                 job.counts["redone"] += 1
-                what = "the image" if why == "source" else "the options"
+                what = f"the {job.unit}" if why == "source" else "the options"
                 bar.write(
-                    f"{job.prog}: {src}: redone ({what} changed since {was} was written)",
+                    f"{job.prog}: {rec.get('label', src)}: redone ({what} changed since {was} "
+                    "was written)",
                     file=sys.stderr,
                 )
             else:
@@ -242,12 +258,14 @@ def run_series(plan: SeriesPlan, job: SeriesJob, *, progress: bool | None = None
             if line and not bar.disable:
                 bar.set_postfix_str(line, refresh=False)
         bar.close()
+        if job.finish is not None:
+            job.finish([plan.output(i) for i in range(len(plan.sources))])
         if plan.single_file:
             _combine(plan, job, rows, options_json, options_sha)
     c, n = job.counts, len(plan.sources)
-    kept = f", {c['kept']} kept (finished before: same image and options)" if c["kept"] else ""
-    redone = f", {c['redone']} redone (image or options changed)" if c["redone"] else ""
-    return f"{job.prog}: {n} images: {c['done']} done now{redone}{kept} -> {plan.out}"
+    kept = f", {c['kept']} kept (finished before: same {job.unit} and options)" if c["kept"] else ""
+    redone = f", {c['redone']} redone ({job.unit} or options changed)" if c["redone"] else ""
+    return f"{job.prog}: {n} {job.unit}s: {c['done']} done now{redone}{kept} -> {plan.out}"
 
 
 # --------------------------------------------------------------------------------------------

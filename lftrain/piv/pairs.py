@@ -39,22 +39,28 @@ def pair_volumes(
     iterations: int = 5,
     check=None,
     log=print,
+    pair: dict | None = None,
+    cache: dict | None = None,
 ) -> tuple[Volume, Volume, dict]:
     """(volume A, volume B, pair) of pair ``pair_id`` of ``input_path`` (a pair shard or a folder
     of them) reconstructed by ``method``; ``pair`` is :func:`lfsim.data.shards.read_pair`'s dict.
     ``check(shape_zyx)``, when given, is called with the voxel grid before anything is
-    reconstructed (so that a window that cannot fit is refused at once).
+    reconstructed (so that a window that cannot fit is refused at once). ``pair``: the pair
+    already read (``read_pair``'s dict); ``cache``: a dict kept across calls (a series) in which
+    the reconstructors of a camera are kept, so that the LF-DNN and MART's weight matrix are
+    loaded once.
 
     Raises BadInput naming the option (``--pair``, ``--input``, ``--run``, ``--method``) for a
     pair that is not there, a run of another camera, or a method without what it needs."""
     if method not in METHODS:
         raise BadInput(f"--method {method}: one of {', '.join(METHODS)}")
-    try:
-        pair = read_pair(input_path, pair_id)
-    except PairNotFoundError as exc:
-        raise BadInput(f"--pair {pair_id}: {exc}") from None
-    except FileNotFoundError as exc:
-        raise BadInput(f"--input {exc}") from None
+    if pair is None:
+        try:
+            pair = read_pair(input_path, pair_id)
+        except PairNotFoundError as exc:
+            raise BadInput(f"--pair {pair_id}: {exc}") from None
+        except FileNotFoundError as exc:
+            raise BadInput(f"--input {exc}") from None
     cfg = config_from_toml(pair["config_toml"], f"{pair['path']}: config_toml")
     grid = VoxelGrid.from_config(cfg)
     if check is not None:
@@ -66,7 +72,9 @@ def pair_volumes(
             raise BadInput(f"--input {where}: frame {frame.upper()}: {why}")
     spacing = (grid.voxel,) * 3
     try:
-        vols = _reconstruct(pair, cfg, grid, where, method, run, weights, device, iterations, log)
+        vols = _reconstruct(
+            pair, cfg, grid, where, method, run, weights, device, iterations, log, cache
+        )
     except ValueError as exc:  # an image the method cannot use (shape, negative pixels ...)
         if is_environment_error(exc) or isinstance(exc, ConfigError | CheckpointError | InputError):
             raise  # these name their own file
@@ -80,9 +88,15 @@ def pair_volumes(
     return out[0], out[1], pair
 
 
-def _reconstruct(pair, cfg, grid, where, method, run, weights, device, iterations, log):
+def _reconstruct(pair, cfg, grid, where, method, run, weights, device, iterations, log, cache):
     """The two volumes [frame A, frame B] of ``method`` (pair_volumes)."""
-    rec = Reconstructors(
-        cfg, grid, where, run=run, weights=weights, device=device, iterations=iterations, log=log
-    )
+    rec = None if cache is None else cache.get(pair["config_toml"])
+    if rec is None:
+        rec = Reconstructors(
+            cfg, grid, where, run=run, weights=weights, device=device, iterations=iterations,
+            log=log,
+        )  # fmt: skip
+        if cache is not None:
+            cache[pair["config_toml"]] = rec
+    rec.where = where
     return [rec(method, pair[f"raw_{f}"], pair[f"particles_{f}"]) for f in ("a", "b")]

@@ -412,7 +412,7 @@ def test_cli_pair_bad_input(pairs, tmp_path, capsys):
         (["--pair", "0", "--method", "lf-dnn"], r"--method lf-dnn needs --run"),
         (["--pair", "0", "--method", "truth", "--window", "32"], r"--window 32,32,32 is larger"),
         (["--pair", "0", "--dt", "0.1"], r"--dt: an image pair brings its own dt"),
-        (["--method", "truth"], r"--input PAIRS and --pair ID go together"),
+        (["--method", "truth"], r"--out .*field.h5: a series writes one field per pair"),
         (["--pair", "0", "--method", "truth", "--torch-threads", "0"], r"--torch-threads 0: must"),
     ):
         assert run_cli(main, base + extra) == 2, extra
