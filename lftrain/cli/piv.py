@@ -331,10 +331,8 @@ def _torch_setup(args) -> str:
 
 def _warn(vf, log=None) -> None:
     """The correlator's warning about the field (particles per window), one line on stderr."""
-    warn = getattr(field_module, "density_warning", None)  # the correlator's (issue 26)
-    text = warn(vf) if warn is not None else None
+    text = field_module.density_warning(vf)
     if text:
-        text = text if text.startswith("warning:") else f"warning: {text}"
         (log or (lambda m: print(m, file=sys.stderr)))(text)
 
 
@@ -391,10 +389,17 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"lftrain piv: {a.source} -> {b.source}: {gx} x {gy} x {gz} vectors (windows {wins}, "
         f"overlap {settings.overlap:g}), {vf.outliers} of {n} replaced "
-        f"({100.0 * vf.outliers / n:.1f} %), in {vf.seconds:.2f} s -> {args.out}"
+        f"({100.0 * vf.outliers / n:.1f} %), {_density(vf)}in {vf.seconds:.2f} s -> {args.out}"
         + "".join(f", {p}" for _, p in outs[1:])
     )
     return 0
+
+
+def _density(vf) -> str:
+    """``"N particles per window, "`` for the summary line (the mean of the final windows'
+    counts, :func:`lftrain.piv.field.particles_per_window`), or nothing without a count."""
+    ppw = vf.particles_per_window
+    return "" if ppw is None or ppw.size == 0 else f"{float(np.mean(ppw)):.1f} particles per window, "
 
 
 def _what(suffix: str) -> str:
@@ -445,8 +450,6 @@ def _run_series(args, mode: str, settings: PIVSettings, formats) -> int:
         options.update(extra)
         options["dt_s"] = args.dt
     done: dict = {}
-    if args.ensemble and not hasattr(field_module, "piv_ensemble"):
-        raise BadInput("--ensemble: this lftrain has no ensemble correlator (lftrain.piv.field)")
     store = EnsembleVolumes(plan.folder) if args.ensemble else None
 
     def read(i: int, path: Path):
