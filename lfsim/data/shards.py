@@ -711,6 +711,23 @@ def _sample_from(
     )
 
 
+def _root_attrs(f: h5py.File, path: Path) -> dict[str, Any]:
+    """The root attributes of an HDF5 shard as Python values (:func:`_scalar`); one that cannot
+    be read (damaged metadata, text that is not UTF-8) is a :class:`CorruptShardError` naming it."""
+    out: dict[str, Any] = {}
+    key = None
+    try:
+        for key in f.attrs:
+            out[key] = _scalar(f.attrs[key])
+    except UnicodeDecodeError as exc:
+        raise CorruptShardError(
+            path, None, f"root attribute {key!r} is not UTF-8 text (byte {exc.start})"
+        ) from None
+    except (OSError, ValueError, KeyError, TypeError, RuntimeError) as exc:
+        raise CorruptShardError(path, None, f"cannot read the root attributes: {exc}") from exc
+    return out
+
+
 def _parse_id(name: str) -> int | None:
     if not name.isdigit() or not name.isascii() or str(int(name)) != name:
         return None
@@ -728,7 +745,7 @@ class _H5Reader(ShardReader):
             raise CorruptShardError(path, None, f"cannot open as HDF5: {exc}") from exc
         with f:
             _check_links(f, path)  # first: a lookup through an external link opens the other file
-            attrs = {k: _scalar(v) for k, v in f.attrs.items()}
+            attrs = _root_attrs(f, path)
             _check_schema(path, attrs.get("schema_version"))
             if not isinstance(attrs.get("config_toml"), str):
                 raise CorruptShardError(

@@ -61,14 +61,23 @@ def run(args: argparse.Namespace) -> int:
     if args.report:
         rep_path = Path(args.report) / "report.json"
         try:
-            rep = json.loads(rep_path.read_text())
+            rep = json.loads(rep_path.read_text(encoding="utf-8"))
         except (OSError, ValueError) as exc:
             raise BadInput(f"--report {rep_path}: {exc}") from None
+        if not isinstance(rep, dict):
+            raise BadInput(f"--report {rep_path}: must be a JSON object (got {type(rep).__name__})")
+        positions = rep.get("positions") or {}
+        if not isinstance(positions, dict):
+            what = type(positions).__name__
+            raise BadInput(f"--report {rep_path}: positions: must be a JSON object (got {what})")
         card["evaluation"] = {"data": rep.get("data"), "machine": rep.get("machine")}
         card["metrics"] = {"results": rep.get("results"), "positions": (rep.get("positions") or {}).get("noise_free")}
         md = (Path(args.report) / "report.md")
         if md.exists():
-            card["metrics_markdown"] = md.read_text()
+            try:
+                card["metrics_markdown"] = md.read_text(encoding="utf-8")
+            except UnicodeDecodeError as exc:
+                raise BadInput(f"--report {md}: not UTF-8 text (byte {exc.start})") from None
     path = export_model(run_dir, out, card)
     size = path.stat().st_size
     print(f"lftrain export: {path} ({size / 1e6:.1f} MB), {out / 'card.json'}, {out / 'README.md'}")

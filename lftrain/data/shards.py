@@ -19,6 +19,7 @@ import numpy as np
 from lfsim.camera.load import parse_config
 from lfsim.common.finite import nonfinite
 from lfsim.common.hdf5 import find_escape
+from lfsim.common.settings import ConfigError
 from lfsim.data.shards import (
     PARTICLE_COLUMNS,
     SCHEMA_VERSION,
@@ -94,8 +95,15 @@ class RawInput:
 
 
 def config_from_toml(text: str, source: str):
-    """Parse a config embedded in a file (a shard's ``config_toml``)."""
-    return parse_config(tomllib.loads(text), source)
+    """Parse a config embedded in a file (a shard's ``config_toml``); text that is not TOML is
+    a :class:`ConfigError` naming ``source`` (the file and the attribute), like a bad field."""
+    if not isinstance(text, str):
+        raise ConfigError(source, "<toml>", f"not text (got {type(text).__name__})")
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(source, "<toml>", f"invalid TOML: {exc}") from None
+    return parse_config(data, source)
 
 
 def _from_shard(path: Path, sample: int | None) -> RawInput:
@@ -164,7 +172,12 @@ def read_raw(path: str | os.PathLike[str], sample: int | None = None) -> RawInpu
                     )
                 raw = np.asarray(ds[()], dtype=np.float32)
                 cfg = f.attrs.get("config_toml")
-                cfg = cfg.decode() if isinstance(cfg, bytes) else cfg
+                try:
+                    cfg = cfg.decode() if isinstance(cfg, bytes) else cfg
+                except UnicodeDecodeError as exc:
+                    raise InputError(
+                        path, "config_toml", f"not UTF-8 text (byte {exc.start}): a damaged file"
+                    ) from None
                 cfg = cfg if isinstance(cfg, str) else None
                 check_finite_raw(raw, path, "raw")
                 return RawInput(raw, cfg, f"{path}:/raw", None)

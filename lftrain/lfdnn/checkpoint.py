@@ -53,6 +53,7 @@ import csv
 import hashlib
 import io
 import json
+import math
 import random
 import re
 import zipfile
@@ -77,6 +78,8 @@ __all__ = [
     "load_checkpoint",
     "load_run_checkpoint",
     "model_from_checkpoint",
+    "check_weights",
+    "check_bookkeeping",
     "rng_state",
     "set_rng_state",
     "upgrade_v1",
@@ -214,8 +217,111 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if "model" not in ck:
         raise CheckpointError(f"{path}: model: missing (the network's weights)")
     check_finite(path, ck["model"])
+    check_bookkeeping(path, ck)
     ck[RECORD_KEY] = RunRecord.from_dict(ck[RECORD_KEY], path)
+    check_weights(path, ck["model"], ck[RECORD_KEY], ck.get("optimizer"))
     return ck
+
+
+#: a checkpoint's bookkeeping key -> (what it must be, the test): checked when present
+_BOOKKEEPING: dict[str, tuple[str, Any]] = {
+    "epoch": ("an integer >= 0", lambda v: type(v) is int and v >= 0),
+    "step": ("an integer >= 0", lambda v: type(v) is int and v >= 0),
+    "best_val": ("a number", lambda v: type(v) in (int, float)),
+    "history": ("a list of tables", lambda v: _is_tables(v)),
+    "schedule": ("a list of tables", lambda v: _is_tables(v)),
+    "optimizer": ("a table", lambda v: isinstance(v, dict)),
+    "scheduler": ("a table", lambda v: isinstance(v, dict)),
+    "rng": ("the states rng_state() saves", lambda v: _is_rng_state(v)),
+}
+
+
+def _is_tables(v: Any) -> bool:
+    return isinstance(v, list) and all(isinstance(x, dict) for x in v)
+
+
+def _is_rng_state(v: Any) -> bool:
+    """Whether ``v`` has the layout of :func:`rng_state` (what :func:`set_rng_state` restores)."""
+
+    def ints(x, n):
+        return isinstance(x, list) and len(x) == n and all(type(i) is int for i in x)
+
+    return (
+        isinstance(v, dict)
+        and isinstance(v.get("torch"), torch.Tensor)
+        and v["torch"].dtype == torch.uint8
+        and v["torch"].ndim == 1
+        and ints(v.get("numpy"), 624)
+        and type(v.get("numpy_pos")) is int
+        and 0 <= v["numpy_pos"] <= 624
+        and ints(v.get("python"), 625)
+    )
+
+
+def check_bookkeeping(path: str | Path, ck: dict) -> None:
+    """The checkpoint's epoch, step, best validation loss, history, schedule, optimiser and RNG
+    states of the types fit writes, else :class:`CheckpointError` naming the file and the key
+    (reconstruct, export and ``fit --resume`` read them: a damaged record, not a traceback)."""
+    for key, (what, ok) in _BOOKKEEPING.items():
+        if key in ck and not ok(ck[key]):
+            raise CheckpointError(
+                f"{path}: {key}: must be {what} (got {type(ck[key]).__name__} {ck[key]!r:.60})"
+            )
+
+
+def check_weights(
+    path: str | Path, state: dict, record: RunRecord, optimizer: dict | None = None
+) -> None:
+    """The weights are those of the network the record describes (``run.model``): the same
+    tensor names and shapes, else :class:`CheckpointError` naming the file and the tensor (a
+    record and weights of two networks: ``load_state_dict`` would fail with a traceback); so is
+    the optimiser's state, when given (one group of the network's parameters, moments of their
+    shapes: what ``fit --resume`` loads). The network is built on the meta device: nothing is
+    allocated."""
+    try:
+        with torch.device("meta"):
+            net = LFDNN.from_config(record.model.config())
+    except (ValueError, TypeError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: {RECORD_KEY}.model: not a network ({exc})") from None
+    want = {k: tuple(v.shape) for k, v in net.state_dict().items()}
+    have = {k: tuple(v.shape) for k, v in state.items()}
+    for name in sorted(set(want) | set(have)):
+        if name not in have:
+            problem = f"missing (the network of {RECORD_KEY}.model has it, {want[name]})"
+        elif name not in want:
+            problem = f"not a tensor of the network {RECORD_KEY}.model describes"
+        elif have[name] != want[name]:
+            problem = f"shape {have[name]}, the network of {RECORD_KEY}.model has {want[name]}"
+        else:
+            continue
+        raise CheckpointError(f"{path}: model.{name}: {problem}: the weights and the record differ")
+    if optimizer is not None:
+        _check_optimizer(path, optimizer, [tuple(p.shape) for p in net.parameters()])
+
+
+def _check_optimizer(path: str | Path, opt: dict, shapes: list[tuple[int, ...]]) -> None:
+    groups, state = opt.get("param_groups"), opt.get("state")
+    if not (
+        isinstance(groups, list)
+        and all(isinstance(g, dict) and isinstance(g.get("params"), list) for g in groups)
+        and isinstance(state, dict)
+    ):
+        raise CheckpointError(f"{path}: optimizer: not an optimiser's state (param_groups, state)")
+    ids = [i for g in groups for i in g["params"]]
+    if len(groups) != 1 or ids != list(range(len(shapes))):
+        raise CheckpointError(
+            f"{path}: optimizer.param_groups: {len(ids)} parameters in {len(groups)} group(s), "
+            f"the network of {RECORD_KEY}.model has {len(shapes)} in one"
+        )
+    for i, st in state.items():
+        if type(i) is not int or not 0 <= i < len(shapes) or not isinstance(st, dict):
+            raise CheckpointError(f"{path}: optimizer.state: entry {i!r} is no parameter's state")
+        for name, v in st.items():
+            if isinstance(v, torch.Tensor) and v.ndim > 0 and tuple(v.shape) != shapes[i]:
+                raise CheckpointError(
+                    f"{path}: optimizer.state.{i}.{name}: shape {tuple(v.shape)}, the parameter "
+                    f"has {shapes[i]}"
+                )
 
 
 def _why(exc: Exception) -> str:
@@ -251,8 +357,28 @@ def training_seconds(run: str | Path) -> float:
     log = Path(run) / "log.csv"
     if not log.is_file():
         return 0.0
-    with open(log, newline="") as f:
-        return float(sum(float(row.get("seconds") or 0) for row in csv.DictReader(f)))
+    try:
+        with open(log, newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            rows, columns = list(reader), reader.fieldnames or []
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise CheckpointError(f"{log}: not a training log ({exc})") from None
+    if "seconds" not in columns:
+        raise CheckpointError(f"{log}: not a training log (no 'seconds' column)")
+    total = 0.0
+    for i, row in enumerate(rows, start=1):
+        text = row.get("seconds") or 0
+        try:
+            seconds = float(text)
+        except (TypeError, ValueError):
+            seconds = math.nan
+        if not math.isfinite(seconds) or seconds < 0:
+            raise CheckpointError(
+                f"{log}: row {i}: seconds: must be a finite number >= 0 (got {text!r:.60}): a "
+                "damaged training log"
+            )
+        total += seconds
+    return total
 
 
 def _sha256(path: Path) -> str:

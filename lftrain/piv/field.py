@@ -108,6 +108,11 @@ def read_volume(path: str | os.PathLike[str], what: str = "--a") -> Volume:
                 raise BadInput(
                     f"{what} {p}: no 'volume' dataset (a VOLUME.h5 of lftrain reconstruct?)"
                 )
+            if f["volume"].dtype.kind not in "fiu":
+                raise BadInput(
+                    f"{what} {p}: 'volume' is {f['volume'].dtype}, not real numbers (a VOLUME.h5 "
+                    "of lftrain reconstruct holds float32)"
+                )
             data = np.asarray(f["volume"][()], dtype=np.float32)
             attrs = {k: f.attrs[k] for k in ("origin_mm", "spacing_mm") if k in f.attrs}
     except OSError as exc:
@@ -118,7 +123,12 @@ def read_volume(path: str | os.PathLike[str], what: str = "--a") -> Volume:
     for key in ("origin_mm", "spacing_mm"):
         if key not in attrs:
             raise BadInput(f"{what} {p}: no '{key}' attribute (the grid in mm)")
-        v = np.asarray(attrs[key], dtype=np.float64).ravel()
+        try:
+            v = np.asarray(attrs[key], dtype=np.float64).ravel()
+        except (TypeError, ValueError):
+            raise BadInput(
+                f"{what} {p}: '{key}' must be 3 finite numbers (x, y, z), got {attrs[key]!r}"
+            ) from None
         if v.size != 3 or not np.all(np.isfinite(v)):
             raise BadInput(
                 f"{what} {p}: '{key}' must be 3 finite numbers (x, y, z), got {v.tolist()}"

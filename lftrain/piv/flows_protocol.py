@@ -518,10 +518,16 @@ def _read_inputs(inputs, s: FlowEvalSettings) -> list[PairInput]:
     return ins
 
 
+def _first_shard(pi: PairInput) -> str:
+    """A shard of the input (that of its first pair; the shards of an input agree on camera and
+    flow, list_pairs checks): what a message about them names, rather than the input's folder."""
+    return str(pi.pairs[0][0]) if pi.pairs else pi.path
+
+
 def _camera(ins: list[PairInput], s: FlowEvalSettings, log):
     """(config, voxel grid, reconstructors): the window checked against the volume, the run and
     the weight matrix loaded (refused now, before any work)."""
-    cfg = config_from_toml(ins[0].config_toml, f"{ins[0].path}: config_toml")
+    cfg = config_from_toml(ins[0].config_toml, f"{_first_shard(ins[0])}: config_toml")
     grid = VoxelGrid.from_config(cfg)
     try:
         s.piv.schedule(grid.shape)
@@ -549,7 +555,7 @@ def _vector_truths(ins: list[PairInput], grid: VoxelGrid, s: FlowEvalSettings):
     pts = np.stack([xc.ravel(), yc.ravel(), zc.ravel()], axis=1)
     truths = {}
     for pi in ins:
-        flow = parse_flow(pi.flow_text, f"{pi.path}: flow")
+        flow = parse_flow(pi.flow_text, f"{_first_shard(pi)}: flow")
         tv = true_displacement_vox(flow, pts, pi.dt_s, voxel).T.reshape(3, *g.shape)
         keep = ~np.asarray(flow.solid(pts)).reshape(g.shape)
         axis, vref = streamwise(flow, tv[:, keep], pi.dt_s, voxel)
