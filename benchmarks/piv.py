@@ -28,7 +28,10 @@ Prints (pinned seeds; synthetic Gaussian particles integrated over voxels, lftra
 7. uncertainty: the coverage of the per-vector uncertainty (lftrain.piv.uncertainty): the share
    of vectors whose true error lies within +-1 sigma, per component, on uniform, Lamb-Oseen and
    cylinder-wake pairs (48^3, 16^3 windows, 3 passes) at mu = 0 and 0.05 (noise on the volumes),
-   on the report seeds 2000-2007 (the lag box LAGS was chosen on seeds 1000-1003).
+   on the report seeds 2000-2007 (the lag box LAGS and FILTER_KAPPA were chosen on seeds
+   1000-1003); of sigma (the random error) and of sqrt(sigma^2 + b^2) with b the window's
+   filtering bias (lftrain.piv.uncertainty.filtering_bias, a diagnostic not in sigma) at
+   kappa = FILTER_KAPPA and at 1 (the one-pass top-hat).
 
 8. ensemble: 20 pairs of one steady flow at 0.1 ppm on the small camera's grid (8 x 8 x 16
    windows, 1.4 particles per window): the RMS error of the ensemble correlation against the
@@ -69,6 +72,7 @@ from lftrain.piv.synthetic import (
     synthetic_pair,
     uniform,
 )
+from lftrain.piv.uncertainty import FILTER_KAPPA, filtering_bias
 
 #: issue 12's targets for the correlator alone (16^3, sigma = 1 voxel, ~10 particles / window)
 TARGET_RMS_VOX = 0.05
@@ -311,8 +315,8 @@ def small_windows(quick: bool) -> list[dict]:
 
 # ---- 7. uncertainty coverage -------------------------------------------------------------------
 
-#: the seeds the coverage is reported on; the lag box of lftrain.piv.uncertainty.LAGS was chosen
-#: on others (1000-1003), so these are a fresh set
+#: the seeds the coverage is reported on; the lag box of lftrain.piv.uncertainty.LAGS and its
+#: FILTER_KAPPA were chosen on others (1000-1003), so these are a fresh set
 COVERAGE_SEEDS = tuple(range(2000, 2008))
 
 
@@ -334,33 +338,44 @@ def coverage(quick: bool) -> list[dict]:
     rows = []
     print(f"\n7. uncertainty coverage (|error| <= sigma, %), 48^3, 16^3 windows, 3 passes, sigma 1 voxel,"
           f" 10 particles / window, seeds {seeds[0]}-{seeds[-1]}")  # fmt: skip
-    print(f"   {'flow':>38} {'mu':>5} {'vectors':>7} | {'cover u':>7} {'cover v':>7} {'cover w':>7} | "
-          f"{'rms err u, v, w':>22} | {'rms sigma u, v, w':>22}")  # fmt: skip
+    kappas = (FILTER_KAPPA, 1.0)
+    print(f"   {'flow':>38} {'mu':>5} {'vectors':>7} | {'cover u, v, w':>16} | "
+          + " | ".join(f"{'+ b, k ' + format(k, 'g'):>16}" for k in kappas)
+          + f" | {'rms err u, v, w':>22} | {'rms sigma u, v, w':>22}")  # fmt: skip
     for name, fn, solid in _coverage_cases():
         for mu in (0.0, 0.05):
-            errs, sigs = [], []
+            errs, sigs, biases = [], [], []
             for sd in seeds:
                 pair = synthetic_pair(shape, fn, per_window=10, seed=sd, noise_mu=mu)
                 res = correlate_volumes(pair.a, pair.b, PIVSettings())[-1]
                 err = _measured(res) - _truth(fn, res)
                 sig = res.sigma_zyx[::-1]
+                g = res.grid
+                step = [
+                    float(np.diff(g.centres(a)[:2])[0]) if g.shape[a] > 1 else 1.0 for a in range(3)
+                ]
+                bias = [filtering_bias(res.disp_zyx, step, g.win_zyx, k)[::-1] for k in kappas]
                 keep = np.all(np.isfinite(sig), axis=0)
                 if solid is not None:
-                    g = res.grid
                     yc, xc = np.meshgrid(g.centres(1), g.centres(2), indexing="ij")
                     out = (xc - solid[0][0]) ** 2 + (yc - solid[0][1]) ** 2 >= solid[1] ** 2
                     keep &= out[None]
                 errs.append(err[:, keep])
                 sigs.append(sig[:, keep])
+                biases.append([b[:, keep] for b in bias])
             e, sg = np.concatenate(errs, axis=1), np.concatenate(sigs, axis=1)
             cov = 100.0 * np.mean(np.abs(e) <= sg, axis=1)
+            cov_b = [100.0 * np.mean(np.abs(e) <= np.hypot(sg, np.concatenate([b[i] for b in biases], axis=1)), axis=1)
+                     for i in range(len(kappas))]  # fmt: skip
             rms_e = np.sqrt(np.mean(e**2, axis=1))
             rms_s = np.sqrt(np.mean(sg**2, axis=1))
             rows.append({"flow": name, "mu": mu, "vectors": int(e.shape[1]), "seeds": list(seeds),
                          "coverage_pct": cov.tolist(), "rms_error": rms_e.tolist(),
-                         "rms_sigma": rms_s.tolist()})  # fmt: skip
-            print(f"   {name:>38} {mu:5.2f} {e.shape[1]:7d} | {cov[0]:7.1f} {cov[1]:7.1f} {cov[2]:7.1f} | "
-                  f"{', '.join(f'{v:.4f}' for v in rms_e):>22} | {', '.join(f'{v:.4f}' for v in rms_s):>22}")  # fmt: skip
+                         "rms_sigma": rms_s.tolist(),
+                         "coverage_with_filtering_bias_pct": {f"{k:g}": c.tolist() for k, c in zip(kappas, cov_b, strict=True)}})  # fmt: skip
+            print(f"   {name:>38} {mu:5.2f} {e.shape[1]:7d} | "
+                  + " | ".join(f"{', '.join(f'{v:4.1f}' for v in c):>16}" for c in (cov, *cov_b))
+                  + f" | {', '.join(f'{v:.4f}' for v in rms_e):>22} | {', '.join(f'{v:.4f}' for v in rms_s):>22}")  # fmt: skip
     return rows
 
 

@@ -31,18 +31,34 @@ P pairs' correlations) the contributions of all pairs add: ``s^2 = sum_p s_p^2 /
 
 What it does not see: a bias common to A' and B' (a window's spatial filtering of a curved
 field, the deformation's gain below 1, a reconstruction's elongation): the estimate is of the
-random error.
+random error, and ``sigma_vox`` is that alone. :func:`filtering_bias` is the top-hat window's
+spatial-filtering bias from the field's curvature, a diagnostic that is not added to it: on the
+seeds it was derived on it explained little of the systematic error (docs/piv.md, "Uncertainty").
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["LAGS", "zero_mean_windows", "asymmetry_variance", "sigma_from_statistics"]
+__all__ = [
+    "LAGS",
+    "FILTER_KAPPA",
+    "zero_mean_windows",
+    "asymmetry_variance",
+    "sigma_from_statistics",
+    "repeat_gain",
+    "filtering_bias",
+]
 
 #: the half-width (voxels, per axis) of the box of lags over which the covariance of the voxel
 #: contributions is summed: chosen on a calibration seed set (docs/piv.md, "Uncertainty")
 LAGS = 1
+
+#: the share of the one-pass top-hat bias ``sum_a (W_a^2 / 24) d2u/dx_a^2`` that the final
+#: multi-pass field shows, as :func:`filtering_bias` estimates it from that field: the least-squares
+#: slope of the true error on the estimate over u, w of the Lamb-Oseen pairs and v of the
+#: cylinder wake at mu = 0, seeds 1000-1003 (benchmarks.piv, "uncertainty"; docs/piv.md)
+FILTER_KAPPA = 0.21
 
 
 def zero_mean_windows(
@@ -124,7 +140,6 @@ def sigma_from_statistics(
     return np.where(np.isfinite(out) & (out >= 0), out, np.nan)
 
 
-
 def repeat_gain(
     window_mean: list[np.ndarray], correlation: list[np.ndarray], passes: int
 ) -> np.ndarray:
@@ -158,3 +173,30 @@ def repeat_gain(
                 term = np.multiply.outer(term, d)
             out = out + gamma[i] * gamma[j] * term
     return np.maximum(out, 1.0)
+
+
+def filtering_bias(
+    disp_zyx: np.ndarray, step_zyx, win_zyx, kappa: float | None = None
+) -> np.ndarray:
+    """(3, gz, gy, gx) the signed spatial-filtering bias (voxels, array order) of the vectors
+    ``disp_zyx`` (3, gz, gy, gx): a W-voxel top-hat window measures ``u + (W^2 / 24) u''``
+    along each axis (the second moment of the top-hat, W^2 / 12, over 2), so the bias is
+    ``kappa * sum_a (W_a^2 / 24) d2u/dx_a^2`` with ``W_a`` the window ``win_zyx`` and the second
+    derivatives central differences of the field itself with the grid step ``step_zyx``
+    (voxels). At the first and last vector of an axis the second difference of its neighbour
+    (one-sided, first order); 0 along an axis of fewer than 3 vectors, and where a difference
+    meets a NaN. ``kappa`` None: :data:`FILTER_KAPPA` (1 is the one-pass top-hat)."""
+    kappa = FILTER_KAPPA if kappa is None else float(kappa)
+    d = np.asarray(disp_zyx, dtype=np.float64)
+    out = np.zeros_like(d)
+    for ax in range(3):
+        n = d.shape[ax + 1]
+        if n < 3:
+            continue
+        f = np.moveaxis(d, ax + 1, 1)
+        dd = np.empty_like(f)
+        dd[:, 1:-1] = f[:, 2:] - 2.0 * f[:, 1:-1] + f[:, :-2]
+        dd[:, 0], dd[:, -1] = dd[:, 1], dd[:, -2]
+        dd = np.nan_to_num(dd, nan=0.0) * (win_zyx[ax] ** 2 / (24.0 * float(step_zyx[ax]) ** 2))
+        out += np.moveaxis(dd, 1, ax + 1)
+    return kappa * out

@@ -475,6 +475,24 @@ def test_identical_windows_have_no_asymmetry_and_a_shifted_pattern_has_one():
     assert np.all(asymmetry_variance(a, b, zero) > 0)
 
 
+def test_filtering_bias_is_the_top_hat_term_of_a_quadratic_field():
+    """A top-hat window of W voxels measures u + (W^2 / 24) u'' per axis: on a field quadratic
+    along z (u'' = 2 / voxel^2, grid step 8) the estimate is exact at every vector, the faces'
+    one-sided differences included; a linear field has none, and kappa scales it."""
+    from lftrain.piv.uncertainty import filtering_bias
+
+    z, y, x = np.meshgrid(*(8.0 * np.arange(n) for n in (5, 4, 6)), indexing="ij")
+    disp = np.stack([z**2 / 64.0, 0.3 * y - 0.1 * x, np.full_like(x, 2.0)])
+    b = filtering_bias(disp, (8, 8, 8), (16, 12, 16), kappa=1.0)
+    np.testing.assert_allclose(b[0], 16**2 / 24 * 2 / 64.0, rtol=1e-12)
+    np.testing.assert_allclose(b[1:], 0.0, atol=1e-12)
+    np.testing.assert_allclose(filtering_bias(disp, (8, 8, 8), (16, 12, 16), kappa=0.5), b / 2)
+    # fewer than 3 vectors along an axis: no curvature is estimated there
+    np.testing.assert_allclose(
+        filtering_bias(disp[:, :2], (8, 8, 8), (16, 16, 16), 1.0), 0.0, atol=1e-12
+    )
+
+
 def _coverage(fn, mu, seeds, shape=(48, 48, 48)):
     """(covered share per component, vectors with a sigma) of |error| <= sigma."""
     hits, n = np.zeros(3), 0
