@@ -37,8 +37,14 @@ Prints (pinned seeds; synthetic Gaussian particles integrated over voxels, lftra
    windows, 1.4 particles per window): the RMS error of the ensemble correlation against the
    mean of the 20 single-pair fields' RMS, and against the RMS of their averaged field.
 
+9. openpiv (by default, where ``openpiv`` is installed: ``pip install openpiv``, the extra
+   ``bench``): lftrain piv against OpenPIV's 3-D single pass on the same paper-grid pairs, the
+   accuracy, the library's and the whole command's time and its start-up, and the ratios from
+   the same run (:mod:`benchmarks.piv_openpiv`).
+
 Run: ``.venv/bin/python -m benchmarks.piv [--quick]
-[--only shifts,locking,flows,speed,small,threads,uncertainty,ensemble] [--repeats N] [--json FILE]``.
+[--only shifts,locking,flows,speed,small,threads,uncertainty,ensemble,openpiv] [--repeats N]
+[--json FILE]``.
 """
 
 from __future__ import annotations
@@ -55,6 +61,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks import piv_openpiv
 from benchmarks.baseline import module_at
 from lfsim.camera.load import load_config
 from lfsim.camera.optics import Camera
@@ -589,7 +596,9 @@ def speed(repeats: int) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.piv", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="fewer and smaller cases")
-    p.add_argument("--only", default="shifts,locking,flows,speed,small")
+    p.add_argument("--only", default="shifts,locking,flows,speed,small,openpiv",
+                   help="comma list of shifts, locking, flows, speed, small, threads, "
+                   "uncertainty, ensemble, openpiv (default: the first five and openpiv)")
     p.add_argument("--repeats", type=int, default=5, help="timed runs of the speed benchmark")
     p.add_argument("--json", metavar="FILE", help="also the figures as JSON")
     p.add_argument("--against", metavar="REV",
@@ -618,6 +627,8 @@ def main(argv=None) -> int:
         out["uncertainty"] = coverage(args.quick)
     if "ensemble" in only:
         out["ensemble"] = ensemble(args.quick)
+    if "openpiv" in only:  # OpenPIV's 3-D correlator where it is installed (the extra 'bench')
+        out["openpiv"] = piv_openpiv.run(args.repeats)
     if args.json:
         write_bytes(args.json, json.dumps(out, indent=1).encode(), what="--json")
     return 0
