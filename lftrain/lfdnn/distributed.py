@@ -40,8 +40,9 @@ def init_dist() -> Dist:
 
 
 def close_dist(dist: Dist) -> None:
-    """End the process group :func:`init_dist` started (nothing for one process)."""
-    if dist.world > 1:
+    """End the process group :func:`init_dist` started (nothing for one process, or when it
+    is gone already)."""
+    if dist.world > 1 and tdist.is_initialized():
         tdist.destroy_process_group()
 
 

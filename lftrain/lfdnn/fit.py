@@ -298,6 +298,23 @@ def fit(
     out = Path(out)
     cfg.validate("fit settings")  # a FitConfig built by hand, or changed with object.__setattr__
     dev, dist = _devices(device)
+    try:
+        return _fit(
+            cfg, train_ds, val_ds, out, dev, dist, resume, progress, log, stop_after,
+            side_files, space_check,
+        )  # fmt: skip
+    finally:
+        # on every path, also an error: a rank that exits with its process group alive had
+        # gloo's threads destroyed at interpreter exit ("terminate called without an active
+        # exception", SIGABRT) about 1 run in 10 of the DDP NaN test on a loaded machine
+        close_dist(dist)
+
+
+def _fit(
+    cfg, train_ds, val_ds, out: Path, dev, dist, resume, progress, log, stop_after, side_files,
+    space_check,
+) -> FitResult:  # fmt: skip
+    """:func:`fit`'s body, on the device and distributed context it chose."""
     torch.manual_seed(cfg.seed)
     model = _new_model(cfg, train_ds, dev)
     if not callable(getattr(train_ds, "provenance", None)):
@@ -354,7 +371,6 @@ def fit(
                 out.rmdir()  # only when empty
         raise
     lock.close()
-    close_dist(dist)
     return FitResult(cfg.epochs, state.best_val, state.history)
 
 

@@ -63,7 +63,7 @@ from lftrain.data.samples import noisy_image
 from lftrain.data.shards import config_from_toml
 from lftrain.methods.registry import METHODS, Reconstructors
 from lftrain.piv.core import FLAG_NO_PEAK, FLAG_OUTLIER, PIVSettings, window_grid
-from lftrain.piv.field import Volume, piv
+from lftrain.piv.field import MIN_PARTICLES_PER_WINDOW, Volume, piv
 
 __all__ = [
     "FlowEvalSettings",
@@ -469,8 +469,6 @@ def density_warnings(rows: list[dict], s: FlowEvalSettings) -> list[str]:
     """One ``warning:`` line per input and C (noise-free) where most of the pairs' windows hold
     fewer than :data:`lftrain.piv.field.MIN_PARTICLES_PER_WINDOW` particles by the particle
     table, saying what to change."""
-    from lftrain.piv.field import MIN_PARTICLES_PER_WINDOW
-
     out = []
     seen = set()
     for r in rows:

@@ -38,6 +38,8 @@ seeds it was derived on it explained little of the systematic error (docs/piv.md
 
 from __future__ import annotations
 
+from math import comb
+
 import numpy as np
 
 __all__ = [
@@ -158,8 +160,6 @@ def repeat_gain(
     the share of voxels two windows have in common) every term of ``diag(M R M^T)`` is a
     product over the axes. A Nyquist pattern of errors (one vector up, the next down) has
     window mean 0: no pass corrects it, and every pass adds its ``eps`` again."""
-    from math import comb
-
     m = int(passes)
     gamma = [(-1) ** i * comb(m, i + 1) for i in range(m)]
     powers = [[np.linalg.matrix_power(b, i) for i in range(m)] for b in window_mean]
