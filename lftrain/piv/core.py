@@ -484,16 +484,51 @@ def replace_outliers(disp: np.ndarray, bad: np.ndarray, max_rounds: int = 10) ->
 
 def interpolation_matrix(centres: np.ndarray, points: np.ndarray) -> np.ndarray:
     """(len(points), len(centres)): the weights of a not-a-knot cubic spline through values at
-    ``centres`` evaluated at ``points`` (one axis; extrapolated beyond the end centres by the end
-    pieces). Two centres give the straight line, three the parabola, one a constant."""
-    from scipy.interpolate import CubicSpline  # heavy: scipy
-
-    centres = np.asarray(centres, dtype=np.float64)
+    ``centres`` (increasing) evaluated at ``points`` (one axis; extrapolated beyond the end
+    centres by the end pieces). Two centres give the straight line, three the parabola, one a
+    constant. The spline of ``scipy.interpolate.CubicSpline(bc_type="not-a-knot")`` (tested
+    against it), built here from its slopes: importing scipy.interpolate cost 0.3 s of every
+    ``lftrain piv`` command."""
+    x = np.asarray(centres, dtype=np.float64)
     points = np.asarray(points, dtype=np.float64)
-    if len(centres) == 1:
+    n = len(x)
+    if n == 1:
         return np.ones((len(points), 1))
-    spline = CubicSpline(centres, np.eye(len(centres)), axis=0, bc_type="not-a-knot")
-    return spline(points)
+    dx = np.diff(x)
+    eye = np.eye(n)
+    slope = (eye[1:] - eye[:-1]) / dx[:, None]  # (n - 1, n): the chords' slopes of each unit
+    if n == 2:
+        s = np.vstack([slope, slope])
+    else:
+        # the slopes s_i at the centres: continuity of the second derivative inside, and the
+        # not-a-knot conditions at the ends (for three centres: the parabola)
+        a = np.zeros((n, n))
+        b = np.zeros((n, n))
+        i = np.arange(1, n - 1)
+        a[i, i - 1] = dx[i]
+        a[i, i] = 2 * (dx[i - 1] + dx[i])
+        a[i, i + 1] = dx[i - 1]
+        b[i] = 3 * (dx[i, None] * slope[i - 1] + dx[i - 1, None] * slope[i])
+        if n == 3:
+            a[0, :2] = 1.0
+            b[0] = 2 * slope[0]
+            a[-1, -2:] = 1.0
+            b[-1] = 2 * slope[1]
+        else:
+            d = x[2] - x[0]
+            a[0, 0], a[0, 1] = dx[1], d
+            b[0] = ((dx[0] + 2 * d) * dx[1] * slope[0] + dx[0] ** 2 * slope[1]) / d
+            d = x[-1] - x[-3]
+            a[-1, -1], a[-1, -2] = dx[-2], d
+            b[-1] = (dx[-1] ** 2 * slope[-2] + (2 * d + dx[-1]) * dx[-2] * slope[-1]) / d
+        s = np.linalg.solve(a, b)
+    # the cubic Hermite piece of each point's interval (the end pieces beyond the ends)
+    k = np.clip(np.searchsorted(x, points, side="right") - 1, 0, n - 2)
+    t = (points - x[k])[:, None]
+    h = dx[k][:, None]
+    c2 = (3 * slope[k] - 2 * s[k] - s[k + 1]) / h
+    c3 = (s[k] + s[k + 1] - 2 * slope[k]) / h**2
+    return eye[k] + t * (s[k] + t * (c2 + t * c3))
 
 
 def dense_field(values: np.ndarray, grid: WindowGrid, points: tuple[np.ndarray, ...]) -> np.ndarray:

@@ -592,3 +592,26 @@ def test_field_file_carries_sigma_and_particles(tmp_path):
     assert f["attrs"]["uncertainty"] == "wieneke-2015" and f["attrs"]["pairs"] == 1
     assert f["attrs"]["particles_per_window"] == pytest.approx(float(f["particles_per_window"].mean()))
     assert b'Name="sigma_vox" NumberOfComponents="3"' in field_vti_bytes(vf)
+
+
+def test_the_predictor_spline_is_scipys_not_a_knot_cubic():
+    """interpolation_matrix builds the not-a-knot cubic spline itself (importing
+    scipy.interpolate cost 0.3 s of every lftrain piv command): the same weights as
+    scipy.interpolate.CubicSpline to 1e-9 relative, for 1-24 centres, even and uneven spacing,
+    points inside and extrapolated beyond both ends; the spline reproduces cubics exactly."""
+    from scipy.interpolate import CubicSpline
+
+    from lftrain.piv.core import interpolation_matrix
+
+    rng = np.random.default_rng(5)
+    for n in range(1, 25):
+        for even in (True, False):
+            x = 7.5 + 8.0 * np.arange(n) if even else np.cumsum(rng.uniform(2, 12, n))
+            p = rng.uniform(x[0] - 16, x[-1] + 16, 40)
+            got = interpolation_matrix(x, p)
+            want = (np.ones((40, 1)) if n == 1 else
+                    CubicSpline(x, np.eye(n), axis=0, bc_type="not-a-knot")(p))  # fmt: skip
+            np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9 * np.abs(want).max())
+            if n >= 4:
+                cubic = lambda v: 0.3 * v**3 - v**2 + 2 * v - 5  # noqa: E731
+                np.testing.assert_allclose(got @ cubic(x), cubic(p), rtol=1e-9, atol=1e-6)
