@@ -34,23 +34,48 @@ def vti_bytes(
     name: str = "intensity",
 ) -> bytes:
     """The .vti file :func:`write_vti` writes, as bytes."""
-
-    vol = np.ascontiguousarray(volume, dtype="<f4")
+    vol = np.asarray(volume)
     if vol.ndim != 3:
         raise ValueError(f"volume must be 3-D [z, y, x], got shape {vol.shape}")
-    nz, ny, nx = vol.shape
-    raw = vol.tobytes()
-    payload = base64.b64encode(struct.pack("<I", len(raw)) + raw).decode("ascii")
-    ox, oy, oz = (float(v) for v in origin_mm)
-    sx, sy, sz = (float(v) for v in spacing_mm)
+    return image_data_bytes(vol.shape, origin_mm, spacing_mm, [(name, vol, 1)], scalars=name)
+
+
+def image_data_bytes(
+    shape_zyx: tuple[int, int, int],
+    origin: tuple[float, float, float],
+    spacing: tuple[float, float, float],
+    arrays: list[tuple[str, np.ndarray, int]],
+    *,
+    vectors: str | None = None,
+    scalars: str | None = None,
+) -> bytes:
+    """One VTK ImageData file (XML, base64 binary, UInt32 headers) on a regular grid of
+    ``shape_zyx`` points, ``origin`` and ``spacing`` (x, y, z): ``arrays`` are (name, values,
+    components) of point data, float32, values [iz, iy, ix] or [iz, iy, ix, component] (x
+    fastest, VTK's order); ``vectors`` / ``scalars`` name the active ones. The one writer of
+    the volumes' (:func:`vti_bytes`) and the vector fields' files (:mod:`lftrain.piv.field`,
+    :mod:`lftrain.piv.formats`)."""
+    nz, ny, nx = (int(n) for n in shape_zyx)
+    ext = f"0 {nx - 1} 0 {ny - 1} 0 {nz - 1}"
+    ox, oy, oz = (float(v) for v in origin)
+    sx, sy, sz = (float(v) for v in spacing)
+    body = ""
+    for name, values, comps in arrays:
+        raw = np.ascontiguousarray(values, dtype="<f4").tobytes()
+        payload = base64.b64encode(struct.pack("<I", len(raw)) + raw).decode("ascii")
+        body += (
+            f'        <DataArray type="Float32" Name="{name}" NumberOfComponents="{comps}" '
+            f'format="binary">{payload}</DataArray>\n'
+        )
+    active = (f' Vectors="{vectors}"' if vectors else "") + (f' Scalars="{scalars}"' if scalars else "")
     text = (
         '<?xml version="1.0"?>\n'
         '<VTKFile type="ImageData" version="1.0" byte_order="LittleEndian" header_type="UInt32">\n'
-        f'  <ImageData WholeExtent="0 {nx - 1} 0 {ny - 1} 0 {nz - 1}" '
-        f'Origin="{ox!r} {oy!r} {oz!r}" Spacing="{sx!r} {sy!r} {sz!r}">\n'
-        f'    <Piece Extent="0 {nx - 1} 0 {ny - 1} 0 {nz - 1}">\n'
-        f'      <PointData Scalars="{name}">\n'
-        f'        <DataArray type="Float32" Name="{name}" format="binary">{payload}</DataArray>\n'
+        f'  <ImageData WholeExtent="{ext}" Origin="{ox!r} {oy!r} {oz!r}" '
+        f'Spacing="{sx!r} {sy!r} {sz!r}">\n'
+        f'    <Piece Extent="{ext}">\n'
+        f"      <PointData{active}>\n"
+        f"{body}"
         "      </PointData>\n"
         "    </Piece>\n"
         "  </ImageData>\n"

@@ -26,11 +26,9 @@ FIELD.h5 (format ``lftrain-piv-field``, version 1; docs/piv.md):
 
 from __future__ import annotations
 
-import base64
 import io
 import math
 import os
-import struct
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -44,6 +42,7 @@ from lfsim.common.finite import nonfinite
 from lfsim.common.hdf5 import check_confined, find_escape
 from lfsim.common.io import hdf5_bytes, write_bytes
 from lfsim.common.plots import pyplot
+from lftrain.common.vtk import image_data_bytes
 from lftrain.piv.core import (
     FLAG_NO_PEAK,
     FLAG_OUTLIER,
@@ -437,56 +436,33 @@ def read_field(path: str | os.PathLike[str]) -> dict:
 
 
 def field_vti_bytes(vf: VectorField) -> bytes:
-    """A VTK ImageData file (.vti, XML, base64 binary; as :mod:`lftrain.common.vtk`) on the window
+    """A VTK ImageData file (.vti: :func:`lftrain.common.vtk.image_data_bytes`) on the window
     centres: the point vectors ``velocity_mm_s`` (with dt) or ``displacement_vox`` (the active
     vectors: ParaView's glyphs and stream tracer take them), both when dt is known, the vector
     ``sigma_vox`` (the uncertainty of u, v, w in voxels; NaN where replaced), and the scalars
     ``peak_ratio``, ``flags`` and ``particles_per_window``."""
-
-    def array(name: str, values: np.ndarray, comps: int) -> str:
-        raw = np.ascontiguousarray(values, dtype="<f4").tobytes()
-        payload = base64.b64encode(struct.pack("<I", len(raw)) + raw).decode("ascii")
-        return (
-            f'        <DataArray type="Float32" Name="{name}" NumberOfComponents="{comps}" '
-            f'format="binary">{payload}</DataArray>\n'
-        )
-
     gz, gy, gx = vf.flags.shape
-    # point data with x fastest: [iz, iy, ix, component]
-    disp = np.moveaxis(vf.disp_vox, 0, -1)
     vel = vf.velocity_mm_s
-    vectors = "velocity_mm_s" if vel is not None else "displacement_vox"
-    body = ""
+    arrays = []  # point data with x fastest: [iz, iy, ix, component]
     if vel is not None:
-        body += array("velocity_mm_s", np.moveaxis(vel, 0, -1), 3)
-    body += array("displacement_vox", disp, 3)
+        arrays.append(("velocity_mm_s", np.moveaxis(vel, 0, -1), 3))
+    arrays.append(("displacement_vox", np.moveaxis(vf.disp_vox, 0, -1), 3))
     if vf.sigma_vox is not None:
-        body += array("sigma_vox", np.moveaxis(vf.sigma_vox, 0, -1), 3)
+        arrays.append(("sigma_vox", np.moveaxis(vf.sigma_vox, 0, -1), 3))
     if vf.particles_per_window is not None:
-        body += array("particles_per_window", vf.particles_per_window, 1)
-    body += array("peak_ratio", np.nan_to_num(vf.peak_ratio, nan=0.0, posinf=1e6), 1)
-    body += array("flags", vf.flags.astype(np.float32), 1)
+        arrays.append(("particles_per_window", vf.particles_per_window, 1))
+    arrays.append(("peak_ratio", np.nan_to_num(vf.peak_ratio, nan=0.0, posinf=1e6), 1))
+    arrays.append(("flags", vf.flags.astype(np.float32), 1))
     h = [
         float(vf.x_mm[1] - vf.x_mm[0]) if gx > 1 else vf.spacing_mm[0] * vf.step_vox[0],
         float(vf.y_mm[1] - vf.y_mm[0]) if gy > 1 else vf.spacing_mm[1] * vf.step_vox[1],
         float(vf.z_mm[1] - vf.z_mm[0]) if gz > 1 else vf.spacing_mm[2] * vf.step_vox[2],
     ]
     o = [float(vf.x_mm[0]), float(vf.y_mm[0]), float(vf.z_mm[0])]
-    ext = f"0 {gx - 1} 0 {gy - 1} 0 {gz - 1}"
-    text = (
-        '<?xml version="1.0"?>\n'
-        '<VTKFile type="ImageData" version="1.0" byte_order="LittleEndian" header_type="UInt32">\n'
-        f'  <ImageData WholeExtent="{ext}" Origin="{o[0]!r} {o[1]!r} {o[2]!r}" '
-        f'Spacing="{h[0]!r} {h[1]!r} {h[2]!r}">\n'
-        f'    <Piece Extent="{ext}">\n'
-        f'      <PointData Vectors="{vectors}" Scalars="peak_ratio">\n'
-        f"{body}"
-        "      </PointData>\n"
-        "    </Piece>\n"
-        "  </ImageData>\n"
-        "</VTKFile>\n"
+    vectors = "velocity_mm_s" if vel is not None else "displacement_vox"
+    return image_data_bytes(
+        (gz, gy, gx), o, h, arrays, vectors=vectors, scalars="peak_ratio"
     )
-    return text.encode("ascii")
 
 
 def slices_png_bytes(vf: VectorField, component: str = "v", slices: int = 5) -> bytes:

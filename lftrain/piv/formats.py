@@ -26,11 +26,9 @@ mm/s, ``_vox2`` voxel², ``_mm2_s2`` (mm/s)², ``_mm`` mm; the rest dimensionles
 
 from __future__ import annotations
 
-import base64
 import io
 import os
 import re
-import struct
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +39,7 @@ import numpy as np
 
 from lfsim.common.errors import BadInput
 from lfsim.common.hdf5 import check_confined
+from lftrain.common.vtk import image_data_bytes
 
 __all__ = [
     "FORMATS",
@@ -354,51 +353,25 @@ def mat_bytes(data: FieldData) -> bytes:
 
 
 def vti_bytes(data: FieldData) -> bytes:
-    """A VTK ImageData file (.vti, XML, base64 binary: ParaView) on the grid of ``data``: every
-    per-vector array as point data, float32, and each triplet ``u<X>``, ``v<X>``, ``w<X>`` also
-    as one 3-component vector named ``<X>`` without its leading underscore (``mean_mm_s``,
-    ``rms_vox`` ...; the :func:`primary_names` triplet the active vectors). Used for
-    statistics.h5; a single field's .vti is :func:`lftrain.piv.field.field_vti_bytes`."""
-
-    def array(name: str, values: np.ndarray, comps: int) -> str:
-        raw = np.ascontiguousarray(values, dtype="<f4").tobytes()
-        payload = base64.b64encode(struct.pack("<I", len(raw)) + raw).decode("ascii")
-        return (
-            f'        <DataArray type="Float32" Name="{name}" NumberOfComponents="{comps}" '
-            f'format="binary">{payload}</DataArray>\n'
-        )
-
-    gz, gy, gx = data.shape
-    body, active = "", ""
+    """A VTK ImageData file (.vti: :func:`lftrain.common.vtk.image_data_bytes`) on the grid of
+    ``data``: every per-vector array as point data, float32, and each triplet ``u<X>``,
+    ``v<X>``, ``w<X>`` also as one 3-component vector named ``<X>`` without its leading
+    underscore (``mean_mm_s``, ``rms_vox`` ...; the :func:`primary_names` triplet the active
+    vectors). Used for statistics.h5; a single field's .vti is
+    :func:`lftrain.piv.field.field_vti_bytes`."""
+    arrays, active = [], None
     primary = primary_names(data)
     for name in data.arrays:
         if name[:2] == "u_" and all(f"{c}{name[1:]}" in data.arrays for c in "vw"):
             vec = np.stack([data.arrays[f"{c}{name[1:]}"] for c in "uvw"], axis=-1)
-            label = name[2:]
-            body += array(label, vec, 3)
+            arrays.append((name[2:], vec, 3))
             if primary is not None and name == primary[0]:
-                active = label
-    for name, arr in data.arrays.items():
-        body += array(name, arr.astype(np.float32), 1)
+                active = name[2:]
+    arrays += [(name, arr, 1) for name, arr in data.arrays.items()]
     coords = (data.x_mm, data.y_mm, data.z_mm)
     h = [float(c[1] - c[0]) if c.size > 1 else 1.0 for c in coords]
     o = [float(c[0]) for c in coords]
-    ext = f"0 {gx - 1} 0 {gy - 1} 0 {gz - 1}"
-    vectors = f' Vectors="{active}"' if active else ""
-    text = (
-        '<?xml version="1.0"?>\n'
-        '<VTKFile type="ImageData" version="1.0" byte_order="LittleEndian" header_type="UInt32">\n'
-        f'  <ImageData WholeExtent="{ext}" Origin="{o[0]!r} {o[1]!r} {o[2]!r}" '
-        f'Spacing="{h[0]!r} {h[1]!r} {h[2]!r}">\n'
-        f'    <Piece Extent="{ext}">\n'
-        f"      <PointData{vectors}>\n"
-        f"{body}"
-        "      </PointData>\n"
-        "    </Piece>\n"
-        "  </ImageData>\n"
-        "</VTKFile>\n"
-    )
-    return text.encode("ascii")
+    return image_data_bytes(data.shape, o, h, arrays, vectors=active)
 
 
 # --------------------------------------------------------------------------------------------
