@@ -126,11 +126,9 @@ def test_a_group_that_is_an_external_link_is_refused_without_opening_the_other_f
 # shards
 
 
-@pytest.fixture(scope="module")
-def shard(tmp_path_factory) -> Path:
-    """A tiny HDF5 shard of two samples (its config the tiny camera's)."""
-    out = tmp_path_factory.mktemp("conf") / "shard-00000.h5"
-    rng = np.random.default_rng(0)
+def shard_file(path: Path, config_toml: str, n: int = 2, seed: int = 1) -> Path:
+    """A tiny HDF5 shard of ``n`` samples of random 201 x 201 images (one particle each)."""
+    rng = np.random.default_rng(seed)
     samples = [
         Sample(
             id=i,
@@ -141,10 +139,17 @@ def shard(tmp_path_factory) -> Path:
             renderer="analytic",
             rays_per_particle=0,
         )
-        for i in range(2)
+        for i in range(n)
     ]
-    write_shard(out, samples, config_toml=(CONFIGS / "tiny.toml").read_text())
-    return out
+    write_shard(path, samples, config_toml=config_toml)
+    return path
+
+
+@pytest.fixture(scope="module")
+def shard(tmp_path_factory) -> Path:
+    """A tiny HDF5 shard of two samples (its config the tiny camera's)."""
+    out = tmp_path_factory.mktemp("conf") / "shard-00000.h5"
+    return shard_file(out, (CONFIGS / "tiny.toml").read_text(), seed=0)
 
 
 @pytest.mark.parametrize(

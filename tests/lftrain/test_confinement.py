@@ -19,11 +19,10 @@ from lfsim.camera.config import to_toml
 from lfsim.camera.load import load_config
 from lfsim.common.errors import BadInput
 from lfsim.common.hdf5 import REFUSED
-from lfsim.data.shards import Sample, write_shard
 from lftrain.cli import main
 from lftrain.data.series import SeriesPlan
 from tests.helpers import CONFIGS, ROOT
-from tests.lfsim.test_confinement import KINDS, SAYS, follows, hostile_copy, one_line
+from tests.lfsim.test_confinement import KINDS, SAYS, follows, hostile_copy, one_line, shard_file
 
 FIT_TINY = str(ROOT / "configs" / "fit-tiny.toml")
 SMALL_MODEL = ROOT / "models" / "small"
@@ -57,24 +56,6 @@ def raw_file(path: Path, config_toml: str, dtype=np.float32, seed: int = 0) -> P
     with h5py.File(path, "w") as f:
         f["raw"] = (raw * 65535).astype(np.uint16) if dtype == np.uint16 else raw.astype(dtype)
         f.attrs["config_toml"] = config_toml
-    return path
-
-
-def shard_file(path: Path, config_toml: str, n: int = 2) -> Path:
-    rng = np.random.default_rng(1)
-    samples = [
-        Sample(
-            id=i,
-            raw=(rng.random((201, 201)) * 0.1).astype(np.float32),
-            particles=np.array([[0.0, 0.0, 0.0, 2.0, 1.0]], np.float32),
-            seed=i,
-            concentration_ppm=0.5,
-            renderer="analytic",
-            rays_per_particle=0,
-        )
-        for i in range(n)
-    ]
-    write_shard(path, samples, config_toml=config_toml)
     return path
 
 
