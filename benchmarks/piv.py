@@ -42,9 +42,13 @@ Prints (pinned seeds; synthetic Gaussian particles integrated over voxels, lftra
    accuracy, the library's and the whole command's time and its start-up, and the ratios from
    the same run (:mod:`benchmarks.piv_openpiv`).
 
+10. predictor (only when asked): the predictor filter (PIVSettings.predictor_filter: none,
+   [1, 2, 1] / 4, Gaussian) on noisy uniform pairs at 2, 3 and 5 passes (RMS, coverage of
+   sigma) and on the ABC flows and a small vortex core at 3 passes (the slope).
+
 Run: ``.venv/bin/python -m benchmarks.piv [--quick]
-[--only shifts,locking,flows,speed,small,threads,uncertainty,ensemble,openpiv] [--repeats N]
-[--json FILE]``.
+[--only shifts,locking,flows,speed,small,threads,uncertainty,ensemble,predictor,openpiv]
+[--repeats N] [--json FILE]``.
 """
 
 from __future__ import annotations
@@ -389,6 +393,63 @@ def coverage(quick: bool) -> list[dict]:
 # ---- 8. ensemble correlation ------------------------------------------------------------------
 
 
+def predictor_filter(quick: bool) -> dict:
+    """Section 10: the predictor filter (PIVSettings.predictor_filter) against none, the same
+    pairs: noisy uniform pairs (mu = 0.05, seeds 2000-2007, 48^3) at 2, 3 and 5 passes (RMS u,
+    v, w and the coverage of sigma), and the ABC flows and the small Lamb-Oseen core at 3
+    passes (RMS and the slope of measured on true, beside sinc(16 / lambda))."""
+    kinds = (None, "121", "gauss")
+    seeds = range(2000, 2004) if quick else range(2000, 2008)
+    shift = (2.3, -1.7, 0.6)
+    out: dict = {"noisy_uniform": [], "flows": []}
+    print("\n10. predictor filter, noisy uniform pairs (mu 0.05, 48^3, 16^3 windows), "
+          f"seeds {seeds.start}-{seeds.stop - 1}: RMS u, v, w (voxels) / coverage of sigma (%)")  # fmt: skip
+    pairs = [synthetic_pair((48, 48, 48), uniform(shift), per_window=10, seed=sd, noise_mu=0.05)
+             for sd in seeds]  # fmt: skip
+    for passes in (2, 3, 5):
+        cells = []
+        for kind in kinds:
+            err, hits, n = [], np.zeros(3), 0
+            for pair in pairs:
+                res = correlate_volumes(
+                    pair.a, pair.b, PIVSettings(passes=passes, predictor_filter=kind)
+                )[-1]
+                e = _measured(res) - np.asarray(shift)[:, None, None, None]
+                keep = res.flags == 0
+                sig = res.sigma_zyx[::-1]
+                err.append(e[:, keep])
+                hits += (np.abs(e[:, keep]) <= sig[:, keep]).sum(axis=1)
+                n += int(keep.sum())
+            rms = np.sqrt((np.concatenate(err, axis=1) ** 2).mean(axis=1))
+            cover = 100 * hits / max(n, 1)
+            out["noisy_uniform"].append({"passes": passes, "filter": kind or "none",
+                                         "rms": rms.tolist(), "coverage_pct": cover.tolist()})  # fmt: skip
+            cells.append(f"{kind or 'none'}: {rms[0]:.3f} {rms[1]:.3f} {rms[2]:.3f} / "
+                         f"{cover[0]:.0f} {cover[1]:.0f} {cover[2]:.0f}")  # fmt: skip
+        print(f"   {passes} passes | " + " | ".join(cells))
+    shape = (48, 48, 48)
+    c = tuple((n - 1) / 2 for n in shape[::-1])
+    cases = [("Lamb-Oseen, core 8", lamb_oseen(c, 1, 2.0, 8.0), None)]
+    cases += [(f"ABC, wavelength {lam}", abc_flow(lam, 0.5), lam) for lam in (32, 48, 64)]
+    print("   3 passes, flows (48^3): slope of measured on true u, v, w per filter, sinc(16/lambda)")
+    for i, (name, fn, lam) in enumerate(cases):
+        pair = synthetic_pair(shape, fn, sigma_vox=1.0, per_window=10, seed=300 + 2 + i)
+        cells = []
+        for kind in kinds:
+            res = correlate_volumes(pair.a, pair.b, PIVSettings(predictor_filter=kind))[-1]
+            t, d = _truth(fn, res).reshape(3, -1), _measured(res).reshape(3, -1)
+            den = (t**2).sum(axis=1)
+            slope = np.where(den > 1e-9, (d * t).sum(axis=1) / np.where(den > 1e-9, den, 1), np.nan)
+            rms = np.sqrt(((d - t) ** 2).mean(axis=1))
+            out["flows"].append({"flow": name, "filter": kind or "none", "rms": rms.tolist(),
+                                 "slope": slope.tolist()})  # fmt: skip
+            sl = " ".join(f"{v:.2f}" if np.isfinite(v) else "-" for v in slope)
+            cells.append(f"{kind or 'none'}: {sl}")
+        sinc = f"{np.sinc(16 / lam):.3f}" if lam else "-"
+        print(f"   {name:<22} | " + " | ".join(cells) + f" | sinc {sinc}")
+    return out
+
+
 def ensemble(quick: bool) -> list[dict]:
     """20 pairs at 0.1 ppm on the small camera's grid (sigma 0.75 voxel, the truth volumes'
     particles; 8 x 8 x 16 windows): RMS per component of the ensemble field, of each pair's
@@ -598,7 +659,7 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="fewer and smaller cases")
     p.add_argument("--only", default="shifts,locking,flows,speed,small,openpiv",
                    help="comma list of shifts, locking, flows, speed, small, threads, "
-                   "uncertainty, ensemble, openpiv (default: the first five and openpiv)")
+                   "uncertainty, ensemble, predictor, openpiv (default: the first five and openpiv)")
     p.add_argument("--repeats", type=int, default=5, help="timed runs of the speed benchmark")
     p.add_argument("--json", metavar="FILE", help="also the figures as JSON")
     p.add_argument("--against", metavar="REV",
@@ -627,6 +688,8 @@ def main(argv=None) -> int:
         out["uncertainty"] = coverage(args.quick)
     if "ensemble" in only:
         out["ensemble"] = ensemble(args.quick)
+    if "predictor" in only:
+        out["predictor_filter"] = predictor_filter(args.quick)
     if "openpiv" in only:  # OpenPIV's 3-D correlator where it is installed (the extra 'bench')
         out["openpiv"] = piv_openpiv.run(args.repeats)
     if args.json:

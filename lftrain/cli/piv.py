@@ -61,6 +61,7 @@ _FLAGS = option_names(
     "passes",
     "interpolation",
     "median_threshold",
+    "predictor_filter",
     median_eps_vox="--median-eps",
 )
 
@@ -192,6 +193,12 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--interpolation", default="cubic", choices=["cubic", "quadratic", "linear"],
                    help="B-spline of the volumes in the window deformation (default cubic; quadratic and linear are faster and less accurate: docs/piv.md)")  # fmt: skip
+    p.add_argument("--predictor-filter", default="none", choices=["none", "121", "gauss"],
+                   help="low-pass the predictor between passes (Schrijer & Scarano 2008): the "
+                   "binomial [1,2,1]/4 or a Gaussian of one vector spacing along each axis. Stops "
+                   "the random error growing with the passes (noisy uniform flow, 5 passes: 0.11 "
+                   "-> 0.06 voxel) at some spatial resolution (3 passes, wavelength 32 voxels: "
+                   "response 0.70 -> 0.61). Default none (docs/piv.md)")  # fmt: skip
     p.add_argument("--median-threshold", type=float, default=2.0,
                    help="normalised median test threshold (default 2)")  # fmt: skip
     p.add_argument("--median-eps", type=float, default=0.1,
@@ -241,6 +248,7 @@ def _settings(args) -> PIVSettings:
             median_threshold=args.median_threshold,
             median_eps_vox=args.median_eps,
             outlier_detection=not args.no_validation,
+            predictor_filter=None if args.predictor_filter == "none" else args.predictor_filter,
         )
     except ConfigError as exc:  # name the option, not the settings field
         raise BadInput(f"{_FLAGS.get(exc.field, exc.field)}: {exc.message}") from None

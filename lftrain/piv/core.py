@@ -77,6 +77,12 @@ Interpolation = Literal["linear", "quadratic", "cubic"]
 #: the B-spline order of each interpolation
 _ORDERS = {"linear": 1, "quadratic": 2, "cubic": 3}
 _INTERPOLATIONS = tuple(_ORDERS)
+#: the predictor filters (PIVSettings.predictor_filter; Schrijer & Scarano 2008): the binomial
+#: [1, 2, 1] / 4 and a Gaussian of sigma 1 vector spacing truncated at 2, along each grid axis
+_KERNELS = {
+    "121": np.array([1.0, 2.0, 1.0]) / 4.0,
+    "gauss": np.exp(-0.5 * np.arange(-2, 3) ** 2) / np.exp(-0.5 * np.arange(-2, 3) ** 2).sum(),
+}
 
 #: flag bits of a vector (``flags`` in FIELD.h5)
 FLAG_OUTLIER = 1  # failed the normalised median test; replaced
@@ -135,6 +141,14 @@ class PIVSettings:
     #: the standard uncertainty of every vector from correlation statistics, in the last pass
     #: (lftrain.piv.uncertainty; 6-24 % more CPU in a paper-scale 3-pass call, measured loaded)
     uncertainty: bool = True
+    #: the low-pass filter of the predictor (Schrijer & Scarano 2008): the previous pass's
+    #: validated field is smoothed along each axis of its grid before it is interpolated to the
+    #: voxels: None (off), "121" (the binomial [1, 2, 1] / 4) or "gauss" (sigma 1 vector
+    #: spacing, truncated at 2); an axis of fewer than 3 vectors is left as it is
+    predictor_filter: str | None = None
+    #: the filter's edge: "nearest" (the end vector repeated), "linear" (extrapolated: a linear
+    #: field passes unchanged, and the end vectors are left as they are for "121")
+    predictor_filter_edge: str = "nearest"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "window", _xyz(self.window, "window"))
@@ -155,6 +169,16 @@ class PIVSettings:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ConfigError(None, name, f"must be > 0 and finite, got {v!r}")
+        if self.predictor_filter is not None and self.predictor_filter not in _KERNELS:
+            raise ConfigError(
+                None, "predictor_filter",
+                f"must be none, {' or '.join(_KERNELS)}, got {self.predictor_filter!r}",
+            )  # fmt: skip
+        if self.predictor_filter_edge not in ("nearest", "linear"):
+            raise ConfigError(
+                None, "predictor_filter_edge",
+                f"must be nearest or linear, got {self.predictor_filter_edge!r}",
+            )  # fmt: skip
 
     def schedule(self, shape_zyx: tuple[int, int, int]) -> list[tuple[int, int, int]]:
         """The window of every pass, (x, y, z), for a volume of ``shape_zyx`` = (nz, ny, nx)
@@ -731,12 +755,41 @@ def _floor(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     return (_FLAT * float(a.std()), _FLAT * float(b.std()))
 
 
-def _predictor(prev: PassResult, grid: WindowGrid):
+def _smooth(values: np.ndarray, kind: str | None, edge: str = "nearest") -> np.ndarray:
+    """(3, gz, gy, gx) ``values`` low-passed along each grid axis of >= 3 vectors by the
+    kernel ``kind`` (:data:`_KERNELS`; None: unchanged)."""
+    if kind is None:
+        return values
+    k = _KERNELS[kind]
+    h = len(k) // 2
+    out = values
+    for ax in (1, 2, 3):
+        n = out.shape[ax]
+        if n < 3:
+            continue
+        f = np.moveaxis(out, ax, -1)
+        if edge == "linear":
+            d0 = f[..., 1:2] - f[..., :1]
+            d1 = f[..., -1:] - f[..., -2:-1]
+            lo = f[..., :1] - d0 * np.arange(h, 0, -1)
+            hi = f[..., -1:] + d1 * np.arange(1, h + 1)
+        else:
+            lo = np.repeat(f[..., :1], h, axis=-1)
+            hi = np.repeat(f[..., -1:], h, axis=-1)
+        g = np.concatenate([lo, f, hi], axis=-1)
+        r = sum(k[i] * g[..., i : i + n] for i in range(len(k)))
+        out = np.moveaxis(r, -1, ax)
+    return out
+
+
+def _predictor(prev: PassResult, grid: WindowGrid, settings: PIVSettings | None = None):
     """(known, lo, dense, pred): the previous pass's field with NaN as 0, the first voxel of the
     box the windows of ``grid`` cover (the set is centred: up to a window's step of voxels at
     the faces belongs to no window), the field interpolated to every voxel of that box, and at
     the new window centres."""
     known = np.where(np.isfinite(prev.disp_zyx), prev.disp_zyx, 0.0)
+    if settings is not None:
+        known = _smooth(known, settings.predictor_filter, settings.predictor_filter_edge)
     lo = tuple(int(st[0]) for st in grid.starts)
     hi = tuple(int(st[-1]) + w for st, w in zip(grid.starts, grid.win_zyx, strict=True))
     voxels = tuple(np.arange(i, j, dtype=np.float64) for i, j in zip(lo, hi, strict=True))
@@ -766,7 +819,13 @@ def _deform_pair(coef, dense, order: int, lo, pool):
     return ad, bd, ina & inb
 
 
-def _repeat_gain(grid: WindowGrid, passes: int) -> np.ndarray:
+def _filter_matrix(n: int, kind: str, edge: str) -> np.ndarray:
+    """(n, n) the matrix of :func:`_smooth` along one axis of ``n`` vectors."""
+    eye = np.broadcast_to(np.eye(n)[:, None, None, :], (n, 1, 1, n))
+    return _smooth(np.ascontiguousarray(eye), kind, edge)[:, 0, 0, :].T
+
+
+def _repeat_gain(grid: WindowGrid, passes: int, settings: PIVSettings | None = None) -> np.ndarray:
     """(gz, gy, gx) :func:`lftrain.piv.uncertainty.repeat_gain` of ``passes`` corrector passes
     on ``grid``: per array axis the mean of the spline predictor over each window's voxels
     and the windows' overlap (the share of voxels two windows have in common)."""
@@ -779,10 +838,14 @@ def _repeat_gain(grid: WindowGrid, passes: int) -> np.ndarray:
         mean.append(np.stack([vox[s - lo : s - lo + w].mean(axis=0) for s in starts]))
         lag = np.abs(np.subtract.outer(starts, starts))
         corr.append(np.maximum(0.0, 1.0 - lag / w))
-    return repeat_gain(mean, corr, passes)
+    filters = None
+    if settings is not None and settings.predictor_filter is not None:
+        filters = [_filter_matrix(g, settings.predictor_filter, settings.predictor_filter_edge)
+                   for g in grid.shape]  # fmt: skip
+    return repeat_gain(mean, corr, passes, filters)
 
 
-def _through_passes(sigma, schedule, grid: WindowGrid):
+def _through_passes(sigma, schedule, grid: WindowGrid, settings: PIVSettings | None = None):
     """The last pass's measured sigma (3, gz, gy, gx) times the square root of
     :func:`_repeat_gain` of the passes on ``grid`` (the trailing passes of ``schedule`` with the
     last window); None stays None."""
@@ -791,7 +854,7 @@ def _through_passes(sigma, schedule, grid: WindowGrid):
     m = 0
     while m < len(schedule) and schedule[-1 - m] == schedule[-1]:
         m += 1
-    return sigma * np.sqrt(_repeat_gain(grid, m))
+    return sigma * np.sqrt(_repeat_gain(grid, m, settings))
 
 
 def _finish_pass(
@@ -850,7 +913,7 @@ def correlate_volumes(
                 pred = np.zeros((3, *grid.shape))
                 ad, bd, valid, box = a, b, None, grid
             else:
-                lo, dense, pred = _predictor(prev, grid)
+                lo, dense, pred = _predictor(prev, grid, settings)
                 if coef is None:
                     coef = _coefficients(a, b, order, pool)
                 ad, bd, valid = _deform_pair(coef, dense, order, lo, pool)
@@ -860,7 +923,7 @@ def correlate_volumes(
             resid, peak, ratio, sigma = _correlate_pass(
                 ad, bd, valid, box, workers, floor, last, pool, last and settings.uncertainty
             )
-            sigma = _through_passes(sigma, schedule, grid)
+            sigma = _through_passes(sigma, schedule, grid, settings)
             prev = _finish_pass(grid, win_xyz, pred, resid, peak, ratio, sigma, settings, t0)
             results.append(prev)
     finally:
@@ -921,7 +984,7 @@ def correlate_ensemble(
             if prev is None:
                 pred = np.zeros((3, *grid.shape))
             else:
-                lo, dense, pred = _predictor(prev, grid)
+                lo, dense, pred = _predictor(prev, grid, settings)
             for i in range(count):
                 a, b = _check_pair(*pairs[i], what=f"pair {i}: ")
                 if a.shape != shape:
@@ -964,7 +1027,9 @@ def correlate_ensemble(
                     at0 = ok[j] & ~idx.any(axis=1)
                     sigma[j] = np.where(at0[:, None], sg, np.nan)
             del acc
-            sigma = _through_passes(None if sigma is None else _on_grid(sigma, grid), schedule, grid)
+            sigma = _through_passes(
+                None if sigma is None else _on_grid(sigma, grid), schedule, grid, settings
+            )
             prev = _finish_pass(
                 grid, win_xyz, pred, _on_grid(disp, grid), peak.reshape(grid.shape),
                 ratio.reshape(grid.shape), sigma, settings, t0, pairs=count,

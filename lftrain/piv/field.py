@@ -18,7 +18,8 @@ FIELD.h5 (format ``lftrain-piv-field``, version 1; docs/piv.md):
   from the volumes (:func:`count_particles`: local maxima above a threshold, the mean of frames A
   and B; per pair for an ensemble);
 * attributes: ``window`` and ``overlap``, ``passes``, ``windows`` (every pass's), ``step_vox``,
-  ``interpolation``, ``median_threshold``, ``median_eps_vox``, ``dt_s`` (when known),
+  ``interpolation``, ``predictor_filter``, ``median_threshold``, ``median_eps_vox``, ``dt_s``
+  (when known),
   ``spacing_mm`` (the voxel), ``source_a``, ``source_b``, ``outliers``, ``seconds``,
   ``uncertainty`` ("wieneke-2015" or "none"), ``particles_per_window`` (the mean over the
   vectors) and ``particles_per_window_source``, ``pairs`` (1, or the pairs of an ensemble).
@@ -401,6 +402,7 @@ def field_bytes(vf: VectorField) -> bytes:
             "windows": np.asarray(vf.windows, dtype=np.int64),
             "step_vox": list(vf.step_vox),
             "interpolation": s.interpolation,
+            "predictor_filter": s.predictor_filter or "none",
             "outlier_detection": bool(s.outlier_detection),
             "median_threshold": float(s.median_threshold),
             "median_eps_vox": float(s.median_eps_vox),

@@ -143,7 +143,8 @@ def sigma_from_statistics(
 
 
 def repeat_gain(
-    window_mean: list[np.ndarray], correlation: list[np.ndarray], passes: int
+    window_mean: list[np.ndarray], correlation: list[np.ndarray], passes: int,
+    predictor_filter: list[np.ndarray] | None = None,
 ) -> np.ndarray:
     """(gz, gy, gx) the factor ``K`` by which ``passes`` corrector passes with one window
     multiply the variance of a single pass's random error (module docstring, "Through the
@@ -161,6 +162,8 @@ def repeat_gain(
     product over the axes. A Nyquist pattern of errors (one vector up, the next down) has
     window mean 0: no pass corrects it, and every pass adds its ``eps`` again."""
     m = int(passes)
+    if predictor_filter is not None:
+        return _filtered_repeat_gain(window_mean, correlation, m, predictor_filter)
     gamma = [(-1) ** i * comb(m, i + 1) for i in range(m)]
     powers = [[np.linalg.matrix_power(b, i) for i in range(m)] for b in window_mean]
     out = 0.0
@@ -172,6 +175,38 @@ def repeat_gain(
                 d = np.einsum("ik,kl,il->i", bi, correlation[ax], bj)
                 term = np.multiply.outer(term, d)
             out = out + gamma[i] * gamma[j] * term
+    return np.maximum(out, 1.0)
+
+
+#: the longest product ((I - B) F)^k that :func:`_filtered_repeat_gain` keeps: with a low-pass F
+#: the series has converged to 1e-2 by k = 2 (docs/piv.md)
+_FILTERED_TERMS = 5
+
+
+def _filtered_repeat_gain(window_mean, correlation, m: int, filters) -> np.ndarray:
+    """:func:`repeat_gain` with the predictor low-passed by ``F = F_z x F_y x F_x`` (the (g, g)
+    matrices ``filters[a]``) before each corrector pass: ``e_m = (I - B) F e_{m-1} + eps``, so
+    ``M = sum_{k < m} ((I - B) F)^k``. ``(I - B) F = F - B F`` is a difference of two separable
+    matrices, so each power is a sum of separable words in ``F`` and ``B F`` (sign ``(-1)`` per
+    ``B F``): 2^k terms, the powers beyond :data:`_FILTERED_TERMS` left out."""
+    kmax = min(m - 1, _FILTERED_TERMS)
+    letters = [[f, b @ f] for b, f in zip(window_mean, filters, strict=True)]
+    terms: list[tuple[float, list[np.ndarray]]] = []
+    level = [(1.0, [np.eye(len(f)) for f in filters])]
+    for k in range(kmax + 1):
+        terms.extend(level)
+        if k == kmax:
+            break
+        level = [(sign * (-1.0 if j else 1.0), [letters[ax][j] @ p for ax, p in enumerate(mats)])
+                 for sign, mats in level for j in (0, 1)]  # fmt: skip
+    out = 0.0
+    for si, pi in terms:
+        for sj, pj in terms:
+            term = np.ones(())
+            for ax in range(3):
+                d = np.einsum("ik,kl,il->i", pi[ax], correlation[ax], pj[ax])
+                term = np.multiply.outer(term, d)
+            out = out + si * sj * term
     return np.maximum(out, 1.0)
 
 

@@ -493,12 +493,12 @@ def test_filtering_bias_is_the_top_hat_term_of_a_quadratic_field():
     )
 
 
-def _coverage(fn, mu, seeds, shape=(48, 48, 48)):
+def _coverage(fn, mu, seeds, shape=(48, 48, 48), settings=None):
     """(covered share per component, vectors with a sigma) of |error| <= sigma."""
     hits, n = np.zeros(3), 0
     for sd in seeds:
         pair = synthetic_pair(shape, fn, per_window=10, seed=sd, noise_mu=mu)
-        res = correlate_volumes(pair.a, pair.b, PIVSettings())[-1]
+        res = correlate_volumes(pair.a, pair.b, settings or PIVSettings())[-1]
         g = res.grid
         zc, yc, xc = np.meshgrid(*(g.centres(a) for a in range(3)), indexing="ij")
         pts = np.stack([xc.ravel(), yc.ravel(), zc.ravel()], axis=1)
@@ -513,13 +513,16 @@ def _coverage(fn, mu, seeds, shape=(48, 48, 48)):
     return hits / n, n
 
 
-def test_uncertainty_covers_the_random_error_of_noisy_uniform_pairs():
+@pytest.mark.parametrize("predictor_filter", [None, "121"])
+def test_uncertainty_covers_the_random_error_of_noisy_uniform_pairs(predictor_filter):
     """Noise mu = 0.05 on the volumes (the error is random there: no curvature, bias < 0.03
-    voxel): the share of |error| <= sigma is near 68 %. Tolerance: the band asked for
-    (60-75 %) widened by 3 binomial standard errors of n_eff = 3 components x vectors / 8
-    (50 % overlap: neighbouring windows share half their voxels along each axis, so about 1 in
-    2^3 vectors is independent); seeds 3000-3002, neither the calibration's nor the report's."""
-    cover, n = _coverage(uniform((2.3, -1.7, 0.6)), 0.05, (3000, 3001, 3002))
+    voxel): the share of |error| <= sigma is near 68 %, also with the predictor filtered (its
+    own growth factor K). Tolerance: the band asked for (60-75 %) widened by 3 binomial
+    standard errors of n_eff = 3 components x vectors / 8 (50 % overlap: neighbouring windows
+    share half their voxels along each axis, so about 1 in 2^3 vectors is independent); seeds
+    3000-3002, neither the calibration's nor the report's."""
+    settings = PIVSettings(predictor_filter=predictor_filter)
+    cover, n = _coverage(uniform((2.3, -1.7, 0.6)), 0.05, (3000, 3001, 3002), settings=settings)
     n_eff = 3 * n / 8
     se = np.sqrt(0.68 * 0.32 / n_eff)
     assert 0.60 - 3 * se <= cover.mean() <= 0.75 + 3 * se, (cover, n, se)
@@ -615,3 +618,63 @@ def test_the_predictor_spline_is_scipys_not_a_knot_cubic():
             if n >= 4:
                 cubic = lambda v: 0.3 * v**3 - v**2 + 2 * v - 5  # noqa: E731
                 np.testing.assert_allclose(got @ cubic(x), cubic(p), rtol=1e-9, atol=1e-6)
+
+
+def test_the_predictor_filter_stops_the_random_error_growing_with_the_passes():
+    """Noisy uniform pairs (mu = 0.05): without the filter the RMS error grows from 3 to 5
+    passes (measured 0.079 -> 0.110 voxel on seeds 2000-2007); with [1, 2, 1] / 4 it stays
+    (0.059 -> 0.062). Asserted with margins on two other seeds: filtered 5 passes at most 1.15 x
+    filtered 3, and below 0.8 x unfiltered 5."""
+
+    def rms(passes, kind):
+        err = []
+        for sd in (3100, 3101):
+            pair = synthetic_pair((48, 48, 48), uniform((2.3, -1.7, 0.6)), per_window=10,
+                                  seed=sd, noise_mu=0.05)  # fmt: skip
+            res = correlate_volumes(
+                pair.a, pair.b, PIVSettings(passes=passes, predictor_filter=kind)
+            )[-1]
+            err.append(_errors(res, (2.3, -1.7, 0.6))[1])
+        return float(np.mean(err))
+
+    plain5, filt3, filt5 = rms(5, None), rms(3, "121"), rms(5, "121")
+    assert filt5 <= 1.15 * filt3 and filt5 < 0.8 * plain5, (plain5, filt3, filt5)
+
+
+def test_the_filtered_growth_factor_is_the_dense_matrix_sum():
+    """repeat_gain with a predictor filter F: K = diag(M R M^T), M = sum_{k<m} ((I - B) F)^k,
+    with B, F, R Kronecker products of per-axis matrices (z, y, x; vectors z-major), computed
+    here densely from random per-axis matrices."""
+    from lftrain.piv.uncertainty import repeat_gain
+
+    rng = np.random.default_rng(0)
+    g = (3, 4, 5)
+    mean = [rng.uniform(0, 0.4, (n, n)) for n in g]
+    filt = [rng.uniform(0, 0.5, (n, n)) for n in g]
+    corr = [np.eye(n) + 0.3 * np.eye(n, k=1) + 0.3 * np.eye(n, k=-1) for n in g]
+
+    def kron(ms):
+        return np.kron(ms[0], np.kron(ms[1], ms[2]))
+
+    B, F, R = kron(mean), kron(filt), kron(corr)
+    eye = np.eye(B.shape[0])
+    for m in (1, 2, 3, 4):
+        step = (eye - B) @ F
+        M = sum(np.linalg.matrix_power(step, k) for k in range(m))
+        want = np.maximum(np.diag(M @ R @ M.T).reshape(g), 1.0)
+        np.testing.assert_allclose(repeat_gain(mean, corr, m, filt), want, rtol=1e-10)
+
+
+def test_cli_predictor_filter_is_recorded_and_changes_the_field(volumes, tmp_path, capsys):
+    d, shift, _ = volumes
+    base = ["piv", "--a", str(d / "a.h5"), "--b", str(d / "b.h5")]
+    assert run_cli(main, [*base, "--out", str(tmp_path / "plain.h5")]) == 0
+    assert run_cli(main, [*base, "--out", str(tmp_path / "f.h5"), "--predictor-filter", "121"]) == 0
+    plain, filt = read_field(tmp_path / "plain.h5"), read_field(tmp_path / "f.h5")
+    assert plain["attrs"]["predictor_filter"] == "none" and filt["attrs"]["predictor_filter"] == "121"
+    assert not np.array_equal(plain["u_vox"], filt["u_vox"])
+    for c, name in enumerate("uvw"):
+        np.testing.assert_allclose(filt[f"{name}_vox"], shift[c], atol=0.08)
+    capsys.readouterr()
+    assert run_cli(main, [*base, "--out", str(tmp_path / "g.h5"), "--predictor-filter", "box"]) == 2
+    assert "--predictor-filter" in capsys.readouterr().err and not (tmp_path / "g.h5").exists()
