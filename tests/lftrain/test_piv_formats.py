@@ -94,6 +94,24 @@ def test_netcdf_structure_at_the_hdf5_level(field, tmp_path):
         assert f["flags"].dtype == np.uint8
 
 
+def test_a_plane_of_the_netcdf_works_in_pivpy(field, tmp_path):
+    """pivpy (an xarray accessor for 2-D PIV) on one z-plane with a time axis added: its mean
+    is the field's, and its vorticity runs (pivpy 0.4.0; skipped where it is not installed)."""
+    xr = pytest.importorskip("xarray")
+    pytest.importorskip("pivpy.pivpy")
+    if not _has("h5netcdf") and not _has("netCDF4"):
+        pytest.skip("no NetCDF-4 engine for xarray (h5netcdf or netCDF4)")
+    _, data = field
+    path = tmp_path / "f.nc"
+    path.write_bytes(netcdf_bytes(data))
+    with xr.open_dataset(path) as ds:
+        plane = ds.isel(z=1).expand_dims("t")
+        np.testing.assert_allclose(
+            plane.piv.average["u"].values, np.asarray(ds["u"].values)[1], equal_nan=True
+        )
+        assert plane.piv.vorticity(name="omega_z")["omega_z"].shape == plane["u"].shape
+
+
 def test_netcdf_opens_in_xarray(field, tmp_path):
     xr = pytest.importorskip("xarray")
     engines = [e for e in ("h5netcdf", "netcdf4") if _has(e.replace("netcdf4", "netCDF4"))]
