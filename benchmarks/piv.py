@@ -109,6 +109,16 @@ def _measured(result) -> np.ndarray:
 # ---- 1. uniform shifts -----------------------------------------------------------------------
 
 
+def _rms_and_slope(disp_fn, result) -> tuple[np.ndarray, np.ndarray]:
+    """(3,) RMS error and (3,) slope of measured on true (least squares through 0; NaN for a
+    component whose truth is 0 everywhere) of (u, v, w) at the window centres of a pass."""
+    t, d = _truth(disp_fn, result).reshape(3, -1), _measured(result).reshape(3, -1)
+    rms = np.sqrt(((d - t) ** 2).mean(axis=1))
+    den = (t**2).sum(axis=1)
+    slope = np.where(den > 1e-9, (d * t).sum(axis=1) / np.where(den > 1e-9, den, 1), np.nan)
+    return rms, slope
+
+
 def uniform_shifts(quick: bool) -> list[dict]:
     shape = (48, 48, 48) if quick else (64, 64, 64)
     sigmas = (1.0,) if quick else (0.5, 0.75, 1.0, 1.5)
@@ -252,15 +262,7 @@ def flows(quick: bool) -> list[dict]:
         pair = synthetic_pair(shape, fn, sigma_vox=1.0, per_window=10, seed=300 + i)
         for passes in (3, 1):
             res = correlate_volumes(pair.a, pair.b, PIVSettings(passes=passes))[-1]
-            t = _truth(fn, res)
-            d = _measured(res)
-            e = (d - t).reshape(3, -1)
-            rms = np.sqrt((e**2).mean(axis=1))
-            tt, dd = t.reshape(3, -1), d.reshape(3, -1)
-            den = (tt**2).sum(axis=1)
-            slope = np.where(
-                den > 1e-9, (dd * tt).sum(axis=1) / np.where(den > 1e-9, den, 1), np.nan
-            )
+            rms, slope = _rms_and_slope(fn, res)
             sinc = float(np.sinc(16 / lam)) if lam else float("nan")
             flagged = int(np.count_nonzero(res.flags))
             rows.append({"flow": name, "passes": passes, "rms": rms.tolist(), "slope": slope.tolist(),
@@ -437,10 +439,7 @@ def predictor_filter(quick: bool) -> dict:
         cells = []
         for kind in kinds:
             res = correlate_volumes(pair.a, pair.b, PIVSettings(predictor_filter=kind))[-1]
-            t, d = _truth(fn, res).reshape(3, -1), _measured(res).reshape(3, -1)
-            den = (t**2).sum(axis=1)
-            slope = np.where(den > 1e-9, (d * t).sum(axis=1) / np.where(den > 1e-9, den, 1), np.nan)
-            rms = np.sqrt(((d - t) ** 2).mean(axis=1))
+            rms, slope = _rms_and_slope(fn, res)
             out["flows"].append({"flow": name, "filter": kind or "none", "rms": rms.tolist(),
                                  "slope": slope.tolist()})  # fmt: skip
             sl = " ".join(f"{v:.2f}" if np.isfinite(v) else "-" for v in slope)
