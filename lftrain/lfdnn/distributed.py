@@ -63,17 +63,20 @@ def rank_batches(
     return [order[i : i + batch] for i in range(0, len(order), batch)]
 
 
-def ranks_flagged(flag: bool, dist: Dist, device: torch.device) -> list[int]:
-    """The ranks whose ``flag`` is set, agreed by every rank (one all-reduce of ``world``
-    numbers; no collective with one process). Every rank must call it at the same point: a
-    rank that stops on its own (a non-finite loss) while the others enter the gradient's
-    all-reduce leaves them waiting until the process group's timeout (30 min for gloo)."""
+def ranks_flagged(
+    flags: tuple[bool, ...], dist: Dist, device: torch.device
+) -> list[list[int]]:
+    """For each of this rank's ``flags``, the ranks that set it, agreed by every rank (one
+    all-reduce of ``len(flags) x world`` numbers; no collective with one process). Every rank
+    must call it at the same point: a rank that stops on its own (a non-finite loss) while the
+    others enter the gradient's all-reduce leaves them waiting until the process group's
+    timeout (30 min for gloo)."""
     if dist.world <= 1:
-        return [0] if flag else []
-    flags = torch.zeros(dist.world, device=device)
-    flags[dist.rank] = float(flag)
-    tdist.all_reduce(flags)
-    return [int(r) for r in torch.nonzero(flags.cpu()).flatten()]
+        return [[0] if f else [] for f in flags]
+    table = torch.zeros((len(flags), dist.world), device=device)
+    table[:, dist.rank] = torch.tensor([float(f) for f in flags], device=device)
+    tdist.all_reduce(table)
+    return [[int(r) for r in torch.nonzero(row.cpu()).flatten()] for row in table]
 
 
 class DeviceError(ValueError):

@@ -572,7 +572,7 @@ def _skip_or_stop(
     micro-batch that one rank skipped (every sample of it corrupt, ``--on-corrupt skip``) is
     skipped by all, for the same reason; True then (one process: never)."""
     dist = run.dist
-    bad = ranks_flagged(not math.isfinite(value), dist, run.dev)
+    bad, skipping = ranks_flagged((not math.isfinite(value), skipped), dist, run.dev)
     if bad:
         where = "" if dist.world == 1 else f" on rank {', '.join(map(str, bad))} of {dist.world}"
         what = f"is {value}" if dist.rank in bad else "is not finite"
@@ -581,7 +581,7 @@ def _skip_or_stop(
             f"{lr:.3g}): the run diverged, or a sample holds NaN/Inf; nothing of this epoch is "
             "saved" + (f" ({run.out / 'last.pt'} holds epoch {epoch})" if epoch else "")
         )
-    return dist.world > 1 and bool(ranks_flagged(skipped, dist, run.dev))
+    return dist.world > 1 and bool(skipping)
 
 
 def _epoch_row(

@@ -55,7 +55,12 @@ import torch
 
 from lfsim.common.finite import nonfinite
 from lfsim.common.settings import ConfigError
-from lftrain.methods.weights import MemoryError_, WeightMatrix, release_freed_memory
+from lftrain.methods.weights import (
+    MemoryError_,
+    WeightMatrix,
+    operator_vector_bytes,
+    release_freed_memory,
+)
 
 __all__ = ["MartSettings", "MartOperator", "MartResult", "INITS"]
 
@@ -171,7 +176,8 @@ class MartOperator:
         self.device = torch.device(device)
         if memory_check:  # a GPU's memory (the host's was checked before W was built)
             check_device_memory(
-                weights.nbytes + 16 * weights.n_voxels + 16 * int(np.prod(weights.sensor)),
+                weights.nbytes
+                + operator_vector_bytes(weights.n_voxels, int(np.prod(weights.sensor))),
                 self.device,
                 f"MART's operator ({weights.nnz:,} non-zeros)",
             )

@@ -61,6 +61,7 @@ __all__ = [
     "BASES",
     "WeightEstimate",
     "estimate_weights",
+    "operator_vector_bytes",
     "MemoryError_",
     "check_memory",
 ]
@@ -343,8 +344,15 @@ def estimate_weights(
     # counted), whichever is larger; plus the sensor-sized index arrays
     held = 16 * nnz + 4 * (n_vox + 1) * blocks
     need = max(24 * nnz, held) + 16 * rows * cols
-    on_device = held + 16 * n_vox + 16 * rows * cols
+    on_device = held + operator_vector_bytes(n_vox, rows * cols)
     return WeightEstimate(n_vox, nnz, per_voxel, int(need), int(on_device))
+
+
+def operator_vector_bytes(voxels: int, pixels: int) -> int:
+    """What :class:`lftrain.methods.mart.MartOperator` puts on its device besides W's blocks
+    (:attr:`WeightMatrix.nbytes`): a few float32 voxel- and pixel-sized vectors (column sums,
+    row maxima, the volume and its updates), 16 bytes each of a voxel and a pixel."""
+    return 16 * int(voxels) + 16 * int(pixels)
 
 
 def check_memory(need: int, what: str, *, available: int | None = None, override: str = "") -> None:
